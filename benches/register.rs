@@ -1,0 +1,39 @@
+//! Full registrations (kNN, network, confidence, Procrustes; no refinement) at N = M = 1024 and
+//! 4096 on two real bunny range scans, with synthetic weights (the cost does not depend on the
+//! weight values). `cargo bench --bench register`; stage breakdown printed once per size.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use pcam_core::weights::Weights;
+use pcam_core::{Model, Point3, RegisterOptions};
+use std::hint::black_box;
+
+fn clouds() -> (Vec<Point3>, Vec<Point3>) {
+    let root = pcam_suite::repo_root();
+    let demo = root.join("data/demo");
+    let (a, b) = (demo.join("bun000.ply"), demo.join("bun045.ply"));
+    let read = |p: &std::path::Path| pcam_core::io::read_point_cloud(p).expect("demo cloud");
+    (read(&a), read(&b))
+}
+
+fn bench(c: &mut Criterion) {
+    let model = Model::from_weights(&Weights::synthetic(1234));
+    let (source, target) = clouds();
+    let mut group = c.benchmark_group("register");
+    group.sample_size(10);
+    for n in [1024usize, 4096] {
+        let opts = RegisterOptions {
+            num_points: n,
+            ..RegisterOptions::default()
+        };
+        let r = model.register(&source, &target, &opts).expect("registration");
+        let stages: Vec<String> = r.timings.iter().map(|(s, t)| format!("{s} {:.1} ms", t * 1e3)).collect();
+        println!("N = M = {n}: {}", stages.join(", "));
+        group.bench_function(format!("N=M={n}"), |b| {
+            b.iter(|| black_box(model.register(&source, &target, &opts).unwrap()))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

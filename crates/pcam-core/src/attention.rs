@@ -1,0 +1,273 @@
+//! Cross-attention between the clouds (spec §6), computed blockwise: score tiles of a few rows
+//! against the whole other cloud are formed, reduced and dropped, so memory grows with N + M and
+//! no N×M matrix is ever held.
+
+use crate::gemm::{matmul_a_b, matmul_a_bt};
+use rayon::prelude::*;
+
+/// The softmax temperature `s` of PCAM.
+pub const TEMPERATURE: f32 = 0.03;
+/// Rows of a score tile.
+const ROW_BLOCK: usize = 32;
+
+/// How the combined attention becomes one match per source point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatchMap {
+    /// Weighted mean of the target points under `exp(Λ)` row-normalised (released semantics,
+    /// 1e-12 floor on the row sum, no max-subtraction).
+    #[default]
+    Soft,
+    /// The target point of largest `Λ` (first index on ties).
+    Sparse,
+}
+
+impl std::str::FromStr for MatchMap {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "soft" => Ok(MatchMap::Soft),
+            "sparse" => Ok(MatchMap::Sparse),
+            other => Err(format!("unknown map '{other}' (expected soft or sparse)")),
+        }
+    }
+}
+
+impl std::fmt::Display for MatchMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            MatchMap::Soft => "soft",
+            MatchMap::Sparse => "sparse",
+        })
+    }
+}
+
+/// One layer's attention, reduced to per-point quantities.
+pub struct LayerAttention {
+    pub channels: usize,
+    /// `Ê_P`, unit rows (`N × C`).
+    pub normalized_source: Vec<f32>,
+    /// `Ê_Q`, unit rows (`M × C`).
+    pub normalized_target: Vec<f32>,
+    /// `log Σ_j exp(S_ij)`: the row log-normaliser, so `LA_row = S − row_lse`.
+    pub row_lse: Vec<f32>,
+    /// `(X_P, X_Q)` when requested.
+    pub exchanged: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// `F.normalize(e, p=2, dim=channels)`: rows divided by `max(‖row‖, 1e-12)`.
+fn normalize_rows(e: &[f32], c: usize) -> Vec<f32> {
+    let mut out = e.to_vec();
+    out.par_chunks_mut(c).for_each(|row| {
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        for v in row.iter_mut() {
+            *v /= norm;
+        }
+    });
+    out
+}
+
+/// Cosine scores, log-softmaxes and (optionally) the feature exchange of one layer.
+pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> LayerAttention {
+    let np = normalize_rows(e_p, c);
+    let nq = normalize_rows(e_q, c);
+    let (row_lse, x_p) = attend(&np, &nq, e_q, c, exchange);
+    let exchanged = if exchange {
+        // Column log-softmax of S is the row log-softmax of Sᵀ: the same reduction with the roles
+        // of the clouds swapped.
+        let (_, x_q) = attend(&nq, &np, e_p, c, true);
+        Some((x_p.expect("requested"), x_q.expect("requested")))
+    } else {
+        None
+    };
+    LayerAttention {
+        channels: c,
+        normalized_source: np,
+        normalized_target: nq,
+        row_lse,
+        exchanged,
+    }
+}
+
+/// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s`, and optionally
+/// `x_i = Σ_j softmax_j(S_i·) · b_raw[j]`.
+fn attend(
+    a_hat: &[f32],
+    b_hat: &[f32],
+    b_raw: &[f32],
+    c: usize,
+    exchange: bool,
+) -> (Vec<f32>, Option<Vec<f32>>) {
+    let na = a_hat.len() / c;
+    let nb = b_hat.len() / c;
+    let mut lse = vec![0.0f32; na];
+    let mut x = if exchange { vec![0.0f32; na * c] } else { Vec::new() };
+    let process = |blk: usize, lse_blk: &mut [f32], x_blk: Option<&mut [f32]>, s: &mut Vec<f32>| {
+        let rows = lse_blk.len();
+        let i0 = blk * ROW_BLOCK;
+        let s = &mut s[..rows * nb];
+        matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
+        for (r, srow) in s.chunks_exact_mut(nb).enumerate() {
+            let mut max = f32::NEG_INFINITY;
+            for v in srow.iter_mut() {
+                *v /= TEMPERATURE;
+                max = max.max(*v);
+            }
+            let mut sum = 0.0f32;
+            for v in srow.iter_mut() {
+                let e = (*v - max).exp();
+                *v = e;
+                sum += e;
+            }
+            lse_blk[r] = max + sum.ln();
+            let inv = 1.0 / sum;
+            for v in srow.iter_mut() {
+                *v *= inv;
+            }
+        }
+        if let Some(x_blk) = x_blk {
+            matmul_a_b(x_blk, s, b_raw, rows, c, nb);
+        }
+    };
+    if exchange {
+        lse.par_chunks_mut(ROW_BLOCK)
+            .zip(x.par_chunks_mut(ROW_BLOCK * c))
+            .enumerate()
+            .for_each_init(
+                || vec![0.0f32; ROW_BLOCK * nb],
+                |s, (blk, (l, xb))| process(blk, l, Some(xb), s),
+            );
+        (lse, Some(x))
+    } else {
+        lse.par_chunks_mut(ROW_BLOCK)
+            .enumerate()
+            .for_each_init(|| vec![0.0f32; ROW_BLOCK * nb], |s, (blk, l)| process(blk, l, None, s));
+        (lse, None)
+    }
+}
+
+/// `Λ = Σ_ℓ LA_row(ℓ)`, kept factorised: `Λ_ij = (Σ_ℓ Ê^ℓ_P[i]·Ê^ℓ_Q[j]) / s − Σ_ℓ lse^ℓ_i`. The
+/// concatenated unit features of all layers turn the sum of six score matrices into one product.
+pub struct CombinedAttention {
+    num_source: usize,
+    num_target: usize,
+    width: usize,
+    source_features: Vec<Vec<f32>>,
+    target_features: Vec<Vec<f32>>,
+    widths: Vec<usize>,
+    lse_sum: Vec<f32>,
+}
+
+impl CombinedAttention {
+    pub fn new(num_source: usize, num_target: usize) -> Self {
+        CombinedAttention {
+            num_source,
+            num_target,
+            width: 0,
+            source_features: Vec::new(),
+            target_features: Vec::new(),
+            widths: Vec::new(),
+            lse_sum: vec![0.0; num_source],
+        }
+    }
+
+    pub fn push_layer(&mut self, layer: &LayerAttention) {
+        self.source_features.push(layer.normalized_source.clone());
+        self.target_features.push(layer.normalized_target.clone());
+        self.widths.push(layer.channels);
+        self.width += layer.channels;
+        for (s, l) in self.lse_sum.iter_mut().zip(&layer.row_lse) {
+            *s += l;
+        }
+    }
+
+    fn concatenated(&self, parts: &[Vec<f32>], n: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(n * self.width);
+        for i in 0..n {
+            for (p, &w) in parts.iter().zip(&self.widths) {
+                out.extend_from_slice(&p[i * w..(i + 1) * w]);
+            }
+        }
+        out
+    }
+
+    /// Rows `rows` of Λ (`rows.len() × M`), for diagnostics and tests.
+    pub fn log_attention_rows(&self, rows: &[usize]) -> Vec<f32> {
+        let d = self.width;
+        let p = self.concatenated(&self.source_features, self.num_source);
+        let q = self.concatenated(&self.target_features, self.num_target);
+        let a: Vec<f32> = rows.iter().flat_map(|&i| p[i * d..(i + 1) * d].iter().copied()).collect();
+        let mut out = vec![0.0f32; rows.len() * self.num_target];
+        matmul_a_bt(&mut out, &a, &q, rows.len(), self.num_target, d);
+        for (r, row) in out.chunks_exact_mut(self.num_target).enumerate() {
+            let lse = self.lse_sum[rows[r]];
+            for v in row.iter_mut() {
+                *v = *v / TEMPERATURE - lse;
+            }
+        }
+        out
+    }
+
+    /// The matched point `m_Q(p_i)` of every source point, and for the sparse map its index.
+    pub fn matches(&self, target: &[[f32; 3]], map: MatchMap) -> (Vec<[f32; 3]>, Option<Vec<u32>>) {
+        let d = self.width;
+        let m = self.num_target;
+        let p = self.concatenated(&self.source_features, self.num_source);
+        let q = self.concatenated(&self.target_features, self.num_target);
+        let mut matched = vec![[0.0f32; 3]; self.num_source];
+        let mut argmax = vec![0u32; self.num_source];
+        matched
+            .par_chunks_mut(ROW_BLOCK)
+            .zip(argmax.par_chunks_mut(ROW_BLOCK))
+            .enumerate()
+            .for_each_init(
+                || vec![0.0f32; ROW_BLOCK * m],
+                |s, (blk, (mb, ab))| {
+                    let rows = mb.len();
+                    let i0 = blk * ROW_BLOCK;
+                    let s = &mut s[..rows * m];
+                    matmul_a_bt(s, &p[i0 * d..(i0 + rows) * d], &q, rows, m, d);
+                    for (r, srow) in s.chunks_exact(m).enumerate() {
+                        let lse = self.lse_sum[i0 + r];
+                        match map {
+                            MatchMap::Soft => {
+                                let mut sum = 0.0f64;
+                                let mut acc = [0.0f64; 3];
+                                for (j, &v) in srow.iter().enumerate() {
+                                    let e = (v / TEMPERATURE - lse).exp() as f64;
+                                    sum += e;
+                                    let t = target[j];
+                                    acc[0] += e * t[0] as f64;
+                                    acc[1] += e * t[1] as f64;
+                                    acc[2] += e * t[2] as f64;
+                                }
+                                let denom = sum.max(1e-12);
+                                mb[r] = [
+                                    (acc[0] / denom) as f32,
+                                    (acc[1] / denom) as f32,
+                                    (acc[2] / denom) as f32,
+                                ];
+                            }
+                            MatchMap::Sparse => {
+                                let mut best = 0usize;
+                                let mut best_v = f32::NEG_INFINITY;
+                                for (j, &v) in srow.iter().enumerate() {
+                                    let l = v / TEMPERATURE - lse;
+                                    if l > best_v {
+                                        best_v = l;
+                                        best = j;
+                                    }
+                                }
+                                ab[r] = best as u32;
+                                mb[r] = target[best];
+                            }
+                        }
+                    }
+                },
+            );
+        match map {
+            MatchMap::Soft => (matched, None),
+            MatchMap::Sparse => (matched, Some(argmax)),
+        }
+    }
+}

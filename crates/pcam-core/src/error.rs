@@ -1,0 +1,106 @@
+//! The one error type of pcam-core.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in pcam-core. Every variant carries enough context to print one
+/// clear line for a user.
+#[derive(Debug, thiserror::Error)]
+pub enum PcamError {
+    /// A file could not be opened or read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    /// A point-cloud file exists but its content is not what its format requires.
+    #[error("malformed {format} file {path}: {reason}")]
+    MalformedFile {
+        path: PathBuf,
+        format: &'static str,
+        reason: String,
+    },
+
+    /// The file extension (or content) names no format pcam can read.
+    #[error("unsupported point-cloud format for {path}: {reason}")]
+    UnsupportedFormat { path: PathBuf, reason: String },
+
+    /// A cloud has no points.
+    #[error("the {which} cloud is empty")]
+    EmptyCloud { which: &'static str },
+
+    /// A cloud has fewer points than the neighbourhood size the network needs.
+    #[error("the {which} cloud has {num_points} points, fewer than the {num_neighbors} neighbours the network needs")]
+    TooFewPoints {
+        which: &'static str,
+        num_points: usize,
+        num_neighbors: usize,
+    },
+
+    /// A coordinate is NaN or infinite.
+    #[error("the {which} cloud has a non-finite coordinate at point {index}")]
+    NonFiniteCoordinate { which: &'static str, index: usize },
+
+    /// The geometry does not determine a rigid transform (all points identical, collinear, ...).
+    #[error("degenerate geometry: {reason}")]
+    DegenerateGeometry { reason: String },
+
+    /// No correspondence keeps a positive weight (e.g. every confidence is below the threshold).
+    #[error("no correspondence has a positive weight after thresholding at {threshold:?} (top-N {top_n:?})")]
+    NoConfidentMatches {
+        threshold: Option<f32>,
+        top_n: Option<usize>,
+    },
+
+    /// A weight file is missing tensors or has tensors of the wrong shape or type.
+    #[error("invalid weights in {source_name}: {reason}")]
+    InvalidWeights { source_name: String, reason: String },
+
+    /// A safetensors container could not be parsed.
+    #[error("cannot parse safetensors file {source_name}: {reason}")]
+    Safetensors { source_name: String, reason: String },
+
+    /// An option has a value outside its domain.
+    #[error("invalid option {name}: {reason}")]
+    InvalidOption { name: &'static str, reason: String },
+
+    /// The input is larger than the configured memory guard allows.
+    #[error("the {which} cloud has {num_points} points, more than the limit of {limit}; downsample it first (e.g. a voxel size)")]
+    TooManyPoints {
+        which: &'static str,
+        num_points: usize,
+        limit: usize,
+    },
+
+    /// The ONNX Runtime backend failed.
+    #[error("ONNX Runtime: {0}")]
+    Onnx(String),
+
+    /// The computation was cancelled by the caller.
+    #[error("cancelled")]
+    Cancelled,
+}
+
+pub type Result<T, E = PcamError> = std::result::Result<T, E>;
+
+impl PcamError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        PcamError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn malformed(
+        path: impl Into<PathBuf>,
+        format: &'static str,
+        reason: impl Into<String>,
+    ) -> Self {
+        PcamError::MalformedFile {
+            path: path.into(),
+            format,
+            reason: reason.into(),
+        }
+    }
+}

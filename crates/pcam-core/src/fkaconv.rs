@@ -1,0 +1,379 @@
+//! FKAConv point convolution (spec §2), eval mode, over a precomputed neighbour table.
+//!
+//! Layout: features are point-major, `x[i * c + ch]`. For each layer the alignment MLP turns the
+//! 32 local offsets of every point into 16 kernel-alignment weights `Wk[i, k, j]`; the gathered
+//! neighbour features are projected onto them (`Z[i, c, j]`) and one GEMM per block of points
+//! applies the `(C_out × 16·C_in)` kernel.
+
+use crate::gemm::matmul_a_bt;
+use crate::knn::NeighborTable;
+use crate::weights::Weights;
+use rayon::prelude::*;
+
+/// Kernel elements of every FKAConv in PCAM.
+pub const KERNEL_SIZE: usize = 16;
+const J: usize = KERNEL_SIZE;
+/// Instance-norm epsilon of torch.
+pub(crate) const NORM_EPS: f64 = 1e-5;
+/// Points per GEMM block.
+const POINT_BLOCK: usize = 64;
+
+/// Per-cloud geometry shared by every layer: local offsets and their lengths.
+pub struct Neighborhood {
+    pub table: NeighborTable,
+    /// `Y − S` for every (point, neighbour), `num_points × num_neighbors`.
+    offsets: Vec<[f32; 3]>,
+    /// Euclidean length of each offset.
+    dist: Vec<f32>,
+}
+
+impl Neighborhood {
+    pub fn new(points: &[[f32; 3]], table: NeighborTable) -> Self {
+        let k = table.num_neighbors;
+        let mut offsets = vec![[0.0f32; 3]; points.len() * k];
+        let mut dist = vec![0.0f32; points.len() * k];
+        offsets
+            .par_chunks_mut(k)
+            .zip(dist.par_chunks_mut(k))
+            .enumerate()
+            .for_each(|(i, (off, d))| {
+                let s = points[i];
+                for (kk, &nbr) in table.row(i).iter().enumerate() {
+                    let y = points[nbr as usize];
+                    let l = [y[0] - s[0], y[1] - s[1], y[2] - s[2]];
+                    off[kk] = l;
+                    d[kk] = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
+                }
+            });
+        Neighborhood {
+            table,
+            offsets,
+            dist,
+        }
+    }
+
+    pub fn num_points(&self) -> usize {
+        self.table.num_points
+    }
+
+    pub fn num_neighbors(&self) -> usize {
+        self.table.num_neighbors
+    }
+}
+
+/// Affine parameters of a 16-channel instance norm.
+#[derive(Clone, Debug)]
+struct Affine16 {
+    weight: [f32; J],
+    bias: [f32; J],
+}
+
+/// One FKAConv layer's parameters.
+#[derive(Clone, Debug)]
+pub struct FkaConv {
+    pub c_in: usize,
+    pub c_out: usize,
+    norm_radius: f32,
+    alpha: f32,
+    beta: f32,
+    /// `(C_out, 16·C_in)` row-major, column index `c·16 + j`.
+    kernel: Vec<f32>,
+    fc1: [[f32; 3]; J],
+    fc2: [[f32; 2 * J]; J],
+    fc3: [[f32; 2 * J]; J],
+    bn1: Affine16,
+    bn2: Affine16,
+}
+
+fn array16(v: &[f32]) -> [f32; J] {
+    v.try_into().expect("16 values")
+}
+
+impl FkaConv {
+    /// Read the layer `prefix` (e.g. `matcher.encoders.0.layers.0.enc1.network`).
+    pub fn from_weights(w: &Weights, prefix: &str) -> Self {
+        let t = |name: &str| w.tensor(&format!("{prefix}.{name}"));
+        let cv = t("cv.weight");
+        let (c_out, c_in) = (cv.shape[0], cv.shape[1]);
+        let rows = |name: &str, width: usize| -> Vec<Vec<f32>> {
+            t(name).data.chunks_exact(width).map(|r| r.to_vec()).collect()
+        };
+        let mut fc1 = [[0.0; 3]; J];
+        for (dst, src) in fc1.iter_mut().zip(rows("fc1.weight", 3)) {
+            dst.copy_from_slice(&src);
+        }
+        let mut fc2 = [[0.0; 2 * J]; J];
+        for (dst, src) in fc2.iter_mut().zip(rows("fc2.weight", 2 * J)) {
+            dst.copy_from_slice(&src);
+        }
+        let mut fc3 = [[0.0; 2 * J]; J];
+        for (dst, src) in fc3.iter_mut().zip(rows("fc3.weight", 2 * J)) {
+            dst.copy_from_slice(&src);
+        }
+        FkaConv {
+            c_in,
+            c_out,
+            norm_radius: t("norm_radius").data[0],
+            alpha: t("alpha").data[0],
+            beta: t("beta").data[0],
+            kernel: cv.data.clone(),
+            fc1,
+            fc2,
+            fc3,
+            bn1: Affine16 {
+                weight: array16(&t("bn1.weight").data),
+                bias: array16(&t("bn1.bias").data),
+            },
+            bn2: Affine16 {
+                weight: array16(&t("bn2.weight").data),
+                bias: array16(&t("bn2.bias").data),
+            },
+        }
+    }
+
+    /// Apply the layer to point-major features `x` (`N × C_in`), giving `N × C_out`.
+    pub fn forward(&self, x: &[f32], nb: &Neighborhood) -> Vec<f32> {
+        let n = nb.num_points();
+        assert_eq!(x.len(), n * self.c_in);
+        let wk = self.alignment_weights(nb);
+        let k = nb.num_neighbors();
+        let c_in = self.c_in;
+        let c_out = self.c_out;
+        let width = c_in * J;
+        let mut out = vec![0.0f32; n * c_out];
+        out.par_chunks_mut(POINT_BLOCK * c_out)
+            .enumerate()
+            .for_each_init(
+                || vec![0.0f32; POINT_BLOCK * width],
+                |z, (blk, out_blk)| {
+                    let i0 = blk * POINT_BLOCK;
+                    let count = out_blk.len() / c_out;
+                    let z = &mut z[..count * width];
+                    z.fill(0.0);
+                    for (bi, zrow) in z.chunks_exact_mut(width).enumerate() {
+                        let i = i0 + bi;
+                        for (kk, &src) in nb.table.row(i).iter().enumerate() {
+                            let xrow = &x[src as usize * c_in..(src as usize + 1) * c_in];
+                            let w: &[f32; J] = wk[(i * k + kk) * J..(i * k + kk + 1) * J]
+                                .try_into()
+                                .expect("16 weights");
+                            for (zc, &xv) in zrow.chunks_exact_mut(J).zip(xrow) {
+                                let zc: &mut [f32; J] = zc.try_into().expect("16 slots");
+                                for j in 0..J {
+                                    zc[j] += xv * w[j];
+                                }
+                            }
+                        }
+                    }
+                    matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width);
+                },
+            );
+        out
+    }
+
+    /// The kernel-alignment weights `Wk[i, k, j]` (`N × K × 16`), steps 1–5 of spec §2.2.
+    fn alignment_weights(&self, nb: &Neighborhood) -> Vec<f32> {
+        let n = nb.num_points();
+        let k = nb.num_neighbors();
+        let row = k * J;
+
+        // Distance weights, normalised per point to sum to K.
+        let mut dw = vec![0.0f32; n * k];
+        dw.par_chunks_mut(k).enumerate().for_each(|(i, d)| {
+            let dist = &nb.dist[i * k..(i + 1) * k];
+            let mut sum = 0.0f32;
+            for (o, &r) in d.iter_mut().zip(dist) {
+                *o = sigmoid(-self.alpha * r + self.beta);
+                sum += *o;
+            }
+            let sum = sum + if sum == 0.0 { 1.0 } else { 0.0 } + 1e-6;
+            for o in d.iter_mut() {
+                *o = *o / sum * k as f32;
+            }
+        });
+
+        // fc1 on radius-normalised offsets.
+        let mut h = vec![0.0f32; n * row];
+        let r = self.norm_radius;
+        h.par_chunks_mut(row).enumerate().for_each(|(i, hrow)| {
+            for kk in 0..k {
+                let l = nb.offsets[i * k + kk];
+                let ln = [l[0] / r, l[1] / r, l[2] / r];
+                let o = &mut hrow[kk * J..(kk + 1) * J];
+                for c in 0..J {
+                    o[c] = self.fc1[c][0] * ln[0] + self.fc1[c][1] * ln[1] + self.fc1[c][2] * ln[2];
+                }
+            }
+        });
+        normalize_relu_16(&mut h, &self.bn1);
+        let m1 = weighted_max(&h, &dw, n, k);
+
+        // fc2 on [H1, m1].
+        let mut h2 = vec![0.0f32; n * row];
+        h2.par_chunks_mut(row).enumerate().for_each(|(i, orow)| {
+            let shared = mix_half(&self.fc2, &m1[i]);
+            let hrow = &h[i * row..(i + 1) * row];
+            for kk in 0..k {
+                let hin: &[f32; J] = hrow[kk * J..(kk + 1) * J].try_into().expect("16");
+                let o = &mut orow[kk * J..(kk + 1) * J];
+                for c in 0..J {
+                    let mut acc = 0.0f32;
+                    for cc in 0..J {
+                        acc += self.fc2[c][cc] * hin[cc];
+                    }
+                    o[c] = acc + shared[c];
+                }
+            }
+        });
+        normalize_relu_16(&mut h2, &self.bn2);
+        let m2 = weighted_max(&h2, &dw, n, k);
+
+        // Wk = relu(fc3 · [H2, m2]) · dw, written over the H1 buffer.
+        let mut wk = h;
+        wk.par_chunks_mut(row).enumerate().for_each(|(i, orow)| {
+            let shared = mix_half(&self.fc3, &m2[i]);
+            let hrow = &h2[i * row..(i + 1) * row];
+            for kk in 0..k {
+                let hin: &[f32; J] = hrow[kk * J..(kk + 1) * J].try_into().expect("16");
+                let d = dw[i * k + kk];
+                let o = &mut orow[kk * J..(kk + 1) * J];
+                for c in 0..J {
+                    let mut acc = 0.0f32;
+                    for cc in 0..J {
+                        acc += self.fc3[c][cc] * hin[cc];
+                    }
+                    o[c] = (acc + shared[c]).max(0.0) * d;
+                }
+            }
+        });
+        wk
+    }
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The contribution of the per-point max-pooled half of `[H, m]` to a 32→16 channel mix.
+fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
+    let mut out = [0.0f32; J];
+    for c in 0..J {
+        let mut acc = 0.0f32;
+        for cc in 0..J {
+            acc += fc[c][J + cc] * m[cc];
+        }
+        out[c] = acc;
+    }
+    out
+}
+
+/// `m[i, c] = max_k h[i, k, c] · dw[i, k]`.
+fn weighted_max(h: &[f32], dw: &[f32], n: usize, k: usize) -> Vec<[f32; J]> {
+    (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut m = [f32::NEG_INFINITY; J];
+            for kk in 0..k {
+                let d = dw[i * k + kk];
+                let hv = &h[(i * k + kk) * J..(i * k + kk + 1) * J];
+                for c in 0..J {
+                    m[c] = m[c].max(hv[c] * d);
+                }
+            }
+            m
+        })
+        .collect()
+}
+
+/// Instance norm over all `N·K` entries of each of the 16 channels, then ReLU, in place.
+fn normalize_relu_16(h: &mut [f32], affine: &Affine16) {
+    let (sum, sumsq) = h
+        .par_chunks(J * 256)
+        .map(|chunk| {
+            let mut s = [0.0f64; J];
+            let mut q = [0.0f64; J];
+            for v in chunk.chunks_exact(J) {
+                for c in 0..J {
+                    let x = v[c] as f64;
+                    s[c] += x;
+                    q[c] += x * x;
+                }
+            }
+            (s, q)
+        })
+        .reduce(
+            || ([0.0; J], [0.0; J]),
+            |(mut a, mut b), (c, d)| {
+                for i in 0..J {
+                    a[i] += c[i];
+                    b[i] += d[i];
+                }
+                (a, b)
+            },
+        );
+    let count = (h.len() / J) as f64;
+    let mut mean = [0.0f32; J];
+    let mut scale = [0.0f32; J];
+    for c in 0..J {
+        let mu = sum[c] / count;
+        let var = (sumsq[c] / count - mu * mu).max(0.0);
+        mean[c] = mu as f32;
+        scale[c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+    }
+    h.par_chunks_mut(J * 256).for_each(|chunk| {
+        for v in chunk.chunks_exact_mut(J) {
+            for c in 0..J {
+                let y = (v[c] - mean[c]) * scale[c] * affine.weight[c] + affine.bias[c];
+                v[c] = y.max(0.0);
+            }
+        }
+    });
+}
+
+/// Instance norm over the points of each channel of point-major `x` (`N × C`), in place, with
+/// an optional ReLU (spec §5).
+pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32], relu: bool) {
+    let n = x.len() / channels;
+    let rows_per_chunk = 256;
+    let (sum, sumsq) = x
+        .par_chunks(channels * rows_per_chunk)
+        .map(|chunk| {
+            let mut s = vec![0.0f64; channels];
+            let mut q = vec![0.0f64; channels];
+            for v in chunk.chunks_exact(channels) {
+                for c in 0..channels {
+                    let y = v[c] as f64;
+                    s[c] += y;
+                    q[c] += y * y;
+                }
+            }
+            (s, q)
+        })
+        .reduce(
+            || (vec![0.0; channels], vec![0.0; channels]),
+            |(mut a, mut b), (c, d)| {
+                for i in 0..channels {
+                    a[i] += c[i];
+                    b[i] += d[i];
+                }
+                (a, b)
+            },
+        );
+    let mut mean = vec![0.0f32; channels];
+    let mut scale = vec![0.0f32; channels];
+    for c in 0..channels {
+        let mu = sum[c] / n as f64;
+        let var = (sumsq[c] / n as f64 - mu * mu).max(0.0);
+        mean[c] = mu as f32;
+        scale[c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+    }
+    x.par_chunks_mut(channels * rows_per_chunk).for_each(|chunk| {
+        for v in chunk.chunks_exact_mut(channels) {
+            for c in 0..channels {
+                let y = (v[c] - mean[c]) * scale[c] * weight[c] + bias[c];
+                v[c] = if relu { y.max(0.0) } else { y };
+            }
+        }
+    });
+}

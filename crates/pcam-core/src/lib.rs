@@ -1,0 +1,26 @@
+//! pcam-core: the PCAM registration engine (Cao, Puy, Boulch, Marlet, ICCV 2021).
+//!
+//! The pipeline, in file order: [`io`] reads clouds, [`sampling`] voxelises and samples, [`knn`]
+//! builds one neighbour table per cloud, [`fkaconv`] and [`network`] compute the point features,
+//! [`attention`] forms the cross-attention exchanges and the combined matching, [`procrustes`]
+//! fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties it all together.
+
+pub mod error;
+pub mod io;
+pub mod metrics;
+pub mod procrustes;
+pub mod refine;
+pub mod sampling;
+
+pub use error::{PcamError, Result};
+
+/// A 3-D point.
+pub type Point3 = [f64; 3];
+pub mod attention;
+pub mod fkaconv;
+mod gemm;
+pub mod knn;
+pub mod network;
+pub mod weights;
+// pub mod register;  (enabled once refine/metrics land)
+pub use attention::MatchMap;

@@ -1,0 +1,488 @@
+//! The registration pipeline: preprocessing, network, weighted Procrustes, safeguard and
+//! refinement. [`Model::register`] is the one public entry point.
+
+use crate::attention::MatchMap;
+use crate::error::{PcamError, Result};
+use crate::fkaconv::Neighborhood;
+use crate::knn::{NUM_NEIGHBORS, neighbor_table};
+use crate::metrics::evaluate_registration;
+use crate::network::{Network, NetworkOutput};
+use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
+use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
+use crate::sampling;
+use crate::weights::Weights;
+use crate::Point3;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use std::path::Path;
+use std::time::Instant;
+
+/// Refinement after the network's pose.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub enum Refinement {
+    #[default]
+    None,
+    /// ICP between the (voxelised) full clouds.
+    Icp { method: IcpMethod, max_distance: f64 },
+    /// DGR's robust pose optimisation on the weighted pairs (spec §12.6).
+    Opt,
+}
+
+/// Options of [`Model::register`]; the defaults are those of the released 3DMatch soft config
+/// without voxelisation (spec §13).
+#[derive(Clone, Debug)]
+pub struct RegisterOptions {
+    /// Soft or sparse map; `None` uses the model's own (from its metadata, soft otherwise).
+    pub map: Option<MatchMap>,
+    /// The confidence threshold φ (strict).
+    pub threshold: Option<f64>,
+    /// Keep only the `top_n` most confident pairs.
+    pub top_n: Option<usize>,
+    /// Voxel size for downsampling (one point kept per voxel), before sampling.
+    pub voxel: Option<f64>,
+    /// Random sample size after voxelisation; 0 keeps every point.
+    pub num_points: usize,
+    /// Centre each cloud on its own mean first (3DMatch test protocol), undone on the result.
+    pub center: bool,
+    /// Seed of the random sampling and of RANSAC.
+    pub seed: u64,
+    pub refinement: Refinement,
+    /// Fall back to RANSAC on the matched pairs when the confidence mass Σw (thresholded, before
+    /// normalisation) is below this value.
+    pub safeguard: Option<f64>,
+    /// Distance for the reported fitness / inlier RMSE; default: ICP distance, else 2·voxel,
+    /// else 1 % of the target's bounding-box diagonal.
+    pub fitness_distance: Option<f64>,
+    /// Refuse clouds larger than this before voxelisation (memory guard).
+    pub max_input_points: usize,
+}
+
+impl Default for RegisterOptions {
+    fn default() -> Self {
+        RegisterOptions {
+            map: None,
+            threshold: None,
+            top_n: None,
+            voxel: None,
+            num_points: 4096,
+            center: false,
+            seed: 0,
+            refinement: Refinement::None,
+            safeguard: None,
+            fitness_distance: None,
+            max_input_points: 50_000_000,
+        }
+    }
+}
+
+/// Point counts after each preprocessing step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct PointCounts {
+    pub input: usize,
+    pub voxelized: usize,
+    pub sampled: usize,
+}
+
+/// The result of one registration.
+#[derive(Clone, Debug)]
+pub struct Registration {
+    /// The rigid motion mapping source coordinates into the target frame: `p_tgt = R p_src + t`.
+    pub target_from_source: Isometry3<f64>,
+    /// The pose from the weighted Procrustes alone, before safeguard and refinement.
+    pub network_target_from_source: Isometry3<f64>,
+    /// The sampled source points that went through the network (input frame).
+    pub source_points: Vec<Point3>,
+    /// Their matched target points `m_Q(p_i)` (input frame of the target).
+    pub matched_points: Vec<Point3>,
+    /// For the sparse map, the index of each match among [`Registration::target_points`].
+    pub matched_indices: Option<Vec<u32>>,
+    /// The sampled target points that went through the network (input frame).
+    pub target_points: Vec<Point3>,
+    /// Raw confidences `w_P` (sigmoid outputs).
+    pub weights_raw: Vec<f32>,
+    /// Confidences after top-N, φ and L1 normalisation: the weights of the Procrustes fit.
+    pub weights: Vec<f64>,
+    /// Σ of the thresholded confidences before normalisation.
+    pub confidence_mass: f64,
+    /// Number of pairs kept by top-N and φ.
+    pub num_confident: usize,
+    pub map: MatchMap,
+    pub safeguard_fired: bool,
+    pub refinement: Refinement,
+    /// The weighted points are (nearly) planar: the rotation is less well determined.
+    pub planar_warning: bool,
+    pub source_counts: PointCounts,
+    pub target_counts: PointCounts,
+    /// Open3D-style fitness and inlier RMSE between the (voxelised) clouds at `fitness_distance`.
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub fitness_distance: f64,
+    /// Seconds per stage, in pipeline order.
+    pub timings: Vec<(&'static str, f64)>,
+}
+
+impl Registration {
+    /// `target_from_source` as a row-major 4×4 matrix.
+    pub fn matrix(&self) -> [[f64; 4]; 4] {
+        isometry_matrix(&self.target_from_source)
+    }
+}
+
+/// Row-major 4×4 matrix of an isometry.
+pub fn isometry_matrix(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
+    let m = t.to_homogeneous();
+    let mut out = [[0.0; 4]; 4];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = m[(i, j)];
+        }
+    }
+    out
+}
+
+/// A loaded PCAM model.
+#[derive(Clone, Debug)]
+pub struct Model {
+    network: Network,
+    /// Name from the file's metadata, or the file name.
+    pub name: String,
+    /// The map the model was trained for (metadata `pcam_map`), soft by default.
+    pub default_map: MatchMap,
+    pub metadata: std::collections::HashMap<String, String>,
+}
+
+impl Model {
+    pub fn from_weights(weights: &Weights) -> Self {
+        let default_map = weights
+            .metadata
+            .get("pcam_map")
+            .and_then(|m| m.parse().ok())
+            .unwrap_or_default();
+        let name = weights
+            .metadata
+            .get("pcam_name")
+            .cloned()
+            .unwrap_or_else(|| weights.source_name.clone());
+        Model {
+            network: Network::from_weights(weights),
+            name,
+            default_map,
+            metadata: weights.metadata.clone(),
+        }
+    }
+
+    /// Load a safetensors file in the released state_dict layout.
+    pub fn load(path: &Path) -> Result<Self> {
+        Ok(Self::from_weights(&Weights::from_file(path)?))
+    }
+
+    /// Load safetensors bytes (e.g. an embedded model).
+    pub fn from_bytes(bytes: &[u8], source_name: &str) -> Result<Self> {
+        Ok(Self::from_weights(&Weights::from_bytes(bytes, source_name)?))
+    }
+
+    pub fn network(&self) -> &Network {
+        &self.network
+    }
+
+    /// The network on prepared clouds (float32, at least 32 points each): kNN tables, matcher,
+    /// map and confidences.
+    pub fn infer(&self, source: &[[f32; 3]], target: &[[f32; 3]], map: MatchMap) -> Result<NetworkOutput> {
+        check_cloud(source, "source")?;
+        check_cloud(target, "target")?;
+        let nb_s = Neighborhood::new(source, neighbor_table(source, NUM_NEIGHBORS).map_err(rename("source"))?);
+        let nb_t = Neighborhood::new(target, neighbor_table(target, NUM_NEIGHBORS).map_err(rename("target"))?);
+        Ok(self.network.forward(source, target, &nb_s, &nb_t, map, None))
+    }
+
+    /// Register `source` onto `target`.
+    pub fn register(&self, source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Result<Registration> {
+        validate_options(opts)?;
+        check_input(source, "source", opts.max_input_points)?;
+        check_input(target, "target", opts.max_input_points)?;
+        let mut timings = Vec::new();
+        let mut clock = Instant::now();
+        let mut lap = |name: &'static str, timings: &mut Vec<(&'static str, f64)>| {
+            timings.push((name, clock.elapsed().as_secs_f64()));
+            clock = Instant::now();
+        };
+
+        // Preprocessing in float64: centring, voxels, sampling.
+        let zero = [0.0; 3];
+        let mu_s = if opts.center { sampling::centroid(source) } else { zero };
+        let mu_t = if opts.center { sampling::centroid(target) } else { zero };
+        let prep = |pts: &[Point3], mu: [f64; 3], seed: u64| -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
+            let centred: Vec<Point3> = if opts.center {
+                pts.iter().map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]]).collect()
+            } else {
+                pts.to_vec()
+            };
+            let voxelized = match opts.voxel {
+                Some(v) => sampling::voxel_downsample(&centred, v)?,
+                None => centred,
+            };
+            let sampled = sampling::random_sample(&voxelized, opts.num_points, seed);
+            let counts = PointCounts {
+                input: pts.len(),
+                voxelized: voxelized.len(),
+                sampled: sampled.len(),
+            };
+            Ok((voxelized, sampled, counts))
+        };
+        let (full_s, sample_s, source_counts) = prep(source, mu_s, opts.seed)?;
+        let (full_t, sample_t, target_counts) = prep(target, mu_t, opts.seed.wrapping_add(1))?;
+        for (pts, which) in [(&sample_s, "source"), (&sample_t, "target")] {
+            if pts.len() < NUM_NEIGHBORS {
+                return Err(PcamError::TooFewPoints {
+                    which,
+                    num_points: pts.len(),
+                    num_neighbors: NUM_NEIGHBORS,
+                });
+            }
+        }
+        let src32: Vec<[f32; 3]> = sample_s.iter().map(|p| p.map(|v| v as f32)).collect();
+        let tgt32: Vec<[f32; 3]> = sample_t.iter().map(|p| p.map(|v| v as f32)).collect();
+        lap("preprocess", &mut timings);
+
+        let nb_s = Neighborhood::new(&src32, neighbor_table(&src32, NUM_NEIGHBORS).map_err(rename("source"))?);
+        let nb_t = Neighborhood::new(&tgt32, neighbor_table(&tgt32, NUM_NEIGHBORS).map_err(rename("target"))?);
+        lap("knn", &mut timings);
+
+        let map = opts.map.unwrap_or(self.default_map);
+        let combined = self.network.match_features(&src32, &tgt32, &nb_s, &nb_t, None);
+        lap("matcher", &mut timings);
+        let (matched32, matched_indices) = combined.matches(&tgt32, map);
+        drop(combined);
+        lap("map", &mut timings);
+        let weights_raw = self.network.confidence(&src32, &matched32, &nb_s);
+        lap("confidence", &mut timings);
+
+        let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
+        let src_net: Vec<Point3> = src32.iter().map(|p| p.map(|v| v as f64)).collect();
+        let raw64: Vec<f64> = weights_raw.iter().map(|&w| w as f64).collect();
+        let FilteredWeights {
+            normalized,
+            mass,
+            num_kept,
+            ..
+        } = filter_weights(
+            &raw64,
+            &WeightFilter {
+                top_n: opts.top_n,
+                threshold: opts.threshold,
+            },
+        );
+        let fit = if num_kept == 0 {
+            None
+        } else {
+            Some(weighted_procrustes(&src_net, &matched, &normalized)?)
+        };
+        lap("procrustes", &mut timings);
+
+        let ransac_distance = 2.0 * opts.voxel.unwrap_or_else(|| 0.025 * sampling::bounding_extent(&sample_t));
+        let safeguard_fired = match (opts.safeguard, &fit) {
+            (_, None) => {
+                if opts.safeguard.is_none() {
+                    return Err(PcamError::NoConfidentMatches {
+                        threshold: opts.threshold.map(|v| v as f32),
+                        top_n: opts.top_n,
+                    });
+                }
+                true
+            }
+            (Some(w), Some(_)) => mass < w,
+            (None, Some(_)) => false,
+        };
+        let planar_warning = fit.as_ref().is_some_and(|f| f.planar);
+        let network_pose = fit.as_ref().map(|f| f.isometry());
+        let mut pose = if safeguard_fired {
+            let r = refine::ransac_correspondences(
+                &src_net,
+                &matched,
+                &RansacOptions {
+                    max_distance: ransac_distance,
+                    seed: opts.seed,
+                    ..RansacOptions::default()
+                },
+            )?;
+            lap("safeguard", &mut timings);
+            r.target_from_source
+        } else {
+            network_pose.expect("fit exists when the safeguard did not fire")
+        };
+
+        match opts.refinement {
+            Refinement::None => {}
+            Refinement::Opt => {
+                if !safeguard_fired {
+                    let voxel = opts.voxel.unwrap_or(ransac_distance / 2.0);
+                    pose = refine::dgr_optimize(&src_net, &matched, &normalized, &pose, voxel, &DgrOptions::default())?;
+                    lap("opt", &mut timings);
+                }
+            }
+            Refinement::Icp { method, max_distance } => {
+                let r = refine::icp(
+                    &full_s,
+                    &full_t,
+                    &pose,
+                    &IcpOptions {
+                        max_distance,
+                        method,
+                        ..IcpOptions::default()
+                    },
+                )?;
+                pose = r.target_from_source;
+                lap("icp", &mut timings);
+            }
+        }
+
+        let fitness_distance = opts
+            .fitness_distance
+            .or(match opts.refinement {
+                Refinement::Icp { max_distance, .. } => Some(max_distance),
+                _ => None,
+            })
+            .or(opts.voxel.map(|v| 2.0 * v))
+            .unwrap_or_else(|| 0.01 * sampling::bounding_extent(&full_t));
+        let quality = evaluate_registration(&full_s, &full_t, &pose, fitness_distance);
+        lap("evaluate", &mut timings);
+
+        // Back to the input frames: p_t = R (p_s − μ_s) + t + μ_t.
+        let uncentre = |iso: &Isometry3<f64>| -> Isometry3<f64> {
+            if !opts.center {
+                return *iso;
+            }
+            let t = iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
+            Isometry3::from_parts(Translation3::from(t), iso.rotation)
+        };
+        let shift = |pts: &[Point3], mu: [f64; 3]| -> Vec<Point3> {
+            pts.iter().map(|p| [p[0] + mu[0], p[1] + mu[1], p[2] + mu[2]]).collect()
+        };
+        let target_from_source = uncentre(&pose);
+        let network_target_from_source = network_pose.map(|p| uncentre(&p)).unwrap_or(target_from_source);
+        Ok(Registration {
+            target_from_source,
+            network_target_from_source,
+            source_points: shift(&src_net, mu_s),
+            matched_points: shift(&matched, mu_t),
+            matched_indices,
+            target_points: shift(&sample_t, mu_t),
+            weights_raw,
+            weights: normalized,
+            confidence_mass: mass,
+            num_confident: num_kept,
+            map,
+            safeguard_fired,
+            refinement: opts.refinement,
+            planar_warning,
+            source_counts,
+            target_counts,
+            fitness: quality.fitness,
+            inlier_rmse: quality.inlier_rmse,
+            fitness_distance,
+            timings,
+        })
+    }
+}
+
+fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {
+    move |e| match e {
+        PcamError::TooFewPoints {
+            num_points,
+            num_neighbors,
+            ..
+        } => PcamError::TooFewPoints {
+            which,
+            num_points,
+            num_neighbors,
+        },
+        other => other,
+    }
+}
+
+fn validate_options(opts: &RegisterOptions) -> Result<()> {
+    if let Some(v) = opts.voxel {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(PcamError::InvalidOption {
+                name: "voxel",
+                reason: format!("must be a positive finite size, got {v}"),
+            });
+        }
+    }
+    if let Some(t) = opts.threshold {
+        if !t.is_finite() {
+            return Err(PcamError::InvalidOption {
+                name: "threshold",
+                reason: format!("must be finite, got {t}"),
+            });
+        }
+    }
+    if opts.top_n == Some(0) {
+        return Err(PcamError::InvalidOption {
+            name: "top_n",
+            reason: "must be at least 1".into(),
+        });
+    }
+    if let Refinement::Icp { max_distance, .. } = opts.refinement {
+        if !(max_distance > 0.0 && max_distance.is_finite()) {
+            return Err(PcamError::InvalidOption {
+                name: "icp_distance",
+                reason: format!("must be a positive finite distance, got {max_distance}"),
+            });
+        }
+    }
+    if let Some(d) = opts.fitness_distance {
+        if !(d > 0.0 && d.is_finite()) {
+            return Err(PcamError::InvalidOption {
+                name: "fitness_distance",
+                reason: format!("must be a positive finite distance, got {d}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_input(points: &[Point3], which: &'static str, limit: usize) -> Result<()> {
+    if points.is_empty() {
+        return Err(PcamError::EmptyCloud { which });
+    }
+    if points.len() > limit {
+        return Err(PcamError::TooManyPoints {
+            which,
+            num_points: points.len(),
+            limit,
+        });
+    }
+    if let Some(index) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        return Err(PcamError::NonFiniteCoordinate { which, index });
+    }
+    let first = points[0];
+    if points.iter().all(|p| *p == first) {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!("every point of the {which} cloud is identical"),
+        });
+    }
+    Ok(())
+}
+
+fn check_cloud(points: &[[f32; 3]], which: &'static str) -> Result<()> {
+    if points.is_empty() {
+        return Err(PcamError::EmptyCloud { which });
+    }
+    if let Some(index) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        return Err(PcamError::NonFiniteCoordinate { which, index });
+    }
+    if points.len() < NUM_NEIGHBORS {
+        return Err(PcamError::TooFewPoints {
+            which,
+            num_points: points.len(),
+            num_neighbors: NUM_NEIGHBORS,
+        });
+    }
+    Ok(())
+}
+
+/// Convenience: an isometry from a rotation matrix and translation.
+pub fn isometry_from_parts(rotation: &nalgebra::Matrix3<f64>, translation: &Vector3<f64>) -> Isometry3<f64> {
+    let r = nalgebra::Rotation3::from_matrix_unchecked(*rotation);
+    Isometry3::from_parts(Translation3::from(*translation), UnitQuaternion::from_rotation_matrix(&r))
+}

@@ -1,0 +1,125 @@
+//! Shared helpers of the integration tests and benchmarks: parity vectors exported from the torch
+//! twin (`training/pcam_train/parity.py`) and demo data paths.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/data` beside the checkout, if present.
+pub fn shared_data() -> Option<PathBuf> {
+    let p = repo_root().join("../shared/data");
+    p.is_dir().then_some(p)
+}
+
+/// A dense array read from a parity file: f32 data (integers converted) and its shape.
+#[derive(Clone, Debug)]
+pub struct Array {
+    pub shape: Vec<usize>,
+    pub data: Vec<f64>,
+}
+
+impl Array {
+    pub fn as_f32(&self) -> Vec<f32> {
+        self.data.iter().map(|&v| v as f32).collect()
+    }
+    pub fn as_u32(&self) -> Vec<u32> {
+        self.data.iter().map(|&v| v as u32).collect()
+    }
+    pub fn points(&self) -> Vec<[f32; 3]> {
+        assert_eq!(self.shape.last(), Some(&3));
+        self.data
+            .chunks_exact(3)
+            .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32])
+            .collect()
+    }
+}
+
+/// One parity case: every tensor of the file plus its metadata.
+pub struct ParityCase {
+    pub name: String,
+    pub arrays: HashMap<String, Array>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl ParityCase {
+    pub fn load(path: &Path) -> Self {
+        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+        let mut arrays = HashMap::new();
+        for (name, view) in st.tensors() {
+            let raw = view.data();
+            let data: Vec<f64> = match view.dtype() {
+                safetensors::Dtype::F32 => raw
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                    .collect(),
+                safetensors::Dtype::F64 => raw
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                    .collect(),
+                safetensors::Dtype::I64 => raw
+                    .chunks_exact(8)
+                    .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+                    .collect(),
+                safetensors::Dtype::I32 => raw
+                    .chunks_exact(4)
+                    .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f64)
+                    .collect(),
+                other => panic!("{name}: unsupported dtype {other:?}"),
+            };
+            arrays.insert(
+                name.to_string(),
+                Array {
+                    shape: view.shape().to_vec(),
+                    data,
+                },
+            );
+        }
+        ParityCase {
+            name: path.file_name().unwrap().to_string_lossy().into_owned(),
+            arrays,
+            metadata: meta.metadata().clone().unwrap_or_default(),
+        }
+    }
+
+    pub fn get(&self, name: &str) -> &Array {
+        self.arrays
+            .get(name)
+            .unwrap_or_else(|| panic!("{}: no tensor {name}", self.name))
+    }
+
+    /// All parity files under `tests/data`.
+    pub fn all() -> Vec<ParityCase> {
+        let dir = repo_root().join("tests/data");
+        let mut paths: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .expect("tests/data")
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("parity_") && n.ends_with(".safetensors"))
+            })
+            .collect();
+        paths.sort();
+        assert!(paths.len() >= 2, "expected at least two parity files in {}", dir.display());
+        paths.iter().map(|p| ParityCase::load(p)).collect()
+    }
+}
+
+/// Largest `|a − b| / max(1, |b|)` over two equally long slices, and where it occurs.
+pub fn max_scaled_error(a: &[f32], b: &[f32]) -> (f64, usize) {
+    assert_eq!(a.len(), b.len());
+    let mut worst = (0.0f64, 0usize);
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        let e = ((*x as f64) - (*y as f64)).abs() / (*y as f64).abs().max(1.0);
+        if e > worst.0 || e.is_nan() {
+            worst = (e, i);
+        }
+    }
+    worst
+}
