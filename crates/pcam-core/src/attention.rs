@@ -271,3 +271,58 @@ impl CombinedAttention {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layer(np: Vec<f32>, nq: Vec<f32>, lse: Vec<f32>) -> LayerAttention {
+        LayerAttention {
+            channels: 2,
+            normalized_source: np,
+            normalized_target: nq,
+            row_lse: lse,
+            exchanged: None,
+        }
+    }
+
+    #[test]
+    fn vanishing_rows_follow_the_released_floor() {
+        // Two source rows; Λ_ij = cos/0.03 − lse_i. Row 0 has a normal mass, row 1 is pushed so
+        // low that Σ_j exp(Λ_1j) < 1e-12: its match is scaled towards the origin, as in torch.
+        let np = vec![1.0, 0.0, 0.0, 1.0];
+        let nq = vec![1.0, 0.0, 0.0, 1.0, 0.6, 0.8];
+        let target = [[1.0f32, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]];
+        let mut comb = CombinedAttention::new(2, 3);
+        comb.push_layer(&layer(np, nq, vec![0.0, 70.0]));
+        let lam = comb.log_attention_rows(&[0, 1]);
+        let (matched, _) = comb.matches(&target, MatchMap::Soft);
+        for (i, row) in lam.chunks_exact(3).enumerate() {
+            let e: Vec<f64> = row.iter().map(|&v| (v as f64).exp()).collect();
+            let sum: f64 = e.iter().sum();
+            let denom = sum.max(1e-12);
+            for d in 0..3 {
+                let expect: f64 = (0..3).map(|j| e[j] / denom * target[j][d] as f64).sum();
+                let tol = 1e-5 * expect.abs().max(1e-3);
+                assert!((matched[i][d] as f64 - expect).abs() < tol, "row {i} dim {d}");
+            }
+            if i == 1 {
+                assert!(sum < 1e-12);
+            }
+        }
+        let (_, argmax) = comb.matches(&target, MatchMap::Sparse);
+        assert_eq!(argmax.unwrap(), vec![0, 1]);
+    }
+
+    #[test]
+    fn sparse_ties_take_the_first_index() {
+        let np = vec![1.0, 0.0];
+        let nq = vec![0.0, 1.0, 1.0, 0.0, 1.0, 0.0];
+        let mut comb = CombinedAttention::new(1, 3);
+        comb.push_layer(&layer(np, nq, vec![0.0]));
+        let target = [[0.0f32; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]];
+        let (m, idx) = comb.matches(&target, MatchMap::Sparse);
+        assert_eq!(idx.unwrap(), vec![1]);
+        assert_eq!(m[0], [1.0, 0.0, 0.0]);
+    }
+}

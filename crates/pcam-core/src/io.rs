@@ -275,6 +275,31 @@ fn ply_error(stage: &str, e: &ParseError) -> Fail {
     Fail::Malformed(format!("{prefix}{stage}: {}", clip_long(&msg)))
 }
 
+/// For an ASCII payload line the parser rejected: name the line and quote it.
+fn ply_ascii_error(stage: &str, e: &ParseError, bytes: &[u8]) -> Fail {
+    if e.kind() == io::ErrorKind::UnexpectedEof {
+        return ply_error(stage, e);
+    }
+    let Some(line) = e.line() else {
+        return ply_error(stage, e);
+    };
+    let text = bytes
+        .split(|&b| b == b'\n')
+        .nth(line.saturating_sub(1))
+        .map(|l| String::from_utf8_lossy(l).trim().to_string())
+        .unwrap_or_default();
+    let hint =
+        if text.to_ascii_lowercase().contains("nan") || text.to_ascii_lowercase().contains("inf") {
+            " (NaN and infinity are not valid coordinates)"
+        } else {
+            ""
+        };
+    Fail::Malformed(format!(
+        "{stage}: line {line}: cannot parse '{}' as the declared properties{hint}",
+        clip(&text)
+    ))
+}
+
 fn clip_long(s: &str) -> String {
     if s.chars().count() <= 300 {
         s.to_string()
@@ -333,6 +358,13 @@ fn parse_ply_unguarded(bytes: &[u8]) -> Parsed {
             }
         }
     }
+    let payload_error = |stage: &str, err: &ParseError| {
+        if binary {
+            ply_error(stage, err)
+        } else {
+            ply_ascii_error(stage, err, bytes)
+        }
+    };
     let mut points = Vec::new();
     let mut vertex_is_last = false;
     let n_elements = header.elements.len();
@@ -340,7 +372,7 @@ fn parse_ply_unguarded(bytes: &[u8]) -> Parsed {
         if name == "vertex" {
             let verts = Parser::<PlyXyz>::new()
                 .read_payload_for_element(&mut reader, e, &header)
-                .map_err(|err| ply_error("reading the vertices", &err))?;
+                .map_err(|err| payload_error("reading the vertices", &err))?;
             points = verts.into_iter().map(|v| v.0).collect();
             vertex_is_last = k + 1 == n_elements;
             break;
@@ -350,7 +382,7 @@ fn parse_ply_unguarded(bytes: &[u8]) -> Parsed {
         }
         Parser::<PlySkip>::new()
             .read_payload_for_element(&mut reader, e, &header)
-            .map_err(|err| ply_error(&format!("reading element '{name}'"), &err))?;
+            .map_err(|err| payload_error(&format!("reading element '{name}'"), &err))?;
     }
     if binary && vertex_is_last {
         let rest = bytes
@@ -871,7 +903,10 @@ fn parse_off(bytes: &[u8]) -> Parsed {
     let Some((_, first)) = lines.next() else {
         return malformed("empty file");
     };
-    let Some(magic_end) = first.find("OFF") else {
+    let Some(magic_end) = first
+        .find("OFF")
+        .filter(|&k| first[..k].chars().all(|c| c.is_ascii_alphabetic()))
+    else {
         return malformed(format!(
             "the first line '{}' is not an OFF header",
             clip(first)
@@ -1245,7 +1280,13 @@ mod tests {
         // Ascii garbage.
         let bad = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 five 6\n";
         let r = malformed_reason(parse_point_cloud(bad, PointCloudFormat::Ply));
-        assert!(r.contains("reading the vertices"), "{r}");
+        assert!(
+            r.contains("reading the vertices: line 9: cannot parse '4 five 6'"),
+            "{r}"
+        );
+        let nan = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 nan 6\n";
+        let r = malformed_reason(parse_point_cloud(nan, PointCloudFormat::Ply));
+        assert!(r.contains("line 9") && r.contains("NaN"), "{r}");
         // Missing property, missing vertex element, not a PLY, bad header line.
         let noz = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n";
         assert!(malformed_reason(parse_point_cloud(noz, PointCloudFormat::Ply)).contains("'z'"));

@@ -22,5 +22,6 @@ mod gemm;
 pub mod knn;
 pub mod network;
 pub mod weights;
-// pub mod register;  (enabled once refine/metrics land)
+pub mod register;
+pub use register::{Model, RegisterOptions, Refinement, Registration};
 pub use attention::MatchMap;

@@ -13,7 +13,7 @@ use crate::Point3;
 use crate::error::{PcamError, Result};
 use crate::metrics::{
     RegistrationQuality, check_max_distance, isometry_from_parts, quality_from_sums,
-    transform_point,
+    transform_point, transform_points,
 };
 use crate::procrustes::weighted_procrustes;
 use crate::sampling::{PointIndex, estimate_normals};
@@ -99,7 +99,7 @@ pub fn icp(
         IcpMethod::PointToPoint => None,
     };
     let mut transformation = *init;
-    let mut moved = transform_all(&transformation, source);
+    let mut moved = transform_points(&transformation, source);
     let (mut corr, mut quality) = correspondences(&moved, &index, opts.max_distance);
     let mut iterations = 0;
     for _ in 0..opts.max_iterations {
@@ -108,7 +108,7 @@ pub fn icp(
             Some(n) => point_to_plane_update(&moved, target, n, &corr),
         };
         transformation = update * transformation;
-        moved = transform_all(&transformation, source);
+        moved = transform_points(&transformation, source);
         let previous = quality;
         (corr, quality) = correspondences(&moved, &index, opts.max_distance);
         iterations += 1;
@@ -124,10 +124,6 @@ pub fn icp(
         inlier_rmse: quality.inlier_rmse,
         iterations,
     })
-}
-
-fn transform_all(t: &Isometry3<f64>, points: &[Point3]) -> Vec<Point3> {
-    points.par_iter().map(|p| transform_point(t, p)).collect()
 }
 
 /// Nearest target point of each moved source point within `max_distance` (inclusive):

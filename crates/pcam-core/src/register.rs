@@ -343,7 +343,7 @@ impl Model {
             })
             .or(opts.voxel.map(|v| 2.0 * v))
             .unwrap_or_else(|| 0.01 * sampling::bounding_extent(&full_t));
-        let quality = evaluate_registration(&full_s, &full_t, &pose, fitness_distance);
+        let quality = evaluate_registration(&full_s, &full_t, &pose, fitness_distance)?;
         lap("evaluate", &mut timings);
 
         // Back to the input frames: p_t = R (p_s − μ_s) + t + μ_t.
