@@ -30,6 +30,16 @@ KERNEL_SIZE = 16
 SOFTMAX_TEMPERATURE = 0.03
 IN_EPS = 1e-5
 
+# Fast training path (see FKAConv._forward_fast): mathematically identical to the literal
+# forward, different only by float rounding.  Off by default so that eval / parity outputs and
+# the tests are bit-for-bit the literal path; the trainer turns it on with set_fast_training.
+FAST_TRAIN = False
+
+
+def set_fast_training(on: bool = True) -> None:
+    global FAST_TRAIN
+    FAST_TRAIN = bool(on)
+
 # channel lists of the matcher encoders (spec §6); nb_encoders = 2/4/6 keep a prefix,
 # 8 appends two more [256,128,128,128] encoders.
 _ENCODER_CHANNELS = [
@@ -96,9 +106,10 @@ class Geometry:
     flat_index: torch.Tensor
     local: torch.Tensor
     dist: torch.Tensor
+    sequential: bool = False   # batch elements stand for consecutive single-cloud calls
 
     @staticmethod
-    def build(points_pm: torch.Tensor, nbr: torch.Tensor) -> "Geometry":
+    def build(points_pm: torch.Tensor, nbr: torch.Tensor, sequential: bool = False) -> "Geometry":
         """points_pm: (B, N, 3) point-major coordinates; nbr: (B, N, K) int64."""
         b, n, _ = points_pm.shape
         if nbr.shape[0] != b or nbr.shape[1] != n:
@@ -108,7 +119,7 @@ class Geometry:
         nbr = nbr.to(torch.int64)
         offs = (torch.arange(b, device=nbr.device, dtype=torch.int64) * n).view(b, 1, 1)
         flat_index = (nbr + offs).reshape(-1)
-        geom = Geometry(b, n, k, flat_index, None, None)  # type: ignore[arg-type]
+        geom = Geometry(b, n, k, flat_index, None, None, sequential)  # type: ignore[arg-type]
         nb = geom.gather(points_pm)                      # (B, N, K, 3)
         local = nb - points_pm.unsqueeze(2)
         ld = local.detach()
@@ -116,6 +127,19 @@ class Geometry:
         geom.local = local
         geom.dist = dist
         return geom
+
+    def local_stats(self):
+        """(mean (B,1,3), covariance (B,3,3)) of ``local`` over points x neighbours (biased),
+        computed once per cloud in float64 and cached (used by the fast bn1 folding)."""
+        st = getattr(self, "_stats", None)
+        if st is None:
+            ld = self.local.detach().to(torch.float64).reshape(self.batch, -1, 3)
+            mu = ld.mean(dim=1, keepdim=True)
+            c = ld - mu
+            cov = torch.matmul(c.transpose(1, 2), c) / ld.shape[1]
+            st = (mu.to(torch.float32), cov.to(torch.float32), mu, cov)
+            self._stats = st
+        return st
 
     def gather(self, feats_pm: torch.Tensor) -> torch.Tensor:
         """(B, N, C) point-major features -> (B, N, K, C) neighbour features."""
@@ -129,6 +153,16 @@ def instance_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
     """Affine instance norm of a channels-last tensor, statistics over ``dims`` (biased var)."""
     var, mean = torch.var_mean(x, dim=dims, correction=0, keepdim=True)
     return (x - mean) / torch.sqrt(var + eps) * weight + bias
+
+
+def _fast_stats(x3: torch.Tensor):
+    """Per-channel (mean, biased var) of (B, L, C) over L, shapes (B, 1, C).
+
+    One pass (E[x²] − E[x]²), much faster on CPU than torch.var_mean over a non-inner axis;
+    used only by the fast training path (values are O(1) after the preceding norms)."""
+    mean = x3.mean(dim=1, keepdim=True)
+    var = (x3 * x3).mean(dim=1, keepdim=True) - mean * mean
+    return mean, torch.clamp(var, min=0.0)
 
 
 class InstanceNorm(nn.Module):
@@ -146,6 +180,12 @@ class InstanceNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(channels))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if FAST_TRAIN and self.training:
+            b, c = x.shape[0], x.shape[-1]
+            mean, var = _fast_stats(x.reshape(b, -1, c))
+            s = self.weight / torch.sqrt(var + self.eps)                    # (B, 1, C)
+            shp = (b,) + (1,) * (x.dim() - 2) + (c,)
+            return torch.addcmul((self.bias - mean * s).view(shp), x, s.view(shp))
         dims = tuple(range(1, x.dim() - 1))
         return instance_norm(x, self.weight, self.bias, dims, self.eps)
 
@@ -182,12 +222,27 @@ class FKAConv(nn.Module):
         k = geom.k
         dist = geom.dist                                     # (B, N, K), no grad
 
+        if self.training and geom.sequential and geom.batch > 1:
+            # stacked clouds standing for consecutive calls (fast training path): the radius is
+            # updated once per cloud in batch order and each cloud uses its own updated value,
+            # exactly as if the clouds had been run one after the other.
+            with torch.no_grad():
+                per = dist.max(dim=2).values.mean(dim=1)              # (B,)
+                r = self.norm_radius.detach().clone()
+                rs = []
+                for bi in range(geom.batch):
+                    r = r * 0.9 + 0.1 * per[bi]
+                    rs.append(r)
+                self.norm_radius.copy_(r)
+            return self._forward_fast(x_pm, geom, torch.cat(rs).view(geom.batch, 1, 1))
         if self.training:
             # §2.3: running update of the radius, then normalise with the updated value
             with torch.no_grad():
                 mean_radius = dist.max(dim=2).values.mean()
                 self.norm_radius.mul_(0.9).add_(0.1 * mean_radius)
         radius = self.norm_radius.detach().clone()
+        if FAST_TRAIN and self.training:
+            return self._forward_fast(x_pm, geom, radius)
         pts = geom.local / radius                            # (B, N, K, 3)
 
         # distance weights on raw distances
@@ -216,6 +271,57 @@ class FKAConv(nn.Module):
         wcv = self.cv.weight.view(self.out_channels, self.in_channels, j)
         wcv = wcv.transpose(1, 2).reshape(self.out_channels, j * self.in_channels)
         return torch.matmul(z, wcv.t())                                   # (B, N, C_out)
+
+
+    def _forward_fast(self, x_pm: torch.Tensor, geom: Geometry, radius: torch.Tensor) -> torch.Tensor:
+        """Same function as the literal forward, reorganised for speed (training):
+
+        * bn1 of the linear map pts·w1ᵀ is folded into that map: its per-channel mean and
+          variance follow exactly from the mean / covariance of the neighbour offsets, which
+          are computed once per cloud (Geometry.local_stats), so no N×K×16 statistics pass;
+        * cat([h, max_k h]) · w2ᵀ is split as h·w2aᵀ + (max_k h)·w2bᵀ (the max term is a per-point
+          row, broadcast over K), so the N×K×32 concatenation is never built; same for fc3;
+        * bn2 uses one var_mean and a single scale/shift.
+        """
+        j = self.kernel_size
+        k = geom.k
+        b = geom.batch
+        dist = geom.dist
+        mu, cov, _, _ = geom.local_stats()                    # (B,1,3), (B,3,3)
+        w1 = self.fc1.weight.view(j, 3)
+        w1s = w1.t() / radius                                 # (3, 16): pts = local / r
+        mean_a = torch.matmul(mu, w1s)                        # (B, 1, 16)
+        var_a = (torch.matmul(cov, w1s) * w1s).sum(dim=1, keepdim=True)   # (B, 1, 16)
+        scale1 = self.bn1.weight / torch.sqrt(var_a + self.bn1.eps)       # (B, 1, 16)
+        wa = (w1s * scale1)                                   # (B, 3, 16)
+        ca = self.bn1.bias - mean_a * scale1                  # (B, 1, 16)
+        loc = geom.local.reshape(b, -1, 3)
+        h = torch.relu(torch.baddbmm(ca, loc, wa)).view(b, geom.num_points, k, j)
+
+        dw = torch.sigmoid(-self.alpha * dist + self.beta)    # (B, N, K)
+        sw = dw.sum(dim=2, keepdim=True)
+        sw = sw + (sw == 0).to(sw.dtype) + 1e-6
+        dw4 = (dw / sw * k).unsqueeze(-1)                     # (B, N, K, 1)
+
+        w2 = self.fc2.weight.view(j, 2 * j)
+        w3 = self.fc3.weight.view(j, 2 * j)
+        m = torch.max(h * dw4, dim=2, keepdim=True).values    # (B, N, 1, 16)
+        h = torch.matmul(h, w2[:, :j].t()) + torch.matmul(m, w2[:, j:].t())
+        mean, var = _fast_stats(h.view(b, -1, j))
+        s2 = self.bn2.weight / torch.sqrt(var + self.bn2.eps)
+        h = torch.addcmul((self.bn2.bias - mean * s2).unsqueeze(1), h, s2.unsqueeze(1))
+        h = torch.relu(h)
+        m = torch.max(h * dw4, dim=2, keepdim=True).values
+        h = torch.matmul(h, w3[:, :j].t()) + torch.matmul(m, w3[:, j:].t())
+        wk = torch.relu(h) * dw4                              # (B, N, K, 16)
+
+        xg = geom.gather(x_pm)                                # (B, N, K, C_in)
+        z = torch.matmul(wk.transpose(2, 3), xg)              # (B, N, 16, C_in)
+        n = z.shape[1]
+        z = z.reshape(b, n, j * self.in_channels)
+        wcv = self.cv.weight.view(self.out_channels, self.in_channels, j)
+        wcv = wcv.transpose(1, 2).reshape(self.out_channels, j * self.in_channels)
+        return torch.matmul(z, wcv.t())
 
 
 class Conv(nn.Module):
@@ -492,6 +598,9 @@ class PoseEstimator(nn.Module):
         """
         if both_directions is None:
             both_directions = self.training
+        if (FAST_TRAIN and self.training and both_directions and not return_intermediates
+                and P.shape == Q.shape and P.shape[0] == 1 and not self.matcher.last_attention):
+            return self._forward_stacked(P, Q, nbr_P, nbr_Q)
         p_pm = P.transpose(1, 2).contiguous()
         q_pm = Q.transpose(1, 2).contiguous()
         geom_p = Geometry.build(p_pm, nbr_P)
@@ -514,6 +623,48 @@ class PoseEstimator(nn.Module):
             for key in ("E_P", "E_Q", "X_P", "X_Q"):
                 out[key] = [f.transpose(1, 2) for f in mo[key]]
         return out
+
+
+def _stacked_forward(self: "PoseEstimator", P, Q, nbr_P, nbr_Q) -> Dict[str, object]:
+    """Fast training forward for N == M, B == 1: P and Q run as one batch of two clouds
+    through every shared-weight network (matcher encoders, confidence net).  Same function as
+    the literal forward in train mode, including the order of the norm_radius updates (P, then
+    Q, per layer); only float rounding differs."""
+    pq = torch.cat([P, Q], 0).transpose(1, 2).contiguous()          # (2, N, 3)
+    geom = Geometry.build(pq, torch.cat([nbr_P, nbr_Q], 0), sequential=True)
+    f = pq
+    lam = None
+    lam_col = None
+    encs = self.matcher.encoders
+    for l, enc in enumerate(encs):
+        e = enc(f, geom)
+        e_p, e_q = e[0:1], e[1:2]
+        la_row, la_col = cross_attention(e_p, e_q)
+        lam = la_row if lam is None else lam + la_row
+        lam_col = la_col if lam_col is None else lam_col + la_col
+        if l < len(encs) - 1:
+            x_p = torch.matmul(torch.exp(la_row), e_q)
+            x_q = torch.matmul(torch.exp(la_col).transpose(1, 2), e_p)
+            f = torch.cat([e, torch.cat([x_p, x_q], 0)], dim=-1)
+    p_pm, q_pm = pq[0:1], pq[1:2]
+    m_q, idx = match_points(lam, q_pm, self.sparse, dim=2)
+    m_p, idx_col = match_points(lam_col, p_pm, self.sparse, dim=1)
+    m = torch.cat([m_q, m_p], 0)
+    w = self.confid(pq, m if self.backprop else m.detach(), geom)    # (2, N)
+    w_raw, w_q_raw = w[0:1], w[1:2]
+    with torch.no_grad():
+        r, t, wn = estimate_rot_trans(p_pm.transpose(1, 2), m_q.transpose(1, 2), w_raw.detach(),
+                                      self.threshold, self.top_n)
+    out: Dict[str, object] = {"R": r, "t": t, "m_Q": m_q.transpose(1, 2), "w_raw": w_raw, "w": wn,
+                              "log_attn": lam, "log_attn_col": lam_col, "m_P": m_p.transpose(1, 2),
+                              "w_Q_raw": w_q_raw}
+    if idx is not None:
+        out["argmax"] = idx
+        out["argmax_col"] = idx_col
+    return out
+
+
+PoseEstimator._forward_stacked = _stacked_forward
 
 
 def load_state_dict_keys(path: Optional[str] = None):

@@ -28,7 +28,7 @@ import torch
 
 from . import data as D
 from .losses import pcam_losses
-from .model import PoseEstimator
+from .model import PoseEstimator, set_fast_training
 
 DEFAULTS: Dict[str, object] = {
     "run_dir": "runs/default",
@@ -61,6 +61,7 @@ DEFAULTS: Dict[str, object] = {
     "val_seed": 1234,
     "val_points": 768,
     "init": None,                  # optional state dict / checkpoint to start from
+    "fast": True,                  # fast training path of model.py (same function, faster)
 }
 
 
@@ -171,10 +172,17 @@ def load_checkpoint(path: str, model, opt, sched, rng: np.random.Generator):
 # the trainer
 # ---------------------------------------------------------------------------------------------
 
+# keys that a running job picks up from its config file at every checkpoint (no restart needed)
+RELOADABLE = ("steps", "milestones", "crop_schedule", "val_every", "max_wall_s", "log_every",
+              "ckpt_every_s")
+
+
 class Trainer:
-    def __init__(self, cfg: Dict[str, object], base_dir: str = "."):
+    def __init__(self, cfg: Dict[str, object], base_dir: str = ".", config_path: Optional[str] = None):
         self.cfg = cfg
+        self.config_path = config_path
         torch.set_num_threads(int(cfg["threads"]))
+        set_fast_training(bool(cfg.get("fast", True)))
         seed = int(cfg["seed"])
         torch.manual_seed(seed)
         random.seed(seed)
@@ -220,7 +228,7 @@ class Trainer:
                 else:
                     pair = synth.sample(self.rng)
                 pair = D.prepare(pair)
-                if len(pair["gt_i"]) >= 8 and len(pair["P"]) >= 64 and len(pair["Q"]) >= 64:
+                if len(pair["gt_i"]) >= 8 and len(pair["P"]) >= 40 and len(pair["Q"]) >= 40:
                     return pair
             except ValueError:
                 continue
@@ -274,9 +282,26 @@ class Trainer:
             with open(os.path.join(self.run_dir, "metrics.jsonl"), "a") as f:
                 f.write(json.dumps(record) + "\n")
 
+    def reload_config(self):
+        """Pick up RELOADABLE keys edited in the config file since the start."""
+        if not self.config_path:
+            return
+        try:
+            new = load_config(self.config_path)
+        except Exception as e:          # a half-written file: try again next time
+            self.log(f"config reload failed: {e}")
+            return
+        changed = {k: new[k] for k in RELOADABLE if new[k] != self.cfg[k]}
+        if changed:
+            self.cfg.update(changed)
+            from collections import Counter
+            self.sched.milestones = Counter(milestones_in_steps(self.cfg))
+            self.log(f"config reloaded: {json.dumps(changed)}")
+
     def save(self):
         save_checkpoint(self.ckpt_path, self.model, self.opt, self.sched, self.step, self.rng,
                         {"wall_used": self.wall_used, "config": self.cfg})
+        self.log(f"checkpoint saved at step {self.step}")
 
     def validate(self):
         if self.val_sets is None:
@@ -306,12 +331,14 @@ class Trainer:
             with open(os.path.join(self.run_dir, "config.json"), "w") as f:
                 json.dump(cfg, f, indent=2)
             self.log(f"start: config {json.dumps(cfg)}")
-        steps = int(cfg["steps"])
-        max_wall = cfg.get("max_wall_s")
         last_ckpt = time.time()
         acc: Dict[str, List[float]] = {}
         t_seg = time.time()
-        while self.step < steps:
+        while self.step < int(cfg["steps"]):
+            if os.path.exists(os.path.join(self.run_dir, "STOP")):
+                self.log("STOP file found; stopping")
+                break
+            max_wall = cfg.get("max_wall_s")
             if max_wall is not None and self.wall_used >= float(max_wall):
                 self.log(f"wall budget {max_wall}s used; stopping")
                 break
@@ -337,9 +364,11 @@ class Trainer:
             if int(cfg["val_every"]) > 0 and self.step % int(cfg["val_every"]) == 0:
                 self.validate()
                 self.save()
+                self.reload_config()
                 last_ckpt = time.time()
             elif time.time() - last_ckpt >= float(cfg["ckpt_every_s"]):
                 self.save()
+                self.reload_config()
                 last_ckpt = time.time()
         self.save()
         self.log(f"done at step {self.step}, wall used {self.wall_used:.0f}s")
@@ -357,7 +386,7 @@ def main(argv=None):
         cfg["run_dir"] = args.run_dir
     if args.steps is not None:
         cfg["steps"] = args.steps
-    tr = Trainer(cfg)
+    tr = Trainer(cfg, config_path=args.config)
     if args.validate_only:
         if os.path.exists(tr.ckpt_path):
             load_checkpoint(tr.ckpt_path, tr.model, tr.opt, tr.sched, tr.rng)

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 /// The softmax temperature `s` of PCAM.
 pub const TEMPERATURE: f32 = 0.03;
 /// Rows of a score tile.
-const ROW_BLOCK: usize = 32;
+const ROW_BLOCK: usize = 128;
 
 /// How the combined attention becomes one match per source point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -107,24 +107,7 @@ fn attend(
         let i0 = blk * ROW_BLOCK;
         let s = &mut s[..rows * nb];
         matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
-        for (r, srow) in s.chunks_exact_mut(nb).enumerate() {
-            let mut max = f32::NEG_INFINITY;
-            for v in srow.iter_mut() {
-                *v /= TEMPERATURE;
-                max = max.max(*v);
-            }
-            let mut sum = 0.0f32;
-            for v in srow.iter_mut() {
-                let e = (*v - max).exp();
-                *v = e;
-                sum += e;
-            }
-            lse_blk[r] = max + sum.ln();
-            let inv = 1.0 / sum;
-            for v in srow.iter_mut() {
-                *v *= inv;
-            }
-        }
+        softmax_rows(s, lse_blk, nb);
         if let Some(x_blk) = x_blk {
             matmul_a_b(x_blk, s, b_raw, rows, c, nb);
         }
@@ -145,6 +128,108 @@ fn attend(
         (lse, None)
     }
 }
+
+/// Row-wise `S ← softmax(S / s)` in place, with `lse[r] = log Σ_j exp(S_rj / s)`.
+#[inline(always)]
+fn softmax_rows_body(s: &mut [f32], lse: &mut [f32], m: usize) {
+    for (r, srow) in s.chunks_exact_mut(m).enumerate() {
+        let mut max = f32::NEG_INFINITY;
+        for v in srow.iter_mut() {
+            *v /= TEMPERATURE;
+            max = if *v > max { *v } else { max };
+        }
+        // Sixteen partial sums: vectorisable and more accurate than one running sum.
+        let mut acc = [0.0f32; 16];
+        let mut chunks = srow.chunks_exact_mut(16);
+        for c in &mut chunks {
+            for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
+                let e = crate::simd::exp(*v - max);
+                *v = e;
+                *a += e;
+            }
+        }
+        let mut sum = 0.0f32;
+        for v in chunks.into_remainder() {
+            let e = crate::simd::exp(*v - max);
+            *v = e;
+            sum += e;
+        }
+        sum += acc.iter().sum::<f32>();
+        lse[r] = max + sum.ln();
+        let inv = 1.0 / sum;
+        for v in srow.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+crate::simd::dispatch!(softmax_rows, softmax_rows_body, (s: &mut [f32], lse: &mut [f32], m: usize));
+
+/// One soft match: `Σ_j exp(Λ_j) q_j / max(Σ_j exp(Λ_j), 1e-12)` with `Λ_j = t_j / s − lse`,
+/// unstabilised as in the released code.
+///
+/// float32 `exp` goes denormal below −87.3, and denormal arithmetic is ~100× slower on x86. When
+/// the row's maximum is above −50, every entry below −87.3 is smaller than the row sum by more
+/// than e⁻³⁷ and contributes under 1e-12 relative in all: they are skipped, which is exact at
+/// float32 precision. Rows whose maximum is below −50 (where the denormals carry the result) take
+/// an exact path: each `exp` rounded to a float32 (denormal included), summed in float64.
+#[inline(always)]
+fn soft_match_body(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
+    let mut max = f32::NEG_INFINITY;
+    for &v in scores {
+        let l = v / TEMPERATURE - lse;
+        max = if l > max { l } else { max };
+    }
+    if max < -50.0 {
+        return soft_match_exact(scores, lse, tx, ty, tz);
+    }
+    let mut sum = [0.0f32; 16];
+    let mut ax = [0.0f32; 16];
+    let mut ay = [0.0f32; 16];
+    let mut az = [0.0f32; 16];
+    let m = scores.len();
+    let full = m - m % 16;
+    for b in (0..full).step_by(16) {
+        for l in 0..16 {
+            let x = scores[b + l] / TEMPERATURE - lse;
+            let e = if x > -87.0 { crate::simd::exp(x) } else { 0.0 };
+            sum[l] += e;
+            ax[l] += e * tx[b + l];
+            ay[l] += e * ty[b + l];
+            az[l] += e * tz[b + l];
+        }
+    }
+    let mut tail = [0.0f64; 4];
+    for j in full..m {
+        let x = scores[j] / TEMPERATURE - lse;
+        let e = if x > -87.0 { crate::simd::exp(x) as f64 } else { 0.0 };
+        tail[0] += e;
+        tail[1] += e * tx[j] as f64;
+        tail[2] += e * ty[j] as f64;
+        tail[3] += e * tz[j] as f64;
+    }
+    let total = |a: &[f32; 16], t: f64| a.iter().map(|&v| v as f64).sum::<f64>() + t;
+    let denom = total(&sum, tail[0]).max(1e-12);
+    [
+        (total(&ax, tail[1]) / denom) as f32,
+        (total(&ay, tail[2]) / denom) as f32,
+        (total(&az, tail[3]) / denom) as f32,
+    ]
+}
+
+#[cold]
+fn soft_match_exact(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
+    let mut acc = [0.0f64; 4];
+    for (j, &v) in scores.iter().enumerate() {
+        let e = ((v / TEMPERATURE - lse) as f64).exp() as f32 as f64;
+        acc[0] += e;
+        acc[1] += e * tx[j] as f64;
+        acc[2] += e * ty[j] as f64;
+        acc[3] += e * tz[j] as f64;
+    }
+    let denom = acc[0].max(1e-12);
+    [(acc[1] / denom) as f32, (acc[2] / denom) as f32, (acc[3] / denom) as f32]
+}
+crate::simd::dispatch!(soft_match, soft_match_body, (scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3]);
 
 /// `Λ = Σ_ℓ LA_row(ℓ)`, kept factorised: `Λ_ij = (Σ_ℓ Ê^ℓ_P[i]·Ê^ℓ_Q[j]) / s − Σ_ℓ lse^ℓ_i`. The
 /// concatenated unit features of all layers turn the sum of six score matrices into one product.
@@ -216,6 +301,9 @@ impl CombinedAttention {
         let q = self.concatenated(&self.target_features, self.num_target);
         let mut matched = vec![[0.0f32; 3]; self.num_source];
         let mut argmax = vec![0u32; self.num_source];
+        let tx: Vec<f32> = target.iter().map(|t| t[0]).collect();
+        let ty: Vec<f32> = target.iter().map(|t| t[1]).collect();
+        let tz: Vec<f32> = target.iter().map(|t| t[2]).collect();
         matched
             .par_chunks_mut(ROW_BLOCK)
             .zip(argmax.par_chunks_mut(ROW_BLOCK))
@@ -231,22 +319,7 @@ impl CombinedAttention {
                         let lse = self.lse_sum[i0 + r];
                         match map {
                             MatchMap::Soft => {
-                                let mut sum = 0.0f64;
-                                let mut acc = [0.0f64; 3];
-                                for (j, &v) in srow.iter().enumerate() {
-                                    let e = (v / TEMPERATURE - lse).exp() as f64;
-                                    sum += e;
-                                    let t = target[j];
-                                    acc[0] += e * t[0] as f64;
-                                    acc[1] += e * t[1] as f64;
-                                    acc[2] += e * t[2] as f64;
-                                }
-                                let denom = sum.max(1e-12);
-                                mb[r] = [
-                                    (acc[0] / denom) as f32,
-                                    (acc[1] / denom) as f32,
-                                    (acc[2] / denom) as f32,
-                                ];
+                                mb[r] = soft_match(srow, lse, &tx, &ty, &tz);
                             }
                             MatchMap::Sparse => {
                                 let mut best = 0usize;

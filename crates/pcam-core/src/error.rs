@@ -47,7 +47,7 @@ pub enum PcamError {
     DegenerateGeometry { reason: String },
 
     /// No correspondence keeps a positive weight (e.g. every confidence is below the threshold).
-    #[error("no correspondence has a positive weight after thresholding at {threshold:?} (top-N {top_n:?})")]
+    #[error("{}", no_confident_message(*threshold, *top_n))]
     NoConfidentMatches {
         threshold: Option<f32>,
         top_n: Option<usize>,
@@ -80,6 +80,24 @@ pub enum PcamError {
     /// The computation was cancelled by the caller.
     #[error("cancelled")]
     Cancelled,
+}
+
+fn no_confident_message(threshold: Option<f32>, top_n: Option<usize>) -> String {
+    let mut filters = Vec::new();
+    if let Some(t) = threshold {
+        filters.push(format!("the confidence threshold {t}"));
+    }
+    if let Some(n) = top_n {
+        filters.push(format!("top-{n} selection"));
+    }
+    if filters.is_empty() {
+        "every correspondence has zero confidence".to_string()
+    } else {
+        format!(
+            "no correspondence is left after {}; lower the threshold or use a safeguard",
+            filters.join(" and ")
+        )
+    }
 }
 
 pub type Result<T, E = PcamError> = std::result::Result<T, E>;

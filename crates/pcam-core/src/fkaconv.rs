@@ -133,9 +133,15 @@ impl FkaConv {
 
     /// Apply the layer to point-major features `x` (`N × C_in`), giving `N × C_out`.
     pub fn forward(&self, x: &[f32], nb: &Neighborhood) -> Vec<f32> {
+        self.forward_with(x, nb, &mut Scratch::default())
+    }
+
+    /// [`FkaConv::forward`] with buffers reused across layers.
+    pub fn forward_with(&self, x: &[f32], nb: &Neighborhood, scratch: &mut Scratch) -> Vec<f32> {
         let n = nb.num_points();
         assert_eq!(x.len(), n * self.c_in);
-        let wk = self.alignment_weights(nb);
+        self.alignment_weights(nb, scratch);
+        let wk = &scratch.h[..];
         let k = nb.num_neighbors();
         let c_in = self.c_in;
         let c_out = self.c_out;
@@ -149,36 +155,32 @@ impl FkaConv {
                     let i0 = blk * POINT_BLOCK;
                     let count = out_blk.len() / c_out;
                     let z = &mut z[..count * width];
-                    z.fill(0.0);
-                    for (bi, zrow) in z.chunks_exact_mut(width).enumerate() {
-                        let i = i0 + bi;
-                        for (kk, &src) in nb.table.row(i).iter().enumerate() {
-                            let xrow = &x[src as usize * c_in..(src as usize + 1) * c_in];
-                            let w: &[f32; J] = wk[(i * k + kk) * J..(i * k + kk + 1) * J]
-                                .try_into()
-                                .expect("16 weights");
-                            for (zc, &xv) in zrow.chunks_exact_mut(J).zip(xrow) {
-                                let zc: &mut [f32; J] = zc.try_into().expect("16 slots");
-                                for j in 0..J {
-                                    zc[j] += xv * w[j];
-                                }
-                            }
-                        }
-                    }
+                    project_neighborhoods(
+                        z,
+                        x,
+                        c_in,
+                        &nb.table.indices[i0 * k..(i0 + count) * k],
+                        &wk[i0 * k * J..(i0 + count) * k * J],
+                        k,
+                    );
                     matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width);
                 },
             );
         out
     }
 
-    /// The kernel-alignment weights `Wk[i, k, j]` (`N × K × 16`), steps 1–5 of spec §2.2.
-    fn alignment_weights(&self, nb: &Neighborhood) -> Vec<f32> {
+    /// The kernel-alignment weights `Wk[i, k, j]` (`N × K × 16`, left in `scratch.h`), steps 1–5
+    /// of spec §2.2.
+    fn alignment_weights(&self, nb: &Neighborhood, scratch: &mut Scratch) {
         let n = nb.num_points();
         let k = nb.num_neighbors();
         let row = k * J;
+        let Scratch { h, h2, dw } = scratch;
+        h.resize(n * row, 0.0);
+        h2.resize(n * row, 0.0);
+        dw.resize(n * k, 0.0);
 
         // Distance weights, normalised per point to sum to K.
-        let mut dw = vec![0.0f32; n * k];
         dw.par_chunks_mut(k).enumerate().for_each(|(i, d)| {
             let dist = &nb.dist[i * k..(i + 1) * k];
             let mut sum = 0.0f32;
@@ -193,62 +195,199 @@ impl FkaConv {
         });
 
         // fc1 on radius-normalised offsets.
-        let mut h = vec![0.0f32; n * row];
         let r = self.norm_radius;
-        h.par_chunks_mut(row).enumerate().for_each(|(i, hrow)| {
-            for kk in 0..k {
-                let l = nb.offsets[i * k + kk];
-                let ln = [l[0] / r, l[1] / r, l[2] / r];
-                let o = &mut hrow[kk * J..(kk + 1) * J];
-                for c in 0..J {
-                    o[c] = self.fc1[c][0] * ln[0] + self.fc1[c][1] * ln[1] + self.fc1[c][2] * ln[2];
-                }
-            }
-        });
-        normalize_relu_16(&mut h, &self.bn1);
-        let m1 = weighted_max(&h, &dw, n, k);
+        h.par_chunks_mut(row * ROWS_PER_TASK)
+            .zip(nb.offsets.par_chunks(k * ROWS_PER_TASK))
+            .for_each(|(hrows, offs)| mix_offsets(hrows, offs, &self.fc1, r));
+        normalize_relu_16(h, &self.bn1);
+        let m1 = weighted_max(h, dw, n, k);
 
         // fc2 on [H1, m1].
-        let mut h2 = vec![0.0f32; n * row];
-        h2.par_chunks_mut(row).enumerate().for_each(|(i, orow)| {
-            let shared = mix_half(&self.fc2, &m1[i]);
-            let hrow = &h[i * row..(i + 1) * row];
-            for kk in 0..k {
-                let hin: &[f32; J] = hrow[kk * J..(kk + 1) * J].try_into().expect("16");
-                let o = &mut orow[kk * J..(kk + 1) * J];
-                for c in 0..J {
-                    let mut acc = 0.0f32;
-                    for cc in 0..J {
-                        acc += self.fc2[c][cc] * hin[cc];
-                    }
-                    o[c] = acc + shared[c];
-                }
-            }
-        });
-        normalize_relu_16(&mut h2, &self.bn2);
-        let m2 = weighted_max(&h2, &dw, n, k);
+        h2.par_chunks_mut(row * ROWS_PER_TASK)
+            .zip(h.par_chunks(row * ROWS_PER_TASK))
+            .zip(m1.par_chunks(ROWS_PER_TASK))
+            .for_each(|((orows, hrows), ms)| mix_features(orows, hrows, ms, &self.fc2, None, k));
+        normalize_relu_16(h2, &self.bn2);
+        let m2 = weighted_max(h2, dw, n, k);
 
         // Wk = relu(fc3 · [H2, m2]) · dw, written over the H1 buffer.
-        let mut wk = h;
-        wk.par_chunks_mut(row).enumerate().for_each(|(i, orow)| {
-            let shared = mix_half(&self.fc3, &m2[i]);
-            let hrow = &h2[i * row..(i + 1) * row];
-            for kk in 0..k {
-                let hin: &[f32; J] = hrow[kk * J..(kk + 1) * J].try_into().expect("16");
-                let d = dw[i * k + kk];
-                let o = &mut orow[kk * J..(kk + 1) * J];
-                for c in 0..J {
-                    let mut acc = 0.0f32;
-                    for cc in 0..J {
-                        acc += self.fc3[c][cc] * hin[cc];
-                    }
-                    o[c] = (acc + shared[c]).max(0.0) * d;
-                }
-            }
-        });
-        wk
+        h.par_chunks_mut(row * ROWS_PER_TASK)
+            .zip(h2.par_chunks(row * ROWS_PER_TASK))
+            .zip(m2.par_chunks(ROWS_PER_TASK))
+            .zip(dw.par_chunks(k * ROWS_PER_TASK))
+            .for_each(|(((orows, hrows), ms), d)| mix_features(orows, hrows, ms, &self.fc3, Some(d), k));
     }
 }
+
+/// Reusable per-cloud buffers of the alignment MLP.
+#[derive(Default)]
+pub struct Scratch {
+    h: Vec<f32>,
+    h2: Vec<f32>,
+    dw: Vec<f32>,
+}
+
+/// Points per rayon task in the alignment MLP.
+const ROWS_PER_TASK: usize = 32;
+
+fn project_neighborhoods_body(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+    let width = c_in * J;
+    z.fill(0.0);
+    for (bi, zrow) in z.chunks_exact_mut(width).enumerate() {
+        for kk in 0..k {
+            let src = nbrs[bi * k + kk] as usize;
+            let xrow = &x[src * c_in..(src + 1) * c_in];
+            let w: &[f32; J] = wk[(bi * k + kk) * J..(bi * k + kk + 1) * J].try_into().expect("16");
+            for (zc, &xv) in zrow.chunks_exact_mut(J).zip(xrow) {
+                let zc: &mut [f32; J] = zc.try_into().expect("16");
+                for j in 0..J {
+                    zc[j] += xv * w[j];
+                }
+            }
+        }
+    }
+}
+
+/// `Z[i, c, :] = Σ_k X[nbr[i,k], c] · Wk[i, k, :]` for a block of points: 16 kernel elements fill
+/// one AVX-512 register (two AVX2 ones); eight channels are accumulated in registers over the
+/// 32 neighbours, so Z is written once.
+fn project_neighborhoods(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+    debug_assert!(nbrs.iter().all(|&n| (n as usize + 1) * c_in <= x.len()));
+    #[cfg(target_arch = "x86_64")]
+    if c_in % 8 == 0 {
+        match crate::simd::level() {
+            // SAFETY: features checked at run time; indices are in range (table validated).
+            crate::simd::Level::Avx512 => return unsafe { project_avx512(z, x, c_in, nbrs, wk, k) },
+            crate::simd::Level::Avx2 => return unsafe { project_avx2(z, x, c_in, nbrs, wk, k) },
+            crate::simd::Level::Generic => {}
+        }
+    }
+    project_neighborhoods_body(z, x, c_in, nbrs, wk, k)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn project_avx512(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+    // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
+    // (sizes asserted below, neighbour indices validated by NeighborTable).
+    unsafe {
+        use std::arch::x86_64::*;
+        let width = c_in * J;
+        let points = z.len() / width;
+        assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
+        for p in 0..points {
+            let zrow = z.as_mut_ptr().add(p * width);
+            let nrow = nbrs.as_ptr().add(p * k);
+            let wrow = wk.as_ptr().add(p * k * J);
+            for c0 in (0..c_in).step_by(8) {
+                let mut acc = [_mm512_setzero_ps(); 8];
+                for kk in 0..k {
+                    let w = _mm512_loadu_ps(wrow.add(kk * J));
+                    let xr = x.as_ptr().add(*nrow.add(kk) as usize * c_in + c0);
+                    for (c, a) in acc.iter_mut().enumerate() {
+                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*xr.add(c)), w, *a);
+                    }
+                }
+                for (c, a) in acc.iter().enumerate() {
+                    _mm512_storeu_ps(zrow.add((c0 + c) * J), *a);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn project_avx2(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+    // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
+    // (sizes asserted below, neighbour indices validated by NeighborTable).
+    unsafe {
+        use std::arch::x86_64::*;
+        let width = c_in * J;
+        let points = z.len() / width;
+        assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
+        for p in 0..points {
+            let zrow = z.as_mut_ptr().add(p * width);
+            let nrow = nbrs.as_ptr().add(p * k);
+            let wrow = wk.as_ptr().add(p * k * J);
+            for c0 in (0..c_in).step_by(4) {
+                let mut lo = [_mm256_setzero_ps(); 4];
+                let mut hi = [_mm256_setzero_ps(); 4];
+                for kk in 0..k {
+                    let wl = _mm256_loadu_ps(wrow.add(kk * J));
+                    let wh = _mm256_loadu_ps(wrow.add(kk * J + 8));
+                    let xr = x.as_ptr().add(*nrow.add(kk) as usize * c_in + c0);
+                    for c in 0..4 {
+                        let xv = _mm256_set1_ps(*xr.add(c));
+                        lo[c] = _mm256_fmadd_ps(xv, wl, lo[c]);
+                        hi[c] = _mm256_fmadd_ps(xv, wh, hi[c]);
+                    }
+                }
+                for c in 0..4 {
+                    _mm256_storeu_ps(zrow.add((c0 + c) * J), lo[c]);
+                    _mm256_storeu_ps(zrow.add((c0 + c) * J + 8), hi[c]);
+                }
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn mix_offsets_body(hrows: &mut [f32], offs: &[[f32; 3]], fc1: &[[f32; 3]; J], r: f32) {
+    for (o, l) in hrows.chunks_exact_mut(J).zip(offs) {
+        let ln = [l[0] / r, l[1] / r, l[2] / r];
+        let o: &mut [f32; J] = o.try_into().expect("16");
+        for c in 0..J {
+            o[c] = fc1[c][0] * ln[0] + fc1[c][1] * ln[1] + fc1[c][2] * ln[2];
+        }
+    }
+}
+crate::simd::dispatch!(mix_offsets, mix_offsets_body, (hrows: &mut [f32], offs: &[[f32; 3]], fc1: &[[f32; 3]; J], r: f32));
+
+/// `out[i,k,:] = fc[:, :16] · h[i,k,:] + fc[:, 16:] · m[i]`, then for the last layer of the MLP
+/// `relu(·) · dw[i,k]`.
+#[inline(always)]
+fn mix_features_body(
+    orows: &mut [f32],
+    hrows: &[f32],
+    ms: &[[f32; J]],
+    fc: &[[f32; 2 * J]; J],
+    dw: Option<&[f32]>,
+    k: usize,
+) {
+    // Transposed halves so that the inner loop runs over 16 contiguous output channels.
+    let mut wt = [[0.0f32; J]; J];
+    for c in 0..J {
+        for cc in 0..J {
+            wt[cc][c] = fc[c][cc];
+        }
+    }
+    for (p, m) in ms.iter().enumerate() {
+        let shared = mix_half(fc, m);
+        for kk in 0..k {
+            let at = (p * k + kk) * J;
+            let hin: &[f32; J] = hrows[at..at + J].try_into().expect("16");
+            let mut acc = shared;
+            for cc in 0..J {
+                let hv = hin[cc];
+                for c in 0..J {
+                    acc[c] += wt[cc][c] * hv;
+                }
+            }
+            let o: &mut [f32; J] = (&mut orows[at..at + J]).try_into().expect("16");
+            match dw {
+                Some(d) => {
+                    let d = d[p * k + kk];
+                    for c in 0..J {
+                        o[c] = acc[c].max(0.0) * d;
+                    }
+                }
+                None => *o = acc,
+            }
+        }
+    }
+}
+crate::simd::dispatch!(mix_features, mix_features_body, (orows: &mut [f32], hrows: &[f32], ms: &[[f32; J]], fc: &[[f32; 2 * J]; J], dw: Option<&[f32]>, k: usize));
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {

@@ -19,6 +19,7 @@ pub type Point3 = [f64; 3];
 pub mod attention;
 pub mod fkaconv;
 mod gemm;
+mod simd;
 pub mod knn;
 pub mod network;
 pub mod weights;

@@ -2,7 +2,7 @@
 //! cross-attention exchanges, and the confidence estimator.
 
 use crate::attention::{self, CombinedAttention, MatchMap};
-use crate::fkaconv::{FkaConv, Neighborhood, instance_norm};
+use crate::fkaconv::{FkaConv, Neighborhood, Scratch, instance_norm};
 use crate::gemm::matmul_a_bt;
 use crate::weights::Weights;
 
@@ -95,8 +95,8 @@ struct NormedConv {
 }
 
 impl NormedConv {
-    fn forward(&self, x: &[f32], nb: &Neighborhood, relu: bool) -> Vec<f32> {
-        let mut y = self.conv.forward(x, nb);
+    fn forward(&self, x: &[f32], nb: &Neighborhood, relu: bool, scratch: &mut Scratch) -> Vec<f32> {
+        let mut y = self.conv.forward_with(x, nb, scratch);
         instance_norm(&mut y, self.conv.c_out, &self.norm.weight, &self.norm.bias, relu);
         y
     }
@@ -140,7 +140,7 @@ impl Block {
         }
     }
 
-    fn forward(&self, x: &[f32], nb: &Neighborhood) -> Vec<f32> {
+    fn forward(&self, x: &[f32], nb: &Neighborhood, scratch: &mut Scratch) -> Vec<f32> {
         let skip = match &self.projection {
             Some(p) => {
                 let n = x.len() / p.c_in;
@@ -156,8 +156,8 @@ impl Block {
             }
             None => x.to_vec(),
         };
-        let h = self.enc1.forward(&skip, nb, true);
-        let mut h = self.enc2.forward(&h, nb, false);
+        let h = self.enc1.forward(&skip, nb, true, scratch);
+        let mut h = self.enc2.forward(&h, nb, false, scratch);
         for (o, s) in h.iter_mut().zip(&skip) {
             *o = (*o + s).max(0.0);
         }
@@ -186,10 +186,10 @@ struct Encoder {
 }
 
 impl Encoder {
-    fn forward(&self, x: &[f32], nb: &Neighborhood) -> Vec<f32> {
-        let mut h = self.blocks[0].forward(x, nb);
+    fn forward(&self, x: &[f32], nb: &Neighborhood, scratch: &mut Scratch) -> Vec<f32> {
+        let mut h = self.blocks[0].forward(x, nb, scratch);
         for b in &self.blocks[1..] {
-            h = b.forward(&h, nb);
+            h = b.forward(&h, nb, scratch);
         }
         h
     }
@@ -275,9 +275,10 @@ impl Network {
         let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
         let mut combined = CombinedAttention::new(source.len(), target.len());
         let last = self.encoders.len() - 1;
+        let mut scratch = Scratch::default();
         for (l, enc) in self.encoders.iter().enumerate() {
-            let e_p = enc.forward(&f_p, nb_source);
-            let e_q = enc.forward(&f_q, nb_target);
+            let e_p = enc.forward(&f_p, nb_source, &mut scratch);
+            let e_q = enc.forward(&f_q, nb_target, &mut scratch);
             let c = enc.out_channels;
             let want_exchange = l < last;
             let layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
@@ -306,8 +307,9 @@ impl Network {
             .zip(matched)
             .flat_map(|(p, m)| [p[0], p[1], p[2], m[0], m[1], m[2]])
             .collect();
-        let h = self.confidence.forward(&input, nb_source);
-        let logits = self.confidence_head.forward(&h, nb_source);
+        let mut scratch = Scratch::default();
+        let h = self.confidence.forward(&input, nb_source, &mut scratch);
+        let logits = self.confidence_head.forward_with(&h, nb_source, &mut scratch);
         logits.iter().map(|&x| 1.0 / (1.0 + (-x).exp())).collect()
     }
 

@@ -56,6 +56,13 @@ pub struct RegisterOptions {
     pub max_input_points: usize,
 }
 
+impl RegisterOptions {
+    /// Check every option's domain (also done by [`Model::register`]).
+    pub fn validate(&self) -> Result<()> {
+        validate_options(self)
+    }
+}
+
 impl Default for RegisterOptions {
     fn default() -> Self {
         RegisterOptions {

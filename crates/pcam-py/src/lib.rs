@@ -1,1 +1,371 @@
+//! `pcam._pcam`, the extension module of the `pcam` Python package.
+//!
+//! Inputs are converted while attached to the interpreter (arrays are copied out, paths are kept
+//! as paths); everything else (file reading, the network, refinement) runs detached
+//! (`Python::detach`), so other Python threads keep running. Every computation runs under
+//! `catch_unwind`: a Rust panic becomes `pcam.InternalError`, never an unwinding into Python.
 
+mod convert;
+mod errors;
+mod eval;
+mod model;
+mod registration;
+mod settings;
+
+use std::ffi::CString;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use numpy::{IntoPyArray, PyArray2};
+use pcam_core::PcamError;
+use pyo3::exceptions::{PyTypeError, PyUserWarning};
+use pyo3::prelude::*;
+use pyo3::types::PyList;
+use rayon::prelude::*;
+
+use crate::convert::{Cloud, cloud_arg, pair_items, type_name};
+use crate::errors::{Failure, guarded, to_pyerr};
+use crate::model::{ModelInner, PyModel, resolve_model};
+use crate::registration::{Outcome, PyRegistration, run_pair};
+use crate::settings::{RawOptions, Settings};
+
+/// Validates the options (InvalidOptionError) and warns about an unused icp_distance.
+fn settings_from(py: Python<'_>, raw: &RawOptions<'_>) -> PyResult<Settings> {
+    let s = Settings::from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
+    if s.unused_icp_distance() {
+        let msg = CString::new(format!(
+            "icp_distance has no effect with refine={:?}",
+            s.refine.name()
+        ))
+        .expect("no NUL in the message");
+        PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
+    }
+    Ok(s)
+}
+
+/// `register` with a resolved model.
+pub(crate) fn register_with(
+    py: Python<'_>,
+    source: &Bound<'_, PyAny>,
+    target: &Bound<'_, PyAny>,
+    raw: &RawOptions<'_>,
+    model: Arc<ModelInner>,
+) -> PyResult<PyRegistration> {
+    let settings = settings_from(py, raw)?;
+    let src = cloud_arg(source, "source")?;
+    let tgt = cloud_arg(target, "target")?;
+    let threads = rayon::current_num_threads();
+    py.detach(|| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
+        .map(PyRegistration::from)
+        .map_err(|f| f.to_pyerr(py))
+}
+
+/// Register ``source`` onto ``target``: estimate ``target_from_source`` (``p_target = R p_source + t``).
+///
+/// ``source`` and ``target`` are (N, 3) float32 or float64 arrays (any memory layout; other
+/// array-likes are converted with ``numpy.asarray``; an Open3D cloud is
+/// ``numpy.asarray(pcd.points)``) or paths to point-cloud files (.ply, .xyz/.txt/.pts/.csv, .npy,
+/// .pcd, KITTI .bin, .off, .obj).
+///
+/// Options (keyword-only), as in the Rust command ``pcam register``:
+///
+/// * ``voxel``: voxel size, one point kept per occupied voxel before sampling (default: none).
+/// * ``num_points``: seeded random sample size after voxelisation; 0 keeps every point (4096).
+/// * ``map``: 'soft' or 'sparse' (default: the model's own, soft otherwise).
+/// * ``threshold``: confidence threshold φ (strict >); ``top_n``: keep the N most confident.
+/// * ``refine``: None, 'icp', 'icp-plane' (ICP between the voxelised full clouds) or 'opt'
+///   (DGR's robust optimisation, skipped when the safeguard fires).
+/// * ``icp_distance``: maximum ICP correspondence distance (default: 2·voxel, else 2 % of the
+///   target's bounding-box diagonal).
+/// * ``fitness_distance``: distance of the reported fitness / inlier RMSE (default: the ICP
+///   distance, else 2·voxel, else 1 % of the target's bounding-box diagonal).
+/// * ``safeguard``: fall back to RANSAC when the confidence mass is below this value.
+/// * ``center``: centre each cloud on its mean first (3DMatch protocol); undone on the result.
+/// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
+/// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
+///   safetensors weights (loaded on every call: prefer a Model for repeated use).
+///
+/// The computation releases the GIL. Errors: :class:`PcamError` subclasses; TypeError for a wrong
+/// dtype or argument type, ValueError for a wrong shape.
+#[pyfunction]
+#[pyo3(signature = (source, target, *, voxel=None, num_points=4096, map=None, threshold=None,
+                    top_n=None, refine=None, icp_distance=None, fitness_distance=None,
+                    safeguard=None, center=false, seed=0, max_points=50_000_000, model=None))]
+#[allow(clippy::too_many_arguments)]
+fn register(
+    py: Python<'_>,
+    source: &Bound<'_, PyAny>,
+    target: &Bound<'_, PyAny>,
+    voxel: Option<f64>,
+    num_points: i64,
+    map: Option<String>,
+    threshold: Option<f64>,
+    top_n: Option<i64>,
+    refine: Option<String>,
+    icp_distance: Option<f64>,
+    fitness_distance: Option<f64>,
+    safeguard: Option<f64>,
+    center: bool,
+    seed: i128,
+    max_points: i64,
+    model: Option<&Bound<'_, PyAny>>,
+) -> PyResult<PyRegistration> {
+    let raw = RawOptions {
+        voxel,
+        num_points,
+        map: map.as_deref(),
+        threshold,
+        top_n,
+        refine: refine.as_deref(),
+        icp_distance,
+        fitness_distance,
+        safeguard,
+        center,
+        seed,
+        max_points,
+    };
+    // Options first: a bad option fails before any model is loaded.
+    settings_from(py, &raw)?;
+    let model = resolve_model(py, model)?;
+    register_with(py, source, target, &raw, model)
+}
+
+/// How often `register_many` looks for Ctrl-C.
+const SIGNAL_POLL: Duration = Duration::from_millis(50);
+
+/// Runs every pair on the pool while the calling thread polls for signals. Returns the results
+/// in pair order, and the exception (KeyboardInterrupt) that stopped it, if any: pairs not yet
+/// started then are skipped (`Cancelled`), pairs in flight finish.
+fn run_many(
+    model: &ModelInner,
+    settings: &Settings,
+    jobs: &[(Cloud, Cloud)],
+    pool: Option<&rayon::ThreadPool>,
+    threads: usize,
+) -> (Vec<Result<Outcome, Failure>>, Option<PyErr>) {
+    let cancel = AtomicBool::new(false);
+    let mut results: Vec<Option<Result<Outcome, Failure>>> = (0..jobs.len()).map(|_| None).collect();
+    let mut interrupt: Option<PyErr> = None;
+    let (tx, rx) = mpsc::channel::<(usize, Result<Outcome, Failure>)>();
+    std::thread::scope(|scope| {
+        let cancel = &cancel;
+        scope.spawn(move || {
+            let work = move || {
+                jobs.par_iter().enumerate().for_each_with(tx, |tx, (i, (src, tgt))| {
+                    let r = if cancel.load(Ordering::Relaxed) {
+                        Err(Failure::Pcam(PcamError::Cancelled))
+                    } else {
+                        guarded(|| Ok(run_pair(model, settings, src, tgt, threads)?))
+                    };
+                    let _ = tx.send((i, r));
+                });
+            };
+            let run = || match pool {
+                Some(p) => p.install(work),
+                None => work(),
+            };
+            if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+                // Only reachable through a bug outside the per-pair guard; the pairs that did
+                // not report become internal errors below.
+                let _ = errors::panic_message(payload.as_ref());
+            }
+        });
+        let mut last_poll = Instant::now();
+        loop {
+            match rx.recv_timeout(SIGNAL_POLL) {
+                Ok((i, r)) => results[i] = Some(r),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+            if interrupt.is_none() && last_poll.elapsed() >= SIGNAL_POLL {
+                last_poll = Instant::now();
+                if let Err(e) = Python::attach(|py| py.check_signals()) {
+                    interrupt = Some(e);
+                    cancel.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+    });
+    let results = results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(Failure::Panic("a register_many worker stopped early".into()))))
+        .collect();
+    (results, interrupt)
+}
+
+/// Sets ``pair_index`` on an exception (and a note on Python ≥ 3.11).
+fn tag_pair(py: Python<'_>, err: &PyErr, index: usize, note: bool) {
+    let value = err.value(py);
+    let _ = value.setattr("pair_index", index);
+    if note && value.hasattr("add_note").unwrap_or(false) {
+        let _ = value.call_method1("add_note", (format!("while registering pairs[{index}]"),));
+    }
+}
+
+/// Register many pairs in parallel; returns one :class:`Registration` per pair, in order.
+///
+/// ``pairs`` is a sequence of ``(source, target)``, each an (N, 3) array or a path (files are
+/// read in parallel too). The pairs run at once on a Rayon pool of ``threads`` threads (default:
+/// the global pool, one thread per core), which also runs the work inside each pair; results
+/// equal those of :func:`register` with the same options. The other keyword options are those of
+/// :func:`register`, shared by every pair.
+///
+/// A failing pair raises its exception (the first failing pair in pair order, with a
+/// ``pair_index`` attribute) after every pair has run; with ``return_exceptions=True`` the list
+/// holds the exception object in that pair's place instead. Ctrl-C (KeyboardInterrupt) stops it:
+/// pairs not yet started are skipped, the ones in flight finish, then KeyboardInterrupt is raised.
+/// The GIL is released meanwhile.
+#[pyfunction]
+#[pyo3(signature = (pairs, *, threads=None, return_exceptions=false, voxel=None, num_points=4096,
+                    map=None, threshold=None, top_n=None, refine=None, icp_distance=None,
+                    fitness_distance=None, safeguard=None, center=false, seed=0,
+                    max_points=50_000_000, model=None))]
+#[allow(clippy::too_many_arguments)]
+fn register_many<'py>(
+    py: Python<'py>,
+    pairs: &Bound<'py, PyAny>,
+    threads: Option<i64>,
+    return_exceptions: bool,
+    voxel: Option<f64>,
+    num_points: i64,
+    map: Option<String>,
+    threshold: Option<f64>,
+    top_n: Option<i64>,
+    refine: Option<String>,
+    icp_distance: Option<f64>,
+    fitness_distance: Option<f64>,
+    safeguard: Option<f64>,
+    center: bool,
+    seed: i128,
+    max_points: i64,
+    model: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyList>> {
+    let raw = RawOptions {
+        voxel,
+        num_points,
+        map: map.as_deref(),
+        threshold,
+        top_n,
+        refine: refine.as_deref(),
+        icp_distance,
+        fitness_distance,
+        safeguard,
+        center,
+        seed,
+        max_points,
+    };
+    let settings = settings_from(py, &raw)?;
+    let pool = match threads {
+        None => None,
+        Some(t) if t < 1 => {
+            return Err(to_pyerr(
+                py,
+                &PcamError::InvalidOption {
+                    name: "threads",
+                    reason: format!("must be at least 1 (or None for one per core), got {t}"),
+                },
+            ));
+        }
+        Some(t) => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t as usize)
+                .thread_name(|i| format!("pcam-{i}"))
+                .build()
+                .map_err(|e| errors::base_err(py, &format!("cannot start {t} threads: {e}")))?,
+        ),
+    };
+    let nthreads = pool
+        .as_ref()
+        .map(|p| p.current_num_threads())
+        .unwrap_or_else(rayon::current_num_threads);
+    let iter = pairs.try_iter().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "pairs must be a sequence of (source, target) pairs, got {}",
+            type_name(pairs)
+        ))
+    })?;
+    let mut jobs = Vec::new();
+    for (i, item) in iter.enumerate() {
+        let (s, t) = pair_items(&item?, i)?;
+        jobs.push((
+            cloud_arg(&s, &format!("pairs[{i}][0] (source)"))?,
+            cloud_arg(&t, &format!("pairs[{i}][1] (target)"))?,
+        ));
+    }
+    let model = resolve_model(py, model)?;
+    let (results, interrupt) = py.detach(|| run_many(&model, &settings, &jobs, pool.as_ref(), nthreads));
+    drop(pool);
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
+    let out = PyList::empty(py);
+    for (i, r) in results.into_iter().enumerate() {
+        match r {
+            Ok(o) => out.append(Bound::new(py, PyRegistration::from(o))?)?,
+            Err(f) => {
+                let err = f.to_pyerr(py);
+                tag_pair(py, &err, i, !return_exceptions);
+                if !return_exceptions {
+                    return Err(err);
+                }
+                out.append(err.into_value(py))?;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Read a point-cloud file into an (N, 3) float64 array.
+///
+/// Formats by extension (case-insensitive): .ply, .xyz/.txt/.pts/.csv, .npy, .pcd, KITTI .bin,
+/// .off, .obj. Raises FileReadError, MalformedFileError or UnsupportedFormatError.
+#[pyfunction]
+fn read_point_cloud(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyArray2<f64>>> {
+    let pts = py
+        .detach(|| guarded(|| Ok(pcam_core::io::read_point_cloud(&path)?)))
+        .map_err(|f| f.to_pyerr(py))?;
+    let n = pts.len();
+    let flat: Vec<f64> = pts.into_iter().flatten().collect();
+    let arr = ndarray::Array2::from_shape_vec((n, 3), flat).expect("3 coordinates per point");
+    Ok(arr.into_pyarray(py))
+}
+
+/// Panics inside the same guard as every computation (tests that a panic becomes InternalError).
+#[pyfunction]
+fn _panic_for_test(py: Python<'_>, message: String) -> PyResult<()> {
+    py.detach(|| guarded(|| -> Result<(), Failure> { panic!("{message}") }))
+        .map_err(|f| f.to_pyerr(py))
+}
+
+/// The Python exception of a sample core error of `variant` (tests of the mapping), as
+/// `(exception, rust_message)`.
+#[pyfunction]
+fn _core_error_for_test(py: Python<'_>, variant: &str) -> PyResult<(Py<PyAny>, String)> {
+    let e = errors::sample_core_error(variant)
+        .ok_or_else(|| pyo3::exceptions::PyKeyError::new_err(variant.to_string()))?;
+    Ok((to_pyerr(py, &e).into_value(py).into_any(), e.to_string()))
+}
+
+#[pymodule]
+fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("CONVENTION", registration::CONVENTION)?;
+    m.add("NUM_NEIGHBORS", pcam_core::knn::NUM_NEIGHBORS)?;
+    errors::register(m)?;
+    m.add_class::<PyModel>()?;
+    m.add_class::<PyRegistration>()?;
+    m.add_function(wrap_pyfunction!(register, m)?)?;
+    m.add_function(wrap_pyfunction!(register_many, m)?)?;
+    m.add_function(wrap_pyfunction!(read_point_cloud, m)?)?;
+    m.add_function(wrap_pyfunction!(eval::evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(model::has_bundled_model, m)?)?;
+    m.add_function(wrap_pyfunction!(model::_synthetic_model_bytes, m)?)?;
+    m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
+    m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
+    m.add("_EXCEPTION_NAMES", errors::names())?;
+    m.add("_CORE_VARIANTS", errors::CORE_VARIANTS.to_vec())?;
+    Ok(())
+}

@@ -1,0 +1,338 @@
+//! `pcam batch PAIRS --out-dir DIR`: every pair into DIR/<name>.json, plus DIR/summary.json,
+//! rewritten (whole) after each pair so that an interrupted batch leaves a valid summary.
+
+use std::io::IsTerminal;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::cli::BatchArgs;
+use crate::model::{LoadedModel, load_model};
+use crate::output::write_text;
+use crate::pairs::{PairSpec, read_pairs};
+use crate::pipeline::{ModelRecord, PairInput, Settings, run_pair};
+
+pub const SUMMARY: &str = "summary.json";
+
+/// One pair in summary.json.
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct Entry {
+    pub name: String,
+    pub source: String,
+    pub target: String,
+    /// `ok`, `failed`, or `pending` (not run yet: the batch was interrupted).
+    pub status: String,
+    /// The result was already in DIR/<name>.json from an earlier run and was kept.
+    #[serde(default)]
+    pub skipped: bool,
+    #[serde(default)]
+    pub error: Option<String>,
+    /// Seconds of this pair's registration (the earlier run's, when skipped).
+    #[serde(default)]
+    pub time_s: Option<f64>,
+    /// The pair's JSON file, relative to DIR (ok pairs only).
+    #[serde(default)]
+    pub json: Option<String>,
+    /// The pair's ground truth from the pair list (row-major target_from_source), if any.
+    #[serde(default)]
+    pub gt: Option<[[f64; 4]; 4]>,
+}
+
+#[derive(Serialize, Debug)]
+struct Summary<'a> {
+    version: &'static str,
+    pairs_file: String,
+    out_dir: String,
+    /// Every pair has been attempted.
+    complete: bool,
+    num_pairs: usize,
+    num_ok: usize,
+    num_failed: usize,
+    num_pending: usize,
+    num_skipped: usize,
+    jobs: usize,
+    threads_per_job: usize,
+    elapsed_s: f64,
+    model: &'a ModelRecord,
+    settings: &'a serde_json::Value,
+    pairs: &'a [Entry],
+}
+
+struct State {
+    entries: Vec<Entry>,
+    write_error: Option<anyhow::Error>,
+}
+
+fn settings_json(s: &Settings) -> serde_json::Value {
+    serde_json::json!({
+        "config": s.preset.map(crate::cli::Preset::name),
+        "map": s.map.map(|m| m.to_string()),
+        "threshold": s.threshold,
+        "top_n": s.top_n,
+        "voxel": s.voxel,
+        "num_points": s.num_points,
+        "center": s.center,
+        "refine": s.refine.name(),
+        "icp_distance": s.icp_distance,
+        "fitness_distance": s.fitness_distance,
+        "safeguard": s.safeguard,
+        "seed": s.seed,
+        "max_points": s.max_points,
+    })
+}
+
+/// The earlier result of a pair, if its JSON exists, parses, holds a finite 4×4 transform and
+/// names the same clouds: its total time.
+fn existing_result(path: &Path, pair: &PairSpec) -> Option<f64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let m = v.get("target_from_source")?.as_array()?;
+    if m.len() != 4
+        || !m.iter().all(|r| {
+            r.as_array().is_some_and(|r| {
+                r.len() == 4 && r.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))
+            })
+        })
+    {
+        return None;
+    }
+    if v.get("source")?.as_str()? != pair.source.display().to_string()
+        || v.get("target")?.as_str()? != pair.target.display().to_string()
+    {
+        return None;
+    }
+    Some(
+        v.get("timings_s")
+            .and_then(|t| t.get("total"))
+            .and_then(|t| t.as_f64())
+            .unwrap_or(0.0),
+    )
+}
+
+pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
+    let started = Instant::now();
+    if args.jobs == 0 {
+        bail!("invalid option --jobs: must be at least 1");
+    }
+    if threads == Some(0) {
+        bail!("invalid option --threads: must be at least 1");
+    }
+    let settings = Settings::from_args(&args.pipeline)?;
+    let pairs = read_pairs(&args.pairs, args.fragments.as_deref())?;
+    let out_dir = args.out_dir.clone();
+    std::fs::create_dir_all(&out_dir)
+        .with_context(|| format!("cannot create the output folder {}", out_dir.display()))?;
+    let model = load_model(args.pipeline.model.as_deref())?;
+    let model_record = ModelRecord {
+        name: model.name.clone(),
+        sha256: model.sha256.clone(),
+        origin: model.origin.clone(),
+    };
+    let settings_value = settings_json(&settings);
+
+    let total_threads = threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let jobs = args.jobs.min(pairs.len()).max(1);
+    let per_job = if jobs == 1 {
+        total_threads
+    } else {
+        (total_threads / jobs).max(1)
+    };
+
+    let mut entries: Vec<Entry> = pairs
+        .iter()
+        .map(|p| Entry {
+            name: p.name.clone(),
+            source: p.source.display().to_string(),
+            target: p.target.display().to_string(),
+            status: "pending".into(),
+            skipped: false,
+            error: None,
+            time_s: None,
+            json: None,
+            gt: p.gt,
+        })
+        .collect();
+    let mut todo = Vec::new();
+    for (k, p) in pairs.iter().enumerate() {
+        let json = format!("{}.json", p.name);
+        if !args.force
+            && let Some(t) = existing_result(&out_dir.join(&json), p)
+        {
+            let e = &mut entries[k];
+            e.status = "ok".into();
+            e.skipped = true;
+            e.time_s = Some(t);
+            e.json = Some(json);
+            continue;
+        }
+        todo.push(k);
+    }
+
+    let state = Mutex::new(State {
+        entries,
+        write_error: None,
+    });
+    let write_summary = |st: &mut State, complete: bool| {
+        let count = |s: &str| st.entries.iter().filter(|e| e.status == s).count();
+        let summary = Summary {
+            version: env!("CARGO_PKG_VERSION"),
+            pairs_file: args.pairs.display().to_string(),
+            out_dir: out_dir.display().to_string(),
+            complete,
+            num_pairs: st.entries.len(),
+            num_ok: count("ok"),
+            num_failed: count("failed"),
+            num_pending: count("pending"),
+            num_skipped: st.entries.iter().filter(|e| e.skipped).count(),
+            jobs,
+            threads_per_job: per_job,
+            elapsed_s: started.elapsed().as_secs_f64(),
+            model: &model_record,
+            settings: &settings_value,
+            pairs: &st.entries,
+        };
+        let text = crate::pipeline::to_json_text(&summary);
+        if let Err(e) = write_text(&out_dir.join(SUMMARY), &text)
+            && st.write_error.is_none()
+        {
+            st.write_error = Some(e);
+        }
+    };
+    {
+        let mut st = state.lock().unwrap();
+        write_summary(&mut st, todo.is_empty());
+        if let Some(e) = st.write_error.take() {
+            return Err(e);
+        }
+    }
+
+    let hidden = crate::quiet() || !std::io::stderr().is_terminal();
+    let bar = if hidden {
+        ProgressBar::with_draw_target(Some(todo.len() as u64), ProgressDrawTarget::hidden())
+    } else {
+        let b = ProgressBar::new(todo.len() as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{bar:40.cyan/blue} {pos}/{len} pairs  {elapsed_precise} (eta {eta})  {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b
+    };
+
+    let next = AtomicUsize::new(0);
+    let failures = AtomicUsize::new(0);
+    let worker = || -> Result<()> {
+        let pool = crate::thread_pool(Some(per_job))?;
+        loop {
+            let k = next.fetch_add(1, Ordering::SeqCst);
+            let Some(&idx) = todo.get(k) else {
+                return Ok(());
+            };
+            let pair = &pairs[idx];
+            let clock = Instant::now();
+            let outcome = catch_unwind(AssertUnwindSafe(|| {
+                pool.install(|| run_one(&model, &settings, pair, &out_dir, per_job))
+            }))
+            .unwrap_or_else(|p| {
+                Err(anyhow::anyhow!(
+                    "internal error (panic): {}",
+                    crate::panic_message(p.as_ref())
+                ))
+            });
+            let elapsed = clock.elapsed().as_secs_f64();
+            let mut st = state.lock().unwrap();
+            let e = &mut st.entries[idx];
+            e.time_s = Some(elapsed);
+            match outcome {
+                Ok(json) => {
+                    e.status = "ok".into();
+                    e.json = Some(json);
+                    e.error = None;
+                }
+                Err(err) => {
+                    let msg = crate::error_line(&err);
+                    e.status = "failed".into();
+                    e.error = Some(msg.clone());
+                    e.json = None;
+                    failures.fetch_add(1, Ordering::Relaxed);
+                    // A leftover file from an earlier run does not belong to this result.
+                    let _ = std::fs::remove_file(out_dir.join(format!("{}.json", pair.name)));
+                    if !crate::quiet() {
+                        bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
+                    }
+                }
+            }
+            bar.set_message(pair.name.clone());
+            write_summary(&mut st, false);
+            drop(st);
+            bar.inc(1);
+        }
+    };
+    let results: Vec<Result<()>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..jobs).map(|_| s.spawn(worker)).collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a batch worker panicked")))
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    for r in results {
+        r?;
+    }
+    let mut st = state.lock().unwrap();
+    write_summary(&mut st, true);
+    if let Some(e) = st.write_error.take() {
+        return Err(e.context("cannot write the batch summary"));
+    }
+    if !crate::quiet() {
+        let ok = st.entries.iter().filter(|e| e.status == "ok").count();
+        let skipped = st.entries.iter().filter(|e| e.skipped).count();
+        eprintln!(
+            "{} pairs: {} ok ({} kept from an earlier run), {} failed; summary in {}",
+            st.entries.len(),
+            ok,
+            skipped,
+            failures.load(Ordering::Relaxed),
+            out_dir.join(SUMMARY).display()
+        );
+    }
+    Ok(())
+}
+
+/// Registers one pair and writes DIR/<name>.json; returns the JSON's file name.
+fn run_one(
+    model: &LoadedModel,
+    settings: &Settings,
+    pair: &PairSpec,
+    out_dir: &Path,
+    threads: usize,
+) -> Result<String> {
+    let started = Instant::now();
+    let input = PairInput {
+        name: Some(&pair.name),
+        source: &pair.source,
+        target: &pair.target,
+        gt: pair.gt,
+    };
+    let mut out = run_pair(model, settings, &input, threads)?;
+    out.record
+        .push_timing("total", started.elapsed().as_secs_f64());
+    let json = format!("{}.json", pair.name);
+    let path: PathBuf = out_dir.join(&json);
+    write_text(&path, &out.record.to_json())?;
+    Ok(json)
+}

@@ -1,0 +1,302 @@
+//! Command-line definitions (clap derive).
+
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+#[cfg(bundled_model)]
+const LONG_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (with an embedded model)");
+#[cfg(not(bundled_model))]
+const LONG_VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (no embedded model: --model or PCAM_MODEL required)"
+);
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "pcam",
+    version,
+    long_version = LONG_VERSION,
+    about = "PCAM rigid point-cloud registration (Cao, Puy, Boulch, Marlet, ICCV 2021)",
+    long_about = "PCAM rigid point-cloud registration (Cao, Puy, Boulch, Marlet, ICCV 2021).\n\n\
+        Every transform is target_from_source: p_target = R p_source + t, written as a row-major \
+        4x4 matrix [R t; 0 0 0 1].\n\n\
+        Point clouds: .ply, .xyz/.txt/.pts/.csv, .npy, .pcd, KITTI .bin, .off, .obj.\n\n\
+        The model: --model PATH, else the environment variable PCAM_MODEL, else the model \
+        embedded at build time (models/pcam-default.safetensors, when it existed)."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+    /// Worker threads for the computation (default: all cores).
+    #[arg(long, global = true, value_name = "T")]
+    pub threads: Option<usize>,
+    /// No progress bar, no warnings, and (with -o) no copy of the result on stdout.
+    #[arg(long, short = 'q', global = true)]
+    pub quiet: bool,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Register SOURCE onto TARGET: print (and with -o write) target_from_source.
+    Register(RegisterArgs),
+    /// Register every pair of a pair list (TSV or 3DMatch gt.log) into DIR/<name>.json.
+    Batch(BatchArgs),
+    /// Score a batch directory against ground truth: RE / TE and registration recall.
+    Eval(EvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RegisterArgs {
+    /// The cloud that is moved.
+    pub source: PathBuf,
+    /// The cloud that stays fixed.
+    pub target: PathBuf,
+    /// Write the result here (in --format), atomically.
+    #[arg(short = 'o', long = "output", value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// json: the full record; txt: the 4x4 row-major matrix alone, one row per line.
+    #[arg(long, value_enum, default_value_t = Format::Json)]
+    pub format: Format,
+    /// Write the full-resolution source moved into the target frame (.ply, .xyz/.txt or .npy).
+    #[arg(long, value_name = "OUT")]
+    pub transformed: Option<PathBuf>,
+    /// Write the matches: source xyz, matched xyz, raw weight, normalised weight
+    /// (.npy: N x 8 float64; anything else: TSV with a header).
+    #[arg(long, value_name = "FILE")]
+    pub save_matches: Option<PathBuf>,
+    /// Draw the clouds before / after registration and the 256 most confident matches, in a top
+    /// view (top row: the two main axes of the target) and a side view (bottom row: main and
+    /// third axis). Columns: before, after, matches. Target blue, source orange; match lines go
+    /// from red (least confident) to green. The image has no text.
+    #[arg(long, value_name = "OUT.png")]
+    pub plot: Option<PathBuf>,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Json,
+    Txt,
+}
+
+/// Options of the registration pipeline, shared by `register` and `batch`.
+#[derive(Args, Debug, Clone)]
+pub struct PipelineArgs {
+    /// Model weights (safetensors). Default: env PCAM_MODEL, else the embedded model.
+    #[arg(long, value_name = "PATH")]
+    pub model: Option<PathBuf>,
+    /// Start from a released configuration (spec §13); explicit options override it.
+    #[arg(long, value_enum, value_name = "NAME")]
+    pub config: Option<Preset>,
+    /// Soft or sparse map. Default: the model's own (its metadata), soft otherwise.
+    #[arg(long, value_enum)]
+    pub map: Option<MapArg>,
+    /// Confidence threshold φ (strict >); "none" disables it. Default: none.
+    #[arg(long, value_name = "PHI")]
+    pub threshold: Option<Maybe<f64>>,
+    /// Keep only the N most confident matches; "none" keeps all. Default: none.
+    #[arg(long, value_name = "N")]
+    pub top: Option<Maybe<usize>>,
+    /// Voxel size: one point kept per occupied voxel before sampling; "none" disables it.
+    /// Default: none.
+    #[arg(long, value_name = "V")]
+    pub voxel: Option<Maybe<f64>>,
+    /// Seeded random sample size after voxelisation; 0 keeps all points. Default: 4096.
+    #[arg(long, value_name = "N")]
+    pub num_points: Option<usize>,
+    /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
+    #[arg(long, overrides_with = "no_center")]
+    pub center: bool,
+    /// Do not centre (overrides a --config that centres).
+    #[arg(long, overrides_with = "center")]
+    pub no_center: bool,
+    /// Refinement after the network pose. icp / icp-plane: point-to-point / point-to-plane ICP
+    /// between the voxelised full clouds; opt: DGR's robust pose optimisation on the weighted
+    /// matches (skipped when the safeguard fires). Default: none.
+    #[arg(long, value_enum, value_name = "METHOD")]
+    pub refine: Option<RefineArg>,
+    /// Maximum ICP correspondence distance. Default: 2·voxel with --voxel, else 2 % of the
+    /// target's bounding-box diagonal.
+    #[arg(long, value_name = "D")]
+    pub icp_distance: Option<f64>,
+    /// Distance for the reported fitness / inlier RMSE (Open3D definitions). Default: the ICP
+    /// distance, else 2·voxel, else 1 % of the target's bounding-box diagonal.
+    #[arg(long, value_name = "D")]
+    pub fitness_distance: Option<f64>,
+    /// Fall back to RANSAC on the matched pairs when the confidence mass (Σ of the thresholded
+    /// weights BEFORE L1 normalisation) is below W; "none" disables it. The released code
+    /// compares the normalised sum (≤ 1), so with its W = 930 it always fell back (spec §14.7);
+    /// pcam implements the intent. Default: none.
+    #[arg(long, value_name = "W")]
+    pub safeguard: Option<Maybe<f64>>,
+    /// Seed of the random sampling and of RANSAC.
+    #[arg(long, value_name = "S", default_value_t = 0)]
+    pub seed: u64,
+    /// Refuse input clouds with more points than this (memory guard).
+    #[arg(long, value_name = "N", default_value_t = 50_000_000)]
+    pub max_points: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct BatchArgs {
+    /// Pair list: a TSV with a header naming at least `source` and `target` (paths relative to
+    /// the TSV's folder, or absolute), optionally `gt` (16 numbers, row-major target_from_source)
+    /// and `name`; or a 3DMatch gt.log (entry `i j N` + 4x4 T, P_i ≈ T·P_j: source = fragment
+    /// j, target = fragment i, T taken as the ground truth).
+    pub pairs: PathBuf,
+    /// Output folder: DIR/<name>.json per pair and DIR/summary.json.
+    #[arg(long, value_name = "DIR")]
+    pub out_dir: PathBuf,
+    /// Folder of the cloud_bin_*.ply fragments of a gt.log. Default: the gt.log's folder.
+    #[arg(long, value_name = "DIR")]
+    pub fragments: Option<PathBuf>,
+    /// Pairs run at once. 1 (default): one pair at a time on all threads; J > 1: J pairs at a
+    /// time, each on threads/J threads (single-threaded by default when J ≥ the core count).
+    #[arg(long, value_name = "J", default_value_t = 1)]
+    pub jobs: usize,
+    /// Recompute pairs whose JSON already exists and is valid (default: skip them).
+    #[arg(long)]
+    pub force: bool,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// A `pcam batch` output folder.
+    pub dir: PathBuf,
+    /// Ground truth instead of the `gt` of each pair JSON: a TSV (name and/or source, target,
+    /// plus gt), a 3DMatch gt.log, or a KITTI poses file (see --gt-format).
+    #[arg(long, value_name = "FILE")]
+    pub gt: Option<PathBuf>,
+    /// Format of --gt. auto: .log is a gt.log, a file of 12-number lines is KITTI poses,
+    /// anything else a TSV.
+    #[arg(long, value_enum, default_value_t = GtFormat::Auto)]
+    pub gt_format: GtFormat,
+    /// KITTI: pair list, one pair per line: `source_frame target_frame` (optionally a header
+    /// `name source target` and tab-separated rows). Default: the frame numbers in the file
+    /// names of each pair's clouds (e.g. 000123.bin).
+    #[arg(long, value_name = "FILE")]
+    pub kitti_pairs: Option<PathBuf>,
+    /// KITTI: calibration file with the velodyne-to-camera `Tr:` line; the poses are camera
+    /// poses, so the GT becomes Tr⁻¹ · P_tgt⁻¹ · P_src · Tr. Default: poses used as they are.
+    #[arg(long, value_name = "FILE")]
+    pub kitti_calib: Option<PathBuf>,
+    /// Rotation threshold of the recall, degrees (strict <).
+    #[arg(long, value_name = "DEG", default_value_t = 15.0)]
+    pub rot: f64,
+    /// Translation threshold of the recall, in the clouds' unit (strict <).
+    #[arg(long, value_name = "M", default_value_t = 0.3)]
+    pub trans: f64,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum GtFormat {
+    Auto,
+    Tsv,
+    Gtlog,
+    Kitti,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MapArg {
+    Soft,
+    Sparse,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum RefineArg {
+    None,
+    Icp,
+    IcpPlane,
+    Opt,
+}
+
+impl RefineArg {
+    pub fn name(self) -> &'static str {
+        match self {
+            RefineArg::None => "none",
+            RefineArg::Icp => "icp",
+            RefineArg::IcpPlane => "icp-plane",
+            RefineArg::Opt => "opt",
+        }
+    }
+}
+
+/// The released configurations (spec §13).
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Preset {
+    /// 3DMatch: 4096 points, voxel 0.05, soft map, centring.
+    #[value(name = "3dmatch-soft")]
+    ThreeDMatchSoft,
+    /// + φ 0.6.
+    #[value(name = "3dmatch-soft-filter")]
+    ThreeDMatchSoftFilter,
+    /// + φ 0.6, opt.
+    #[value(name = "3dmatch-soft-refinement")]
+    ThreeDMatchSoftRefinement,
+    /// + φ 0.6, opt, safeguard 930.
+    #[value(name = "3dmatch-soft-safeguard")]
+    ThreeDMatchSoftSafeguard,
+    /// 3DMatch: 4096 points, voxel 0.05, sparse map, centring.
+    #[value(name = "3dmatch-sparse")]
+    ThreeDMatchSparse,
+    /// + φ 0.5.
+    #[value(name = "3dmatch-sparse-filter")]
+    ThreeDMatchSparseFilter,
+    /// + φ 0.5, opt.
+    #[value(name = "3dmatch-sparse-refinement")]
+    ThreeDMatchSparseRefinement,
+    /// + φ 0.5, opt, safeguard 930.
+    #[value(name = "3dmatch-sparse-safeguard")]
+    ThreeDMatchSparseSafeguard,
+    /// KITTI: 2048 points, voxel 0.3, soft map.
+    #[value(name = "kitti-soft")]
+    KittiSoft,
+    /// KITTI: 2048 points, voxel 0.3, sparse map.
+    #[value(name = "kitti-sparse")]
+    KittiSparse,
+    /// + point-to-point ICP at 0.6.
+    #[value(name = "kitti-soft-icp")]
+    KittiSoftIcp,
+    /// + point-to-point ICP at 0.6.
+    #[value(name = "kitti-sparse-icp")]
+    KittiSparseIcp,
+    /// ModelNet40 crops: all points, soft map.
+    #[value(name = "modelnet-soft")]
+    ModelnetSoft,
+    /// ModelNet40 crops: all points, sparse map.
+    #[value(name = "modelnet-sparse")]
+    ModelnetSparse,
+}
+
+impl Preset {
+    pub fn name(self) -> String {
+        self.to_possible_value()
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default()
+    }
+}
+
+/// A value that may also be given as `none` (or `off`) to switch a setting off.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Maybe<T>(pub Option<T>);
+
+impl<T: FromStr> FromStr for Maybe<T>
+where
+    T::Err: std::fmt::Display,
+{
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "none" | "off" => Ok(Maybe(None)),
+            t => t
+                .parse::<T>()
+                .map(|v| Maybe(Some(v)))
+                .map_err(|e| format!("{e} (or 'none')")),
+        }
+    }
+}

@@ -1,0 +1,84 @@
+//! Loading the model: `--model`, env `PCAM_MODEL`, or the model embedded at build time.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use pcam_core::Model;
+use sha2::{Digest, Sha256};
+
+/// The embedded default model (repo `models/pcam-default.safetensors` at build time).
+#[cfg(bundled_model)]
+static BUNDLED_MODEL: Option<&[u8]> = Some(include_bytes!(env!("PCAM_BUNDLED_MODEL_PATH")));
+#[cfg(not(bundled_model))]
+static BUNDLED_MODEL: Option<&[u8]> = None;
+
+/// Name under which the embedded model is reported.
+pub const BUNDLED_NAME: &str = "pcam-default.safetensors (embedded)";
+
+/// A loaded model and where it came from.
+pub struct LoadedModel {
+    pub model: Model,
+    /// The model's name (metadata `pcam_name`, else the file name).
+    pub name: String,
+    /// SHA-256 of the model file's bytes, lower-case hex.
+    pub sha256: String,
+    /// The file it was read from, or `embedded`.
+    pub origin: String,
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// `--model`, else `PCAM_MODEL`, else the embedded model.
+pub fn load_model(explicit: Option<&Path>) -> Result<LoadedModel> {
+    let env = std::env::var_os("PCAM_MODEL")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from);
+    if let Some(path) = explicit.map(Path::to_path_buf).or(env) {
+        return load_file(&path);
+    }
+    match BUNDLED_MODEL {
+        Some(bytes) => {
+            let model =
+                Model::from_bytes(bytes, BUNDLED_NAME).context("the embedded model is invalid")?;
+            Ok(LoadedModel {
+                name: model.name.clone(),
+                sha256: sha256_hex(bytes),
+                origin: "embedded".into(),
+                model,
+            })
+        }
+        None => bail!(
+            "no model: this pcam was built without an embedded model \
+             (models/pcam-default.safetensors was absent at build time); \
+             pass --model PATH or set PCAM_MODEL"
+        ),
+    }
+}
+
+fn load_file(path: &Path) -> Result<LoadedModel> {
+    let meta =
+        std::fs::metadata(path).with_context(|| format!("cannot read model {}", path.display()))?;
+    if meta.is_dir() {
+        bail!("cannot read model {}: is a directory", path.display());
+    }
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read model {}", path.display()))?;
+    if bytes.is_empty() {
+        bail!("cannot load model {}: the file is empty", path.display());
+    }
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string());
+    let model = Model::from_bytes(&bytes, &file_name)
+        .with_context(|| format!("cannot load model {}", path.display()))?;
+    Ok(LoadedModel {
+        name: model.name.clone(),
+        sha256: sha256_hex(&bytes),
+        origin: path.display().to_string(),
+        model,
+    })
+}

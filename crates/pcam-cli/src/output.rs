@@ -1,0 +1,213 @@
+//! Output files, all written whole: a temporary file in the destination's folder, then a rename.
+
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use pcam_core::Point3;
+use pcam_core::Registration;
+
+/// The folder a file will be written into (`.` for a bare file name).
+pub fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// A temporary file beside `path` (hidden, ending in `suffix`), removed on drop unless persisted.
+pub fn temp_beside(path: &Path, suffix: &str) -> Result<tempfile::NamedTempFile> {
+    let dir = parent_dir(path);
+    let name = path
+        .file_name()
+        .with_context(|| format!("cannot write {}: the path has no file name", path.display()))?;
+    let prefix = format!(".{}.", name.to_string_lossy());
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(suffix);
+    // Like any new file (0666 less the umask), not tempfile's private 0600.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        builder.permissions(std::fs::Permissions::from_mode(0o666));
+    }
+    builder
+        .tempfile_in(&dir)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes through `write` into a temporary file, then renames it onto `path`.
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<()> {
+    if path.is_dir() {
+        bail!("cannot write {}: is a directory", path.display());
+    }
+    let tmp = temp_beside(path, ".tmp")?;
+    let ctx = || format!("cannot write {}", path.display());
+    {
+        let mut w = BufWriter::new(tmp.as_file());
+        write(&mut w).with_context(ctx)?;
+        w.flush().with_context(ctx)?;
+    }
+    tmp.as_file().sync_all().with_context(ctx)?;
+    tmp.persist(path).map_err(|e| e.error).with_context(ctx)?;
+    Ok(())
+}
+
+pub fn write_text(path: &Path, text: &str) -> Result<()> {
+    write_atomic(path, |w| w.write_all(text.as_bytes()))
+}
+
+/// Fails early (before any computation) when an output cannot be created where asked.
+pub fn check_output_path(path: &Path, what: &str) -> Result<()> {
+    if path.is_dir() {
+        bail!(
+            "cannot write the {what} to {}: is a directory",
+            path.display()
+        );
+    }
+    let dir = parent_dir(path);
+    if !dir.is_dir() {
+        bail!(
+            "cannot write the {what} to {}: the folder {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+fn extension(path: &Path) -> String {
+    path.extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+/// Checks the extension of a --transformed path.
+pub fn check_cloud_output(path: &Path) -> Result<()> {
+    check_output_path(path, "transformed cloud")?;
+    match extension(path).as_str() {
+        "ply" | "xyz" | "txt" | "npy" => Ok(()),
+        other => bail!(
+            "cannot write the transformed cloud to {}: unsupported extension '{}' (use .ply, .xyz, .txt or .npy)",
+            path.display(),
+            other
+        ),
+    }
+}
+
+/// Writes a cloud in the format of its extension (.ply, .xyz/.txt, .npy).
+pub fn write_cloud(path: &Path, points: &[Point3]) -> Result<()> {
+    match extension(path).as_str() {
+        "ply" => pcam_core::io::write_ply(path, points)?,
+        "xyz" | "txt" => pcam_core::io::write_xyz(path, points)?,
+        "npy" => pcam_core::io::write_npy(path, points)?,
+        other => bail!("unsupported point-cloud output extension '{other}'"),
+    }
+    Ok(())
+}
+
+/// Writes the matches: source xyz, matched xyz, raw weight, normalised weight.
+/// `.npy`: an N×8 little-endian float64 array; anything else: TSV with a header.
+pub fn write_matches(path: &Path, r: &Registration) -> Result<()> {
+    let rows = r.source_points.len();
+    let row = |i: usize| -> [f64; 8] {
+        let s = r.source_points[i];
+        let m = r.matched_points[i];
+        [
+            s[0],
+            s[1],
+            s[2],
+            m[0],
+            m[1],
+            m[2],
+            r.weights_raw[i] as f64,
+            r.weights[i],
+        ]
+    };
+    if extension(path) == "npy" {
+        write_atomic(path, |w| {
+            write_npy_header(w, rows, 8)?;
+            for i in 0..rows {
+                for v in row(i) {
+                    w.write_all(&v.to_le_bytes())?;
+                }
+            }
+            Ok(())
+        })
+    } else {
+        write_atomic(path, |w| {
+            writeln!(
+                w,
+                "source_x\tsource_y\tsource_z\tmatched_x\tmatched_y\tmatched_z\tweight_raw\tweight"
+            )?;
+            for i in 0..rows {
+                let v = row(i);
+                let cells: Vec<String> = v.iter().map(|x| format!("{x}")).collect();
+                writeln!(w, "{}", cells.join("\t"))?;
+            }
+            Ok(())
+        })
+    }
+}
+
+/// NPY 1.0 header of a C-order `<f8` array of `rows × cols`, padded to 64 bytes.
+pub fn write_npy_header(w: &mut dyn Write, rows: usize, cols: usize) -> std::io::Result<()> {
+    let dict = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
+    let unpadded = 10 + dict.len() + 1;
+    let pad = (64 - unpadded % 64) % 64;
+    let len = (dict.len() + pad + 1) as u16;
+    w.write_all(b"\x93NUMPY\x01\x00")?;
+    w.write_all(&len.to_le_bytes())?;
+    w.write_all(dict.as_bytes())?;
+    w.write_all(&vec![b' '; pad])?;
+    w.write_all(b"\n")
+}
+
+/// Files written so far by one command, removed again if the command fails later.
+#[derive(Default)]
+pub struct Written(Vec<PathBuf>);
+
+impl Written {
+    pub fn push(&mut self, p: &Path) {
+        self.0.push(p.to_path_buf());
+    }
+    pub fn remove_all(&mut self) {
+        for p in self.0.drain(..) {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_leaves_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.json");
+        write_text(&p, "one\n").unwrap();
+        write_text(&p, "two\n").unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "two\n");
+        let err = write_atomic(&p, |_| Err(std::io::Error::other("boom"))).unwrap_err();
+        assert!(format!("{err:#}").contains("boom"));
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "two\n");
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 1, "{names:?}");
+        assert!(write_text(dir.path(), "x").is_err());
+        assert!(check_output_path(&dir.path().join("no/such/x.json"), "result").is_err());
+    }
+
+    #[test]
+    fn npy_header_is_aligned() {
+        let mut b = Vec::new();
+        write_npy_header(&mut b, 1234, 8).unwrap();
+        assert_eq!(b.len() % 64, 0);
+        assert!(String::from_utf8_lossy(&b).contains("(1234, 8)"));
+    }
+}

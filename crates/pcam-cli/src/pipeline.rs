@@ -1,0 +1,660 @@
+//! From command-line options to a registration, and from a registration to its JSON record.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use pcam_core::metrics::{euler_zyx_deg, matrix_from_isometry};
+use pcam_core::refine::IcpMethod;
+use pcam_core::register::PointCounts;
+use pcam_core::{MatchMap, Point3, Refinement, RegisterOptions, Registration};
+use serde::Serialize;
+use serde::ser::SerializeMap;
+
+use crate::cli::{MapArg, PipelineArgs, Preset, RefineArg};
+use crate::model::LoadedModel;
+
+pub const CONVENTION: &str =
+    "p_target = R p_source + t; target_from_source is row-major 4x4 [R t; 0 0 0 1]";
+
+/// The resolved pipeline settings (explicit options over the --config preset over defaults).
+#[derive(Clone, Debug)]
+pub struct Settings {
+    pub preset: Option<Preset>,
+    pub map: Option<MatchMap>,
+    pub threshold: Option<f64>,
+    pub top_n: Option<usize>,
+    pub voxel: Option<f64>,
+    pub num_points: usize,
+    pub center: bool,
+    pub refine: RefineArg,
+    pub icp_distance: Option<f64>,
+    pub fitness_distance: Option<f64>,
+    pub safeguard: Option<f64>,
+    pub seed: u64,
+    pub max_points: usize,
+}
+
+/// What a preset sets (None: leave the default).
+#[derive(Default)]
+struct PresetValues {
+    map: Option<MatchMap>,
+    threshold: Option<f64>,
+    voxel: Option<f64>,
+    num_points: Option<usize>,
+    center: bool,
+    refine: Option<RefineArg>,
+    icp_distance: Option<f64>,
+    safeguard: Option<f64>,
+}
+
+fn preset_values(p: Preset) -> PresetValues {
+    use Preset::*;
+    let threedmatch =
+        |map: MatchMap, threshold: Option<f64>, opt: bool, safeguard: Option<f64>| PresetValues {
+            map: Some(map),
+            threshold,
+            voxel: Some(0.05),
+            num_points: Some(4096),
+            center: true,
+            refine: opt.then_some(RefineArg::Opt),
+            icp_distance: None,
+            safeguard,
+        };
+    let kitti = |map: MatchMap, icp: bool| PresetValues {
+        map: Some(map),
+        voxel: Some(0.3),
+        num_points: Some(2048),
+        refine: icp.then_some(RefineArg::Icp),
+        icp_distance: icp.then_some(0.6),
+        ..PresetValues::default()
+    };
+    let modelnet = |map: MatchMap| PresetValues {
+        map: Some(map),
+        num_points: Some(0),
+        ..PresetValues::default()
+    };
+    use MatchMap::{Soft, Sparse};
+    match p {
+        ThreeDMatchSoft => threedmatch(Soft, None, false, None),
+        ThreeDMatchSoftFilter => threedmatch(Soft, Some(0.6), false, None),
+        ThreeDMatchSoftRefinement => threedmatch(Soft, Some(0.6), true, None),
+        ThreeDMatchSoftSafeguard => threedmatch(Soft, Some(0.6), true, Some(930.0)),
+        ThreeDMatchSparse => threedmatch(Sparse, None, false, None),
+        ThreeDMatchSparseFilter => threedmatch(Sparse, Some(0.5), false, None),
+        ThreeDMatchSparseRefinement => threedmatch(Sparse, Some(0.5), true, None),
+        ThreeDMatchSparseSafeguard => threedmatch(Sparse, Some(0.5), true, Some(930.0)),
+        KittiSoft => kitti(Soft, false),
+        KittiSparse => kitti(Sparse, false),
+        KittiSoftIcp => kitti(Soft, true),
+        KittiSparseIcp => kitti(Sparse, true),
+        ModelnetSoft => modelnet(Soft),
+        ModelnetSparse => modelnet(Sparse),
+    }
+}
+
+impl Settings {
+    pub fn from_args(a: &PipelineArgs) -> Result<Self> {
+        let p = a.config.map(preset_values).unwrap_or_default();
+        let s = Settings {
+            preset: a.config,
+            map: a
+                .map
+                .map(|m| match m {
+                    MapArg::Soft => MatchMap::Soft,
+                    MapArg::Sparse => MatchMap::Sparse,
+                })
+                .or(p.map),
+            threshold: a.threshold.map(|m| m.0).unwrap_or(p.threshold),
+            top_n: a.top.map(|m| m.0).unwrap_or(None),
+            voxel: a.voxel.map(|m| m.0).unwrap_or(p.voxel),
+            num_points: a.num_points.or(p.num_points).unwrap_or(4096),
+            center: if a.center {
+                true
+            } else if a.no_center {
+                false
+            } else {
+                p.center
+            },
+            refine: a.refine.or(p.refine).unwrap_or(RefineArg::None),
+            icp_distance: a.icp_distance.or(p.icp_distance),
+            fitness_distance: a.fitness_distance,
+            safeguard: a.safeguard.map(|m| m.0).unwrap_or(p.safeguard),
+            seed: a.seed,
+            max_points: a.max_points,
+        };
+        s.validate()?;
+        Ok(s)
+    }
+
+    /// Checks what can be checked before reading any file.
+    fn validate(&self) -> Result<()> {
+        let positive = |name: &str, v: Option<f64>| -> Result<()> {
+            if let Some(v) = v
+                && !(v > 0.0 && v.is_finite())
+            {
+                bail!("invalid option --{name}: must be a positive finite number, got {v}");
+            }
+            Ok(())
+        };
+        positive("voxel", self.voxel)?;
+        positive("icp-distance", self.icp_distance)?;
+        positive("fitness-distance", self.fitness_distance)?;
+        if let Some(t) = self.threshold
+            && !t.is_finite()
+        {
+            bail!("invalid option --threshold: must be finite, got {t}");
+        }
+        if let Some(w) = self.safeguard
+            && !w.is_finite()
+        {
+            bail!("invalid option --safeguard: must be finite, got {w}");
+        }
+        if self.top_n == Some(0) {
+            bail!("invalid option --top: must be at least 1");
+        }
+        if self.max_points == 0 {
+            bail!("invalid option --max-points: must be at least 1");
+        }
+        if self.icp_distance.is_some()
+            && !matches!(self.refine, RefineArg::Icp | RefineArg::IcpPlane)
+        {
+            // Harmless, but probably a mistake: say so without failing.
+            crate::warn(&format!(
+                "--icp-distance has no effect with --refine {}",
+                self.refine.name()
+            ));
+        }
+        Ok(())
+    }
+
+    /// The ICP distance actually used, and the rule that gave it.
+    pub fn icp_distance_for(&self, target: &[Point3]) -> (f64, &'static str) {
+        if let Some(d) = self.icp_distance {
+            (d, "--icp-distance")
+        } else if let Some(v) = self.voxel {
+            (2.0 * v, "2·voxel")
+        } else {
+            (
+                0.02 * pcam_core::sampling::bounding_extent(target),
+                "2 % of the target's bounding-box diagonal",
+            )
+        }
+    }
+
+    pub fn register_options(&self, target: &[Point3]) -> RegisterOptions {
+        let refinement = match self.refine {
+            RefineArg::None => Refinement::None,
+            RefineArg::Opt => Refinement::Opt,
+            RefineArg::Icp | RefineArg::IcpPlane => Refinement::Icp {
+                method: if self.refine == RefineArg::Icp {
+                    IcpMethod::PointToPoint
+                } else {
+                    IcpMethod::PointToPlane
+                },
+                max_distance: self.icp_distance_for(target).0,
+            },
+        };
+        RegisterOptions {
+            map: self.map,
+            threshold: self.threshold,
+            top_n: self.top_n,
+            voxel: self.voxel,
+            num_points: self.num_points,
+            center: self.center,
+            seed: self.seed,
+            refinement,
+            safeguard: self.safeguard,
+            fitness_distance: self.fitness_distance,
+            max_input_points: self.max_points,
+        }
+    }
+}
+
+/// Reads a cloud, with a clearer message for an empty file.
+pub fn read_cloud(path: &Path) -> Result<Vec<Point3>> {
+    if let Ok(meta) = std::fs::metadata(path)
+        && meta.is_file()
+        && meta.len() == 0
+    {
+        bail!("cannot read {}: the file is empty", path.display());
+    }
+    Ok(pcam_core::io::read_point_cloud(path)?)
+}
+
+/// One pair to register.
+pub struct PairInput<'a> {
+    pub name: Option<&'a str>,
+    pub source: &'a Path,
+    pub target: &'a Path,
+    pub gt: Option<[[f64; 4]; 4]>,
+}
+
+/// A finished registration with everything the outputs need.
+pub struct PairOutcome {
+    pub registration: Registration,
+    pub source_points: Vec<Point3>,
+    pub target_points: Vec<Point3>,
+    pub record: Record,
+}
+
+/// Reads both clouds and registers them.
+pub fn run_pair(
+    model: &LoadedModel,
+    settings: &Settings,
+    input: &PairInput<'_>,
+    threads: usize,
+) -> Result<PairOutcome> {
+    let started = Instant::now();
+    let mut timings: Vec<(String, f64)> = Vec::new();
+    let clock = Instant::now();
+    let source_points = read_cloud(input.source)?;
+    timings.push(("read_source".into(), clock.elapsed().as_secs_f64()));
+    let clock = Instant::now();
+    let target_points = read_cloud(input.target)?;
+    timings.push(("read_target".into(), clock.elapsed().as_secs_f64()));
+
+    let opts = settings.register_options(&target_points);
+    let registration = match model.model.register(&source_points, &target_points, &opts) {
+        Ok(r) => r,
+        Err(pcam_core::PcamError::NoConfidentMatches { threshold, top_n }) => {
+            let mut why = Vec::new();
+            if let Some(t) = threshold {
+                why.push(format!("every confidence is at most φ = {t}"));
+            }
+            if let Some(n) = top_n {
+                why.push(format!("top-N = {n}"));
+            }
+            bail!(
+                "registration failed: no match keeps a positive weight ({}); lower --threshold, or give --safeguard W to fall back to RANSAC",
+                if why.is_empty() {
+                    "all confidences are zero".to_string()
+                } else {
+                    why.join(", ")
+                }
+            );
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context("registration failed")),
+    };
+    for (stage, t) in &registration.timings {
+        timings.push(((*stage).to_string(), *t));
+    }
+    let icp = match settings.refine {
+        RefineArg::Icp | RefineArg::IcpPlane => Some(settings.icp_distance_for(&target_points)),
+        _ => None,
+    };
+    let record = Record::new(
+        model,
+        settings,
+        input,
+        &registration,
+        icp,
+        threads,
+        timings,
+        started,
+    );
+    Ok(PairOutcome {
+        registration,
+        source_points,
+        target_points,
+        record,
+    })
+}
+
+/// Per-stage timings, serialised as an ordered JSON object.
+#[derive(Clone, Debug, Default)]
+pub struct Timings(pub Vec<(String, f64)>);
+
+impl Serialize for Timings {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            m.serialize_entry(k, v)?;
+        }
+        m.end()
+    }
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct PointsRecord {
+    pub source: PointCounts,
+    pub target: PointCounts,
+    /// Matches through the network (= sampled source points).
+    pub matches: usize,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct ConfidenceRecord {
+    /// Σ of the thresholded (top-N, φ) raw weights, before L1 normalisation: what the
+    /// safeguard compares with W.
+    pub mass: f64,
+    /// Matches kept by top-N and φ (all positive weights without them).
+    pub num_above_threshold: usize,
+    pub num_matches: usize,
+    pub threshold: Option<f64>,
+    pub top_n: Option<usize>,
+    pub mean_raw: f64,
+    pub min_raw: f64,
+    pub max_raw: f64,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct RefinementRecord {
+    /// none, icp, icp-plane or opt.
+    pub method: &'static str,
+    pub icp_distance: Option<f64>,
+    /// How the ICP distance was chosen.
+    pub icp_distance_rule: Option<&'static str>,
+    /// opt is skipped when the safeguard fires.
+    pub applied: bool,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct ModelRecord {
+    pub name: String,
+    pub sha256: String,
+    pub origin: String,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct OptionsRecord {
+    pub config: Option<String>,
+    pub voxel: Option<f64>,
+    pub num_points: usize,
+    pub center: bool,
+    pub max_points: usize,
+    pub threads: usize,
+}
+
+/// The JSON record of one registration (`pcam register`, and each pair of `pcam batch`).
+#[derive(Serialize, Clone, Debug)]
+pub struct Record {
+    pub version: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    pub source: String,
+    pub target: String,
+    pub convention: &'static str,
+    pub target_from_source: [[f64; 4]; 4],
+    /// Angle of the rotation, degrees.
+    pub rotation_angle_deg: f64,
+    pub translation_norm: f64,
+    /// scipy `as_euler('zyx', degrees=True)` of R.
+    pub euler_zyx_deg: [f64; 3],
+    /// The pose of the weighted Procrustes alone, before safeguard and refinement.
+    pub network_target_from_source: [[f64; 4]; 4],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gt: Option<[[f64; 4]; 4]>,
+    pub points: PointsRecord,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub fitness_distance: f64,
+    pub confidence: ConfidenceRecord,
+    pub map: String,
+    pub refinement: RefinementRecord,
+    pub safeguard: Option<f64>,
+    pub safeguard_fired: bool,
+    pub planar_warning: bool,
+    pub model: ModelRecord,
+    pub seed: u64,
+    pub options: OptionsRecord,
+    /// Seconds per stage; `total` is the wall time up to writing this record.
+    pub timings_s: Timings,
+}
+
+impl Record {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        model: &LoadedModel,
+        s: &Settings,
+        input: &PairInput<'_>,
+        r: &Registration,
+        icp: Option<(f64, &'static str)>,
+        threads: usize,
+        timings: Vec<(String, f64)>,
+        _started: Instant,
+    ) -> Self {
+        let raw = &r.weights_raw;
+        let n = raw.len();
+        let (mut lo, mut hi, mut sum) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
+        for &w in raw {
+            let w = w as f64;
+            lo = lo.min(w);
+            hi = hi.max(w);
+            sum += w;
+        }
+        if n == 0 {
+            lo = 0.0;
+            hi = 0.0;
+        }
+        let t = &r.target_from_source;
+        Record {
+            version: env!("CARGO_PKG_VERSION"),
+            name: input.name.map(str::to_string),
+            source: input.source.display().to_string(),
+            target: input.target.display().to_string(),
+            convention: CONVENTION,
+            target_from_source: matrix_from_isometry(t),
+            rotation_angle_deg: t.rotation.angle().to_degrees(),
+            translation_norm: t.translation.vector.norm(),
+            euler_zyx_deg: euler_zyx_deg(t.rotation.to_rotation_matrix().matrix()),
+            network_target_from_source: matrix_from_isometry(&r.network_target_from_source),
+            gt: input.gt,
+            points: PointsRecord {
+                source: r.source_counts,
+                target: r.target_counts,
+                matches: n,
+            },
+            fitness: r.fitness,
+            inlier_rmse: r.inlier_rmse,
+            fitness_distance: r.fitness_distance,
+            confidence: ConfidenceRecord {
+                mass: r.confidence_mass,
+                num_above_threshold: r.num_confident,
+                num_matches: n,
+                threshold: s.threshold,
+                top_n: s.top_n,
+                mean_raw: if n > 0 { sum / n as f64 } else { 0.0 },
+                min_raw: lo,
+                max_raw: hi,
+            },
+            map: r.map.to_string(),
+            refinement: RefinementRecord {
+                method: s.refine.name(),
+                icp_distance: icp.map(|x| x.0),
+                icp_distance_rule: icp.map(|x| x.1),
+                applied: !(s.refine == RefineArg::None
+                    || (s.refine == RefineArg::Opt && r.safeguard_fired)),
+            },
+            safeguard: s.safeguard,
+            safeguard_fired: r.safeguard_fired,
+            planar_warning: r.planar_warning,
+            model: ModelRecord {
+                name: model.name.clone(),
+                sha256: model.sha256.clone(),
+                origin: model.origin.clone(),
+            },
+            seed: s.seed,
+            options: OptionsRecord {
+                config: s.preset.map(Preset::name),
+                voxel: s.voxel,
+                num_points: s.num_points,
+                center: s.center,
+                max_points: s.max_points,
+                threads,
+            },
+            timings_s: Timings(timings),
+        }
+    }
+
+    pub fn push_timing(&mut self, stage: &str, seconds: f64) {
+        self.timings_s.0.push((stage.to_string(), seconds));
+    }
+
+    pub fn to_json(&self) -> String {
+        to_json_text(self)
+    }
+}
+
+/// Pretty JSON with arrays of numbers kept on one line (so a 4×4 matrix reads as 4 rows).
+pub fn to_json_text<T: Serialize>(value: &T) -> String {
+    let pretty = serde_json::to_string_pretty(value).expect("records serialise");
+    let mut out = compact_number_arrays(&pretty);
+    out.push('\n');
+    out
+}
+
+/// Rewrites every `[ … ]` of numbers (and nulls) of a pretty-printed JSON text onto one line.
+fn compact_number_arrays(text: &str) -> String {
+    let b = text.as_bytes();
+    let mut out = String::with_capacity(text.len());
+    let mut i = 0;
+    let mut in_string = false;
+    let mut last = 0;
+    while i < b.len() {
+        let c = b[i];
+        if in_string {
+            if c == b'\\' {
+                i += 2;
+                continue;
+            }
+            if c == b'"' {
+                in_string = false;
+            }
+        } else if c == b'"' {
+            in_string = true;
+        } else if c == b'['
+            && let Some(len) = b[i + 1..].iter().position(|&x| x == b']')
+        {
+            let inner = &text[i + 1..i + 1 + len];
+            let scalar = inner
+                .bytes()
+                .all(|x| x.is_ascii_digit() || b".-+eE,nul \n\r\t".contains(&x));
+            if scalar && inner.contains('\n') {
+                out.push_str(&text[last..i]);
+                let items: Vec<&str> = inner
+                    .split(',')
+                    .map(str::trim)
+                    .filter(|t| !t.is_empty())
+                    .collect();
+                out.push('[');
+                out.push_str(&items.join(", "));
+                out.push(']');
+                i += len + 2;
+                last = i;
+                continue;
+            }
+        }
+        i += 1;
+    }
+    out.push_str(&text[last..]);
+    out
+}
+
+/// The 4×4 text of a transform: four lines of four numbers, shortest exact decimal form.
+pub fn matrix_text(m: &[[f64; 4]; 4]) -> String {
+    let mut out = String::new();
+    for row in m {
+        let cells: Vec<String> = row.iter().map(|v| format_number(*v)).collect();
+        out.push_str(&cells.join(" "));
+        out.push('\n');
+    }
+    out
+}
+
+/// Shortest round-trip form, in scientific notation for very small or large magnitudes.
+pub fn format_number(v: f64) -> String {
+    let a = v.abs();
+    if v == 0.0 {
+        "0".into()
+    } else if (1e-4..1e15).contains(&a) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn number_arrays_are_compacted() {
+        let v = serde_json::json!({"m": [[1.0, 2.5], [3, -4e-20]], "s": "a[1,\n2]", "e": [], "o": [{"x": [1, 2]}]});
+        let t = to_json_text(&v);
+        assert!(t.contains("[1.0, 2.5]"), "{t}");
+        assert!(t.contains("\"x\": [1, 2]"), "{t}");
+        let back: serde_json::Value = serde_json::from_str(&t).unwrap();
+        assert_eq!(back, v);
+    }
+
+    #[test]
+    fn matrix_text_round_trips() {
+        let m = [
+            [0.826350588, 0.00413668099, -0.56314083, 0.0368384619],
+            [-1.2e-17, 1.0, 0.0, -0.000257167502],
+            [0.5, 0.25, 1e20, 3.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let text = matrix_text(&m);
+        let back: Vec<f64> = text
+            .split_whitespace()
+            .map(|t| t.parse().unwrap())
+            .collect();
+        assert_eq!(back.len(), 16);
+        for (k, v) in back.iter().enumerate() {
+            assert_eq!(*v, m[k / 4][k % 4]);
+        }
+        assert_eq!(text.lines().count(), 4);
+        assert!(text.lines().nth(3).unwrap() == "0 0 0 1");
+    }
+
+    #[test]
+    fn presets_and_overrides() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct T {
+            #[command(flatten)]
+            p: PipelineArgs,
+        }
+        let t = T::parse_from([
+            "t",
+            "--config",
+            "3dmatch-sparse-safeguard",
+            "--threshold",
+            "none",
+        ]);
+        let s = Settings::from_args(&t.p).unwrap();
+        assert_eq!(s.map, Some(MatchMap::Sparse));
+        assert_eq!(s.voxel, Some(0.05));
+        assert_eq!(s.threshold, None);
+        assert_eq!(s.safeguard, Some(930.0));
+        assert_eq!(s.refine, RefineArg::Opt);
+        assert!(s.center);
+        let t = T::parse_from([
+            "t",
+            "--config",
+            "kitti-soft-icp",
+            "--no-center",
+            "--num-points",
+            "0",
+        ]);
+        let s = Settings::from_args(&t.p).unwrap();
+        assert_eq!(s.num_points, 0);
+        assert_eq!(s.icp_distance, Some(0.6));
+        assert_eq!(s.refine, RefineArg::Icp);
+        assert!(!s.center);
+        let t = T::parse_from(["t"]);
+        let s = Settings::from_args(&t.p).unwrap();
+        assert_eq!(s.num_points, 4096);
+        assert_eq!(s.voxel, None);
+        assert_eq!(s.map, None);
+        let (d, rule) = s.icp_distance_for(&[[0.0; 3], [3.0, 4.0, 0.0]]);
+        assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
+        let t = T::parse_from(["t", "--voxel", "0.1"]);
+        let s = Settings::from_args(&t.p).unwrap();
+        assert_eq!(s.icp_distance_for(&[]).0, 0.2);
+        let t = T::parse_from(["t", "--top", "0"]);
+        assert!(Settings::from_args(&t.p).is_err());
+    }
+}

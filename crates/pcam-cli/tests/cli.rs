@@ -1,0 +1,859 @@
+//! End-to-end tests of the `pcam` binary, with synthetic weights (pcam-core's
+//! `Weights::synthetic`) written to a model file. The registrations are not expected to be
+//! accurate with those weights: the tests check the plumbing, formats and bookkeeping.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use nalgebra::{Matrix3, Vector3};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_pcam");
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn demo(name: &str) -> PathBuf {
+    repo_root().join("data/demo").join(name)
+}
+
+/// `../shared/data` beside the repository, if present.
+fn shared_data() -> Option<PathBuf> {
+    let p = repo_root().join("../shared/data");
+    p.is_dir().then_some(p)
+}
+
+/// The synthetic model file, written once per test process.
+fn model() -> &'static Path {
+    static MODEL: OnceLock<PathBuf> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"));
+        fs::create_dir_all(dir).unwrap();
+        let path = dir.join("pcam-cli-synthetic-1234.safetensors");
+        let bytes = pcam_core::weights::Weights::synthetic(1234)
+            .to_safetensors()
+            .unwrap();
+        if fs::read(&path).ok().as_deref() != Some(&bytes[..]) {
+            let tmp = dir.join(format!(
+                "pcam-cli-synthetic-1234.{}.tmp",
+                std::process::id()
+            ));
+            fs::write(&tmp, &bytes).unwrap();
+            fs::rename(&tmp, &path).unwrap();
+        }
+        path
+    })
+}
+
+fn pcam(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env_remove("PCAM_MODEL")
+        .output()
+        .expect("run pcam")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn assert_ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "pcam failed ({:?}): {}",
+        o.status,
+        stderr(o)
+    );
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .unwrap()
+}
+
+fn matrix(v: &Value) -> [[f64; 4]; 4] {
+    serde_json::from_value(v.clone()).expect("a 4x4 matrix")
+}
+
+fn assert_rigid(m: &[[f64; 4]; 4]) {
+    let r = Matrix3::from_fn(|i, j| m[i][j]);
+    let orth = (r.transpose() * r - Matrix3::identity()).abs().max();
+    assert!(orth < 1e-9, "RᵀR − I = {orth}");
+    assert!((r.determinant() - 1.0).abs() < 1e-9);
+    assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
+}
+
+fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+fn model_sha256() -> String {
+    use sha2::Digest;
+    let d = sha2::Sha256::digest(fs::read(model()).unwrap());
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[test]
+fn register_demo_pair_json_transformed_matches_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let moved = dir.path().join("moved.ply");
+    let matches = dir.path().join("matches.tsv");
+    let plot = dir.path().join("plot.png");
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--model",
+        s(model()),
+        "--num-points",
+        "1024",
+        "--seed",
+        "7",
+        "-o",
+        s(&out),
+        "--transformed",
+        s(&moved),
+        "--save-matches",
+        s(&matches),
+        "--plot",
+        s(&plot),
+    ]);
+    assert_ok(&o);
+    let v = read_json(&out);
+    // stdout carries the same record.
+    let printed: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(printed, v);
+    for key in [
+        "target_from_source",
+        "convention",
+        "source",
+        "target",
+        "points",
+        "fitness",
+        "inlier_rmse",
+        "fitness_distance",
+        "confidence",
+        "map",
+        "refinement",
+        "safeguard_fired",
+        "model",
+        "seed",
+        "timings_s",
+        "version",
+    ] {
+        assert!(v.get(key).is_some(), "missing field {key}");
+    }
+    assert!(
+        v["convention"]
+            .as_str()
+            .unwrap()
+            .contains("p_target = R p_source + t")
+    );
+    assert_eq!(v["source"], s(&demo("bun000.ply")));
+    assert_eq!(v["seed"], 7);
+    assert_eq!(v["map"], "soft");
+    assert_eq!(v["safeguard_fired"], false);
+    assert_eq!(v["refinement"]["method"], "none");
+    assert_eq!(v["points"]["source"]["input"], 40256);
+    assert_eq!(v["points"]["target"]["input"], 40097);
+    assert_eq!(v["points"]["source"]["voxelized"], 40256);
+    assert_eq!(v["points"]["source"]["sampled"], 1024);
+    assert_eq!(v["points"]["target"]["sampled"], 1024);
+    let c = &v["confidence"];
+    for key in [
+        "mass",
+        "num_above_threshold",
+        "mean_raw",
+        "min_raw",
+        "max_raw",
+    ] {
+        assert!(c[key].is_number(), "confidence.{key}");
+    }
+    assert!(c["min_raw"].as_f64().unwrap() <= c["mean_raw"].as_f64().unwrap());
+    assert!(c["mean_raw"].as_f64().unwrap() <= c["max_raw"].as_f64().unwrap());
+    let fitness = v["fitness"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&fitness));
+    assert_eq!(v["model"]["name"], "synthetic-seed-1234");
+    assert_eq!(v["model"]["sha256"], model_sha256());
+    let t = &v["timings_s"];
+    for stage in ["read_source", "read_target", "matcher", "total"] {
+        assert!(
+            t[stage].as_f64().is_some_and(|x| x >= 0.0),
+            "timings_s.{stage}"
+        );
+    }
+    let m = matrix(&v["target_from_source"]);
+    assert_rigid(&m);
+
+    // The moved source: full resolution, T applied.
+    let src = pcam_core::io::read_point_cloud(&demo("bun000.ply")).unwrap();
+    let got = pcam_core::io::read_point_cloud(&moved).unwrap();
+    assert_eq!(got.len(), src.len());
+    for k in [0, src.len() / 2, src.len() - 1] {
+        let p = Vector3::from(src[k]);
+        let r = Matrix3::from_fn(|i, j| m[i][j]);
+        let q = r * p + Vector3::new(m[0][3], m[1][3], m[2][3]);
+        for d in 0..3 {
+            assert!((got[k][d] - q[d]).abs() < 1e-6, "point {k}");
+        }
+    }
+
+    // Matches: 1024 rows of 8 columns, normalised weights summing to 1.
+    let text = fs::read_to_string(&matches).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap().split('\t').count(), 8);
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split('\t').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 1024);
+    assert!(rows.iter().all(|r| r.len() == 8));
+    let wsum: f64 = rows.iter().map(|r| r[7]).sum();
+    assert!((wsum - 1.0).abs() < 1e-6, "{wsum}");
+    let mass: f64 = rows.iter().map(|r| r[6]).sum();
+    assert!((mass - c["mass"].as_f64().unwrap()).abs() < 1e-3 * mass.max(1.0));
+
+    // The plot is a PNG.
+    let png = fs::read(&plot).unwrap();
+    assert!(png.len() > 1000);
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    // Nothing else (no temporary file) is left.
+    assert_eq!(
+        files_in(dir.path()),
+        ["T.json", "matches.tsv", "moved.ply", "plot.png"]
+    );
+}
+
+#[test]
+fn register_txt_format_npy_matches_and_xyz_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.txt");
+    let npy = dir.path().join("m.npy");
+    let xyz = dir.path().join("moved.xyz");
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--model",
+        s(model()),
+        "--num-points",
+        "512",
+        "--voxel",
+        "0.002",
+        "--format",
+        "txt",
+        "-o",
+        s(&out),
+        "--save-matches",
+        s(&npy),
+        "--transformed",
+        s(&xyz),
+    ]);
+    assert_ok(&o);
+    let text = fs::read_to_string(&out).unwrap();
+    assert_eq!(String::from_utf8_lossy(&o.stdout), text);
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4);
+    let mut m = [[0.0; 4]; 4];
+    for (i, l) in lines.iter().enumerate() {
+        let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        assert_eq!(v.len(), 4);
+        m[i].copy_from_slice(&v);
+    }
+    assert_eq!(lines[3], "0 0 0 1");
+    assert_rigid(&m);
+    let b = fs::read(&npy).unwrap();
+    assert_eq!(&b[..6], b"\x93NUMPY");
+    let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
+    let header = String::from_utf8_lossy(&b[10..10 + hlen]);
+    assert!(header.contains("'shape': (512, 8)"), "{header}");
+    assert_eq!(b.len(), 10 + hlen + 512 * 8 * 8);
+    assert_eq!(pcam_core::io::read_point_cloud(&xyz).unwrap().len(), 40256);
+    // Quiet with -o: nothing on stdout.
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--model",
+        s(model()),
+        "--num-points",
+        "256",
+        "--refine",
+        "icp",
+        "--quiet",
+        "-o",
+        s(&dir.path().join("q.json")),
+    ]);
+    assert_ok(&o);
+    assert!(o.stdout.is_empty());
+    let v = read_json(&dir.path().join("q.json"));
+    assert_eq!(v["refinement"]["method"], "icp");
+    assert!(v["refinement"]["icp_distance"].as_f64().unwrap() > 0.0);
+}
+
+/// Runs a failing command: non-zero exit, one `error:` line on stderr, no output left.
+fn assert_clean_failure(args: &[&str], out_dir: &Path, expect: &str) {
+    let before = files_in(out_dir);
+    let o = pcam(args);
+    assert!(!o.status.success(), "{args:?} succeeded");
+    let err = stderr(&o);
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: stderr is not one line: {err:?}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    assert!(
+        lines[0].contains(expect),
+        "{args:?}: '{}' does not mention '{expect}'",
+        lines[0]
+    );
+    assert!(!err.contains("panicked") && !err.contains("RUST_BACKTRACE"));
+    assert_eq!(files_in(out_dir), before, "{args:?} left files behind");
+}
+
+#[test]
+fn error_paths_give_one_line_and_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("in");
+    let outs = dir.path().join("out");
+    fs::create_dir_all(&inputs).unwrap();
+    fs::create_dir_all(&outs).unwrap();
+    let empty = inputs.join("empty.ply");
+    fs::write(&empty, b"").unwrap();
+    let nan = inputs.join("nan.xyz");
+    fs::write(&nan, "0 0 0\n1 0 0\nnan 1 0\n0 0 1\n").unwrap();
+    let nan_ply = inputs.join("nan.ply");
+    fs::write(
+        &nan_ply,
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 nan 0\n0 0 1\n",
+    )
+    .unwrap();
+    let folder = inputs.join("cloud.ply");
+    fs::create_dir_all(&folder).unwrap();
+    let garbage = inputs.join("garbage.safetensors");
+    fs::write(
+        &garbage,
+        b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all",
+    )
+    .unwrap();
+    let good_s = demo("bun000.ply");
+    let good_t = demo("bun045.ply");
+    let out = outs.join("T.json");
+    let moved = outs.join("moved.ply");
+    let m = s(model());
+    let missing = inputs.join("missing.ply");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec![s(&missing), s(&good_t), "--model", m], "missing.ply"),
+        (vec![s(&good_s), s(&missing), "--model", m], "missing.ply"),
+        (vec![s(&empty), s(&good_t), "--model", m], "empty"),
+        (vec![s(&nan), s(&good_t), "--model", m], "non-finite"),
+        (vec![s(&good_s), s(&nan_ply), "--model", m], "NaN"),
+        (vec![s(&folder), s(&good_t), "--model", m], "directory"),
+        (
+            vec![s(&good_s), s(&good_t), "--model", s(&garbage)],
+            "garbage.safetensors",
+        ),
+        (
+            vec![s(&good_s), s(&good_t), "--model", s(&missing)],
+            "missing.ply",
+        ),
+        (
+            vec![
+                s(&good_s),
+                s(&good_t),
+                "--model",
+                m,
+                "--num-points",
+                "256",
+                "--threshold",
+                "2",
+            ],
+            "threshold",
+        ),
+    ];
+    for (extra, expect) in cases {
+        let mut args = vec!["register"];
+        args.extend(extra);
+        args.extend(["-o", s(&out), "--transformed", s(&moved)]);
+        assert_clean_failure(&args, &outs, expect);
+    }
+    // An output folder that does not exist fails before any work.
+    let nowhere = outs.join("no/such/T.json");
+    assert_clean_failure(
+        &[
+            "register",
+            s(&good_s),
+            s(&good_t),
+            "--model",
+            m,
+            "-o",
+            s(&nowhere),
+        ],
+        &outs,
+        "does not exist",
+    );
+    // Without --model: the embedded model, or a clear message asking for one.
+    let o = pcam(&[
+        "register",
+        s(&good_s),
+        s(&good_t),
+        "--num-points",
+        "256",
+        "-q",
+        "-o",
+        s(&out),
+    ]);
+    if !o.status.success() {
+        let err = stderr(&o);
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(
+            err.starts_with("error: ") && err.contains("--model") && err.contains("PCAM_MODEL"),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
+    // PCAM_MODEL is honoured.
+    let o = Command::new(BIN)
+        .args([
+            "register",
+            s(&good_s),
+            s(&good_t),
+            "--num-points",
+            "256",
+            "--format",
+            "txt",
+        ])
+        .env("PCAM_MODEL", model())
+        .output()
+        .unwrap();
+    assert_ok(&o);
+    assert_eq!(String::from_utf8_lossy(&o.stdout).lines().count(), 4);
+}
+
+/// Builds pairs.tsv in `dir`: 3 real bunny pairs (absolute paths, GT from the shared list), a
+/// missing file and a corrupt file. Returns the 5 (name, gt) rows.
+fn bunny_pairs(shared: &Path, dir: &Path) -> Vec<(String, [[f64; 4]; 4])> {
+    let bunny = shared.join("stanford_bunny");
+    let text = fs::read_to_string(bunny.join("pairs.tsv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split('\t').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    let (ci, ti, gi) = (col("src"), col("tgt"), col("T_src_to_tgt_rowmajor_16"));
+    let scan = |n: &str| bunny.join("range_scans").join(format!("{n}.ply"));
+    let corrupt = dir.join("corrupt.ply");
+    fs::write(&corrupt, "ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x01\x02").unwrap();
+    let mut tsv = String::from("name\tsource\ttarget\tgt\n");
+    let mut rows = Vec::new();
+    let parse16 = |t: &str| -> [[f64; 4]; 4] {
+        let v: Vec<f64> = t.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        let mut m = [[0.0; 4]; 4];
+        for k in 0..16 {
+            m[k / 4][k % 4] = v[k];
+        }
+        m
+    };
+    let mut first_gt = String::new();
+    for l in lines.take(3) {
+        let c: Vec<&str> = l.split('\t').collect();
+        let name = format!("{}-{}", c[ci], c[ti]);
+        tsv.push_str(&format!(
+            "{name}\t{}\t{}\t{}\n",
+            s(&scan(c[ci])),
+            s(&scan(c[ti])),
+            c[gi]
+        ));
+        rows.push((name, parse16(c[gi])));
+        if first_gt.is_empty() {
+            first_gt = c[gi].to_string();
+        }
+    }
+    tsv.push_str(&format!(
+        "missing\t{}\t{}\t{first_gt}\n",
+        s(&dir.join("does-not-exist.ply")),
+        s(&scan("bun045"))
+    ));
+    rows.push(("missing".into(), parse16(&first_gt)));
+    // Relative to the TSV's folder.
+    tsv.push_str(&format!(
+        "corrupt\tcorrupt.ply\t{}\t{first_gt}\n",
+        s(&scan("bun045"))
+    ));
+    rows.push(("corrupt".into(), parse16(&first_gt)));
+    fs::write(dir.join("pairs.tsv"), tsv).unwrap();
+    rows
+}
+
+fn errors(est: &[[f64; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
+    let r = |m: &[[f64; 4]; 4]| Matrix3::from_fn(|i, j| m[i][j]);
+    let c = (((r(est).transpose() * r(gt)).trace() - 1.0) / 2.0).clamp(-1.0 + 1e-16, 1.0 - 1e-16);
+    let te = ((0..3).map(|k| (gt[k][3] - est[k][3]).powi(2)).sum::<f64>()).sqrt();
+    (c.acos().to_degrees(), te)
+}
+
+#[test]
+fn batch_rerun_and_eval_on_bunny_pairs() {
+    let Some(shared) = shared_data() else {
+        eprintln!("note: ../shared/data is absent: skipping the bunny batch test");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let rows = bunny_pairs(&shared, dir.path());
+    let tsv = dir.path().join("pairs.tsv");
+    let out = dir.path().join("out");
+    let batch = |extra: &[&str]| {
+        let mut args = vec![
+            "batch",
+            s(&tsv),
+            "--out-dir",
+            s(&out),
+            "--model",
+            s(model()),
+            "--num-points",
+            "384",
+        ];
+        args.extend(extra);
+        pcam(&args)
+    };
+    let o = batch(&["--jobs", "2"]);
+    assert_ok(&o);
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["num_pairs"], 5);
+    assert_eq!(summary["num_ok"], 3);
+    assert_eq!(summary["num_failed"], 2);
+    assert_eq!(summary["complete"], true);
+    let pairs = summary["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 5);
+    for (p, (name, _)) in pairs.iter().zip(&rows) {
+        assert_eq!(p["name"], name.as_str());
+        assert!(p["time_s"].as_f64().is_some());
+        assert_eq!(p["skipped"], false);
+        if name == "missing" || name == "corrupt" {
+            assert_eq!(p["status"], "failed");
+            let msg = p["error"].as_str().unwrap();
+            assert!(
+                msg.contains(if name == "missing" {
+                    "does-not-exist.ply"
+                } else {
+                    "corrupt.ply"
+                }),
+                "{msg}"
+            );
+            assert!(!out.join(format!("{name}.json")).exists());
+        } else {
+            assert_eq!(p["status"], "ok", "{p}");
+            assert!(p["error"].is_null());
+        }
+    }
+    // Each pair's JSON: the register schema plus name and gt.
+    let mut mtimes = Vec::new();
+    for (name, gt) in &rows[..3] {
+        let f = out.join(format!("{name}.json"));
+        let v = read_json(&f);
+        assert_eq!(v["name"], name.as_str());
+        assert_eq!(matrix(&v["gt"]), *gt);
+        assert_rigid(&matrix(&v["target_from_source"]));
+        assert_eq!(v["points"]["source"]["sampled"], 384);
+        assert!(v["model"]["sha256"].is_string());
+        mtimes.push(fs::metadata(&f).unwrap().modified().unwrap());
+    }
+
+    // A rerun keeps the finished pairs and retries the failed ones.
+    let o = batch(&[]);
+    assert_ok(&o);
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["num_ok"], 3);
+    assert_eq!(summary["num_failed"], 2);
+    assert_eq!(summary["num_skipped"], 3);
+    for p in &summary["pairs"].as_array().unwrap()[..3] {
+        assert_eq!(p["skipped"], true, "{p}");
+        assert_eq!(p["status"], "ok");
+    }
+    for ((name, _), before) in rows[..3].iter().zip(&mtimes) {
+        let after = fs::metadata(out.join(format!("{name}.json")))
+            .unwrap()
+            .modified()
+            .unwrap();
+        assert_eq!(after, *before, "{name} was recomputed");
+    }
+    // A corrupted pair JSON is not valid any more and is recomputed.
+    fs::write(
+        out.join(format!("{}.json", rows[1].0)),
+        "{\"target_from_source\": [[1, 0]",
+    )
+    .unwrap();
+    assert_ok(&batch(&["--quiet"]));
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["num_skipped"], 2);
+    assert_eq!(summary["pairs"][1]["skipped"], false);
+    assert_rigid(&matrix(
+        &read_json(&out.join(format!("{}.json", rows[1].0)))["target_from_source"],
+    ));
+
+    // eval: thresholds loose enough that some synthetic-weight estimates may pass.
+    let (rot, trans) = (45.0, 0.05);
+    let o = pcam(&["eval", s(&out), "--rot", "45", "--trans", "0.05"]);
+    assert_ok(&o);
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("recall"), "{table}");
+    let ev = read_json(&out.join("eval.json"));
+    for key in [
+        "recall",
+        "re_all",
+        "te_all",
+        "re",
+        "te",
+        "num_pairs",
+        "num_success",
+        "num_failed",
+        "rot_threshold_deg",
+        "trans_threshold",
+        "pairs",
+    ] {
+        assert!(ev.get(key).is_some(), "eval.json lacks {key}");
+    }
+    assert_eq!(ev["num_pairs"], 5);
+    assert_eq!(ev["num_failed"], 2);
+    assert_eq!(ev["rot_threshold_deg"], rot);
+    assert_eq!(ev["trans_threshold"], trans);
+    // Recompute from the pair JSONs and the GT of the list.
+    let (mut res, mut tes, mut succ_re, mut succ_te) = (vec![], vec![], vec![], vec![]);
+    for (k, (name, gt)) in rows[..3].iter().enumerate() {
+        let est = matrix(&read_json(&out.join(format!("{name}.json")))["target_from_source"]);
+        let (re, te) = errors(&est, gt);
+        let p = &ev["pairs"][k];
+        assert_eq!(p["name"], name.as_str());
+        assert!(
+            (p["re_deg"].as_f64().unwrap() - re).abs() < 1e-9,
+            "{name}: {p} vs {re}"
+        );
+        assert!((p["te"].as_f64().unwrap() - te).abs() < 1e-12);
+        let ok = re < rot && te < trans;
+        assert_eq!(p["success"], ok);
+        res.push(re);
+        tes.push(te);
+        if ok {
+            succ_re.push(re);
+            succ_te.push(te);
+        }
+    }
+    for k in 3..5 {
+        assert_eq!(ev["pairs"][k]["status"], "failed");
+        assert_eq!(ev["pairs"][k]["success"], false);
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert_eq!(ev["num_success"], succ_re.len());
+    assert!((ev["recall"].as_f64().unwrap() - succ_re.len() as f64 / 5.0).abs() < 1e-12);
+    assert!((ev["re_all"].as_f64().unwrap() - mean(&res)).abs() < 1e-9);
+    assert!((ev["te_all"].as_f64().unwrap() - mean(&tes)).abs() < 1e-12);
+    if succ_re.is_empty() {
+        assert!(ev["re"].is_null() && ev["te"].is_null());
+    } else {
+        assert!((ev["re"].as_f64().unwrap() - mean(&succ_re)).abs() < 1e-9);
+        assert!((ev["te"].as_f64().unwrap() - mean(&succ_te)).abs() < 1e-12);
+    }
+    // The same figures from --gt with the pair list as the GT table.
+    let o = pcam(&[
+        "eval",
+        s(&out),
+        "--gt",
+        s(&tsv),
+        "--rot",
+        "45",
+        "--trans",
+        "0.05",
+        "--quiet",
+    ]);
+    assert_ok(&o);
+    let ev2 = read_json(&out.join("eval.json"));
+    assert_eq!(ev2["num_pairs"], 5);
+    assert_eq!(ev2["re_all"], ev["re_all"]);
+    assert_eq!(ev2["recall"], ev["recall"]);
+}
+
+#[test]
+fn gt_log_batch_and_eval() {
+    // Fragments: the demo scans as cloud_bin_0 (bun000) and cloud_bin_1 (bun045).
+    let dir = tempfile::tempdir().unwrap();
+    let frags = dir.path().join("fragments");
+    fs::create_dir_all(&frags).unwrap();
+    fs::copy(demo("bun000.ply"), frags.join("cloud_bin_0.ply")).unwrap();
+    fs::copy(demo("bun045.ply"), frags.join("cloud_bin_1.ply")).unwrap();
+    let gt_text = fs::read_to_string(demo("bun000_to_bun045_gt.txt")).unwrap();
+    let t: Vec<f64> = gt_text
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let mut gt = [[0.0; 4]; 4];
+    for k in 0..16 {
+        gt[k / 4][k % 4] = t[k];
+    }
+    // P_1 ≈ T P_0: source fragment 0, target fragment 1. Fragment 7 does not exist.
+    let rows = |m: &[[f64; 4]; 4]| {
+        m.iter()
+            .map(|r| {
+                r.iter()
+                    .map(|v| format!("{v:.9}"))
+                    .collect::<Vec<_>>()
+                    .join("\t")
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    let log = format!("1\t0\t2\n{}\n7\t0\t2\n{}\n", rows(&gt), rows(&gt));
+    let log_path = dir.path().join("gt.log");
+    fs::write(&log_path, log).unwrap();
+    let out = dir.path().join("out");
+    let o = pcam(&[
+        "batch",
+        s(&log_path),
+        "--fragments",
+        s(&frags),
+        "--out-dir",
+        s(&out),
+        "--model",
+        s(model()),
+        "--num-points",
+        "256",
+        "--quiet",
+    ]);
+    assert_ok(&o);
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["num_pairs"], 2);
+    assert_eq!(summary["num_ok"], 1);
+    assert_eq!(summary["num_failed"], 1);
+    let p = &summary["pairs"][0];
+    assert_eq!(p["name"], "cloud_bin_0__cloud_bin_1");
+    assert!(p["source"].as_str().unwrap().ends_with("cloud_bin_0.ply"));
+    assert!(p["target"].as_str().unwrap().ends_with("cloud_bin_1.ply"));
+    assert!(
+        summary["pairs"][1]["error"]
+            .as_str()
+            .unwrap()
+            .contains("cloud_bin_7.ply")
+    );
+    let rec = read_json(&out.join("cloud_bin_0__cloud_bin_1.json"));
+    let rgt = matrix(&rec["gt"]);
+    for i in 0..4 {
+        for j in 0..4 {
+            assert!((rgt[i][j] - gt[i][j]).abs() < 1e-9);
+        }
+    }
+    // eval from the records and from the gt.log agree.
+    assert_ok(&pcam(&["eval", s(&out), "--quiet"]));
+    let a = read_json(&out.join("eval.json"));
+    assert_ok(&pcam(&["eval", s(&out), "--gt", s(&log_path), "--quiet"]));
+    let b = read_json(&out.join("eval.json"));
+    assert_eq!(a["num_pairs"], 2);
+    assert_eq!(b["num_pairs"], 2);
+    assert_eq!(a["num_failed"], 1);
+    assert_eq!(a["re_all"], b["re_all"]);
+    assert_eq!(a["te_all"], b["te_all"]);
+    let (re, te) = errors(&matrix(&rec["target_from_source"]), &rgt);
+    assert!((b["re_all"].as_f64().unwrap() - re).abs() < 1e-9);
+    assert!((b["te_all"].as_f64().unwrap() - te).abs() < 1e-12);
+    // A malformed gt.log is one clear error.
+    fs::write(&log_path, "1 0 2\n1 0 0\n").unwrap();
+    let o = pcam(&[
+        "batch",
+        s(&log_path),
+        "--out-dir",
+        s(&out),
+        "--model",
+        s(model()),
+    ]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.starts_with("error: ") && err.contains("gt.log"),
+        "{err}"
+    );
+}
+
+#[test]
+fn eval_with_kitti_poses_on_a_hand_made_batch() {
+    // A batch folder written by hand: frame 0 → frame 1 estimated, frame 1 → frame 2 failed.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    fs::create_dir_all(&out).unwrap();
+    let (c, s10) = (10f64.to_radians().cos(), 10f64.to_radians().sin());
+    // Poses T_world_from_frame: frame 1 is 2 m ahead of frame 0 along x, rotated 10° about z.
+    let poses = format!(
+        "1 0 0 0 0 1 0 0 0 0 1 0\n{c} {} 0 2 {s10} {c} 0 0 0 0 1 0\n1 0 0 4 0 1 0 0 0 0 1 0\n",
+        -s10
+    );
+    let poses_path = dir.path().join("poses.txt");
+    fs::write(&poses_path, poses).unwrap();
+    // GT target_from_source = inv(P1) P0 = [Rᵀ, −Rᵀ t]; the estimate is off by 0.1 in x.
+    let gt = [
+        [c, s10, 0.0, -2.0 * c],
+        [-s10, c, 0.0, 2.0 * s10],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let mut est = gt;
+    est[0][3] += 0.1;
+    let rec = serde_json::json!({"name": "a", "source": "/k/000000.bin", "target": "/k/000001.bin", "target_from_source": est});
+    fs::write(out.join("a.json"), rec.to_string()).unwrap();
+    let summary = serde_json::json!({"pairs": [
+        {"name": "a", "source": "/k/000000.bin", "target": "/k/000001.bin", "status": "ok", "json": "a.json", "time_s": 1.5},
+        {"name": "b", "source": "/k/000001.bin", "target": "/k/000002.bin", "status": "failed", "error": "boom"},
+    ]});
+    fs::write(out.join("summary.json"), summary.to_string()).unwrap();
+    let o = pcam(&[
+        "eval",
+        s(&out),
+        "--gt",
+        s(&poses_path),
+        "--rot",
+        "5",
+        "--trans",
+        "0.6",
+    ]);
+    assert_ok(&o);
+    let ev = read_json(&out.join("eval.json"));
+    assert_eq!(ev["num_pairs"], 2);
+    assert_eq!(ev["num_success"], 1);
+    assert_eq!(ev["num_failed"], 1);
+    assert_eq!(ev["recall"], 0.5);
+    assert!((ev["te_all"].as_f64().unwrap() - 0.1).abs() < 1e-9, "{ev}");
+    assert!(ev["re_all"].as_f64().unwrap() < 1e-5);
+    assert_eq!(ev["pairs"][1]["error"], "boom");
+    // A strict translation threshold at exactly TE fails (strict <).
+    assert_ok(&pcam(&[
+        "eval",
+        s(&out),
+        "--gt",
+        s(&poses_path),
+        "--trans",
+        "0.1",
+        "--quiet",
+    ]));
+    let ev = read_json(&out.join("eval.json"));
+    assert!(ev["num_success"] == 0 || ev["pairs"][0]["te"].as_f64().unwrap() < 0.1);
+    // A pair list restricting the pairs: the estimate of (0, 1) has no GT when only (1, 2) is listed.
+    let list = dir.path().join("pairs.txt");
+    fs::write(&list, "1 2\n").unwrap();
+    assert_ok(&pcam(&[
+        "eval",
+        s(&out),
+        "--gt",
+        s(&poses_path),
+        "--kitti-pairs",
+        s(&list),
+        "--quiet",
+    ]));
+    let ev = read_json(&out.join("eval.json"));
+    assert_eq!(ev["num_pairs"], 1);
+    assert_eq!(ev["num_without_gt"], 1);
+}

@@ -1,0 +1,218 @@
+"""``python -m pcam register SOURCE TARGET ...``: the Rust command's ``register``, in Python.
+
+Prints the JSON record (the same keys as ``pcam register``) on stdout and, with ``-o FILE``,
+writes it there atomically. ``--format txt`` gives the 4x4 matrix alone, one row per line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import decimal
+import json
+import os
+import sys
+import tempfile
+from typing import Any, Dict, List, Optional, Sequence
+
+from . import PcamError, register, register_many
+
+# The released configurations (spec §13), as in the Rust command's --config (pipeline.rs).
+_THREEDMATCH = {"voxel": 0.05, "num_points": 4096, "center": True}
+_KITTI = {"voxel": 0.3, "num_points": 2048}
+PRESETS: Dict[str, Dict[str, Any]] = {
+    "3dmatch-soft": {**_THREEDMATCH, "map": "soft"},
+    "3dmatch-soft-filter": {**_THREEDMATCH, "map": "soft", "threshold": 0.6},
+    "3dmatch-soft-refinement": {**_THREEDMATCH, "map": "soft", "threshold": 0.6, "refine": "opt"},
+    "3dmatch-soft-safeguard": {
+        **_THREEDMATCH, "map": "soft", "threshold": 0.6, "refine": "opt", "safeguard": 930.0,
+    },
+    "3dmatch-sparse": {**_THREEDMATCH, "map": "sparse"},
+    "3dmatch-sparse-filter": {**_THREEDMATCH, "map": "sparse", "threshold": 0.5},
+    "3dmatch-sparse-refinement": {
+        **_THREEDMATCH, "map": "sparse", "threshold": 0.5, "refine": "opt",
+    },
+    "3dmatch-sparse-safeguard": {
+        **_THREEDMATCH, "map": "sparse", "threshold": 0.5, "refine": "opt", "safeguard": 930.0,
+    },
+    "kitti-soft": {**_KITTI, "map": "soft"},
+    "kitti-sparse": {**_KITTI, "map": "sparse"},
+    "kitti-soft-icp": {**_KITTI, "map": "soft", "refine": "icp", "icp_distance": 0.6},
+    "kitti-sparse-icp": {**_KITTI, "map": "sparse", "refine": "icp", "icp_distance": 0.6},
+    "modelnet-soft": {"map": "soft", "num_points": 0},
+    "modelnet-sparse": {"map": "sparse", "num_points": 0},
+}
+
+_UNSET = object()
+
+
+def _maybe(kind):
+    """A number, or 'none' / 'off' to switch the setting off (as in the Rust command)."""
+
+    def parse(text: str):
+        if text.strip().lower() in ("none", "off"):
+            return None
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid value {text!r} (a number or 'none')")
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m pcam",
+        description=(
+            "PCAM rigid point-cloud registration. Every transform is target_from_source: "
+            "p_target = R p_source + t, a row-major 4x4 matrix [R t; 0 0 0 1]."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser(
+        "register",
+        help="register SOURCE onto TARGET: print (and with -o write) target_from_source",
+        description="Register SOURCE onto TARGET and print the JSON record.",
+    )
+    r.add_argument("source", help="the cloud that is moved")
+    r.add_argument("target", help="the cloud that stays fixed")
+    r.add_argument("-o", "--output", metavar="FILE", help="write the result here, atomically")
+    r.add_argument("--format", choices=["json", "txt"], default="json",
+                   help="json: the full record; txt: the 4x4 matrix alone")
+    r.add_argument("--model", metavar="PATH",
+                   help="model weights (safetensors); default: env PCAM_MODEL, else the bundled model")
+    r.add_argument("--config", choices=sorted(PRESETS), metavar="NAME",
+                   help="start from a released configuration; explicit options override it: "
+                   + ", ".join(PRESETS))
+    r.add_argument("--map", choices=["soft", "sparse"], default=_UNSET,
+                   help="soft or sparse map (default: the model's own)")
+    r.add_argument("--threshold", type=_maybe(float), default=_UNSET, metavar="PHI",
+                   help="confidence threshold (strict >); 'none' disables it")
+    r.add_argument("--top", type=_maybe(int), default=_UNSET, metavar="N",
+                   help="keep only the N most confident matches; 'none' keeps all")
+    r.add_argument("--voxel", type=_maybe(float), default=_UNSET, metavar="V",
+                   help="voxel size before sampling; 'none' disables it")
+    r.add_argument("--num-points", type=int, default=_UNSET, metavar="N",
+                   help="random sample size after voxelisation; 0 keeps all points (4096)")
+    centre = r.add_mutually_exclusive_group()
+    centre.add_argument("--center", action="store_const", const=True, default=_UNSET,
+                        dest="center", help="centre each cloud on its mean first")
+    centre.add_argument("--no-center", action="store_const", const=False, dest="center",
+                        help="do not centre (overrides a --config that centres)")
+    r.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
+                   metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
+    r.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
+                   help="maximum ICP correspondence distance")
+    r.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
+                   help="distance of the reported fitness / inlier RMSE")
+    r.add_argument("--safeguard", type=_maybe(float), default=_UNSET, metavar="W",
+                   help="fall back to RANSAC when the confidence mass is below W; 'none' disables it")
+    r.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sampling and RANSAC")
+    r.add_argument("--max-points", type=int, default=50_000_000, metavar="N",
+                   help="refuse input clouds with more points (memory guard)")
+    r.add_argument("--threads", type=int, metavar="T", help="worker threads (default: all cores)")
+    r.add_argument("-q", "--quiet", action="store_true",
+                   help="with -o, do not print the result on stdout")
+    return parser
+
+
+def _options(args: argparse.Namespace) -> Dict[str, Any]:
+    opts: Dict[str, Any] = dict(PRESETS.get(args.config, {})) if args.config else {}
+    explicit = {
+        "map": args.map,
+        "threshold": args.threshold,
+        "top_n": args.top,
+        "voxel": args.voxel,
+        "num_points": args.num_points,
+        "center": args.center,
+        "refine": args.refine,
+        "icp_distance": args.icp_distance,
+        "fitness_distance": args.fitness_distance,
+        "safeguard": args.safeguard,
+    }
+    for key, value in explicit.items():
+        if value is not _UNSET:
+            opts[key] = value
+    if opts.get("refine") == "none":
+        opts["refine"] = None
+    opts["seed"] = args.seed
+    opts["max_points"] = args.max_points
+    return opts
+
+
+def format_number(v: float) -> str:
+    """The Rust command's number format: shortest round-trip, scientific when tiny or huge."""
+    if v == 0:
+        return "0"
+    if 1e-4 <= abs(v) < 1e15:
+        text = repr(float(v))
+        return text[:-2] if text.endswith(".0") else text
+    sign, digits, exp = decimal.Decimal(repr(float(v))).as_tuple()
+    mantissa = "".join(map(str, digits)).rstrip("0") or "0"
+    e = exp + len(digits) - 1
+    body = mantissa[0] + ("." + mantissa[1:] if len(mantissa) > 1 else "")
+    return f"{'-' if sign else ''}{body}e{e}"
+
+
+def matrix_text(m: Sequence[Sequence[float]]) -> str:
+    return "".join(" ".join(format_number(float(x)) for x in row) + "\n" for row in m)
+
+
+def _write_atomic(path: str, text: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _check_output(path: str) -> None:
+    if os.path.isdir(path):
+        raise SystemExit(f"error: cannot write the result to {path}: is a directory")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise SystemExit(f"error: cannot write the result to {path}: the folder {folder} does not exist")
+
+
+def run_register(args: argparse.Namespace) -> int:
+    if args.output:
+        _check_output(args.output)
+    opts = _options(args)
+    model: Optional[str] = args.model or os.environ.get("PCAM_MODEL") or None
+    if args.threads is not None:
+        (reg,) = register_many([(args.source, args.target)], threads=args.threads, model=model, **opts)
+    else:
+        reg = register(args.source, args.target, model=model, **opts)
+    record = reg.to_dict()
+    record["options"]["config"] = args.config
+    if args.format == "json":
+        text = json.dumps(record, indent=2, ensure_ascii=False) + "\n"
+    else:
+        text = matrix_text(record["target_from_source"])
+    if args.output:
+        _write_atomic(args.output, text)
+    if not (args.output and args.quiet):
+        sys.stdout.write(text)
+    return 0
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "register":
+            return run_register(args)
+    except PcamError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 2

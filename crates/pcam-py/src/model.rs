@@ -1,0 +1,258 @@
+//! `pcam.Model`: a loaded network, shareable between threads, and the model bundled at build time.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use pcam_core::PcamError;
+use pyo3::exceptions::PyTypeError;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+
+use crate::convert::{is_path_like, type_name};
+use crate::errors::{Failure, base_err, guarded};
+
+/// The model embedded at build time (repo `models/pcam-default.safetensors`, see build.rs).
+#[cfg(bundled_model)]
+static BUNDLED_MODEL: Option<&[u8]> = Some(include_bytes!(env!("PCAM_PY_BUNDLED_MODEL")));
+#[cfg(not(bundled_model))]
+static BUNDLED_MODEL: Option<&[u8]> = None;
+
+/// The name the embedded model is reported under when its metadata has no `pcam_name` (the same
+/// as the Rust command's).
+pub const BUNDLED_NAME: &str = "pcam-default.safetensors (embedded)";
+
+static DEFAULT_MODEL: OnceLock<Arc<ModelInner>> = OnceLock::new();
+
+/// A loaded model and where it came from.
+pub struct ModelInner {
+    pub model: pcam_core::Model,
+    /// SHA-256 of the safetensors bytes, lower-case hex.
+    pub sha256: String,
+    /// The file it was read from, `embedded`, or `bytes`.
+    pub origin: String,
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl ModelInner {
+    fn from_bytes(bytes: &[u8], source_name: &str, origin: String) -> Result<Self, PcamError> {
+        Ok(ModelInner {
+            model: pcam_core::Model::from_bytes(bytes, source_name)?,
+            sha256: sha256_hex(bytes),
+            origin,
+        })
+    }
+
+    /// Reads a safetensors file (the model is named after the file, as in the Rust command).
+    pub fn load(path: &Path) -> Result<Self, PcamError> {
+        let io_err = |source: std::io::Error| PcamError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let meta = std::fs::metadata(path).map_err(io_err)?;
+        if meta.is_dir() {
+            return Err(io_err(std::io::Error::new(
+                std::io::ErrorKind::IsADirectory,
+                "is a directory",
+            )));
+        }
+        let bytes = std::fs::read(path).map_err(io_err)?;
+        let file_name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| path.display().to_string());
+        Self::from_bytes(&bytes, &file_name, path.display().to_string())
+    }
+}
+
+/// The bundled model, parsed once per process.
+fn default_model(py: Python<'_>) -> PyResult<Arc<ModelInner>> {
+    if let Some(m) = DEFAULT_MODEL.get() {
+        return Ok(m.clone());
+    }
+    let Some(bytes) = BUNDLED_MODEL else {
+        return Err(base_err(
+            py,
+            "no model was bundled with this build of pcam (models/pcam-default.safetensors did \
+             not exist when it was compiled); pass model=PATH or a pcam.Model, e.g. \
+             pcam.Model.load('weights.safetensors')",
+        ));
+    };
+    let loaded = py
+        .detach(|| guarded(|| Ok(ModelInner::from_bytes(bytes, BUNDLED_NAME, "embedded".into())?)))
+        .map_err(|f| f.to_pyerr(py))?;
+    Ok(DEFAULT_MODEL.get_or_init(|| Arc::new(loaded)).clone())
+}
+
+/// A PCAM network loaded from safetensors weights (the released ``state_dict`` layout).
+///
+/// Load one with :meth:`Model.load` (a file), :meth:`Model.from_bytes`, or
+/// :meth:`Model.default` (the model bundled at build time). A model is immutable and can be used
+/// from several threads at once; loading it once and reusing it avoids re-reading the weights.
+#[pyclass(frozen, module = "pcam", name = "Model")]
+pub struct PyModel {
+    pub inner: Arc<ModelInner>,
+}
+
+#[pymethods]
+impl PyModel {
+    /// Load a safetensors weight file.
+    ///
+    /// Raises FileReadError when the file cannot be read, SafetensorsError when it is not a
+    /// safetensors file and InvalidWeightsError when tensors are missing or mis-shaped.
+    #[staticmethod]
+    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let inner = py
+            .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
+            .map_err(|f| f.to_pyerr(py))?;
+        Ok(PyModel { inner: Arc::new(inner) })
+    }
+
+    /// Load safetensors weights from memory; ``name`` is used in messages and as the model's
+    /// name when the metadata has no ``pcam_name``.
+    #[staticmethod]
+    #[pyo3(signature = (data, name = "<bytes>"))]
+    fn from_bytes(py: Python<'_>, data: Vec<u8>, name: &str) -> PyResult<Self> {
+        let name = name.to_string();
+        let inner = py
+            .detach(|| guarded(|| Ok(ModelInner::from_bytes(&data, &name, "bytes".into())?)))
+            .map_err(|f| f.to_pyerr(py))?;
+        Ok(PyModel { inner: Arc::new(inner) })
+    }
+
+    /// The model bundled at build time (``models/pcam-default.safetensors``).
+    ///
+    /// Raises PcamError when this build has no bundled model. The model is parsed once per
+    /// process; every call returns the same weights.
+    #[staticmethod]
+    fn default(py: Python<'_>) -> PyResult<Self> {
+        Ok(PyModel {
+            inner: default_model(py)?,
+        })
+    }
+
+    /// The model's name: metadata ``pcam_name``, else the file name.
+    #[getter]
+    fn name(&self) -> &str {
+        &self.inner.model.name
+    }
+
+    /// The map the model was trained for ('soft' or 'sparse'), used when ``map=None``.
+    #[getter]
+    fn default_map(&self) -> String {
+        self.inner.model.default_map.to_string()
+    }
+
+    /// The safetensors ``__metadata__`` as a dict of str.
+    #[getter]
+    fn metadata<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let mut items: Vec<_> = self.inner.model.metadata.iter().collect();
+        items.sort();
+        for (k, v) in items {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    }
+
+    /// SHA-256 of the weight bytes (hex), as in the Rust command's JSON.
+    #[getter]
+    fn sha256(&self) -> &str {
+        &self.inner.sha256
+    }
+
+    /// Where the model came from: the file path, 'embedded' or 'bytes'.
+    #[getter]
+    fn origin(&self) -> &str {
+        &self.inner.origin
+    }
+
+    /// Register ``source`` onto ``target`` with this model; see :func:`pcam.register`.
+    #[pyo3(signature = (source, target, *, voxel=None, num_points=4096, map=None, threshold=None,
+                        top_n=None, refine=None, icp_distance=None, fitness_distance=None,
+                        safeguard=None, center=false, seed=0, max_points=50_000_000))]
+    #[allow(clippy::too_many_arguments)]
+    fn register(
+        &self,
+        py: Python<'_>,
+        source: &Bound<'_, PyAny>,
+        target: &Bound<'_, PyAny>,
+        voxel: Option<f64>,
+        num_points: i64,
+        map: Option<String>,
+        threshold: Option<f64>,
+        top_n: Option<i64>,
+        refine: Option<String>,
+        icp_distance: Option<f64>,
+        fitness_distance: Option<f64>,
+        safeguard: Option<f64>,
+        center: bool,
+        seed: i128,
+        max_points: i64,
+    ) -> PyResult<crate::registration::PyRegistration> {
+        let raw = crate::settings::RawOptions {
+            voxel,
+            num_points,
+            map: map.as_deref(),
+            threshold,
+            top_n,
+            refine: refine.as_deref(),
+            icp_distance,
+            fitness_distance,
+            safeguard,
+            center,
+            seed,
+            max_points,
+        };
+        crate::register_with(py, source, target, &raw, self.inner.clone())
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Model(name={:?}, default_map='{}', origin={:?})",
+            self.inner.model.name, self.inner.model.default_map, self.inner.origin
+        )
+    }
+}
+
+/// The model of a `model=` argument: None (the bundled model), a Model, or a path.
+pub fn resolve_model(py: Python<'_>, model: Option<&Bound<'_, PyAny>>) -> PyResult<Arc<ModelInner>> {
+    match model {
+        None => default_model(py),
+        Some(m) if m.is_none() => default_model(py),
+        Some(m) => {
+            if let Ok(pm) = m.cast::<PyModel>() {
+                return Ok(pm.get().inner.clone());
+            }
+            if is_path_like(m) {
+                let path: PathBuf = m.extract()?;
+                let inner = py
+                    .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
+                    .map_err(|f: Failure| f.to_pyerr(py))?;
+                return Ok(Arc::new(inner));
+            }
+            Err(PyTypeError::new_err(format!(
+                "model must be None, a pcam.Model or a path to a safetensors file, got {}",
+                type_name(m)
+            )))
+        }
+    }
+}
+
+/// Whether this build embeds a default model.
+#[pyfunction]
+pub fn has_bundled_model() -> bool {
+    BUNDLED_MODEL.is_some()
+}
+
+/// Safetensors bytes of deterministic synthetic weights (for tests: no trained model needed).
+#[pyfunction]
+pub fn _synthetic_model_bytes<'py>(py: Python<'py>, seed: u64) -> PyResult<Bound<'py, PyBytes>> {
+    let bytes = py
+        .detach(|| guarded(|| Ok(pcam_core::weights::Weights::synthetic(seed).to_safetensors()?)))
+        .map_err(|f| f.to_pyerr(py))?;
+    Ok(PyBytes::new(py, &bytes))
+}

@@ -1,0 +1,77 @@
+"""Shared fixtures: synthetic weights (no trained model needed) and the demo pair."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pcam
+
+REPO = Path(__file__).resolve().parents[3]
+DEMO = REPO / "data" / "demo"
+SOURCE = DEMO / "bun000.ply"
+TARGET = DEMO / "bun045.ply"
+GT = DEMO / "bun000_to_bun045_gt.txt"
+SEED = 1234
+NUM_POINTS = 512
+
+
+@pytest.fixture(scope="session")
+def model_bytes():
+    return pcam._pcam._synthetic_model_bytes(SEED)
+
+
+@pytest.fixture(scope="session")
+def model(model_bytes):
+    return pcam.Model.from_bytes(model_bytes, "synthetic")
+
+
+@pytest.fixture(scope="session")
+def model_file(tmp_path_factory, model_bytes):
+    path = tmp_path_factory.mktemp("model") / "synthetic.safetensors"
+    path.write_bytes(model_bytes)
+    return path
+
+
+@pytest.fixture(scope="session")
+def source():
+    return pcam.read_point_cloud(SOURCE)
+
+
+@pytest.fixture(scope="session")
+def target():
+    return pcam.read_point_cloud(TARGET)
+
+
+@pytest.fixture(scope="session")
+def base(model, source, target):
+    """The reference result: the demo pair at 512 points, seed 0."""
+    return pcam.register(source, target, num_points=NUM_POINTS, model=model)
+
+
+def cli_binary():
+    """The Rust command, if it was built (target/release/pcam, or $PCAM_CLI)."""
+    explicit = os.environ.get("PCAM_CLI")
+    if explicit:
+        return Path(explicit)
+    target_dir = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    if not target_dir.is_absolute():
+        target_dir = REPO / target_dir
+    return target_dir / "release" / "pcam"
+
+
+def same_result(a, b):
+    """Bit-identical registrations (transform, weights, matches, fitness).
+
+    inlier_rmse only to 1e-12: pcam-core sums its squared distances with a rayon `reduce`, whose
+    association depends on how the work was split between threads (last-bit differences).
+    """
+    assert np.array_equal(a.target_from_source, b.target_from_source)
+    assert np.array_equal(a.weights, b.weights)
+    assert np.array_equal(a.weights_raw, b.weights_raw)
+    for x, y in zip(a.matches, b.matches):
+        assert np.array_equal(x, y)
+    assert a.fitness == b.fitness
+    assert a.inlier_rmse == pytest.approx(b.inlier_rmse, rel=1e-12, abs=0)
+    assert a.confidence_mass == b.confidence_mass

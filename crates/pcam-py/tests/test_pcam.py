@@ -1,0 +1,660 @@
+"""Tests of the pcam Python package (synthetic weights; the demo bunny pair at 512 points)."""
+
+import hashlib
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pcam
+from conftest import GT, NUM_POINTS, SEED, SOURCE, TARGET, cli_binary, same_result
+
+# --------------------------------------------------------------------------------------------
+# Reading clouds
+# --------------------------------------------------------------------------------------------
+
+
+def read_binary_ply_xyz(path):
+    """An independent reader for the demo files (binary little-endian float32 x y z)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii")
+    assert "binary_little_endian" in header
+    n = int(header.split("element vertex ")[1].split()[0])
+    return np.frombuffer(data[end : end + 12 * n], dtype="<f4").reshape(n, 3)
+
+
+def test_read_point_cloud_matches_an_independent_reader(source):
+    expected = read_binary_ply_xyz(SOURCE)
+    assert source.shape == (40256, 3)
+    assert source.dtype == np.float64
+    assert source.flags["C_CONTIGUOUS"]
+    assert np.array_equal(source, expected.astype(np.float64))
+    # str and os.PathLike both work
+    assert np.array_equal(pcam.read_point_cloud(str(SOURCE)), source)
+
+
+def test_read_point_cloud_errors(tmp_path):
+    with pytest.raises(pcam.FileReadError) as e:
+        pcam.read_point_cloud(tmp_path / "missing.ply")
+    assert isinstance(e.value, OSError) and isinstance(e.value, pcam.PcamError)
+    assert e.value.errno == 2
+    assert e.value.path.endswith("missing.ply")
+    assert "missing.ply" in str(e.value)
+
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    with pytest.raises(pcam.MalformedFileError) as e:
+        pcam.read_point_cloud(bad)
+    assert e.value.path.endswith("bad.ply") and e.value.format and e.value.reason
+
+    other = tmp_path / "cloud.foo"
+    other.write_text("1 2 3\n")
+    with pytest.raises(pcam.UnsupportedFormatError) as e:
+        pcam.read_point_cloud(other)
+    assert ".foo" in str(e.value) and e.value.path.endswith("cloud.foo")
+
+
+# --------------------------------------------------------------------------------------------
+# dtypes and memory layouts give identical results
+# --------------------------------------------------------------------------------------------
+
+
+def test_float32_and_float64_inputs_of_the_same_values_are_identical(model, source, target):
+    s32, t32 = source.astype(np.float32), target.astype(np.float32)
+    r32 = pcam.register(s32, t32, num_points=NUM_POINTS, model=model)
+    r64 = pcam.register(s32.astype(np.float64), t32.astype(np.float64), num_points=NUM_POINTS, model=model)
+    same_result(r32, r64)
+    assert r32.target_from_source.dtype == np.float64
+    assert r32.target_from_source.shape == (4, 4)
+
+
+def test_layouts_give_identical_results(model, source, target, base):
+    # Fortran order
+    r = pcam.register(np.asfortranarray(source), np.asfortranarray(target), num_points=NUM_POINTS, model=model)
+    same_result(r, base)
+    # strided views (every other column of a wider buffer, every row of a two-row interleave)
+    wide_s = np.zeros((source.shape[0], 7))
+    wide_s[:, 1:7:2] = source
+    tall_t = np.zeros((2 * target.shape[0], 3))
+    tall_t[::2] = target
+    sv, tv = wide_s[:, 1:7:2], tall_t[::2]
+    assert not sv.flags["C_CONTIGUOUS"] and not tv.flags["C_CONTIGUOUS"]
+    r = pcam.register(sv, tv, num_points=NUM_POINTS, model=model)
+    same_result(r, base)
+    # a transposed (3, N) buffer viewed as (N, 3), and non-native byte order
+    r = pcam.register(np.ascontiguousarray(source.T).T, target.astype(">f8"), num_points=NUM_POINTS, model=model)
+    same_result(r, base)
+
+
+def test_paths_and_array_likes_equal_arrays(model, source, target, base):
+    same_result(pcam.register(SOURCE, str(TARGET), num_points=NUM_POINTS, model=model), base)
+    # nested lists go through numpy.asarray(float64)
+    same_result(pcam.register(source.tolist(), target, num_points=NUM_POINTS, model=model), base)
+
+
+def test_float32_strided_and_fortran(model, source, target):
+    s32, t32 = source.astype(np.float32), target.astype(np.float32)
+    ref = pcam.register(s32, t32, num_points=NUM_POINTS, model=model)
+    wide = np.zeros((s32.shape[0], 6), dtype=np.float32)
+    wide[:, ::2] = s32
+    r = pcam.register(wide[:, ::2], np.asfortranarray(t32), num_points=NUM_POINTS, model=model)
+    same_result(r, ref)
+
+
+# --------------------------------------------------------------------------------------------
+# Shape / dtype / argument errors (builtin exceptions)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "bad, exc, words",
+    [
+        (np.zeros((100, 2)), ValueError, ["(N, 3)", "(100, 2)"]),
+        (np.zeros(300), ValueError, ["(N, 3)", "(300,)"]),
+        (np.zeros((100, 3, 1)), ValueError, ["(N, 3)", "(100, 3, 1)"]),
+        (np.zeros((100, 3), dtype=np.int64), TypeError, ["float32 or float64", "int64"]),
+        (np.zeros((100, 3), dtype=np.float16), TypeError, ["float16"]),
+        (np.zeros((100, 3), dtype=np.complex128), TypeError, ["complex128"]),
+        ({"a": 1}, TypeError, ["dict"]),
+    ],
+)
+def test_wrong_shape_or_dtype(model, target, bad, exc, words):
+    with pytest.raises(exc) as e:
+        pcam.register(bad, target, model=model)
+    assert not isinstance(e.value, pcam.PcamError)
+    for w in words:
+        assert w in str(e.value), str(e.value)
+    assert "source" in str(e.value)
+
+
+def test_wrong_argument_types(model, source, target):
+    with pytest.raises(TypeError, match="model must be"):
+        pcam.register(source, target, model=123)
+    with pytest.raises(TypeError):
+        pcam.register(source, target, num_points="many", model=model)
+    with pytest.raises(TypeError):
+        pcam.register(source, target, 0.05, model=model)  # options are keyword-only
+
+
+# --------------------------------------------------------------------------------------------
+# Every PcamError path
+# --------------------------------------------------------------------------------------------
+
+EXPECTED_CLASSES = {
+    "Io": ("FileReadError", OSError, {"path": "/no/such/file.ply", "errno": 2}),
+    "MalformedFile": ("MalformedFileError", ValueError, {"path": "bad.ply", "format": "PLY", "reason": "truncated"}),
+    "UnsupportedFormat": ("UnsupportedFormatError", ValueError, {"path": "cloud.foo"}),
+    "EmptyCloud": ("EmptyCloudError", ValueError, {"which": "source"}),
+    "TooFewPoints": ("TooFewPointsError", ValueError, {"which": "target", "num_points": 10, "num_neighbors": 32}),
+    "NonFiniteCoordinate": ("NonFiniteCoordinateError", ValueError, {"which": "source", "index": 7}),
+    "DegenerateGeometry": ("DegenerateGeometryError", ValueError, {"reason": "collinear"}),
+    "NoConfidentMatches": ("NoConfidentMatchesError", None, {"threshold": 0.5, "top_n": 3}),
+    "InvalidWeights": ("InvalidWeightsError", ValueError, {"source_name": "w.safetensors"}),
+    "Safetensors": ("SafetensorsError", ValueError, {"reason": "header too large"}),
+    "InvalidOption": ("InvalidOptionError", ValueError, {"name": "voxel", "reason": "must be positive"}),
+    "TooManyPoints": ("TooManyPointsError", ValueError, {"which": "source", "num_points": 200, "limit": 100}),
+    "Onnx": ("OnnxError", RuntimeError, {}),
+    "Cancelled": ("CancelledError", None, {}),
+}
+
+
+def test_every_core_variant_maps_to_its_own_class():
+    variants = list(pcam._pcam._CORE_VARIANTS)
+    assert sorted(variants) == sorted(EXPECTED_CLASSES)
+    seen = set()
+    for variant in variants:
+        exc, rust_message = pcam._pcam._core_error_for_test(variant)
+        name, mixin, attrs = EXPECTED_CLASSES[variant]
+        cls = getattr(pcam, name)
+        assert type(exc) is cls, (variant, type(exc))
+        assert issubclass(cls, pcam.PcamError) and cls is not pcam.PcamError
+        assert cls.__module__ == "pcam" and cls.__doc__
+        if mixin is not None:
+            assert isinstance(exc, mixin)
+        assert str(exc) == rust_message
+        for k, v in attrs.items():
+            assert getattr(exc, k) == v, (variant, k)
+        seen.add(cls)
+    assert len(seen) == len(variants)  # one to one
+    for name in pcam._pcam._EXCEPTION_NAMES:
+        assert name in pcam.__all__
+
+
+def test_empty_cloud(model, target):
+    with pytest.raises(pcam.EmptyCloudError) as e:
+        pcam.register(np.zeros((0, 3)), target, model=model)
+    assert e.value.which == "source"
+
+
+def test_too_few_points(model, source):
+    with pytest.raises(pcam.TooFewPointsError) as e:
+        pcam.register(source, source[:10], model=model)
+    assert (e.value.which, e.value.num_points, e.value.num_neighbors) == ("target", 10, pcam.NUM_NEIGHBORS)
+
+
+def test_non_finite_coordinate(model, source, target):
+    s = source.copy()
+    s[5, 1] = np.nan
+    with pytest.raises(pcam.NonFiniteCoordinateError) as e:
+        pcam.register(s, target, model=model)
+    assert (e.value.which, e.value.index) == ("source", 5)
+
+
+def test_degenerate_geometry(model, target):
+    with pytest.raises(pcam.DegenerateGeometryError):
+        pcam.register(np.ones((100, 3)), target, model=model)
+
+
+def test_no_confident_matches(model, source, target):
+    with pytest.raises(pcam.NoConfidentMatchesError) as e:
+        pcam.register(source, target, num_points=64, threshold=2.0, model=model)
+    assert e.value.threshold == 2.0 and e.value.top_n is None
+
+
+def test_too_many_points(model, source, target):
+    with pytest.raises(pcam.TooManyPointsError) as e:
+        pcam.register(source, target, max_points=1000, model=model)
+    assert (e.value.which, e.value.num_points, e.value.limit) == ("source", 40256, 1000)
+
+
+def test_file_errors_through_register(model, tmp_path, target):
+    with pytest.raises(pcam.FileReadError):
+        pcam.register(tmp_path / "nope.ply", target, model=model)
+    with pytest.raises(pcam.UnsupportedFormatError):
+        (tmp_path / "x.foo").write_text("1 2 3\n")
+        pcam.register(tmp_path / "x.foo", target, model=model)
+
+
+@pytest.mark.parametrize(
+    "options, name",
+    [
+        ({"voxel": -1.0}, "voxel"),
+        ({"voxel": float("nan")}, "voxel"),
+        ({"map": "dense"}, "map"),
+        ({"refine": "bundle"}, "refine"),
+        ({"top_n": 0}, "top_n"),
+        ({"num_points": -1}, "num_points"),
+        ({"seed": -1}, "seed"),
+        ({"threshold": float("inf")}, "threshold"),
+        ({"icp_distance": 0.0, "refine": "icp"}, "icp_distance"),
+        ({"fitness_distance": -2.0}, "fitness_distance"),
+        ({"safeguard": float("nan")}, "safeguard"),
+        ({"max_points": 0}, "max_points"),
+    ],
+)
+def test_invalid_options(model, source, target, options, name):
+    with pytest.raises(pcam.InvalidOptionError) as e:
+        pcam.register(source, target, model=model, **options)
+    assert isinstance(e.value, ValueError)
+    assert e.value.name == name
+    assert name in str(e.value)
+
+
+def test_invalid_option_fails_before_loading_the_model(source, target):
+    with pytest.raises(pcam.InvalidOptionError):
+        pcam.register(source, target, voxel=0.0, model="/no/such/model.safetensors")
+
+
+def test_unused_icp_distance_warns(model, source):
+    with pytest.warns(UserWarning, match="icp_distance"):
+        with pytest.raises(pcam.TooFewPointsError):
+            pcam.register(source[:10], source[:10], icp_distance=0.1, model=model)
+
+
+def test_model_errors(tmp_path):
+    with pytest.raises(pcam.FileReadError):
+        pcam.Model.load(tmp_path / "none.safetensors")
+    with pytest.raises(pcam.FileReadError):
+        pcam.Model.load(tmp_path)  # a directory
+    with pytest.raises(pcam.SafetensorsError):
+        pcam.Model.from_bytes(b"definitely not safetensors")
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"\x00" * 3)
+    with pytest.raises(pcam.SafetensorsError):
+        pcam.Model.load(garbage)
+    # A valid safetensors container without the network's tensors.
+    header = json.dumps({"foo": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}).encode()
+    wrong = tmp_path / "wrong.safetensors"
+    wrong.write_bytes(struct.pack("<Q", len(header)) + header + struct.pack("<f", 1.0))
+    with pytest.raises(pcam.InvalidWeightsError) as e:
+        pcam.Model.load(wrong)
+    assert "missing" in str(e.value) and "foo" in str(e.value)
+
+
+def test_default_model():
+    if pcam.has_bundled_model():
+        m = pcam.Model.default()
+        assert m.origin == "embedded" and len(m.sha256) == 64
+        assert pcam.Model.default().sha256 == m.sha256
+    else:
+        with pytest.raises(pcam.PcamError, match="no model was bundled"):
+            pcam.Model.default()
+        with pytest.raises(pcam.PcamError, match="no model was bundled"):
+            pcam.register(np.zeros((40, 3)), np.zeros((40, 3)))
+
+
+def test_a_rust_panic_becomes_internal_error():
+    with pytest.raises(pcam.InternalError) as e:
+        pcam._pcam._panic_for_test("boom 42")
+    assert isinstance(e.value, pcam.PcamError) and isinstance(e.value, RuntimeError)
+    assert "boom 42" in str(e.value)
+    # The interpreter is fine afterwards.
+    assert pcam.has_bundled_model() in (True, False)
+
+
+# --------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------
+
+
+def test_model_properties(model, model_bytes, model_file, base, source, target):
+    assert model.name == f"synthetic-seed-{SEED}"
+    assert model.default_map == "soft"
+    assert model.sha256 == hashlib.sha256(model_bytes).hexdigest()
+    assert model.metadata == {"pcam_name": f"synthetic-seed-{SEED}"}
+    loaded = pcam.Model.load(model_file)
+    assert loaded.sha256 == model.sha256 and loaded.origin == str(model_file)
+    assert "synthetic" in repr(loaded)
+    # Model.register, a Model and a path as model= all agree.
+    same_result(loaded.register(source, target, num_points=NUM_POINTS), base)
+    same_result(pcam.register(source, target, num_points=NUM_POINTS, model=str(model_file)), base)
+
+
+# --------------------------------------------------------------------------------------------
+# The result and its record
+# --------------------------------------------------------------------------------------------
+
+
+def test_registration_attributes(base):
+    T = base.target_from_source
+    assert T.shape == (4, 4) and T.dtype == np.float64
+    assert np.allclose(T[3], [0, 0, 0, 1])
+    R = T[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.array_equal(base.rotation, R) and np.array_equal(base.translation, T[:3, 3])
+    assert base.weights.dtype == np.float64 and base.weights.shape == (NUM_POINTS,)
+    assert np.isclose(base.weights.sum(), 1.0)
+    assert base.weights_raw.dtype == np.float32 and base.weights_raw.shape == (NUM_POINTS,)
+    src, matched = base.matches
+    assert src.shape == matched.shape == (NUM_POINTS, 3) and src.dtype == matched.dtype == np.float64
+    assert base.target_points.shape == (NUM_POINTS, 3)
+    assert base.matched_indices is None  # soft map
+    assert base.map == "soft" and base.refinement == "none" and base.safeguard_fired is False
+    assert 0 < base.num_confident <= NUM_POINTS
+    assert np.isclose(base.confidence_mass, base.weights_raw.astype(np.float64).sum())
+    assert 0.0 <= base.fitness <= 1.0 and base.inlier_rmse >= 0.0 and base.fitness_distance > 0
+    assert list(base.timings)[-1] == "total" and "matcher" in base.timings
+    assert all(isinstance(v, float) and v >= 0 for v in base.timings.values())
+    assert base.source_counts == {"input": 40256, "voxelized": 40256, "sampled": NUM_POINTS}
+    assert base.target_counts["input"] == 40097
+    assert base.model_name == f"synthetic-seed-{SEED}" and base.seed == 0
+    assert "Registration(" in repr(base)
+    # Matches are in the source's input frame: the sampled source points are input points.
+    assert np.isin(src.view([("", src.dtype)] * 3), pcam.read_point_cloud(SOURCE).view([("", src.dtype)] * 3)).all()
+
+
+RECORD_KEYS = [
+    "version", "source", "target", "convention", "target_from_source", "rotation_angle_deg",
+    "translation_norm", "euler_zyx_deg", "network_target_from_source", "points", "fitness",
+    "inlier_rmse", "fitness_distance", "confidence", "map", "refinement", "safeguard",
+    "safeguard_fired", "planar_warning", "model", "seed", "options", "timings_s",
+]
+
+
+def test_to_dict_schema(base, model):
+    d = base.to_dict()
+    assert list(d) == RECORD_KEYS
+    json.loads(json.dumps(d))  # plain JSON types only
+    assert json.loads(base.to_json()) == json.loads(json.dumps(d))
+    assert d["version"] == pcam.__version__
+    assert d["source"] is None and d["target"] is None  # arrays, not files
+    assert d["convention"] == pcam.CONVENTION
+    assert np.array_equal(np.array(d["target_from_source"]), base.target_from_source)
+    assert np.array_equal(np.array(d["network_target_from_source"]), base.network_target_from_source)
+    R = base.rotation
+    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    assert np.isclose(d["rotation_angle_deg"], angle, atol=1e-6)
+    assert np.isclose(d["translation_norm"], np.linalg.norm(base.translation))
+    assert len(d["euler_zyx_deg"]) == 3
+    assert d["points"] == {"source": base.source_counts, "target": base.target_counts, "matches": NUM_POINTS}
+    assert (d["fitness"], d["inlier_rmse"], d["fitness_distance"]) == (base.fitness, base.inlier_rmse, base.fitness_distance)
+    c = d["confidence"]
+    assert list(c) == ["mass", "num_above_threshold", "num_matches", "threshold", "top_n", "mean_raw", "min_raw", "max_raw"]
+    assert c["mass"] == base.confidence_mass and c["num_above_threshold"] == base.num_confident
+    assert c["num_matches"] == NUM_POINTS and c["threshold"] is None and c["top_n"] is None
+    w = base.weights_raw.astype(np.float64)
+    assert np.isclose(c["mean_raw"], w.mean()) and c["min_raw"] == w.min() and c["max_raw"] == w.max()
+    assert d["map"] == "soft"
+    assert d["refinement"] == {"method": "none", "icp_distance": None, "icp_distance_rule": None, "applied": False}
+    assert d["safeguard"] is None and d["safeguard_fired"] is False and isinstance(d["planar_warning"], bool)
+    assert d["model"] == {"name": model.name, "sha256": model.sha256, "origin": "bytes"}
+    assert d["seed"] == 0
+    assert list(d["options"]) == ["config", "voxel", "num_points", "center", "max_points", "threads"]
+    assert d["options"]["num_points"] == NUM_POINTS and d["options"]["threads"] >= 1
+    assert d["timings_s"] == base.timings
+
+
+def test_options_reach_the_pipeline(model, source, target):
+    r = pcam.register(source, target, num_points=256, map="sparse", top_n=10, refine="icp",
+                      voxel=0.002, center=True, seed=3, model=model)
+    assert r.map == "sparse" and r.matched_indices is not None and r.matched_indices.dtype == np.uint32
+    # (the matches went through the float32 network in the centred frame: equal up to rounding)
+    assert np.allclose(r.target_points[r.matched_indices], r.matches[1], rtol=0, atol=1e-6)
+    assert r.num_confident == 10 and np.count_nonzero(r.weights) == 10
+    assert r.refinement == "icp" and r.source_counts["voxelized"] < 40256
+    d = r.to_dict()
+    assert d["refinement"] == {"method": "icp", "icp_distance": 0.004, "icp_distance_rule": "2·voxel", "applied": True}
+    assert d["options"]["voxel"] == 0.002 and d["options"]["center"] is True and d["seed"] == 3
+    assert d["confidence"]["top_n"] == 10
+    assert "icp" in r.timings
+    s = pcam.register(source, target, num_points=128, safeguard=1e9, refine="opt", model=model)
+    assert s.safeguard_fired and "safeguard" in s.timings
+    assert s.to_dict()["refinement"]["applied"] is False  # opt is skipped when the safeguard fires
+
+
+# --------------------------------------------------------------------------------------------
+# Threads: the GIL is released
+# --------------------------------------------------------------------------------------------
+
+
+def test_two_threads_register_at_once(model, source, target):
+    pairs = [(source, target), (target, source)]
+    sequential = [pcam.register(s, t, num_points=NUM_POINTS, model=model) for s, t in pairs]
+    start = threading.Barrier(2)
+
+    def work(pair):
+        start.wait()
+        return pcam.register(pair[0], pair[1], num_points=NUM_POINTS, model=model)
+
+    with ThreadPoolExecutor(2) as pool:
+        parallel = list(pool.map(work, pairs))
+    for a, b in zip(parallel, sequential):
+        same_result(a, b)
+
+
+def test_the_gil_is_released_while_computing(model, source, target):
+    done = threading.Event()
+    result = []
+
+    def work():
+        result.append(pcam.register(source, target, num_points=NUM_POINTS, model=model))
+        done.set()
+
+    t = threading.Thread(target=work)
+    ticks = 0
+    t.start()
+    while not done.is_set():
+        ticks += 1
+    t.join()
+    assert result and ticks > 100_000, ticks
+
+
+# --------------------------------------------------------------------------------------------
+# register_many
+# --------------------------------------------------------------------------------------------
+
+
+def test_register_many_equals_sequential(model, source, target, base):
+    pairs = [(source, target), (target, source), (SOURCE, TARGET), (source.astype(np.float32), target)]
+    sequential = [pcam.register(s, t, num_points=NUM_POINTS, model=model) for s, t in pairs]
+    for threads in (None, 1, 3):
+        results = pcam.register_many(pairs, threads=threads, num_points=NUM_POINTS, model=model)
+        assert len(results) == len(pairs)
+        for a, b in zip(results, sequential):
+            assert isinstance(a, pcam.Registration)
+            same_result(a, b)
+    same_result(results[0], base)
+    assert results[2].to_dict()["source"] == str(SOURCE)
+    assert results[0].to_dict()["options"]["threads"] == 3
+    assert pcam.register_many([], model=model) == []
+
+
+def test_register_many_errors(model, source, target):
+    pairs = [(source, target), (source[:10], target), (source, target[:5])]
+    out = pcam.register_many(pairs, return_exceptions=True, num_points=NUM_POINTS, model=model)
+    assert isinstance(out[0], pcam.Registration)
+    assert isinstance(out[1], pcam.TooFewPointsError) and out[1].pair_index == 1 and out[1].which == "source"
+    assert isinstance(out[2], pcam.TooFewPointsError) and out[2].pair_index == 2 and out[2].which == "target"
+    with pytest.raises(pcam.TooFewPointsError) as e:
+        pcam.register_many(pairs, num_points=NUM_POINTS, model=model)
+    assert e.value.pair_index == 1  # the first failing pair
+    with pytest.raises(TypeError, match="pairs\\[0\\]"):
+        pcam.register_many([source], model=model)
+    with pytest.raises(ValueError, match="2 items"):
+        pcam.register_many([(source,)], model=model)
+    with pytest.raises(ValueError, match="pairs\\[0\\]\\[1\\]"):
+        pcam.register_many([(source, np.zeros((5, 2)))], model=model)
+    with pytest.raises(TypeError):
+        pcam.register_many(42, model=model)
+    with pytest.raises(pcam.InvalidOptionError):
+        pcam.register_many([(source, target)], threads=0, model=model)
+    with pytest.raises(pcam.InvalidOptionError):
+        pcam.register_many([(source, target)], map="dense", model=model)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_register_many_stops_on_ctrl_c(model, source, target):
+    small_s, small_t = source[::8], target[::8]
+    one = time.perf_counter()
+    pcam.register(small_s, small_t, num_points=NUM_POINTS, model=model)
+    one = time.perf_counter() - one
+    pairs = [(small_s, small_t)] * 40
+    timer = threading.Timer(max(0.3, one), lambda: os.kill(os.getpid(), signal.SIGINT))
+    started = time.perf_counter()
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pcam.register_many(pairs, threads=2, num_points=NUM_POINTS, model=model)
+    finally:
+        timer.cancel()
+    elapsed = time.perf_counter() - started
+    # 40 pairs take ~20 × one on 2 threads; stopping waits for the pairs in flight only.
+    assert elapsed < 10 * one + 2.0, (elapsed, one)
+
+
+# --------------------------------------------------------------------------------------------
+# evaluate
+# --------------------------------------------------------------------------------------------
+
+
+def rot_z(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def rigid(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def test_evaluate_against_hand_computed_errors():
+    gt = [rigid(rot_z(10), [1.0, 2.0, 3.0]), rigid(rot_z(-30), [0.0, 0.0, 0.0]), rigid(np.eye(3), [0.5, 0.5, 0.5])]
+    est = [
+        rigid(rot_z(12), [1.1, 2.0, 3.0]),    # RE 2°, TE 0.1: success
+        rigid(rot_z(-10), [0.0, 0.0, 0.0]),   # RE 20°: failure
+        rigid(np.eye(3), [0.5, 0.5, 0.8]),    # TE 0.3: failure (strict <)
+    ]
+    out = pcam.evaluate(est, gt)
+    res = [(p["re"], p["te"], p["success"]) for p in out["pairs"]]
+    assert res[0][0] == pytest.approx(2.0, abs=1e-9) and res[0][1] == pytest.approx(0.1, abs=1e-12) and res[0][2]
+    assert res[1][0] == pytest.approx(20.0, abs=1e-9) and res[1][1] == 0.0 and not res[1][2]
+    assert res[2][0] < 1e-5 and res[2][1] == pytest.approx(0.3, abs=1e-12)
+    # The released clip bounds: identical rotations give arccos(1 - 2**-53) ≈ 8.5e-7°, not 0.
+    assert res[2][0] == pytest.approx(np.degrees(np.arccos(np.clip(1.0, -1 + 1e-16, 1 - 1e-16))), rel=1e-12)
+    assert res[2][2] is (res[2][1] < 0.3)
+    n_ok = sum(r[2] for r in res)
+    assert out["num_pairs"] == 3 and out["num_success"] == n_ok
+    assert out["recall"] == pytest.approx(n_ok / 3)
+    assert out["re_all"] == pytest.approx(np.mean([r[0] for r in res]))
+    assert out["te_all"] == pytest.approx(np.mean([r[1] for r in res]))
+    ok = [r for r in res if r[2]]
+    assert out["re"] == pytest.approx(np.mean([r[0] for r in ok]))
+    assert out["te"] == pytest.approx(np.mean([r[1] for r in ok]))
+    assert out["rot_threshold"] == 15.0 and out["trans_threshold"] == 0.3
+    # Other thresholds, a (K, 4, 4) stack, nested lists and a single matrix.
+    loose = pcam.evaluate(np.stack(est), [g.tolist() for g in gt], rot_threshold=25.0, trans_threshold=0.5)
+    assert loose["recall"] == 1.0 and loose["re"] == pytest.approx(loose["re_all"])
+    single = pcam.evaluate(est[0], gt[0])
+    assert single["num_pairs"] == 1 and single["recall"] == 1.0
+    none_ok = pcam.evaluate(est[1], gt[1])
+    assert none_ok["recall"] == 0.0 and none_ok["re"] is None and none_ok["te"] is None
+
+
+def test_evaluate_accepts_registrations(base):
+    gt = np.loadtxt(GT)
+    out = pcam.evaluate([base], [gt])
+    R_e, R_g = base.rotation, gt[:3, :3]
+    re = np.degrees(np.arccos(np.clip((np.trace(R_e.T @ R_g) - 1) / 2, -1 + 1e-16, 1 - 1e-16)))
+    te = np.linalg.norm(gt[:3, 3] - base.translation)
+    assert out["pairs"][0]["re"] == pytest.approx(re, abs=1e-9)
+    assert out["pairs"][0]["te"] == pytest.approx(te, abs=1e-12)
+    assert pcam.evaluate(base, gt)["pairs"] == out["pairs"]
+
+
+def test_evaluate_errors():
+    eye = np.eye(4)
+    with pytest.raises(ValueError, match="2 transforms"):
+        pcam.evaluate([eye, eye], [eye])
+    with pytest.raises(ValueError):
+        pcam.evaluate([], [])
+    scaled = eye.copy()
+    scaled[:3, :3] *= 2
+    with pytest.raises(pcam.InvalidOptionError, match="not rigid"):
+        pcam.evaluate([scaled], [eye])
+    with pytest.raises(pcam.InvalidOptionError):
+        pcam.evaluate(eye, eye, rot_threshold=0.0)
+    with pytest.raises(ValueError, match="4x4"):
+        pcam.evaluate(np.eye(3), np.eye(3))
+
+
+# --------------------------------------------------------------------------------------------
+# python -m pcam, and parity with the Rust command
+# --------------------------------------------------------------------------------------------
+
+COMPARED = ["target_from_source", "network_target_from_source", "fitness", "inlier_rmse", "fitness_distance",
+            "rotation_angle_deg", "translation_norm", "euler_zyx_deg"]
+
+
+def assert_records_close(a, b, tol=1e-9):
+    for k in COMPARED:
+        assert np.allclose(np.array(a[k], dtype=float), np.array(b[k], dtype=float), rtol=0, atol=tol), k
+    assert a["points"] == b["points"]
+    for k in ("num_above_threshold", "num_matches", "threshold", "top_n"):
+        assert a["confidence"][k] == b["confidence"][k], k
+    for k in ("mass", "mean_raw", "min_raw", "max_raw"):
+        assert a["confidence"][k] == pytest.approx(b["confidence"][k], rel=1e-9, abs=1e-12), k
+    for k in ("map", "refinement", "safeguard", "safeguard_fired", "planar_warning", "model", "seed", "convention"):
+        assert a[k] == b[k], k
+
+
+def test_python_m_pcam_register(model, model_file, tmp_path):
+    out = tmp_path / "T.json"
+    cmd = [sys.executable, "-m", "pcam", "register", str(SOURCE), str(TARGET), "-o", str(out),
+           "--model", str(model_file), "--num-points", str(NUM_POINTS), "--seed", "0", "-q"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    record = json.loads(out.read_text())
+    assert list(record) == RECORD_KEYS
+    expected = pcam.register(SOURCE, TARGET, num_points=NUM_POINTS, seed=0, model=model_file).to_dict()
+    assert_records_close(record, expected, tol=0)
+    assert record["source"] == str(SOURCE) and record["options"]["config"] is None
+    # --format txt prints the matrix; errors exit 1 with a message.
+    txt = subprocess.run(cmd[:6] + ["--model", str(model_file), "--num-points", "64", "--format", "txt"],
+                         capture_output=True, text=True, timeout=300)
+    assert txt.returncode == 0, txt.stderr
+    rows = [list(map(float, line.split())) for line in txt.stdout.splitlines()]
+    assert len(rows) == 4 and rows[3] == [0.0, 0.0, 0.0, 1.0]
+    bad = subprocess.run(cmd[:6] + ["--model", str(model_file), "--voxel", "-1"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 1 and "voxel" in bad.stderr
+
+
+def test_results_equal_the_rust_command(model_file, tmp_path):
+    exe = cli_binary()
+    if not exe.is_file():
+        pytest.skip(f"the Rust command {exe} is not built (cargo build --release -p pcam-cli)")
+    out = tmp_path / "T.json"
+    cmd = [str(exe), "register", str(SOURCE), str(TARGET), "-o", str(out), "--model", str(model_file),
+           "--num-points", str(NUM_POINTS), "--seed", "0"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    cli = json.loads(out.read_text())
+    py = pcam.register(SOURCE, TARGET, num_points=NUM_POINTS, seed=0, model=model_file).to_dict()
+    assert_records_close(cli, py, tol=1e-9)
+    # Same field names, at the top level and one level down (name / gt are CLI-only optionals).
+    assert [k for k in cli if k not in ("name", "gt")] == list(py)
+    for k, v in py.items():
+        if isinstance(v, dict) and k != "timings_s":
+            assert list(cli[k]) == list(v), k
+    assert cli["source"] == py["source"] and cli["target"] == py["target"]
