@@ -179,22 +179,28 @@ fn features_log_attention_matches_weights_and_pose() {
                 let phi = case.get("soft_phi").data[0];
                 variants.push((Some(phi), "_phi".to_string()));
             }
+            let raw_on_reference: Vec<f64> = weights.iter().map(|&v| v as f64).collect();
             for (threshold, suffix) in variants {
-                let filtered = filter_weights(&raw, &WeightFilter { top_n: None, threshold });
+                let filter = WeightFilter { top_n: None, threshold };
+                let filtered = filter_weights(&raw, &filter);
                 let ref_norm = case.get(&format!("{prefix}{suffix}_weights")).as_f32();
+                // Normalised weights are ~1/N: compare them relative to max(|w|, 1/N), i.e. as
+                // N·w relative where large. On the reference matches this isolates the
+                // confidence net (1e-4); end to end, our own matches' rounding passes through
+                // the steep sigmoids as well (1e-3).
                 let floor = 1.0 / ref_norm.len() as f64;
-                let worst_w = filtered
-                    .normalized
-                    .iter()
-                    .zip(&ref_norm)
-                    .map(|(a, b)| (a - *b as f64).abs() / (*b as f64).abs().max(floor))
-                    .fold(0.0, f64::max);
+                let worst = |w: &[f64]| {
+                    w.iter()
+                        .zip(&ref_norm)
+                        .map(|(a, b)| (a - *b as f64).abs() / (*b as f64).abs().max(floor))
+                        .fold(0.0, f64::max)
+                };
+                let isolated = worst(&filter_weights(&raw_on_reference, &filter).normalized);
+                let end_to_end = worst(&filtered.normalized);
+                eprintln!("{}: {prefix}{suffix} normalised weights error {isolated:.2e} (reference matches), {end_to_end:.2e} (ours)", case.name);
+                assert!(isolated < FEATURE_TOL, "{}: {prefix}{suffix} normalised weights error {isolated:.3e}", case.name);
                 if flips == 0 {
-                    assert!(
-                        worst_w < FEATURE_TOL,
-                        "{}: {prefix}{suffix} normalised weights error {worst_w:.3e}",
-                        case.name
-                    );
+                    assert!(end_to_end < 1e-3, "{}: {prefix}{suffix} end-to-end normalised weights error {end_to_end:.3e}", case.name);
                 }
                 let fit = weighted_procrustes(&x, &y, &filtered.normalized).unwrap();
                 // `_R64`/`_t64`: the reference's Procrustes redone in float64 from its own matches

@@ -16,7 +16,7 @@ const J: usize = KERNEL_SIZE;
 /// Instance-norm epsilon of torch.
 pub(crate) const NORM_EPS: f64 = 1e-5;
 /// Points per GEMM block.
-const POINT_BLOCK: usize = 64;
+const POINT_BLOCK: usize = 256;
 
 /// Per-cloud geometry shared by every layer: local offsets and their lengths.
 pub struct Neighborhood {
@@ -346,7 +346,6 @@ crate::simd::dispatch!(mix_offsets, mix_offsets_body, (hrows: &mut [f32], offs: 
 
 /// `out[i,k,:] = fc[:, :16] · h[i,k,:] + fc[:, 16:] · m[i]`, then for the last layer of the MLP
 /// `relu(·) · dw[i,k]`.
-#[inline(always)]
 fn mix_features_body(
     orows: &mut [f32],
     hrows: &[f32],
@@ -387,7 +386,62 @@ fn mix_features_body(
         }
     }
 }
-crate::simd::dispatch!(mix_features, mix_features_body, (orows: &mut [f32], hrows: &[f32], ms: &[[f32; J]], fc: &[[f32; 2 * J]; J], dw: Option<&[f32]>, k: usize));
+fn mix_features(orows: &mut [f32], hrows: &[f32], ms: &[[f32; J]], fc: &[[f32; 2 * J]; J], dw: Option<&[f32]>, k: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::level() == crate::simd::Level::Avx512 {
+        // SAFETY: AVX-512F checked at run time.
+        return unsafe { mix_features_avx512(orows, hrows, ms, fc, dw, k) };
+    }
+    mix_features_body(orows, hrows, ms, fc, dw, k)
+}
+
+/// [`mix_features_body`] with the 16 output channels in one register and the 16×16 half of `fc`
+/// held in sixteen registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn mix_features_avx512(
+    orows: &mut [f32],
+    hrows: &[f32],
+    ms: &[[f32; J]],
+    fc: &[[f32; 2 * J]; J],
+    dw: Option<&[f32]>,
+    k: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut wt = [[0.0f32; J]; J];
+    for c in 0..J {
+        for cc in 0..J {
+            wt[cc][c] = fc[c][cc];
+        }
+    }
+    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
+    if let Some(d) = dw {
+        assert!(d.len() >= ms.len() * k);
+    }
+    // SAFETY: AVX-512F enabled by the caller's check; all offsets are within the asserted sizes.
+    unsafe {
+        let w: [__m512; J] = std::array::from_fn(|cc| _mm512_loadu_ps(wt[cc].as_ptr()));
+        let zero = _mm512_setzero_ps();
+        for (p, m) in ms.iter().enumerate() {
+            let shared = _mm512_loadu_ps(mix_half(fc, m).as_ptr());
+            for kk in 0..k {
+                let at = (p * k + kk) * J;
+                let h = hrows.as_ptr().add(at);
+                let mut a0 = shared;
+                let mut a1 = zero;
+                for cc in (0..J).step_by(2) {
+                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h.add(cc)), w[cc], a0);
+                    a1 = _mm512_fmadd_ps(_mm512_set1_ps(*h.add(cc + 1)), w[cc + 1], a1);
+                }
+                let mut acc = _mm512_add_ps(a0, a1);
+                if let Some(d) = dw {
+                    acc = _mm512_mul_ps(_mm512_max_ps(acc, zero), _mm512_set1_ps(*d.get_unchecked(p * k + kk)));
+                }
+                _mm512_storeu_ps(orows.as_mut_ptr().add(at), acc);
+            }
+        }
+    }
+}
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {

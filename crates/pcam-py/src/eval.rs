@@ -22,23 +22,21 @@ fn matrices(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<[[f64; 4]; 4]>> 
     let py = obj.py();
     let np = py.import("numpy")?;
     // Numeric array-likes: one matrix (4, 4) or a stack (K, 4, 4).
-    if let Ok(a) = np.call_method1("asarray", (obj,)) {
-        if let Ok(arr) = a.cast::<PyUntypedArray>() {
-            let kind = arr.dtype().kind();
-            if matches!(kind, b'f' | b'i' | b'u') {
-                return match arr.shape() {
-                    [4, 4] => Ok(vec![matrix_from_obj(arr.as_any(), what)?]),
-                    [_, 4, 4] => (0..arr.shape()[0])
-                        .map(|i| matrix_from_obj(&arr.get_item(i)?, &format!("{what}[{i}]")))
-                        .collect(),
-                    other => Err(PyValueError::new_err(format!(
-                        "{what} must be a 4x4 matrix, a (K, 4, 4) array or a sequence of 4x4 \
-                         matrices / Registrations, got an array of shape {}",
-                        shape_text(other)
-                    ))),
-                };
-            }
-        }
+    if let Ok(a) = np.call_method1("asarray", (obj,))
+        && let Ok(arr) = a.cast::<PyUntypedArray>()
+        && matches!(arr.dtype().kind(), b'f' | b'i' | b'u')
+    {
+        return match arr.shape() {
+            [4, 4] => Ok(vec![matrix_from_obj(arr.as_any(), what)?]),
+            [_, 4, 4] => (0..arr.shape()[0])
+                .map(|i| matrix_from_obj(&arr.get_item(i)?, &format!("{what}[{i}]")))
+                .collect(),
+            other => Err(PyValueError::new_err(format!(
+                "{what} must be a 4x4 matrix, a (K, 4, 4) array or a sequence of 4x4 \
+                 matrices / Registrations, got an array of shape {}",
+                shape_text(other)
+            ))),
+        };
     }
     let iter = obj.try_iter().map_err(|_| {
         PyTypeError::new_err(format!(
