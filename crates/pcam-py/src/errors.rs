@@ -422,3 +422,34 @@ pub const CORE_VARIANTS: [&str; 14] = [
     "Onnx",
     "Cancelled",
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_sample_variant_exists_and_specs_are_in_kind_order() {
+        for v in CORE_VARIANTS {
+            assert!(sample_core_error(v).is_some(), "{v}");
+        }
+        assert!(sample_core_error("Nope").is_none());
+        for (i, s) in SPECS.iter().enumerate() {
+            assert_eq!(s.kind as usize, i, "{}", s.name);
+        }
+        let mut names = names();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), SPECS.len());
+    }
+
+    #[test]
+    fn panics_are_caught() {
+        let r: Result<(), Failure> = guarded(|| panic!("boom {}", 7));
+        match r {
+            Err(Failure::Panic(m)) => assert_eq!(m, "boom 7"),
+            other => panic!("{other:?}"),
+        }
+        let r: Result<u8, Failure> = guarded(|| Err(PcamError::Cancelled.into()));
+        assert!(matches!(r, Err(Failure::Pcam(PcamError::Cancelled))));
+    }
+}

@@ -88,8 +88,9 @@ pub(crate) fn register_with(
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
 ///   safetensors weights (loaded on every call: prefer a Model for repeated use).
 ///
-/// The computation releases the GIL. Errors: :class:`PcamError` subclasses; TypeError for a wrong
-/// dtype or argument type, ValueError for a wrong shape.
+/// The computation releases the GIL (a Ctrl-C during it is raised when it returns). Errors:
+/// :class:`PcamError` subclasses; TypeError for a wrong dtype or argument type, ValueError for a
+/// wrong shape.
 #[pyfunction]
 #[pyo3(signature = (source, target, *, voxel=None, num_points=4096, map=None, threshold=None,
                     top_n=None, refine=None, icp_distance=None, fitness_distance=None,

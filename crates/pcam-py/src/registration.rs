@@ -383,7 +383,7 @@ impl PyRegistration {
     }
 
     /// :meth:`to_dict` as JSON text (``indent`` as in :func:`json.dumps`).
-    #[pyo3(signature = (indent = Some(2)))]
+    #[pyo3(signature = (indent = Some(2)), text_signature = "($self, /, indent=2)")]
     fn to_json(&self, py: Python<'_>, indent: Option<usize>) -> PyResult<String> {
         let json = py.import("json")?;
         let kwargs = PyDict::new(py);

@@ -181,3 +181,78 @@ impl Settings {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw() -> RawOptions<'static> {
+        RawOptions {
+            voxel: None,
+            num_points: 4096,
+            map: None,
+            threshold: None,
+            top_n: None,
+            refine: None,
+            icp_distance: None,
+            fitness_distance: None,
+            safeguard: None,
+            center: false,
+            seed: 0,
+            max_points: 50_000_000,
+        }
+    }
+
+    fn option_name(r: &RawOptions<'_>) -> &'static str {
+        match Settings::from_raw(r) {
+            Err(PcamError::InvalidOption { name, .. }) => name,
+            other => panic!("expected InvalidOption, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn defaults_match_register_options_defaults() {
+        let s = Settings::from_raw(&raw()).unwrap();
+        let o = s.register_options(&[[0.0; 3], [1.0, 0.0, 0.0]]);
+        let d = RegisterOptions::default();
+        assert_eq!(o.num_points, d.num_points);
+        assert_eq!(o.max_input_points, d.max_input_points);
+        assert_eq!(o.refinement, Refinement::None);
+        assert_eq!((o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed), (None, None, None, None, false, 0));
+    }
+
+    #[test]
+    fn icp_distance_rule_is_the_commands() {
+        let target = [[0.0; 3], [3.0, 4.0, 0.0]];
+        let r = RawOptions { refine: Some("icp-plane"), ..raw() };
+        let s = Settings::from_raw(&r).unwrap();
+        let (d, rule) = s.icp_distance_for(&target);
+        assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
+        assert!(matches!(
+            s.register_options(&target).refinement,
+            Refinement::Icp { method: IcpMethod::PointToPlane, .. }
+        ));
+        let s = Settings::from_raw(&RawOptions { voxel: Some(0.1), refine: Some("icp"), ..raw() }).unwrap();
+        assert_eq!(s.icp_for(&target), Some((0.2, "2·voxel")));
+        let s = Settings::from_raw(&RawOptions { icp_distance: Some(0.6), ..raw() }).unwrap();
+        assert!(s.unused_icp_distance());
+        assert_eq!(s.icp_for(&target), None);
+    }
+
+    #[test]
+    fn invalid_options_are_named() {
+        assert_eq!(option_name(&RawOptions { voxel: Some(0.0), ..raw() }), "voxel");
+        assert_eq!(option_name(&RawOptions { map: Some("dense"), ..raw() }), "map");
+        assert_eq!(option_name(&RawOptions { refine: Some("x"), ..raw() }), "refine");
+        assert_eq!(option_name(&RawOptions { top_n: Some(0), ..raw() }), "top_n");
+        assert_eq!(option_name(&RawOptions { num_points: -3, ..raw() }), "num_points");
+        assert_eq!(option_name(&RawOptions { seed: -1, ..raw() }), "seed");
+        assert_eq!(option_name(&RawOptions { seed: 1 << 64, ..raw() }), "seed");
+        assert_eq!(option_name(&RawOptions { max_points: 0, ..raw() }), "max_points");
+        assert_eq!(option_name(&RawOptions { safeguard: Some(f64::NAN), ..raw() }), "safeguard");
+        assert_eq!(option_name(&RawOptions { threshold: Some(f64::INFINITY), ..raw() }), "threshold");
+        let s = Settings::from_raw(&RawOptions { map: Some(" Sparse "), seed: (1 << 64) - 1, ..raw() }).unwrap();
+        assert_eq!(s.map, Some(MatchMap::Sparse));
+        assert_eq!(s.seed, u64::MAX);
+    }
+}

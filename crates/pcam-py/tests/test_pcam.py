@@ -631,7 +631,7 @@ def test_python_m_pcam_register(model, model_file, tmp_path):
     assert_records_close(record, expected, tol=0)
     assert record["source"] == str(SOURCE) and record["options"]["config"] is None
     # --format txt prints the matrix; errors exit 1 with a message.
-    txt = subprocess.run(cmd[:6] + ["--model", str(model_file), "--num-points", "64", "--format", "txt"],
+    txt = subprocess.run(cmd[:6] + ["--model", str(model_file), "--num-points", "64", "--format", "txt", "--threads", "1"],
                          capture_output=True, text=True, timeout=300)
     assert txt.returncode == 0, txt.stderr
     rows = [list(map(float, line.split())) for line in txt.stdout.splitlines()]

@@ -1,22 +1,55 @@
 """Type stubs of the extension module ``pcam._pcam`` (re-exported by ``pcam``)."""
 
 import os
-from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union, overload
+from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union, final, overload
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
+__all__ = [
+    "__version__",
+    "CONVENTION",
+    "NUM_NEIGHBORS",
+    "PcamError",
+    "FileReadError",
+    "MalformedFileError",
+    "UnsupportedFormatError",
+    "EmptyCloudError",
+    "TooFewPointsError",
+    "NonFiniteCoordinateError",
+    "DegenerateGeometryError",
+    "NoConfidentMatchesError",
+    "InvalidWeightsError",
+    "SafetensorsError",
+    "InvalidOptionError",
+    "TooManyPointsError",
+    "OnnxError",
+    "CancelledError",
+    "InternalError",
+    "Model",
+    "Registration",
+    "register",
+    "register_many",
+    "read_point_cloud",
+    "evaluate",
+    "has_bundled_model",
+    "_synthetic_model_bytes",
+    "_panic_for_test",
+    "_core_error_for_test",
+    "_EXCEPTION_NAMES",
+    "_CORE_VARIANTS",
+]
 CONVENTION: str
 NUM_NEIGHBORS: int
 
-PathLike = Union[str, "os.PathLike[str]"]
+_PathLike = Union[str, "os.PathLike[str]"]
 #: An (N, 3) float32 / float64 array (any layout), an array-like numpy converts to one, or a path.
-CloudLike = Union[npt.ArrayLike, PathLike]
-MapName = Literal["soft", "sparse"]
-RefineName = Literal["none", "icp", "icp-plane", "opt"]
-ModelLike = Union["Model", PathLike, None]
-MatrixLike = Union[npt.ArrayLike, "Registration"]
+_CloudLike = Union[npt.ArrayLike, _PathLike]
+_MapName = Literal["soft", "sparse"]
+_RefineName = Literal["none", "icp", "icp-plane", "opt"]
+_ModelLike = Union["Model", _PathLike, None]
+_MatrixLike = Union[npt.ArrayLike, "Registration"]
 
 class PcamError(Exception):
     """Base class of every error raised by pcam's computations."""
@@ -74,17 +107,17 @@ class OnnxError(PcamError, RuntimeError): ...
 class CancelledError(PcamError): ...
 class InternalError(PcamError, RuntimeError): ...
 
-class PointCounts(TypedDict):
+class _PointCounts(TypedDict):
     input: int
     voxelized: int
     sampled: int
 
-class PairMetrics(TypedDict):
+class _PairMetrics(TypedDict):
     re: float
     te: float
     success: bool
 
-class Evaluation(TypedDict):
+class _Evaluation(TypedDict):
     recall: float
     re_all: float
     te_all: float
@@ -94,8 +127,9 @@ class Evaluation(TypedDict):
     num_success: int
     rot_threshold: float
     trans_threshold: float
-    pairs: List[PairMetrics]
+    pairs: List[_PairMetrics]
 
+@final
 class Registration:
     """The result of :func:`register` (transforms are ``target_from_source``)."""
 
@@ -132,15 +166,15 @@ class Registration:
     @property
     def num_confident(self) -> int: ...
     @property
-    def map(self) -> MapName: ...
+    def map(self) -> _MapName: ...
     @property
-    def refinement(self) -> RefineName: ...
+    def refinement(self) -> _RefineName: ...
     @property
     def planar_warning(self) -> bool: ...
     @property
-    def source_counts(self) -> PointCounts: ...
+    def source_counts(self) -> _PointCounts: ...
     @property
-    def target_counts(self) -> PointCounts: ...
+    def target_counts(self) -> _PointCounts: ...
     @property
     def model_name(self) -> str: ...
     @property
@@ -148,11 +182,12 @@ class Registration:
     def to_dict(self) -> Dict[str, Any]: ...
     def to_json(self, indent: Optional[int] = 2) -> str: ...
 
+@final
 class Model:
     """A PCAM network loaded from safetensors weights; immutable and thread-safe."""
 
     @staticmethod
-    def load(path: PathLike) -> "Model": ...
+    def load(path: _PathLike) -> "Model": ...
     @staticmethod
     def from_bytes(data: bytes, name: str = "<bytes>") -> "Model": ...
     @staticmethod
@@ -160,7 +195,7 @@ class Model:
     @property
     def name(self) -> str: ...
     @property
-    def default_map(self) -> MapName: ...
+    def default_map(self) -> _MapName: ...
     @property
     def metadata(self) -> Dict[str, str]: ...
     @property
@@ -169,15 +204,15 @@ class Model:
     def origin(self) -> str: ...
     def register(
         self,
-        source: CloudLike,
-        target: CloudLike,
+        source: _CloudLike,
+        target: _CloudLike,
         *,
         voxel: Optional[float] = None,
         num_points: int = 4096,
-        map: Optional[MapName] = None,
+        map: Optional[_MapName] = None,
         threshold: Optional[float] = None,
         top_n: Optional[int] = None,
-        refine: Optional[RefineName] = None,
+        refine: Optional[_RefineName] = None,
         icp_distance: Optional[float] = None,
         fitness_distance: Optional[float] = None,
         safeguard: Optional[float] = None,
@@ -187,72 +222,75 @@ class Model:
     ) -> Registration: ...
 
 def register(
-    source: CloudLike,
-    target: CloudLike,
+    source: _CloudLike,
+    target: _CloudLike,
     *,
     voxel: Optional[float] = None,
     num_points: int = 4096,
-    map: Optional[MapName] = None,
+    map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
-    refine: Optional[RefineName] = None,
+    refine: Optional[_RefineName] = None,
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
     center: bool = False,
     seed: int = 0,
     max_points: int = 50_000_000,
-    model: ModelLike = None,
+    model: _ModelLike = None,
 ) -> Registration: ...
 @overload
 def register_many(
-    pairs: Sequence[Tuple[CloudLike, CloudLike]],
+    pairs: Sequence[Tuple[_CloudLike, _CloudLike]],
     *,
     threads: Optional[int] = None,
     return_exceptions: Literal[False] = False,
     voxel: Optional[float] = None,
     num_points: int = 4096,
-    map: Optional[MapName] = None,
+    map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
-    refine: Optional[RefineName] = None,
+    refine: Optional[_RefineName] = None,
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
     center: bool = False,
     seed: int = 0,
     max_points: int = 50_000_000,
-    model: ModelLike = None,
+    model: _ModelLike = None,
 ) -> List[Registration]: ...
 @overload
 def register_many(
-    pairs: Sequence[Tuple[CloudLike, CloudLike]],
+    pairs: Sequence[Tuple[_CloudLike, _CloudLike]],
     *,
     threads: Optional[int] = None,
     return_exceptions: bool,
     voxel: Optional[float] = None,
     num_points: int = 4096,
-    map: Optional[MapName] = None,
+    map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
-    refine: Optional[RefineName] = None,
+    refine: Optional[_RefineName] = None,
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
     center: bool = False,
     seed: int = 0,
     max_points: int = 50_000_000,
-    model: ModelLike = None,
+    model: _ModelLike = None,
 ) -> List[Union[Registration, PcamError]]: ...
-def read_point_cloud(path: PathLike) -> npt.NDArray[np.float64]: ...
+def read_point_cloud(path: _PathLike) -> npt.NDArray[np.float64]: ...
 def evaluate(
-    estimated: Union[MatrixLike, Sequence[MatrixLike]],
+    estimated: Union[_MatrixLike, Sequence[_MatrixLike]],
     ground_truth: Union[npt.ArrayLike, Sequence[npt.ArrayLike]],
     rot_threshold: float = 15.0,
     trans_threshold: float = 0.3,
-) -> Evaluation: ...
+) -> _Evaluation: ...
 def has_bundled_model() -> bool: ...
 def _synthetic_model_bytes(seed: int) -> bytes: ...
 def _panic_for_test(message: str) -> None: ...
 
 _EXCEPTION_NAMES: List[str]
+_CORE_VARIANTS: List[str]
+
+def _core_error_for_test(variant: str) -> Tuple[PcamError, str]: ...

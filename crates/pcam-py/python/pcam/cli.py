@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import decimal
 import json
+import math
 import os
 import sys
 import tempfile
@@ -141,6 +142,10 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
 
 def format_number(v: float) -> str:
     """The Rust command's number format: shortest round-trip, scientific when tiny or huge."""
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
     if v == 0:
         return "0"
     if 1e-4 <= abs(v) < 1e15:
@@ -148,7 +153,7 @@ def format_number(v: float) -> str:
         return text[:-2] if text.endswith(".0") else text
     sign, digits, exp = decimal.Decimal(repr(float(v))).as_tuple()
     mantissa = "".join(map(str, digits)).rstrip("0") or "0"
-    e = exp + len(digits) - 1
+    e = int(exp) + len(digits) - 1
     body = mantissa[0] + ("." + mantissa[1:] if len(mantissa) > 1 else "")
     return f"{'-' if sign else ''}{body}e{e}"
 

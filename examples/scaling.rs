@@ -1,0 +1,29 @@
+//! One full registration (kNN, network, confidence, Procrustes; no refinement) of the demo pair
+//! at N = M = the given size, with synthetic weights (the cost does not depend on their values).
+//! Prints the stage breakdown; run under `/usr/bin/time -v` for the peak RSS:
+//! `cargo run --release --example scaling -- 4096 [repeats]`.
+use pcam_core::weights::Weights;
+use pcam_core::{Model, RegisterOptions};
+use std::time::Instant;
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let n: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(4096);
+    let repeats: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(1);
+    let dir = pcam_suite::repo_root().join("data/demo");
+    let source = pcam_core::io::read_point_cloud(&dir.join("bun000.ply")).expect("demo source");
+    let target = pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).expect("demo target");
+    let model = Model::from_weights(&Weights::synthetic(1234));
+    let opts = RegisterOptions { num_points: n, ..RegisterOptions::default() };
+    let mut totals = Vec::new();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        let r = model.register(&source, &target, &opts).expect("registration");
+        let total = t.elapsed().as_secs_f64();
+        totals.push(total);
+        let stages: Vec<String> = r.timings.iter().map(|(s, t)| format!("{s} {:.0} ms", t * 1e3)).collect();
+        println!("N = M = {}: total {:.3} s ({})", r.source_counts.sampled, total, stages.join(", "));
+    }
+    totals.sort_by(f64::total_cmp);
+    println!("median {:.3} s over {} run(s), {} threads", totals[totals.len() / 2], repeats, rayon::current_num_threads());
+}
