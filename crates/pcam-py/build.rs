@@ -13,7 +13,9 @@ fn main() {
     println!("cargo::rustc-check-cfg=cfg(bundled_model)");
     println!("cargo::rerun-if-changed=build.rs");
     println!("cargo::rerun-if-env-changed=PCAM_PY_MODEL_FILE");
-    let manifest = PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
+    let manifest = PathBuf::from(
+        std::env::var_os("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"),
+    );
     let models_dir = manifest.join("..").join("..").join("models");
     let model = match std::env::var_os("PCAM_PY_MODEL_FILE") {
         Some(v) if v.is_empty() => return,

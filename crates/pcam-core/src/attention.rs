@@ -107,9 +107,15 @@ fn attend(
         let i0 = blk * ROW_BLOCK;
         let s = &mut s[..rows * nb];
         matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
-        softmax_rows(s, lse_blk, nb);
+        let mut inv_sum = [0.0f32; ROW_BLOCK];
+        softmax_rows(s, lse_blk, &mut inv_sum[..rows], nb);
         if let Some(x_blk) = x_blk {
             matmul_a_b(x_blk, s, b_raw, rows, c, nb);
+            for (row, &inv) in x_blk.chunks_exact_mut(c).zip(&inv_sum) {
+                for v in row.iter_mut() {
+                    *v *= inv;
+                }
+            }
         }
     };
     if exchange {
@@ -129,40 +135,39 @@ fn attend(
     }
 }
 
-/// Row-wise `S ← softmax(S / s)` in place, with `lse[r] = log Σ_j exp(S_rj / s)`.
+/// Row-wise `S ← exp(S / s − max_j S / s)` in place, with `lse[r] = log Σ_j exp(S_rj / s)` and
+/// `inv_sum[r]` the reciprocal row sum (the exchange is normalised after its GEMM).
 #[inline(always)]
-fn softmax_rows_body(s: &mut [f32], lse: &mut [f32], m: usize) {
+fn softmax_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize) {
     for (r, srow) in s.chunks_exact_mut(m).enumerate() {
+        // Division by a positive constant is monotonic, also after rounding: max(S)/s = max(S/s).
         let mut max = f32::NEG_INFINITY;
-        for v in srow.iter_mut() {
-            *v /= TEMPERATURE;
-            max = if *v > max { *v } else { max };
+        for &v in srow.iter() {
+            max = if v > max { v } else { max };
         }
+        let max = max / TEMPERATURE;
         // Sixteen partial sums: vectorisable and more accurate than one running sum.
         let mut acc = [0.0f32; 16];
         let mut chunks = srow.chunks_exact_mut(16);
         for c in &mut chunks {
             for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
-                let e = crate::simd::exp(*v - max);
+                let e = crate::simd::exp(*v / TEMPERATURE - max);
                 *v = e;
                 *a += e;
             }
         }
         let mut sum = 0.0f32;
         for v in chunks.into_remainder() {
-            let e = crate::simd::exp(*v - max);
+            let e = crate::simd::exp(*v / TEMPERATURE - max);
             *v = e;
             sum += e;
         }
         sum += acc.iter().sum::<f32>();
         lse[r] = max + sum.ln();
-        let inv = 1.0 / sum;
-        for v in srow.iter_mut() {
-            *v *= inv;
-        }
+        inv_sum[r] = 1.0 / sum;
     }
 }
-crate::simd::dispatch!(softmax_rows, softmax_rows_body, (s: &mut [f32], lse: &mut [f32], m: usize));
+crate::simd::dispatch!(softmax_rows, softmax_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
 
 /// One soft match: `Σ_j exp(Λ_j) q_j / max(Σ_j exp(Λ_j), 1e-12)` with `Λ_j = t_j / s − lse`,
 /// unstabilised as in the released code.

@@ -46,13 +46,19 @@ pub fn shape_text(shape: &[usize]) -> String {
         [n] => format!("({n},)"),
         _ => format!(
             "({})",
-            shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     }
 }
 
 fn dtype_text(dt: &Bound<'_, PyArrayDescr>) -> String {
-    dt.str().map(|s| s.to_string()).unwrap_or_else(|_| "?".into())
+    dt.str()
+        .map(|s| s.to_string())
+        .unwrap_or_else(|_| "?".into())
 }
 
 /// The numpy array of `obj`: itself when it is one, else `numpy.asarray(obj, dtype=float64)`.
@@ -106,7 +112,11 @@ pub fn points_from_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<Poi
     };
     let points = if itemsize == 8 {
         let a = arr.cast::<PyArray2<f64>>()?.readonly();
-        a.as_array().rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
+        a.as_array()
+            .rows()
+            .into_iter()
+            .map(|r| [r[0], r[1], r[2]])
+            .collect()
     } else {
         let a = arr.cast::<PyArray2<f32>>()?.readonly();
         a.as_array()
@@ -143,7 +153,10 @@ pub fn matrix_from_obj(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[[f64; 4]
 }
 
 /// The two items of a (source, target) pair.
-pub fn pair_items<'py>(obj: &Bound<'py, PyAny>, index: usize) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+pub fn pair_items<'py>(
+    obj: &Bound<'py, PyAny>,
+    index: usize,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let bad = || {
         PyTypeError::new_err(format!(
             "pairs[{index}] must be a (source, target) pair, got {}",

@@ -8,8 +8,8 @@
 use std::any::Any;
 
 use pcam_core::PcamError;
-use pyo3::exceptions::{PyException, PyOSError, PyRuntimeError, PyValueError};
 use pyo3::IntoPyObjectExt;
+use pyo3::exceptions::{PyException, PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
 use pyo3::types::{PyDict, PyTuple, PyType};
@@ -228,15 +228,23 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
     let msg = e.to_string();
     macro_rules! v {
         ($x:expr) => {
-            ($x).into_bound_py_any(py).unwrap_or_else(|_| py.None().into_bound(py))
+            ($x).into_bound_py_any(py)
+                .unwrap_or_else(|_| py.None().into_bound(py))
         };
     }
     let (kind, attrs): (Kind, Attrs<'_>) = match e {
         PcamError::Io { path, source } => (
             Kind::FileRead,
-            vec![("path", v!(path.display().to_string())), ("errno", v!(source.raw_os_error()))],
+            vec![
+                ("path", v!(path.display().to_string())),
+                ("errno", v!(source.raw_os_error())),
+            ],
         ),
-        PcamError::MalformedFile { path, format, reason } => (
+        PcamError::MalformedFile {
+            path,
+            format,
+            reason,
+        } => (
             Kind::MalformedFile,
             vec![
                 ("path", v!(path.display().to_string())),
@@ -246,7 +254,10 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
         ),
         PcamError::UnsupportedFormat { path, reason } => (
             Kind::UnsupportedFormat,
-            vec![("path", v!(path.display().to_string())), ("reason", v!(reason.as_str()))],
+            vec![
+                ("path", v!(path.display().to_string())),
+                ("reason", v!(reason.as_str())),
+            ],
         ),
         PcamError::EmptyCloud { which } => (Kind::EmptyCloud, vec![("which", v!(*which))]),
         PcamError::TooFewPoints {
@@ -265,20 +276,36 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
             Kind::NonFiniteCoordinate,
             vec![("which", v!(*which)), ("index", v!(*index))],
         ),
-        PcamError::DegenerateGeometry { reason } => {
-            (Kind::DegenerateGeometry, vec![("reason", v!(reason.as_str()))])
-        }
+        PcamError::DegenerateGeometry { reason } => (
+            Kind::DegenerateGeometry,
+            vec![("reason", v!(reason.as_str()))],
+        ),
         PcamError::NoConfidentMatches { threshold, top_n } => (
             Kind::NoConfidentMatches,
-            vec![("threshold", v!(threshold.map(f64::from))), ("top_n", v!(*top_n))],
+            vec![
+                ("threshold", v!(threshold.map(f64::from))),
+                ("top_n", v!(*top_n)),
+            ],
         ),
-        PcamError::InvalidWeights { source_name, reason } => (
+        PcamError::InvalidWeights {
+            source_name,
+            reason,
+        } => (
             Kind::InvalidWeights,
-            vec![("source_name", v!(source_name.as_str())), ("reason", v!(reason.as_str()))],
+            vec![
+                ("source_name", v!(source_name.as_str())),
+                ("reason", v!(reason.as_str())),
+            ],
         ),
-        PcamError::Safetensors { source_name, reason } => (
+        PcamError::Safetensors {
+            source_name,
+            reason,
+        } => (
             Kind::Safetensors,
-            vec![("source_name", v!(source_name.as_str())), ("reason", v!(reason.as_str()))],
+            vec![
+                ("source_name", v!(source_name.as_str())),
+                ("reason", v!(reason.as_str())),
+            ],
         ),
         PcamError::InvalidOption { name, reason } => (
             Kind::InvalidOption,

@@ -87,7 +87,10 @@ pub fn evaluate<'py>(
     rot_threshold: f64,
     trans_threshold: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    for (name, v) in [("rot_threshold", rot_threshold), ("trans_threshold", trans_threshold)] {
+    for (name, v) in [
+        ("rot_threshold", rot_threshold),
+        ("trans_threshold", trans_threshold),
+    ] {
         if !(v > 0.0 && v.is_finite()) {
             return Err(to_pyerr(
                 py,

@@ -148,21 +148,24 @@ fn run_many(
     threads: usize,
 ) -> (Vec<Result<Outcome, Failure>>, Option<PyErr>) {
     let cancel = AtomicBool::new(false);
-    let mut results: Vec<Option<Result<Outcome, Failure>>> = (0..jobs.len()).map(|_| None).collect();
+    let mut results: Vec<Option<Result<Outcome, Failure>>> =
+        (0..jobs.len()).map(|_| None).collect();
     let mut interrupt: Option<PyErr> = None;
     let (tx, rx) = mpsc::channel::<(usize, Result<Outcome, Failure>)>();
     std::thread::scope(|scope| {
         let cancel = &cancel;
         scope.spawn(move || {
             let work = move || {
-                jobs.par_iter().enumerate().for_each_with(tx, |tx, (i, (src, tgt))| {
-                    let r = if cancel.load(Ordering::Relaxed) {
-                        Err(Failure::Pcam(PcamError::Cancelled))
-                    } else {
-                        guarded(|| Ok(run_pair(model, settings, src, tgt, threads)?))
-                    };
-                    let _ = tx.send((i, r));
-                });
+                jobs.par_iter()
+                    .enumerate()
+                    .for_each_with(tx, |tx, (i, (src, tgt))| {
+                        let r = if cancel.load(Ordering::Relaxed) {
+                            Err(Failure::Pcam(PcamError::Cancelled))
+                        } else {
+                            guarded(|| Ok(run_pair(model, settings, src, tgt, threads)?))
+                        };
+                        let _ = tx.send((i, r));
+                    });
             };
             let run = || match pool {
                 Some(p) => p.install(work),
@@ -192,7 +195,13 @@ fn run_many(
     });
     let results = results
         .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err(Failure::Panic("a register_many worker stopped early".into()))))
+        .map(|r| {
+            r.unwrap_or_else(|| {
+                Err(Failure::Panic(
+                    "a register_many worker stopped early".into(),
+                ))
+            })
+        })
         .collect();
     (results, interrupt)
 }
@@ -297,7 +306,8 @@ fn register_many<'py>(
         ));
     }
     let model = resolve_model(py, model)?;
-    let (results, interrupt) = py.detach(|| run_many(&model, &settings, &jobs, pool.as_ref(), nthreads));
+    let (results, interrupt) =
+        py.detach(|| run_many(&model, &settings, &jobs, pool.as_ref(), nthreads));
     drop(pool);
     if let Some(e) = interrupt {
         return Err(e);
@@ -334,6 +344,38 @@ fn read_point_cloud(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyArray
     Ok(arr.into_pyarray(py))
 }
 
+/// Write an (N, 3) array as a point-cloud file, atomically, in the format of the extension:
+/// .ply (binary little-endian float32 x y z), .xyz / .txt (one ``x y z`` line per point, exact
+/// shortest decimals) or .npy (float64). Raises UnsupportedFormatError for another extension.
+#[pyfunction]
+fn write_point_cloud(py: Python<'_>, path: PathBuf, points: &Bound<'_, PyAny>) -> PyResult<()> {
+    let pts = convert::points_from_array(points, "points")?;
+    py.detach(|| {
+        guarded(|| {
+            let ext = path
+                .extension()
+                .map(|e| e.to_string_lossy().to_ascii_lowercase())
+                .unwrap_or_default();
+            match ext.as_str() {
+                "ply" => pcam_core::io::write_ply(&path, &pts)?,
+                "xyz" | "txt" => pcam_core::io::write_xyz(&path, &pts)?,
+                "npy" => pcam_core::io::write_npy(&path, &pts)?,
+                _ => {
+                    return Err(PcamError::UnsupportedFormat {
+                        path: path.clone(),
+                        reason: format!(
+                            "cannot write '.{ext}' files (use .ply, .xyz, .txt or .npy)"
+                        ),
+                    }
+                    .into());
+                }
+            }
+            Ok(())
+        })
+    })
+    .map_err(|f| f.to_pyerr(py))
+}
+
 /// Panics inside the same guard as every computation (tests that a panic becomes InternalError).
 #[pyfunction]
 fn _panic_for_test(py: Python<'_>, message: String) -> PyResult<()> {
@@ -361,6 +403,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(register, m)?)?;
     m.add_function(wrap_pyfunction!(register_many, m)?)?;
     m.add_function(wrap_pyfunction!(read_point_cloud, m)?)?;
+    m.add_function(wrap_pyfunction!(write_point_cloud, m)?)?;
     m.add_function(wrap_pyfunction!(eval::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(model::has_bundled_model, m)?)?;
     m.add_function(wrap_pyfunction!(model::_synthetic_model_bytes, m)?)?;

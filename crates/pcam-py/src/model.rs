@@ -34,7 +34,10 @@ pub struct ModelInner {
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 impl ModelInner {
@@ -82,7 +85,15 @@ fn default_model(py: Python<'_>) -> PyResult<Arc<ModelInner>> {
         ));
     };
     let loaded = py
-        .detach(|| guarded(|| Ok(ModelInner::from_bytes(bytes, BUNDLED_NAME, "embedded".into())?)))
+        .detach(|| {
+            guarded(|| {
+                Ok(ModelInner::from_bytes(
+                    bytes,
+                    BUNDLED_NAME,
+                    "embedded".into(),
+                )?)
+            })
+        })
         .map_err(|f| f.to_pyerr(py))?;
     Ok(DEFAULT_MODEL.get_or_init(|| Arc::new(loaded)).clone())
 }
@@ -108,7 +119,9 @@ impl PyModel {
         let inner = py
             .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
             .map_err(|f| f.to_pyerr(py))?;
-        Ok(PyModel { inner: Arc::new(inner) })
+        Ok(PyModel {
+            inner: Arc::new(inner),
+        })
     }
 
     /// Load safetensors weights from memory; ``name`` is used in messages and as the model's
@@ -120,7 +133,9 @@ impl PyModel {
         let inner = py
             .detach(|| guarded(|| Ok(ModelInner::from_bytes(&data, &name, "bytes".into())?)))
             .map_err(|f| f.to_pyerr(py))?;
-        Ok(PyModel { inner: Arc::new(inner) })
+        Ok(PyModel {
+            inner: Arc::new(inner),
+        })
     }
 
     /// The model bundled at build time (``models/pcam-default.safetensors``).
@@ -219,7 +234,10 @@ impl PyModel {
 }
 
 /// The model of a `model=` argument: None (the bundled model), a Model, or a path.
-pub fn resolve_model(py: Python<'_>, model: Option<&Bound<'_, PyAny>>) -> PyResult<Arc<ModelInner>> {
+pub fn resolve_model(
+    py: Python<'_>,
+    model: Option<&Bound<'_, PyAny>>,
+) -> PyResult<Arc<ModelInner>> {
     match model {
         None => default_model(py),
         Some(m) if m.is_none() => default_model(py),

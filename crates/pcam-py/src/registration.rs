@@ -38,7 +38,11 @@ pub struct Outcome {
     pub context: RecordContext,
 }
 
-fn read<'a>(cloud: &'a Cloud, stage: &str, timings: &mut Vec<(String, f64)>) -> Result<Cow<'a, [Point3]>, PcamError> {
+fn read<'a>(
+    cloud: &'a Cloud,
+    stage: &str,
+    timings: &mut Vec<(String, f64)>,
+) -> Result<Cow<'a, [Point3]>, PcamError> {
     match cloud {
         Cloud::Points(p) => Ok(Cow::Borrowed(p.as_slice())),
         Cloud::Path(path) => {
@@ -389,7 +393,8 @@ impl PyRegistration {
         let kwargs = PyDict::new(py);
         kwargs.set_item("indent", indent)?;
         kwargs.set_item("ensure_ascii", false)?;
-        json.call_method("dumps", (self.to_dict(py)?,), Some(&kwargs))?.extract()
+        json.call_method("dumps", (self.to_dict(py)?,), Some(&kwargs))?
+            .extract()
     }
 
     fn __repr__(&self) -> String {

@@ -2,7 +2,7 @@
 //! them, and their translation into [`RegisterOptions`].
 
 use pcam_core::refine::IcpMethod;
-use pcam_core::{MatchMap, PcamError, Point3, RegisterOptions, Refinement};
+use pcam_core::{MatchMap, PcamError, Point3, Refinement, RegisterOptions};
 
 /// `refine=`: none, icp, icp-plane or opt.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -32,7 +32,9 @@ impl Refine {
             "opt" => Ok(Refine::Opt),
             other => Err(PcamError::InvalidOption {
                 name: "refine",
-                reason: format!("unknown method '{other}' (expected None, 'icp', 'icp-plane' or 'opt')"),
+                reason: format!(
+                    "unknown method '{other}' (expected None, 'icp', 'icp-plane' or 'opt')"
+                ),
             }),
         }
     }
@@ -82,9 +84,10 @@ impl Settings {
     pub fn from_raw(r: &RawOptions<'_>) -> Result<Self, PcamError> {
         let positive = |name: &'static str, v: Option<f64>| -> Result<Option<f64>, PcamError> {
             match v {
-                Some(x) if !(x > 0.0 && x.is_finite()) => {
-                    Err(invalid(name, format!("must be a positive finite number, got {x}")))
-                }
+                Some(x) if !(x > 0.0 && x.is_finite()) => Err(invalid(
+                    name,
+                    format!("must be a positive finite number, got {x}"),
+                )),
                 _ => Ok(v),
             }
         };
@@ -96,17 +99,30 @@ impl Settings {
         };
         let map = match r.map {
             None => None,
-            Some(m) => Some(m.trim().parse::<MatchMap>().map_err(|e| invalid("map", e))?),
+            Some(m) => Some(
+                m.trim()
+                    .parse::<MatchMap>()
+                    .map_err(|e| invalid("map", e))?,
+            ),
         };
-        let num_points = usize::try_from(r.num_points)
-            .map_err(|_| invalid("num_points", format!("must be >= 0 (0 keeps every point), got {}", r.num_points)))?;
+        let num_points = usize::try_from(r.num_points).map_err(|_| {
+            invalid(
+                "num_points",
+                format!("must be >= 0 (0 keeps every point), got {}", r.num_points),
+            )
+        })?;
         let top_n = match r.top_n {
             None => None,
-            Some(n) if n < 1 => return Err(invalid("top_n", format!("must be at least 1, got {n}"))),
+            Some(n) if n < 1 => {
+                return Err(invalid("top_n", format!("must be at least 1, got {n}")));
+            }
             Some(n) => Some(n as usize),
         };
         if r.max_points < 1 {
-            return Err(invalid("max_points", format!("must be at least 1, got {}", r.max_points)));
+            return Err(invalid(
+                "max_points",
+                format!("must be at least 1, got {}", r.max_points),
+            ));
         }
         let seed = u64::try_from(r.seed)
             .map_err(|_| invalid("seed", format!("must be in [0, 2**64), got {}", r.seed)))?;
@@ -218,40 +234,117 @@ mod tests {
         assert_eq!(o.num_points, d.num_points);
         assert_eq!(o.max_input_points, d.max_input_points);
         assert_eq!(o.refinement, Refinement::None);
-        assert_eq!((o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed), (None, None, None, None, false, 0));
+        assert_eq!(
+            (o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed),
+            (None, None, None, None, false, 0)
+        );
     }
 
     #[test]
     fn icp_distance_rule_is_the_commands() {
         let target = [[0.0; 3], [3.0, 4.0, 0.0]];
-        let r = RawOptions { refine: Some("icp-plane"), ..raw() };
+        let r = RawOptions {
+            refine: Some("icp-plane"),
+            ..raw()
+        };
         let s = Settings::from_raw(&r).unwrap();
         let (d, rule) = s.icp_distance_for(&target);
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
         assert!(matches!(
             s.register_options(&target).refinement,
-            Refinement::Icp { method: IcpMethod::PointToPlane, .. }
+            Refinement::Icp {
+                method: IcpMethod::PointToPlane,
+                ..
+            }
         ));
-        let s = Settings::from_raw(&RawOptions { voxel: Some(0.1), refine: Some("icp"), ..raw() }).unwrap();
+        let s = Settings::from_raw(&RawOptions {
+            voxel: Some(0.1),
+            refine: Some("icp"),
+            ..raw()
+        })
+        .unwrap();
         assert_eq!(s.icp_for(&target), Some((0.2, "2·voxel")));
-        let s = Settings::from_raw(&RawOptions { icp_distance: Some(0.6), ..raw() }).unwrap();
+        let s = Settings::from_raw(&RawOptions {
+            icp_distance: Some(0.6),
+            ..raw()
+        })
+        .unwrap();
         assert!(s.unused_icp_distance());
         assert_eq!(s.icp_for(&target), None);
     }
 
     #[test]
     fn invalid_options_are_named() {
-        assert_eq!(option_name(&RawOptions { voxel: Some(0.0), ..raw() }), "voxel");
-        assert_eq!(option_name(&RawOptions { map: Some("dense"), ..raw() }), "map");
-        assert_eq!(option_name(&RawOptions { refine: Some("x"), ..raw() }), "refine");
-        assert_eq!(option_name(&RawOptions { top_n: Some(0), ..raw() }), "top_n");
-        assert_eq!(option_name(&RawOptions { num_points: -3, ..raw() }), "num_points");
+        assert_eq!(
+            option_name(&RawOptions {
+                voxel: Some(0.0),
+                ..raw()
+            }),
+            "voxel"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                map: Some("dense"),
+                ..raw()
+            }),
+            "map"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                refine: Some("x"),
+                ..raw()
+            }),
+            "refine"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                top_n: Some(0),
+                ..raw()
+            }),
+            "top_n"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                num_points: -3,
+                ..raw()
+            }),
+            "num_points"
+        );
         assert_eq!(option_name(&RawOptions { seed: -1, ..raw() }), "seed");
-        assert_eq!(option_name(&RawOptions { seed: 1 << 64, ..raw() }), "seed");
-        assert_eq!(option_name(&RawOptions { max_points: 0, ..raw() }), "max_points");
-        assert_eq!(option_name(&RawOptions { safeguard: Some(f64::NAN), ..raw() }), "safeguard");
-        assert_eq!(option_name(&RawOptions { threshold: Some(f64::INFINITY), ..raw() }), "threshold");
-        let s = Settings::from_raw(&RawOptions { map: Some(" Sparse "), seed: (1 << 64) - 1, ..raw() }).unwrap();
+        assert_eq!(
+            option_name(&RawOptions {
+                seed: 1 << 64,
+                ..raw()
+            }),
+            "seed"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                max_points: 0,
+                ..raw()
+            }),
+            "max_points"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                safeguard: Some(f64::NAN),
+                ..raw()
+            }),
+            "safeguard"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                threshold: Some(f64::INFINITY),
+                ..raw()
+            }),
+            "threshold"
+        );
+        let s = Settings::from_raw(&RawOptions {
+            map: Some(" Sparse "),
+            seed: (1 << 64) - 1,
+            ..raw()
+        })
+        .unwrap();
         assert_eq!(s.map, Some(MatchMap::Sparse));
         assert_eq!(s.seed, u64::MAX);
     }

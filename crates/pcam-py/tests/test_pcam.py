@@ -43,6 +43,21 @@ def test_read_point_cloud_matches_an_independent_reader(source):
     assert np.array_equal(pcam.read_point_cloud(str(SOURCE)), source)
 
 
+def test_write_point_cloud_round_trips(tmp_path, source):
+    for ext, exact in ((".npy", True), (".xyz", True), (".ply", False)):
+        path = tmp_path / f"out{ext}"
+        pcam.write_point_cloud(path, source[:100])
+        back = pcam.read_point_cloud(path)
+        if exact:
+            assert np.array_equal(back, source[:100])
+        else:  # PLY is float32
+            assert np.array_equal(back, source[:100].astype(np.float32).astype(np.float64))
+    with pytest.raises(pcam.UnsupportedFormatError):
+        pcam.write_point_cloud(tmp_path / "out.foo", source[:10])
+    with pytest.raises(ValueError):
+        pcam.write_point_cloud(tmp_path / "out.npy", source[:, :2])
+
+
 def test_read_point_cloud_errors(tmp_path):
     with pytest.raises(pcam.FileReadError) as e:
         pcam.read_point_cloud(tmp_path / "missing.ply")
@@ -630,12 +645,19 @@ def test_python_m_pcam_register(model, model_file, tmp_path):
     expected = pcam.register(SOURCE, TARGET, num_points=NUM_POINTS, seed=0, model=model_file).to_dict()
     assert_records_close(record, expected, tol=0)
     assert record["source"] == str(SOURCE) and record["options"]["config"] is None
-    # --format txt prints the matrix; errors exit 1 with a message.
-    txt = subprocess.run(cmd[:6] + ["--model", str(model_file), "--num-points", "64", "--format", "txt", "--threads", "1"],
+    # --format txt prints the matrix, --transformed / --save-matches write files; errors exit 1.
+    txt = subprocess.run(cmd[:6] + ["--model", str(model_file), "--num-points", "64", "--format", "txt", "--threads", "1",
+                          "--transformed", str(tmp_path / "moved.npy"), "--save-matches", str(tmp_path / "m.tsv")],
                          capture_output=True, text=True, timeout=300)
     assert txt.returncode == 0, txt.stderr
     rows = [list(map(float, line.split())) for line in txt.stdout.splitlines()]
     assert len(rows) == 4 and rows[3] == [0.0, 0.0, 0.0, 1.0]
+    T = np.array(rows)
+    moved = np.load(tmp_path / "moved.npy")
+    src = pcam.read_point_cloud(SOURCE)
+    assert moved.shape == src.shape and np.allclose(moved, src @ T[:3, :3].T + T[:3, 3], atol=1e-12)
+    table = np.loadtxt(tmp_path / "m.tsv", skiprows=1)
+    assert table.shape == (64, 8) and np.isclose(table[:, 7].sum(), 1.0)
     bad = subprocess.run(cmd[:6] + ["--model", str(model_file), "--voxel", "-1"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 1 and "voxel" in bad.stderr
 

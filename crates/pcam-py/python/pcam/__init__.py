@@ -53,6 +53,7 @@ from ._pcam import (
     read_point_cloud,
     register,
     register_many,
+    write_point_cloud,
 )
 
 __all__ = [
@@ -82,4 +83,5 @@ __all__ = [
     "read_point_cloud",
     "register",
     "register_many",
+    "write_point_cloud",
 ]

@@ -32,6 +32,7 @@ __all__ = [
     "register",
     "register_many",
     "read_point_cloud",
+    "write_point_cloud",
     "evaluate",
     "has_bundled_model",
     "_synthetic_model_bytes",
@@ -280,6 +281,7 @@ def register_many(
     model: _ModelLike = None,
 ) -> List[Union[Registration, PcamError]]: ...
 def read_point_cloud(path: _PathLike) -> npt.NDArray[np.float64]: ...
+def write_point_cloud(path: _PathLike, points: npt.ArrayLike) -> None: ...
 def evaluate(
     estimated: Union[_MatrixLike, Sequence[_MatrixLike]],
     ground_truth: Union[npt.ArrayLike, Sequence[npt.ArrayLike]],

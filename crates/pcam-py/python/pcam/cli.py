@@ -15,7 +15,9 @@ import sys
 import tempfile
 from typing import Any, Dict, List, Optional, Sequence
 
-from . import PcamError, register, register_many
+import numpy as np
+
+from . import PcamError, read_point_cloud, register, register_many, write_point_cloud
 
 # The released configurations (spec §13), as in the Rust command's --config (pipeline.rs).
 _THREEDMATCH = {"voxel": 0.05, "num_points": 4096, "center": True}
@@ -79,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", metavar="FILE", help="write the result here, atomically")
     r.add_argument("--format", choices=["json", "txt"], default="json",
                    help="json: the full record; txt: the 4x4 matrix alone")
+    r.add_argument("--transformed", metavar="OUT",
+                   help="write the full source moved into the target frame (.ply, .xyz/.txt or .npy)")
+    r.add_argument("--save-matches", metavar="FILE",
+                   help="write the matches: source xyz, matched xyz, raw weight, normalised weight "
+                   "(.npy: N x 8 float64; anything else: TSV with a header)")
     r.add_argument("--model", metavar="PATH",
                    help="model weights (safetensors); default: env PCAM_MODEL, else the bundled model")
     r.add_argument("--config", choices=sorted(PRESETS), metavar="NAME",
@@ -179,17 +186,40 @@ def _write_atomic(path: str, text: str) -> None:
         raise
 
 
-def _check_output(path: str) -> None:
+def _check_output(path: str, what: str = "result") -> None:
     if os.path.isdir(path):
-        raise SystemExit(f"error: cannot write the result to {path}: is a directory")
+        raise SystemExit(f"error: cannot write the {what} to {path}: is a directory")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
-        raise SystemExit(f"error: cannot write the result to {path}: the folder {folder} does not exist")
+        raise SystemExit(f"error: cannot write the {what} to {path}: the folder {folder} does not exist")
+
+
+def _write_matches(path: str, reg: Any) -> None:
+    src, matched = reg.matches
+    table = np.column_stack([src, matched, reg.weights_raw.astype(np.float64), reg.weights])
+    if path.lower().endswith(".npy"):
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, table)
+        os.replace(tmp, path)
+    else:
+        header = "source_x\tsource_y\tsource_z\tmatched_x\tmatched_y\tmatched_z\tweight_raw\tweight\n"
+        rows = "".join("\t".join(repr(float(x)) for x in row) + "\n" for row in table)
+        _write_atomic(path, header + rows)
 
 
 def run_register(args: argparse.Namespace) -> int:
     if args.output:
         _check_output(args.output)
+    if args.transformed:
+        _check_output(args.transformed, "transformed cloud")
+        ext = os.path.splitext(args.transformed)[1].lower()
+        if ext not in (".ply", ".xyz", ".txt", ".npy"):
+            raise SystemExit(f"error: cannot write the transformed cloud to {args.transformed}: "
+                             f"unsupported extension '{ext}' (use .ply, .xyz, .txt or .npy)")
+    if args.save_matches:
+        _check_output(args.save_matches, "matches")
     opts = _options(args)
     model: Optional[str] = args.model or os.environ.get("PCAM_MODEL") or None
     if args.threads is not None:
@@ -204,6 +234,11 @@ def run_register(args: argparse.Namespace) -> int:
         text = matrix_text(record["target_from_source"])
     if args.output:
         _write_atomic(args.output, text)
+    if args.transformed:
+        points = read_point_cloud(args.source)
+        write_point_cloud(args.transformed, points @ reg.rotation.T + reg.translation)
+    if args.save_matches:
+        _write_matches(args.save_matches, reg)
     if not (args.output and args.quiet):
         sys.stdout.write(text)
     return 0
