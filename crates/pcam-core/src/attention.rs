@@ -2,7 +2,7 @@
 //! against the whole other cloud are formed, reduced and dropped, so memory grows with N + M and
 //! no N×M matrix is ever held.
 
-use crate::gemm::{matmul_a_b, matmul_a_bt};
+use crate::gemm::{matmul_a_b, matmul_a_bt, matmul_at_b_add};
 use rayon::prelude::*;
 
 /// The softmax temperature `s` of PCAM.
@@ -71,14 +71,11 @@ fn normalize_rows(e: &[f32], c: usize) -> Vec<f32> {
 pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> LayerAttention {
     let np = normalize_rows(e_p, c);
     let nq = normalize_rows(e_q, c);
-    let (row_lse, x_p) = attend(&np, &nq, e_q, c, exchange);
-    let exchanged = if exchange {
-        // Column log-softmax of S is the row log-softmax of Sᵀ: the same reduction with the roles
-        // of the clouds swapped.
-        let (_, x_q) = attend(&nq, &np, e_p, c, true);
-        Some((x_p.expect("requested"), x_q.expect("requested")))
+    let (row_lse, exchanged) = if exchange {
+        let (lse, x_p, x_q) = attend_both(&np, &nq, e_p, e_q, c);
+        (lse, Some((x_p, x_q)))
     } else {
-        None
+        (attend(&np, &nq, e_q, c, false).0, None)
     };
     LayerAttention {
         channels: c,
@@ -88,6 +85,166 @@ pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> La
         exchanged,
     }
 }
+
+/// Running column softmax state of one worker: per column the running max, the sum of
+/// `exp(S_ij − max_j)` and the exchange accumulator `Σ_i exp(S_ij − max_j) E_P[i]` (`M × C`).
+struct ColumnState {
+    max: Vec<f32>,
+    sum: Vec<f32>,
+    acc: Vec<f32>,
+}
+
+impl ColumnState {
+    fn new(m: usize, c: usize) -> Self {
+        ColumnState {
+            max: vec![f32::NEG_INFINITY; m],
+            sum: vec![0.0; m],
+            acc: vec![0.0; m * c],
+        }
+    }
+
+    /// Combine two partial column softmaxes (log-sum-exp merge).
+    fn merge(mut self, other: ColumnState, c: usize) -> Self {
+        for j in 0..self.max.len() {
+            let m = self.max[j].max(other.max[j]);
+            if m == f32::NEG_INFINITY {
+                continue;
+            }
+            let a = (self.max[j] - m).exp();
+            let b = (other.max[j] - m).exp();
+            self.max[j] = m;
+            self.sum[j] = self.sum[j] * a + other.sum[j] * b;
+            for (x, y) in self.acc[j * c..(j + 1) * c].iter_mut().zip(&other.acc[j * c..(j + 1) * c]) {
+                *x = *x * a + *y * b;
+            }
+        }
+        self
+    }
+}
+
+/// Both directions of one layer from one score tile per block of source rows: the row softmax
+/// gives `lse` and `X_P` directly; the column softmax is accumulated online (running max with
+/// rescaling), so `S` is formed once instead of twice. Returns `(lse, X_P, X_Q)`.
+fn attend_both(p_hat: &[f32], q_hat: &[f32], e_p: &[f32], e_q: &[f32], c: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let n = p_hat.len() / c;
+    let m = q_hat.len() / c;
+    let mut lse = vec![0.0f32; n];
+    let mut x_p = vec![0.0f32; n * c];
+    let tiles = n.div_ceil(ROW_BLOCK);
+    let workers = rayon::current_num_threads().clamp(1, tiles.max(1));
+    let tiles_per_worker = tiles.div_ceil(workers);
+    let rows_per_worker = tiles_per_worker * ROW_BLOCK;
+    let columns = lse
+        .par_chunks_mut(rows_per_worker)
+        .zip(x_p.par_chunks_mut(rows_per_worker * c))
+        .enumerate()
+        .map(|(w, (lse_w, x_w))| {
+            let mut state = ColumnState::new(m, c);
+            let mut s = vec![0.0f32; ROW_BLOCK * m];
+            let mut f = vec![0.0f32; ROW_BLOCK * m];
+            let mut tile_max = vec![0.0f32; m];
+            for (t, (lse_t, x_t)) in lse_w.chunks_mut(ROW_BLOCK).zip(x_w.chunks_mut(ROW_BLOCK * c)).enumerate() {
+                let rows = lse_t.len();
+                let i0 = w * rows_per_worker + t * ROW_BLOCK;
+                let s = &mut s[..rows * m];
+                let f = &mut f[..rows * m];
+                matmul_a_bt(s, &p_hat[i0 * c..(i0 + rows) * c], q_hat, rows, m, c);
+                column_tile(s, f, &mut tile_max, &mut state.max, &mut state.sum, &mut state.acc, c);
+                matmul_at_b_add(&mut state.acc, f, &e_p[i0 * c..(i0 + rows) * c], m, c, rows);
+                let mut inv_sum = [0.0f32; ROW_BLOCK];
+                softmax_scaled_rows(s, lse_t, &mut inv_sum[..rows], m);
+                matmul_a_b(x_t, s, e_q, rows, c, m);
+                for (row, &inv) in x_t.chunks_exact_mut(c).zip(&inv_sum) {
+                    for v in row.iter_mut() {
+                        *v *= inv;
+                    }
+                }
+            }
+            state
+        })
+        .reduce_with(|a, b| a.merge(b, c))
+        .unwrap_or_else(|| ColumnState::new(m, c));
+    let mut x_q = columns.acc;
+    for (row, &sum) in x_q.chunks_exact_mut(c).zip(&columns.sum) {
+        let inv = 1.0 / sum;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+    (lse, x_p, x_q)
+}
+
+/// One tile of the online column softmax: `S ← S / s`; per column the tile maximum raises the
+/// running maximum (rescaling the running sum and accumulator), and `F = exp(S − max)` is left in
+/// `f` for the accumulator's GEMM.
+#[inline(always)]
+fn column_tile_body(
+    s: &mut [f32],
+    f: &mut [f32],
+    tile_max: &mut [f32],
+    max: &mut [f32],
+    sum: &mut [f32],
+    acc: &mut [f32],
+    c: usize,
+) {
+    let m = max.len();
+    tile_max.fill(f32::NEG_INFINITY);
+    for srow in s.chunks_exact_mut(m) {
+        for (v, t) in srow.iter_mut().zip(tile_max.iter_mut()) {
+            *v /= TEMPERATURE;
+            *t = if *v > *t { *v } else { *t };
+        }
+    }
+    for j in 0..m {
+        let new_max = if tile_max[j] > max[j] { tile_max[j] } else { max[j] };
+        if new_max > max[j] {
+            let scale = crate::simd::exp(max[j] - new_max);
+            sum[j] *= scale;
+            for v in &mut acc[j * c..(j + 1) * c] {
+                *v *= scale;
+            }
+            max[j] = new_max;
+        }
+    }
+    for (srow, frow) in s.chunks_exact(m).zip(f.chunks_exact_mut(m)) {
+        for ((v, o), (mx, sm)) in srow.iter().zip(frow.iter_mut()).zip(max.iter().zip(sum.iter_mut())) {
+            let e = crate::simd::exp(*v - *mx);
+            *o = e;
+            *sm += e;
+        }
+    }
+}
+crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32], c: usize));
+
+/// [`softmax_rows`] on scores already divided by the temperature.
+#[inline(always)]
+fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize) {
+    for (r, srow) in s.chunks_exact_mut(m).enumerate() {
+        let mut max = f32::NEG_INFINITY;
+        for &v in srow.iter() {
+            max = if v > max { v } else { max };
+        }
+        let mut acc = [0.0f32; 16];
+        let mut chunks = srow.chunks_exact_mut(16);
+        for ch in &mut chunks {
+            for (a, v) in acc.iter_mut().zip(ch.iter_mut()) {
+                let e = crate::simd::exp(*v - max);
+                *v = e;
+                *a += e;
+            }
+        }
+        let mut sum = 0.0f32;
+        for v in chunks.into_remainder() {
+            let e = crate::simd::exp(*v - max);
+            *v = e;
+            sum += e;
+        }
+        sum += acc.iter().sum::<f32>();
+        lse[r] = max + sum.ln();
+        inv_sum[r] = 1.0 / sum;
+    }
+}
+crate::simd::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
 
 /// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s`, and optionally
 /// `x_i = Σ_j softmax_j(S_i·) · b_raw[j]`.

@@ -33,6 +33,21 @@ pub(crate) fn matmul_a_b(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, n: usi
     clear_upper_simd_state();
 }
 
+/// `dst (m×n) += aᵀ · b` with `a` stored row-major as (k×m) and `b` as (k×n).
+pub(crate) fn matmul_at_b_add(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, n: usize, k: usize) {
+    debug_assert_eq!(dst.len(), m * n);
+    debug_assert_eq!(a.len(), k * m);
+    debug_assert_eq!(b.len(), k * n);
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    let dst = MatMut::from_row_major_slice_mut(dst, m, n);
+    let a = MatRef::from_row_major_slice(a, k, m);
+    let b = MatRef::from_row_major_slice(b, k, n);
+    faer::linalg::matmul::matmul(dst, Accum::Add, a.transpose(), b, 1.0f32, Par::Seq);
+    clear_upper_simd_state();
+}
+
 /// faer's AVX-512 kernels return with the upper vector state dirty, which makes the SSE-encoded
 /// scalar maths that follows (libm `expf`) 20–100× slower. Clearing it costs nothing.
 #[inline]
@@ -67,6 +82,16 @@ mod tests {
             for j in 0..n {
                 let e: f32 = (0..k).map(|l| a[i * k + l] * b[j * k + l]).sum();
                 assert!((c[i * n + j] - e).abs() < 1e-5);
+            }
+        }
+        let at: Vec<f32> = (0..k * m).map(|i| (i as f32 * 0.3).sin()).collect();
+        let bb: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.7).cos()).collect();
+        let mut acc = vec![1.0f32; m * n];
+        matmul_at_b_add(&mut acc, &at, &bb, m, n, k);
+        for i in 0..m {
+            for j in 0..n {
+                let e: f32 = 1.0 + (0..k).map(|l| at[l * m + i] * bb[l * n + j]).sum::<f32>();
+                assert!((acc[i * n + j] - e).abs() < 1e-5);
             }
         }
         let bt: Vec<f32> = (0..k * n).map(|i| (i as f32).cos()).collect();

@@ -673,7 +673,15 @@ def test_results_equal_the_rust_command(model_file, tmp_path):
     assert proc.returncode == 0, proc.stderr
     cli = json.loads(out.read_text())
     py = pcam.register(SOURCE, TARGET, num_points=NUM_POINTS, seed=0, model=model_file).to_dict()
-    assert_records_close(cli, py, tol=1e-9)
+    core = Path(__file__).resolve().parents[2] / "pcam-core" / "src"
+    newest = max(p.stat().st_mtime for p in core.rglob("*.rs"))
+    hint = ""
+    if exe.stat().st_mtime < newest:
+        hint = f" ({exe} is older than crates/pcam-core/src: rebuild it with cargo build --release -p pcam-cli)"
+    try:
+        assert_records_close(cli, py, tol=1e-9)
+    except AssertionError as e:
+        raise AssertionError(f"the Rust command and the Python package disagree{hint}: {e}") from None
     # Same field names, at the top level and one level down (name / gt are CLI-only optionals).
     assert [k for k in cli if k not in ("name", "gt")] == list(py)
     for k, v in py.items():
