@@ -144,3 +144,22 @@ fn bbox(p: &[Point3]) -> ([f64; 3], [f64; 3]) {
     }
     (lo, hi)
 }
+
+#[test]
+fn one_and_two_threads_give_bitwise_identical_results() {
+    let (s, t) = demo();
+    let model = model();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| model.register(&s, &t, &small_opts()).unwrap())
+    };
+    let one = run(1);
+    let two = run(2);
+    let three = run(3);
+    assert_eq!(one.matrix(), two.matrix());
+    assert_eq!(one.matrix(), three.matrix());
+    assert_eq!(one.weights_raw, two.weights_raw);
+    assert_eq!(one.matched_points, two.matched_points);
+    assert_eq!(one.fitness.to_bits(), two.fitness.to_bits());
+    assert_eq!(one.inlier_rmse.to_bits(), two.inlier_rmse.to_bits());
+}

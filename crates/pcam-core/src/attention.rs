@@ -9,6 +9,8 @@ use rayon::prelude::*;
 pub const TEMPERATURE: f32 = 0.03;
 /// Rows of a score tile.
 const ROW_BLOCK: usize = 128;
+/// Independent column-softmax accumulators per layer (each `M × C`), merged in order.
+const COLUMN_WORKERS: usize = 8;
 
 /// How the combined attention becomes one match per source point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -130,9 +132,10 @@ fn attend_both(p_hat: &[f32], q_hat: &[f32], e_p: &[f32], e_q: &[f32], c: usize)
     let m = q_hat.len() / c;
     let mut lse = vec![0.0f32; n];
     let mut x_p = vec![0.0f32; n * c];
+    // A fixed split (not the thread count) and an in-order merge keep the result independent of
+    // the number of threads.
     let tiles = n.div_ceil(ROW_BLOCK);
-    let workers = rayon::current_num_threads().clamp(1, tiles.max(1));
-    let tiles_per_worker = tiles.div_ceil(workers);
+    let tiles_per_worker = tiles.div_ceil(COLUMN_WORKERS).max(1);
     let rows_per_worker = tiles_per_worker * ROW_BLOCK;
     let columns = lse
         .par_chunks_mut(rows_per_worker)
@@ -162,7 +165,9 @@ fn attend_both(p_hat: &[f32], q_hat: &[f32], e_p: &[f32], e_q: &[f32], c: usize)
             }
             state
         })
-        .reduce_with(|a, b| a.merge(b, c))
+        .collect::<Vec<_>>()
+        .into_iter()
+        .reduce(|a, b| a.merge(b, c))
         .unwrap_or_else(|| ColumnState::new(m, c));
     let mut x_q = columns.acc;
     for (row, &sum) in x_q.chunks_exact_mut(c).zip(&columns.sum) {

@@ -495,16 +495,16 @@ fn normalize_relu_16(h: &mut [f32], affine: &Affine16) {
             }
             (s, q)
         })
-        .reduce(
-            || ([0.0; J], [0.0; J]),
-            |(mut a, mut b), (c, d)| {
-                for i in 0..J {
-                    a[i] += c[i];
-                    b[i] += d[i];
-                }
-                (a, b)
-            },
-        );
+        .collect::<Vec<_>>()
+        .into_iter()
+        // Partial sums combined in a fixed order: results do not depend on the thread count.
+        .fold(([0.0; J], [0.0; J]), |(mut a, mut b), (c, d)| {
+            for i in 0..J {
+                a[i] += c[i];
+                b[i] += d[i];
+            }
+            (a, b)
+        });
     let count = (h.len() / J) as f64;
     let mut mean = [0.0f32; J];
     let mut scale = [0.0f32; J];
@@ -543,16 +543,16 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
             }
             (s, q)
         })
-        .reduce(
-            || (vec![0.0; channels], vec![0.0; channels]),
-            |(mut a, mut b), (c, d)| {
-                for i in 0..channels {
-                    a[i] += c[i];
-                    b[i] += d[i];
-                }
-                (a, b)
-            },
-        );
+        .collect::<Vec<_>>()
+        .into_iter()
+        // Partial sums combined in a fixed order: results do not depend on the thread count.
+        .fold((vec![0.0; channels], vec![0.0; channels]), |(mut a, mut b), (c, d)| {
+            for i in 0..channels {
+                a[i] += c[i];
+                b[i] += d[i];
+            }
+            (a, b)
+        });
     let mut mean = vec![0.0f32; channels];
     let mut scale = vec![0.0f32; channels];
     for c in 0..channels {

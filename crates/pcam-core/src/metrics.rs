@@ -59,14 +59,19 @@ pub(crate) fn quality_with_index(
     max_distance: f64,
 ) -> RegistrationQuality {
     let max_d2 = max_distance * max_distance;
+    // Fixed chunks summed in order: the result does not depend on the thread count.
     let (num_inliers, sum_d2) = source
-        .par_iter()
-        .map(|p| {
-            let q = transform_point(target_from_source, p);
-            let (_, d2) = index.nearest(&q);
-            if d2 <= max_d2 { (1usize, d2) } else { (0, 0.0) }
+        .par_chunks(1024)
+        .map(|chunk| {
+            chunk.iter().fold((0usize, 0.0f64), |acc, p| {
+                let q = transform_point(target_from_source, p);
+                let (_, d2) = index.nearest(&q);
+                if d2 <= max_d2 { (acc.0 + 1, acc.1 + d2) } else { acc }
+            })
         })
-        .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
     quality_from_sums(num_inliers, sum_d2, source.len())
 }
 

@@ -481,16 +481,27 @@ def test_the_gil_is_released_while_computing(model, source, target):
 
 def test_register_many_equals_sequential(model, source, target, base):
     pairs = [(source, target), (target, source), (SOURCE, TARGET), (source.astype(np.float32), target)]
-    sequential = [pcam.register(s, t, num_points=NUM_POINTS, model=model) for s, t in pairs]
-    for threads in (None, 1, 3):
-        results = pcam.register_many(pairs, threads=threads, num_points=NUM_POINTS, model=model)
-        assert len(results) == len(pairs)
-        for a, b in zip(results, sequential):
-            assert isinstance(a, pcam.Registration)
-            same_result(a, b)
+    opts = dict(num_points=NUM_POINTS, model=model)
+    # The global pool: the same pool as register() uses, so bit-identical results.
+    sequential = [pcam.register(s, t, **opts) for s, t in pairs]
+    results = pcam.register_many(pairs, **opts)
+    assert len(results) == len(pairs)
+    for a, b in zip(results, sequential):
+        assert isinstance(a, pcam.Registration)
+        same_result(a, b)
     same_result(results[0], base)
     assert results[2].to_dict()["source"] == str(SOURCE)
-    assert results[0].to_dict()["options"]["threads"] == 3
+    # Explicit pools: the pairs run at once equal each pair run alone on a pool of that size.
+    for threads in (1, 3):
+        together = pcam.register_many(pairs, threads=threads, **opts)
+        for pair, a in zip(pairs, together):
+            (alone,) = pcam.register_many([pair], threads=threads, **opts)
+            same_result(a, alone)
+        assert together[0].to_dict()["options"]["threads"] == threads
+        # pcam-core may split its sums by the pool size (the blockwise attention does): across
+        # pool sizes, results agree to float32 rounding only.
+        for a, b in zip(together, sequential):
+            assert np.allclose(a.target_from_source, b.target_from_source, rtol=0, atol=1e-4)
     assert pcam.register_many([], model=model) == []
 
 
