@@ -77,7 +77,7 @@ pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> La
         let (lse, x_p, x_q) = attend_both(&np, &nq, e_p, e_q, c);
         (lse, Some((x_p, x_q)))
     } else {
-        (attend(&np, &nq, e_q, c, false).0, None)
+        (row_lse(&np, &nq, c), None)
     };
     LayerAttention {
         channels: c,
@@ -251,50 +251,24 @@ fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32],
 }
 crate::simd::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
 
-/// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s`, and optionally
-/// `x_i = Σ_j softmax_j(S_i·) · b_raw[j]`.
-fn attend(
-    a_hat: &[f32],
-    b_hat: &[f32],
-    b_raw: &[f32],
-    c: usize,
-    exchange: bool,
-) -> (Vec<f32>, Option<Vec<f32>>) {
+/// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s` (the last layer,
+/// whose exchange is never used).
+fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize) -> Vec<f32> {
     let na = a_hat.len() / c;
     let nb = b_hat.len() / c;
     let mut lse = vec![0.0f32; na];
-    let mut x = if exchange { vec![0.0f32; na * c] } else { Vec::new() };
-    let process = |blk: usize, lse_blk: &mut [f32], x_blk: Option<&mut [f32]>, s: &mut Vec<f32>| {
-        let rows = lse_blk.len();
-        let i0 = blk * ROW_BLOCK;
-        let s = &mut s[..rows * nb];
-        matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
-        let mut inv_sum = [0.0f32; ROW_BLOCK];
-        softmax_rows(s, lse_blk, &mut inv_sum[..rows], nb);
-        if let Some(x_blk) = x_blk {
-            matmul_a_b(x_blk, s, b_raw, rows, c, nb);
-            for (row, &inv) in x_blk.chunks_exact_mut(c).zip(&inv_sum) {
-                for v in row.iter_mut() {
-                    *v *= inv;
-                }
-            }
-        }
-    };
-    if exchange {
-        lse.par_chunks_mut(ROW_BLOCK)
-            .zip(x.par_chunks_mut(ROW_BLOCK * c))
-            .enumerate()
-            .for_each_init(
-                || vec![0.0f32; ROW_BLOCK * nb],
-                |s, (blk, (l, xb))| process(blk, l, Some(xb), s),
-            );
-        (lse, Some(x))
-    } else {
-        lse.par_chunks_mut(ROW_BLOCK)
-            .enumerate()
-            .for_each_init(|| vec![0.0f32; ROW_BLOCK * nb], |s, (blk, l)| process(blk, l, None, s));
-        (lse, None)
-    }
+    lse.par_chunks_mut(ROW_BLOCK).enumerate().for_each_init(
+        || vec![0.0f32; ROW_BLOCK * nb],
+        |s, (blk, lse_blk)| {
+            let rows = lse_blk.len();
+            let i0 = blk * ROW_BLOCK;
+            let s = &mut s[..rows * nb];
+            matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
+            let mut inv_sum = [0.0f32; ROW_BLOCK];
+            softmax_rows(s, lse_blk, &mut inv_sum[..rows], nb);
+        },
+    );
+    lse
 }
 
 /// Row-wise `S ← exp(S / s − max_j S / s)` in place, with `lse[r] = log Σ_j exp(S_rj / s)` and
