@@ -25,6 +25,10 @@ pub struct Neighborhood {
     offsets: Vec<[f32; 3]>,
     /// Euclidean length of each offset.
     dist: Vec<f32>,
+    /// `E[L]` over all offsets.
+    offset_mean: [f64; 3],
+    /// `E[L Lᵀ]` over all offsets.
+    offset_second_moment: [[f64; 3]; 3],
 }
 
 impl Neighborhood {
@@ -45,10 +49,42 @@ impl Neighborhood {
                     d[kk] = (l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt();
                 }
             });
+        // First and second moments of the offsets over all N·K entries, in a fixed order: the
+        // instance norm after fc1 (a linear map of the offsets) takes its statistics from them.
+        let (sum, second) = offsets
+            .par_chunks(k * 256)
+            .map(|chunk| {
+                let mut s = [0.0f64; 3];
+                let mut q = [[0.0f64; 3]; 3];
+                for l in chunk {
+                    let l = [l[0] as f64, l[1] as f64, l[2] as f64];
+                    for d in 0..3 {
+                        s[d] += l[d];
+                        for e in 0..3 {
+                            q[d][e] += l[d] * l[e];
+                        }
+                    }
+                }
+                (s, q)
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold(([0.0; 3], [[0.0; 3]; 3]), |(mut a, mut b), (s, q)| {
+                for d in 0..3 {
+                    a[d] += s[d];
+                    for e in 0..3 {
+                        b[d][e] += q[d][e];
+                    }
+                }
+                (a, b)
+            });
+        let count = offsets.len().max(1) as f64;
         Neighborhood {
             table,
             offsets,
             dist,
+            offset_mean: sum.map(|v| v / count),
+            offset_second_moment: second.map(|row| row.map(|v| v / count)),
         }
     }
 
@@ -63,7 +99,7 @@ impl Neighborhood {
 
 /// Affine parameters of a 16-channel instance norm.
 #[derive(Clone, Debug)]
-struct Affine16 {
+pub(crate) struct Affine16 {
     weight: [f32; J],
     bias: [f32; J],
 }
@@ -194,21 +230,37 @@ impl FkaConv {
             }
         });
 
-        // fc1 on radius-normalised offsets.
-        let r = self.norm_radius;
+        // H1 = relu(IN(fc1 · L/r)) and its weighted max-pool in one pass: fc1 is linear, so the
+        // instance-norm statistics follow from the offsets' moments without a pass over H1.
+        let r = self.norm_radius as f64;
+        let mut norm1 = [[0.0f32; J]; 2];
+        for c in 0..J {
+            let w = self.fc1[c].map(|v| v as f64);
+            let mu = (0..3).map(|d| w[d] * nb.offset_mean[d]).sum::<f64>() / r;
+            let second = (0..3)
+                .flat_map(|d| (0..3).map(move |e| (d, e)))
+                .map(|(d, e)| w[d] * w[e] * nb.offset_second_moment[d][e])
+                .sum::<f64>()
+                / (r * r);
+            let var = (second - mu * mu).max(0.0);
+            norm1[0][c] = mu as f32;
+            norm1[1][c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+        }
+        let mut m1 = vec![[0.0f32; J]; n];
         h.par_chunks_mut(row * ROWS_PER_TASK)
             .zip(nb.offsets.par_chunks(k * ROWS_PER_TASK))
-            .for_each(|(hrows, offs)| mix_offsets(hrows, offs, &self.fc1, r));
-        normalize_relu_16(h, &self.bn1);
-        let m1 = weighted_max(h, dw, n, k);
+            .zip(dw.par_chunks(k * ROWS_PER_TASK))
+            .zip(m1.par_chunks_mut(ROWS_PER_TASK))
+            .for_each(|(((hrows, offs), d), ms)| {
+                first_stage(hrows, offs, d, ms, &self.fc1, self.norm_radius, &norm1, &self.bn1, k)
+            });
 
-        // fc2 on [H1, m1].
+        // fc2 on [H1, m1], then its instance norm, ReLU and max-pool (stats pass + one fused pass).
         h2.par_chunks_mut(row * ROWS_PER_TASK)
             .zip(h.par_chunks(row * ROWS_PER_TASK))
             .zip(m1.par_chunks(ROWS_PER_TASK))
             .for_each(|((orows, hrows), ms)| mix_features(orows, hrows, ms, &self.fc2, None, k));
-        normalize_relu_16(h2, &self.bn2);
-        let m2 = weighted_max(h2, dw, n, k);
+        let m2 = normalize_relu_max_16(h2, &self.bn2, dw, k);
 
         // Wk = relu(fc3 · [H2, m2]) · dw, written over the H1 buffer.
         h.par_chunks_mut(row * ROWS_PER_TASK)
@@ -332,17 +384,92 @@ unsafe fn project_avx2(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: 
     }
 }
 
+/// For a chunk of points: `H1 = relu((fc1 · L/r − μ) · σ⁻¹ · γ + β)` into `hrows` and
+/// `m1 = max_k H1 · dw` into `ms`.
 #[inline(always)]
-fn mix_offsets_body(hrows: &mut [f32], offs: &[[f32; 3]], fc1: &[[f32; 3]; J], r: f32) {
-    for (o, l) in hrows.chunks_exact_mut(J).zip(offs) {
-        let ln = [l[0] / r, l[1] / r, l[2] / r];
-        let o: &mut [f32; J] = o.try_into().expect("16");
-        for c in 0..J {
-            o[c] = fc1[c][0] * ln[0] + fc1[c][1] * ln[1] + fc1[c][2] * ln[2];
+#[allow(clippy::too_many_arguments)]
+fn first_stage_body(
+    hrows: &mut [f32],
+    offs: &[[f32; 3]],
+    dw: &[f32],
+    ms: &mut [[f32; J]],
+    fc1: &[[f32; 3]; J],
+    r: f32,
+    norm: &[[f32; J]; 2],
+    affine: &Affine16,
+    k: usize,
+) {
+    let mut wt = [[0.0f32; J]; 3];
+    for c in 0..J {
+        for d in 0..3 {
+            wt[d][c] = fc1[c][d];
         }
     }
+    let mut scale = [0.0f32; J];
+    let mut shift = [0.0f32; J];
+    for c in 0..J {
+        scale[c] = norm[1][c] * affine.weight[c];
+        shift[c] = affine.bias[c] - norm[0][c] * scale[c];
+    }
+    for (p, m) in ms.iter_mut().enumerate() {
+        let mut mx = [f32::NEG_INFINITY; J];
+        for kk in 0..k {
+            let at = p * k + kk;
+            let l = offs[at];
+            let ln = [l[0] / r, l[1] / r, l[2] / r];
+            let d = dw[at];
+            let o: &mut [f32; J] = (&mut hrows[at * J..(at + 1) * J]).try_into().expect("16");
+            for c in 0..J {
+                let a = wt[0][c] * ln[0] + wt[1][c] * ln[1] + wt[2][c] * ln[2];
+                let h = (a * scale[c] + shift[c]).max(0.0);
+                o[c] = h;
+                let v = h * d;
+                mx[c] = if v > mx[c] { v } else { mx[c] };
+            }
+        }
+        *m = mx;
+    }
 }
-crate::simd::dispatch!(mix_offsets, mix_offsets_body, (hrows: &mut [f32], offs: &[[f32; 3]], fc1: &[[f32; 3]; J], r: f32));
+crate::simd::dispatch!(first_stage, first_stage_body, (hrows: &mut [f32], offs: &[[f32; 3]], dw: &[f32], ms: &mut [[f32; J]], fc1: &[[f32; 3]; J], r: f32, norm: &[[f32; J]; 2], affine: &Affine16, k: usize));
+
+/// Instance norm over all `N·K` entries of each of the 16 channels, ReLU, and the weighted
+/// max-pool `m[i] = max_k h[i,k,:] · dw[i,k]`: one statistics pass and one fused pass.
+fn normalize_relu_max_16(h: &mut [f32], affine: &Affine16, dw: &[f32], k: usize) -> Vec<[f32; J]> {
+    let (mean, inv_std) = stats_16(h);
+    let mut scale = [0.0f32; J];
+    let mut shift = [0.0f32; J];
+    for c in 0..J {
+        scale[c] = inv_std[c] * affine.weight[c];
+        shift[c] = affine.bias[c] - mean[c] * scale[c];
+    }
+    let n = dw.len() / k;
+    let mut m = vec![[0.0f32; J]; n];
+    h.par_chunks_mut(k * J * ROWS_PER_TASK)
+        .zip(dw.par_chunks(k * ROWS_PER_TASK))
+        .zip(m.par_chunks_mut(ROWS_PER_TASK))
+        .for_each(|((hrows, d), ms)| normalize_max_chunk(hrows, d, ms, &scale, &shift, k));
+    m
+}
+
+#[inline(always)]
+fn normalize_max_chunk_body(hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize) {
+    for (p, m) in ms.iter_mut().enumerate() {
+        let mut mx = [f32::NEG_INFINITY; J];
+        for kk in 0..k {
+            let at = p * k + kk;
+            let d = dw[at];
+            let o: &mut [f32; J] = (&mut hrows[at * J..(at + 1) * J]).try_into().expect("16");
+            for c in 0..J {
+                let h = (o[c] * scale[c] + shift[c]).max(0.0);
+                o[c] = h;
+                let v = h * d;
+                mx[c] = if v > mx[c] { v } else { mx[c] };
+            }
+        }
+        *m = mx;
+    }
+}
+crate::simd::dispatch!(normalize_max_chunk, normalize_max_chunk_body, (hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize));
 
 /// `out[i,k,:] = fc[:, :16] · h[i,k,:] + fc[:, 16:] · m[i]`, then for the last layer of the MLP
 /// `relu(·) · dw[i,k]`.
@@ -461,26 +588,9 @@ fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
     out
 }
 
-/// `m[i, c] = max_k h[i, k, c] · dw[i, k]`.
-fn weighted_max(h: &[f32], dw: &[f32], n: usize, k: usize) -> Vec<[f32; J]> {
-    (0..n)
-        .into_par_iter()
-        .map(|i| {
-            let mut m = [f32::NEG_INFINITY; J];
-            for kk in 0..k {
-                let d = dw[i * k + kk];
-                let hv = &h[(i * k + kk) * J..(i * k + kk + 1) * J];
-                for c in 0..J {
-                    m[c] = m[c].max(hv[c] * d);
-                }
-            }
-            m
-        })
-        .collect()
-}
-
-/// Instance norm over all `N·K` entries of each of the 16 channels, then ReLU, in place.
-fn normalize_relu_16(h: &mut [f32], affine: &Affine16) {
+/// Per-channel mean and `1/sqrt(var + eps)` over all `N·K` entries of 16-channel `h`, with
+/// fixed-order partial sums (independent of the thread count).
+fn stats_16(h: &[f32]) -> ([f32; J], [f32; J]) {
     let (sum, sumsq) = h
         .par_chunks(J * 256)
         .map(|chunk| {
@@ -497,7 +607,6 @@ fn normalize_relu_16(h: &mut [f32], affine: &Affine16) {
         })
         .collect::<Vec<_>>()
         .into_iter()
-        // Partial sums combined in a fixed order: results do not depend on the thread count.
         .fold(([0.0; J], [0.0; J]), |(mut a, mut b), (c, d)| {
             for i in 0..J {
                 a[i] += c[i];
@@ -505,23 +614,16 @@ fn normalize_relu_16(h: &mut [f32], affine: &Affine16) {
             }
             (a, b)
         });
-    let count = (h.len() / J) as f64;
+    let count = (h.len() / J).max(1) as f64;
     let mut mean = [0.0f32; J];
-    let mut scale = [0.0f32; J];
+    let mut inv_std = [0.0f32; J];
     for c in 0..J {
         let mu = sum[c] / count;
         let var = (sumsq[c] / count - mu * mu).max(0.0);
         mean[c] = mu as f32;
-        scale[c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+        inv_std[c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
     }
-    h.par_chunks_mut(J * 256).for_each(|chunk| {
-        for v in chunk.chunks_exact_mut(J) {
-            for c in 0..J {
-                let y = (v[c] - mean[c]) * scale[c] * affine.weight[c] + affine.bias[c];
-                v[c] = y.max(0.0);
-            }
-        }
-    });
+    (mean, inv_std)
 }
 
 /// Instance norm over the points of each channel of point-major `x` (`N × C`), in place, with
