@@ -98,6 +98,7 @@ fn features_log_attention_matches_weights_and_pose() {
             &run.nb_target,
             Some(&mut inter),
         );
+        let mut worst_feature = 0.0f64;
         let rows_p = case.get("rows_P").as_u32();
         let rows_q = case.get("rows_Q").as_u32();
         for l in 0..6 {
@@ -108,6 +109,7 @@ fn features_log_attention_matches_weights_and_pose() {
             ] {
                 let (err, at) = max_scaled_error(&gather_rows(ours, c, rows), &case.get(&name).as_f32());
                 assert!(err < FEATURE_TOL, "{}: {name} error {err:.3e} at {at}", case.name);
+                worst_feature = worst_feature.max(err);
             }
             if l < 5 {
                 for (ours, rows, name) in [
@@ -117,9 +119,11 @@ fn features_log_attention_matches_weights_and_pose() {
                     let (err, at) =
                         max_scaled_error(&gather_rows(ours, c, rows), &case.get(&name).as_f32());
                     assert!(err < FEATURE_TOL, "{}: {name} error {err:.3e} at {at}", case.name);
+                    worst_feature = worst_feature.max(err);
                 }
             }
         }
+        eprintln!("{}: encoder and exchange features, worst scaled error {worst_feature:.2e}", case.name);
 
         // Λ: the 0.03 temperature and the sum of six layers amplify feature rounding (spec §15),
         // so compare relative to the row's magnitude.
@@ -135,6 +139,7 @@ fn features_log_attention_matches_weights_and_pose() {
             }
         }
         assert!(worst < FEATURE_TOL, "{}: log-attention error {worst:.3e}", case.name);
+        eprintln!("{}: log-attention rows, worst error relative to the row scale {worst:.2e}", case.name);
 
         let ext = extent(&run.target);
         for map in [MatchMap::Soft, MatchMap::Sparse] {
@@ -162,6 +167,7 @@ fn features_log_attention_matches_weights_and_pose() {
                 worst = worst.max(d / ext);
             }
             assert!(worst < 1e-4, "{}: {prefix} matched error {worst:.3e} of extent", case.name);
+            eprintln!("{}: {prefix} matched points, worst error {worst:.2e} of the extent ({flips} flipped argmax)", case.name);
 
             // Confidence on the reference matches, so a flipped sparse match cannot hide a bug.
             let weights = run.network.confidence(&run.source, &reference, &run.nb_source);
@@ -217,6 +223,7 @@ fn features_log_attention_matches_weights_and_pose() {
                         .sum::<f64>()
                         .sqrt();
                     assert!(angle < rot_tol, "{}: {prefix}{suffix} rotation off by {angle:.3e}° from R{tag}", case.name);
+                    eprintln!("{}: {prefix}{suffix} pose vs R{tag}: {angle:.2e}°, translation {:.2e} of extent", case.name, dt / ext);
                     assert!(
                         dt / ext < trans_tol,
                         "{}: {prefix}{suffix} translation off by {:.3e} of extent from t{tag}",
