@@ -549,22 +549,46 @@ unsafe fn mix_features_avx512(
     unsafe {
         let w: [__m512; J] = std::array::from_fn(|cc| _mm512_loadu_ps(wt[cc].as_ptr()));
         let zero = _mm512_setzero_ps();
+        let out_ptr = orows.as_mut_ptr();
         for (p, m) in ms.iter().enumerate() {
             let shared = _mm512_loadu_ps(mix_half(fc, m).as_ptr());
-            for kk in 0..k {
-                let at = (p * k + kk) * J;
-                let h = hrows.as_ptr().add(at);
+            let base = p * k;
+            let finish = |acc: __m512, kk: usize| {
+                let at = (base + kk) * J;
+                let acc = match dw {
+                    Some(d) => _mm512_mul_ps(_mm512_max_ps(acc, zero), _mm512_set1_ps(*d.get_unchecked(base + kk))),
+                    None => acc,
+                };
+                _mm512_storeu_ps(out_ptr.add(at), acc);
+            };
+            // Four neighbours at a time: four independent FMA chains hide the FMA latency.
+            let mut kk = 0;
+            while kk + 4 <= k {
+                let h0 = hrows.as_ptr().add((base + kk) * J);
+                let h1 = h0.add(J);
+                let h2 = h0.add(2 * J);
+                let h3 = h0.add(3 * J);
+                let (mut a0, mut a1, mut a2, mut a3) = (shared, shared, shared, shared);
+                for cc in 0..J {
+                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h0.add(cc)), w[cc], a0);
+                    a1 = _mm512_fmadd_ps(_mm512_set1_ps(*h1.add(cc)), w[cc], a1);
+                    a2 = _mm512_fmadd_ps(_mm512_set1_ps(*h2.add(cc)), w[cc], a2);
+                    a3 = _mm512_fmadd_ps(_mm512_set1_ps(*h3.add(cc)), w[cc], a3);
+                }
+                finish(a0, kk);
+                finish(a1, kk + 1);
+                finish(a2, kk + 2);
+                finish(a3, kk + 3);
+                kk += 4;
+            }
+            while kk < k {
+                let h0 = hrows.as_ptr().add((base + kk) * J);
                 let mut a0 = shared;
-                let mut a1 = zero;
-                for cc in (0..J).step_by(2) {
-                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h.add(cc)), w[cc], a0);
-                    a1 = _mm512_fmadd_ps(_mm512_set1_ps(*h.add(cc + 1)), w[cc + 1], a1);
+                for cc in 0..J {
+                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h0.add(cc)), w[cc], a0);
                 }
-                let mut acc = _mm512_add_ps(a0, a1);
-                if let Some(d) = dw {
-                    acc = _mm512_mul_ps(_mm512_max_ps(acc, zero), _mm512_set1_ps(*d.get_unchecked(p * k + kk)));
-                }
-                _mm512_storeu_ps(orows.as_mut_ptr().add(at), acc);
+                finish(a0, kk);
+                kk += 1;
             }
         }
     }
