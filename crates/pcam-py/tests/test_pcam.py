@@ -531,11 +531,13 @@ def test_register_many_errors(model, source, target):
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_register_many_stops_on_ctrl_c(model, source, target):
     small_s, small_t = source[::8], target[::8]
+    # Warm timing (the first call pays one-off costs), so that the batch surely outlasts the timer.
+    pcam.register(small_s, small_t, num_points=NUM_POINTS, model=model)
     one = time.perf_counter()
     pcam.register(small_s, small_t, num_points=NUM_POINTS, model=model)
     one = time.perf_counter() - one
-    pairs = [(small_s, small_t)] * 40
-    timer = threading.Timer(max(0.3, one), lambda: os.kill(os.getpid(), signal.SIGINT))
+    pairs = [(small_s, small_t)] * 80
+    timer = threading.Timer(max(0.2, one), lambda: os.kill(os.getpid(), signal.SIGINT))
     started = time.perf_counter()
     timer.start()
     try:
@@ -544,8 +546,8 @@ def test_register_many_stops_on_ctrl_c(model, source, target):
     finally:
         timer.cancel()
     elapsed = time.perf_counter() - started
-    # 40 pairs take ~20 × one on 2 threads; stopping waits for the pairs in flight only.
-    assert elapsed < 10 * one + 2.0, (elapsed, one)
+    # 80 pairs take ~40 × one on 2 threads; stopping waits for the pairs in flight only.
+    assert elapsed < 20 * one + 2.0, (elapsed, one)
 
 
 # --------------------------------------------------------------------------------------------
