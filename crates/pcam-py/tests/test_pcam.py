@@ -538,6 +538,9 @@ def test_register_many_stops_on_ctrl_c(model, source, target):
     one = time.perf_counter() - one
     pairs = [(small_s, small_t)] * 80
     timer = threading.Timer(max(0.2, one), lambda: os.kill(os.getpid(), signal.SIGINT))
+    # A process started in the background by a non-interactive shell (as CI may be) inherits
+    # SIGINT as ignored, and Python then installs no KeyboardInterrupt handler: install it.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     started = time.perf_counter()
     timer.start()
     try:
@@ -545,6 +548,7 @@ def test_register_many_stops_on_ctrl_c(model, source, target):
             pcam.register_many(pairs, threads=2, num_points=NUM_POINTS, model=model)
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, previous)
     elapsed = time.perf_counter() - started
     # 80 pairs take ~40 × one on 2 threads; stopping waits for the pairs in flight only.
     assert elapsed < 20 * one + 2.0, (elapsed, one)
