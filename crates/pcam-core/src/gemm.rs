@@ -11,10 +11,12 @@ pub(crate) fn matmul_a_bt(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, n: us
     if m == 0 || n == 0 {
         return;
     }
-    let dst = MatMut::from_row_major_slice_mut(dst, m, n);
+    // Computed as dstᵀ = b · aᵀ into the same memory seen column-major: faer's kernels are
+    // fastest with a column-major destination.
+    let dst_t = MatMut::from_column_major_slice_mut(dst, n, m);
     let a = MatRef::from_row_major_slice(a, m, k);
     let b = MatRef::from_row_major_slice(b, n, k);
-    faer::linalg::matmul::matmul(dst, Accum::Replace, a, b.transpose(), 1.0f32, Par::Seq);
+    faer::linalg::matmul::matmul(dst_t, Accum::Replace, b, a.transpose(), 1.0f32, Par::Seq);
     clear_upper_simd_state();
 }
 
