@@ -221,7 +221,9 @@ fn column_tile_body(
 }
 crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32], c: usize));
 
-/// [`softmax_rows`] on scores already divided by the temperature.
+/// Row-wise `S ← exp(S − max_j S)` in place on scores already divided by the temperature, with
+/// `lse[r] = log Σ_j exp(S_rj)` and `inv_sum[r]` the reciprocal row sum (the exchange is
+/// normalised after its GEMM).
 #[inline(always)]
 fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize) {
     for (r, srow) in s.chunks_exact_mut(m).enumerate() {
@@ -264,46 +266,16 @@ fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize) -> Vec<f32> {
             let i0 = blk * ROW_BLOCK;
             let s = &mut s[..rows * nb];
             matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
+            for v in s.iter_mut() {
+                *v /= TEMPERATURE;
+            }
             let mut inv_sum = [0.0f32; ROW_BLOCK];
-            softmax_rows(s, lse_blk, &mut inv_sum[..rows], nb);
+            softmax_scaled_rows(s, lse_blk, &mut inv_sum[..rows], nb);
         },
     );
     lse
 }
 
-/// Row-wise `S ← exp(S / s − max_j S / s)` in place, with `lse[r] = log Σ_j exp(S_rj / s)` and
-/// `inv_sum[r]` the reciprocal row sum (the exchange is normalised after its GEMM).
-#[inline(always)]
-fn softmax_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize) {
-    for (r, srow) in s.chunks_exact_mut(m).enumerate() {
-        // Division by a positive constant is monotonic, also after rounding: max(S)/s = max(S/s).
-        let mut max = f32::NEG_INFINITY;
-        for &v in srow.iter() {
-            max = if v > max { v } else { max };
-        }
-        let max = max / TEMPERATURE;
-        // Sixteen partial sums: vectorisable and more accurate than one running sum.
-        let mut acc = [0.0f32; 16];
-        let mut chunks = srow.chunks_exact_mut(16);
-        for c in &mut chunks {
-            for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
-                let e = crate::simd::exp(*v / TEMPERATURE - max);
-                *v = e;
-                *a += e;
-            }
-        }
-        let mut sum = 0.0f32;
-        for v in chunks.into_remainder() {
-            let e = crate::simd::exp(*v / TEMPERATURE - max);
-            *v = e;
-            sum += e;
-        }
-        sum += acc.iter().sum::<f32>();
-        lse[r] = max + sum.ln();
-        inv_sum[r] = 1.0 / sum;
-    }
-}
-crate::simd::dispatch!(softmax_rows, softmax_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
 
 /// One soft match: `Σ_j exp(Λ_j) q_j / max(Σ_j exp(Λ_j), 1e-12)` with `Λ_j = t_j / s − lse`,
 /// unstabilised as in the released code.
