@@ -170,15 +170,9 @@ impl Settings {
 
     /// The ICP distance actually used, and the rule that gave it.
     pub fn icp_distance_for(&self, target: &[Point3]) -> (f64, &'static str) {
-        if let Some(d) = self.icp_distance {
-            (d, "--icp-distance")
-        } else if let Some(v) = self.voxel {
-            (2.0 * v, "2·voxel")
-        } else {
-            (
-                0.02 * pcam_core::sampling::bounding_extent(target),
-                "2 % of the target's bounding-box diagonal",
-            )
+        match self.icp_distance {
+            Some(d) => (d, "--icp-distance"),
+            None => pcam_core::register::default_icp_distance(self.voxel, target),
         }
     }
 

@@ -81,6 +81,19 @@ impl Default for RegisterOptions {
     }
 }
 
+/// The ICP correspondence distance used when none is given, and the rule that gave it: 2·voxel
+/// with a voxel size, else 2 % of the target's bounding-box diagonal. Shared by the CLI and the
+/// Python bindings so that both record the same rule.
+pub fn default_icp_distance(voxel: Option<f64>, target: &[Point3]) -> (f64, &'static str) {
+    match voxel {
+        Some(v) => (2.0 * v, "2·voxel"),
+        None => (
+            0.02 * sampling::bounding_extent(target),
+            "2 % of the target's bounding-box diagonal",
+        ),
+    }
+}
+
 /// Point counts after each preprocessing step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct PointCounts {
