@@ -369,14 +369,16 @@ impl CombinedAttention {
         }
     }
 
-    pub fn push_layer(&mut self, layer: &LayerAttention) {
-        self.source_features.push(layer.normalized_source.clone());
-        self.target_features.push(layer.normalized_target.clone());
-        self.widths.push(layer.channels);
-        self.width += layer.channels;
+    /// Keep a layer's unit features and row normalisers (moved out of `layer`, whose exchanged
+    /// features stay for the next encoder).
+    pub fn push_layer(&mut self, layer: &mut LayerAttention) {
         for (s, l) in self.lse_sum.iter_mut().zip(&layer.row_lse) {
             *s += l;
         }
+        self.source_features.push(std::mem::take(&mut layer.normalized_source));
+        self.target_features.push(std::mem::take(&mut layer.normalized_target));
+        self.widths.push(layer.channels);
+        self.width += layer.channels;
     }
 
     fn concatenated(&self, parts: &[Vec<f32>], n: usize) -> Vec<f32> {
@@ -480,7 +482,7 @@ mod tests {
         let nq = vec![1.0, 0.0, 0.0, 1.0, 0.6, 0.8];
         let target = [[1.0f32, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]];
         let mut comb = CombinedAttention::new(2, 3);
-        comb.push_layer(&layer(np, nq, vec![0.0, 70.0]));
+        comb.push_layer(&mut layer(np, nq, vec![0.0, 70.0]));
         let lam = comb.log_attention_rows(&[0, 1]);
         let (matched, _) = comb.matches(&target, MatchMap::Soft);
         for (i, row) in lam.chunks_exact(3).enumerate() {
@@ -505,7 +507,7 @@ mod tests {
         let np = vec![1.0, 0.0];
         let nq = vec![0.0, 1.0, 1.0, 0.0, 1.0, 0.0];
         let mut comb = CombinedAttention::new(1, 3);
-        comb.push_layer(&layer(np, nq, vec![0.0]));
+        comb.push_layer(&mut layer(np, nq, vec![0.0]));
         let target = [[0.0f32; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]];
         let (m, idx) = comb.matches(&target, MatchMap::Sparse);
         assert_eq!(idx.unwrap(), vec![1]);

@@ -281,8 +281,8 @@ impl Network {
             let e_q = enc.forward(&f_q, nb_target, &mut scratch);
             let c = enc.out_channels;
             let want_exchange = l < last;
-            let layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
-            combined.push_layer(&layer);
+            let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
+            combined.push_layer(&mut layer);
             if let Some(out) = intermediates.as_deref_mut() {
                 out.encoded_source.push(e_p.clone());
                 out.encoded_target.push(e_q.clone());
