@@ -5,7 +5,8 @@
 #   bash scripts/test_python.sh [--reuse] [PYTEST ARGS...]
 #
 # * The venv is .venv-py at the repo root (gitignored). It is recreated on every run, with
-#   `pip install maturin numpy pytest` from the package index; --reuse keeps an existing one.
+#   `pip install maturin numpy pytest` and `ray` (the pcam[ray] extra) from the package index;
+#   --reuse keeps an existing one.
 # * The extension is built with `maturin build --release` (it reuses the workspace's target/, so
 #   only pcam-py and what changed are recompiled) and the abi3 wheel is installed with pip.
 # * Env: PYTHON (the interpreter for the venv, default python3), PCAM_PY_VENV (another venv path).
@@ -28,6 +29,8 @@ if [ "$REUSE" = 0 ] || [ ! -x "$VENV/bin/python" ]; then
     "$BASE_PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install --quiet --upgrade pip
     "$VENV/bin/python" -m pip install --quiet maturin numpy pytest
+    # pcam.distributed runs batches on Ray (tests/test_distributed.py start a local cluster).
+    "$VENV/bin/python" -m pip install --quiet "ray>=2.9"
 fi
 PY="$VENV/bin/python"
 t1=$(date +%s)

@@ -12,6 +12,24 @@ mod model;
 mod registration;
 mod settings;
 
+/// The pair-list parser of the `pcam` command, compiled into the bindings too, so that
+/// `python -m pcam batch` reads a TSV or gt.log exactly as `pcam batch` does (one parser).
+#[allow(dead_code)]
+#[path = "../../pcam-cli/src/pairs.rs"]
+mod pairs;
+
+/// The one helper that pairs.rs takes from the command's `output` module.
+mod output {
+    use std::path::{Path, PathBuf};
+
+    pub fn parent_dir(path: &Path) -> PathBuf {
+        match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        }
+    }
+}
+
 use std::ffi::CString;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -376,6 +394,37 @@ fn write_point_cloud(py: Python<'_>, path: PathBuf, points: &Bound<'_, PyAny>) -
     .map_err(|f| f.to_pyerr(py))
 }
 
+/// Read a pair list as ``pcam batch`` does: a TSV (header naming ``source`` and ``target``,
+/// optionally ``name`` and ``gt``; relative paths resolved against the TSV's folder) or a 3DMatch
+/// ``gt.log`` (source = fragment j, target = fragment i, in ``fragments`` or the log's folder).
+///
+/// Returns ``[(name, source, target, gt), ...]``: unique file-safe names, absolute paths, and the
+/// ground truth as a nested 4x4 list (row-major target_from_source) or None. Raises PcamError
+/// with the command's message for an unreadable or malformed list.
+#[pyfunction]
+#[pyo3(signature = (path, fragments=None))]
+#[allow(clippy::type_complexity)]
+fn _read_pairs(
+    py: Python<'_>,
+    path: PathBuf,
+    fragments: Option<PathBuf>,
+) -> PyResult<Vec<(String, String, String, Option<Vec<Vec<f64>>>)>> {
+    let pairs = py
+        .detach(|| pairs::read_pairs(&path, fragments.as_deref()))
+        .map_err(|e| errors::base_err(py, &format!("{e:#}")))?;
+    Ok(pairs
+        .into_iter()
+        .map(|p| {
+            (
+                p.name,
+                p.source.display().to_string(),
+                p.target.display().to_string(),
+                p.gt.map(|m| m.iter().map(|row| row.to_vec()).collect()),
+            )
+        })
+        .collect())
+}
+
 /// Panics inside the same guard as every computation (tests that a panic becomes InternalError).
 #[pyfunction]
 fn _panic_for_test(py: Python<'_>, message: String) -> PyResult<()> {
@@ -407,6 +456,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(eval::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(model::has_bundled_model, m)?)?;
     m.add_function(wrap_pyfunction!(model::_synthetic_model_bytes, m)?)?;
+    m.add_function(wrap_pyfunction!(_read_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
     m.add("_EXCEPTION_NAMES", errors::names())?;

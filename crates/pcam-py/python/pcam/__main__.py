@@ -1,4 +1,5 @@
-"""``python -m pcam register SOURCE TARGET [-o OUT.json] [--num-points N] [--map soft|sparse] ...``"""
+"""``python -m pcam register SOURCE TARGET [-o OUT.json] ...`` and
+``python -m pcam batch PAIRS --out-dir DIR [--ray ADDRESS] ...``."""
 
 import sys
 

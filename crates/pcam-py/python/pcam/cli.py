@@ -1,5 +1,8 @@
 """``python -m pcam register SOURCE TARGET ...``: the Rust command's ``register``, in Python.
 
+``python -m pcam batch PAIRS --out-dir DIR [--ray ADDRESS]``: the Rust command's ``batch``, in this
+process or on a Ray cluster (:mod:`pcam.distributed`).
+
 Prints the JSON record (the same keys as ``pcam register``) on stdout and, with ``-o FILE``,
 writes it there atomically. ``--format txt`` gives the 4x4 matrix alone, one row per line.
 """
@@ -62,6 +65,41 @@ def _maybe(kind):
     return parse
 
 
+def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
+    """The registration options shared by ``register`` and ``batch``."""
+    p.add_argument("--model", metavar="PATH",
+                   help="model weights (safetensors); default: env PCAM_MODEL, else the bundled model")
+    p.add_argument("--config", choices=sorted(PRESETS), metavar="NAME",
+                   help="start from a released configuration; explicit options override it: "
+                   + ", ".join(PRESETS))
+    p.add_argument("--map", choices=["soft", "sparse"], default=_UNSET,
+                   help="soft or sparse map (default: the model's own)")
+    p.add_argument("--threshold", type=_maybe(float), default=_UNSET, metavar="PHI",
+                   help="confidence threshold (strict >); 'none' disables it")
+    p.add_argument("--top", type=_maybe(int), default=_UNSET, metavar="N",
+                   help="keep only the N most confident matches; 'none' keeps all")
+    p.add_argument("--voxel", type=_maybe(float), default=_UNSET, metavar="V",
+                   help="voxel size before sampling; 'none' disables it")
+    p.add_argument("--num-points", type=int, default=_UNSET, metavar="N",
+                   help="random sample size after voxelisation; 0 keeps all points (4096)")
+    centre = p.add_mutually_exclusive_group()
+    centre.add_argument("--center", action="store_const", const=True, default=_UNSET,
+                        dest="center", help="centre each cloud on its mean first")
+    centre.add_argument("--no-center", action="store_const", const=False, dest="center",
+                        help="do not centre (overrides a --config that centres)")
+    p.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
+                   metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
+    p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
+                   help="maximum ICP correspondence distance")
+    p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
+                   help="distance of the reported fitness / inlier RMSE")
+    p.add_argument("--safeguard", type=_maybe(float), default=_UNSET, metavar="W",
+                   help="fall back to RANSAC when the confidence mass is below W; 'none' disables it")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sampling and RANSAC")
+    p.add_argument("--max-points", type=int, default=50_000_000, metavar="N",
+                   help="refuse input clouds with more points (memory guard)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m pcam",
@@ -86,40 +124,38 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--save-matches", metavar="FILE",
                    help="write the matches: source xyz, matched xyz, raw weight, normalised weight "
                    "(.npy: N x 8 float64; anything else: TSV with a header)")
-    r.add_argument("--model", metavar="PATH",
-                   help="model weights (safetensors); default: env PCAM_MODEL, else the bundled model")
-    r.add_argument("--config", choices=sorted(PRESETS), metavar="NAME",
-                   help="start from a released configuration; explicit options override it: "
-                   + ", ".join(PRESETS))
-    r.add_argument("--map", choices=["soft", "sparse"], default=_UNSET,
-                   help="soft or sparse map (default: the model's own)")
-    r.add_argument("--threshold", type=_maybe(float), default=_UNSET, metavar="PHI",
-                   help="confidence threshold (strict >); 'none' disables it")
-    r.add_argument("--top", type=_maybe(int), default=_UNSET, metavar="N",
-                   help="keep only the N most confident matches; 'none' keeps all")
-    r.add_argument("--voxel", type=_maybe(float), default=_UNSET, metavar="V",
-                   help="voxel size before sampling; 'none' disables it")
-    r.add_argument("--num-points", type=int, default=_UNSET, metavar="N",
-                   help="random sample size after voxelisation; 0 keeps all points (4096)")
-    centre = r.add_mutually_exclusive_group()
-    centre.add_argument("--center", action="store_const", const=True, default=_UNSET,
-                        dest="center", help="centre each cloud on its mean first")
-    centre.add_argument("--no-center", action="store_const", const=False, dest="center",
-                        help="do not centre (overrides a --config that centres)")
-    r.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
-                   metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
-    r.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
-                   help="maximum ICP correspondence distance")
-    r.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
-                   help="distance of the reported fitness / inlier RMSE")
-    r.add_argument("--safeguard", type=_maybe(float), default=_UNSET, metavar="W",
-                   help="fall back to RANSAC when the confidence mass is below W; 'none' disables it")
-    r.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the sampling and RANSAC")
-    r.add_argument("--max-points", type=int, default=50_000_000, metavar="N",
-                   help="refuse input clouds with more points (memory guard)")
+    _add_pipeline_options(r)
     r.add_argument("--threads", type=int, metavar="T", help="worker threads (default: all cores)")
     r.add_argument("-q", "--quiet", action="store_true",
                    help="with -o, do not print the result on stdout")
+    b = sub.add_parser(
+        "batch",
+        help="register every pair of a list into DIR, in this process or on a Ray cluster",
+        description=(
+            "Register every pair of PAIRS into DIR/<name>.json plus DIR/summary.json, the layout "
+            "of the Rust `pcam batch` (so `pcam eval DIR` reads it). With --ray, each pair is a "
+            "Ray task; see docs/distributed.md."
+        ),
+    )
+    b.add_argument("pairs", metavar="PAIRS",
+                   help="a TSV with a header naming source and target (optional name, gt), "
+                   "or a 3DMatch gt.log")
+    b.add_argument("--out-dir", required=True, metavar="DIR", help="output folder")
+    b.add_argument("--fragments", metavar="DIR",
+                   help="folder of the cloud_bin_*.ply of a gt.log (default: the log's folder)")
+    b.add_argument("--ray", metavar="ADDRESS",
+                   help="run on Ray: 'local' starts a Ray instance on this machine; else a cluster "
+                   "address ('auto', HOST:PORT of `ray start --head`, ray://HOST:10001)")
+    b.add_argument("--ray-cpus", type=int, metavar="N",
+                   help="CPUs of the --ray local instance (default: all cores)")
+    b.add_argument("--threads", type=int, metavar="T",
+                   help="threads per registration = CPUs per Ray task (default: 1 with --ray, "
+                   "else all cores)")
+    b.add_argument("--chunk-size", type=int, default=1, metavar="K", help="pairs per Ray task (1)")
+    b.add_argument("--force", action="store_true",
+                   help="recompute pairs whose JSON already exists and is valid (default: skip them)")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    _add_pipeline_options(b)
     return parser
 
 
@@ -244,11 +280,27 @@ def run_register(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_batch(args: argparse.Namespace) -> int:
+    from . import distributed
+
+    model: Optional[str] = args.model or os.environ.get("PCAM_MODEL") or None
+    opts = _options(args)
+    summary = distributed.run_batch(
+        args.pairs, args.out_dir, address=args.ray, fragments=args.fragments,
+        threads=args.threads, chunk_size=args.chunk_size, num_cpus=args.ray_cpus,
+        force=args.force, model=model, config=args.config, options=opts,
+        progress=None if args.quiet else distributed.stderr_progress,
+    )
+    return 0 if summary["complete"] else 1
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "register":
             return run_register(args)
+        if args.command == "batch":
+            return run_batch(args)
     except PcamError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -1,0 +1,544 @@
+"""Batch registration on a Ray cluster: ``python -m pcam batch PAIRS --out-dir DIR --ray ADDRESS``.
+
+The inputs and the output folder are those of the Rust command ``pcam batch``: a pair list (a TSV
+naming ``source`` and ``target``, optionally ``name`` and ``gt``, or a 3DMatch ``gt.log``, read by
+the command's own parser), one ``DIR/<name>.json`` per registered pair (the ``pcam register``
+record plus ``name`` and ``gt``) and ``DIR/summary.json``, rewritten whole after every finished
+pair. ``pcam eval DIR`` reads the folder unchanged.
+
+Each Ray task registers one pair, or a chunk of pairs, reading the clouds by path and writing each
+result whole (a temporary file beside it, then a rename), so every node must see the clouds, the
+model file and DIR at the same paths (shared storage). A task asks for as many CPUs as it runs
+threads. A worker that dies is retried by Ray (``max_retries=1``); a pair whose registration
+fails is submitted once more, then reported with its error, and the other pairs go on. A rerun
+keeps the pairs whose JSON is already there and valid, like ``pcam batch``.
+
+``address``: ``"local"`` starts a Ray instance on this machine (on 127.0.0.1, without dashboard)
+for the duration of the batch; anything else is passed to ``ray.init(address=...)`` (``"auto"``,
+``"HOST:PORT"`` of a head started with ``ray start --head``, or ``"ray://HOST:10001"``).
+``address=None`` runs the same batch in this process, with no Ray at all.
+
+Ray is an optional dependency: ``pip install "pcam[ray]"``. See docs/distributed.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+from . import Model, PcamError, __version__, register_many
+from ._pcam import _read_pairs
+
+SUMMARY = "summary.json"
+#: Attempts per pair: the first, plus one resubmission of a pair whose registration failed.
+MAX_ATTEMPTS = 2
+#: Test hook: the name of a pair whose first attempt kills its own worker process (SIGKILL) after
+#: writing the temporary file and before the rename, as a node failure would.
+KILL_HOOK_ENV = "PCAM_TEST_KILL_WORKER_AT"
+
+_Matrix = List[List[float]]
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One pair of a pair list: a file-safe unique name, absolute paths and the optional GT."""
+
+    name: str
+    source: str
+    target: str
+    gt: Optional[_Matrix] = None
+
+
+def read_pairs(path: "os.PathLike[str] | str", fragments: "os.PathLike[str] | str | None" = None) -> List[Pair]:
+    """The pairs of a TSV or gt.log, exactly as ``pcam batch`` reads them (its parser)."""
+    rows = _read_pairs(os.fspath(path), None if fragments is None else os.fspath(fragments))
+    return [Pair(name, source, target, gt) for name, source, target, gt in rows]
+
+
+def settings_record(options: Dict[str, Any], config: Optional[str]) -> Dict[str, Any]:
+    """The ``settings`` of summary.json, as the Rust command writes them."""
+    return {
+        "config": config,
+        "map": options.get("map"),
+        "threshold": options.get("threshold"),
+        "top_n": options.get("top_n"),
+        "voxel": options.get("voxel"),
+        "num_points": options.get("num_points", 4096),
+        "center": bool(options.get("center", False)),
+        "refine": options.get("refine") or "none",
+        "icp_distance": options.get("icp_distance"),
+        "fitness_distance": options.get("fitness_distance"),
+        "safeguard": options.get("safeguard"),
+        "seed": options.get("seed", 0),
+        "max_points": options.get("max_points", 50_000_000),
+    }
+
+
+def existing_result(path: str, pair: Pair) -> Optional[float]:
+    """The total time of an earlier result of ``pair`` at ``path``, if it is there and valid.
+
+    Valid, as for ``pcam batch``: the JSON parses, holds a finite 4x4 ``target_from_source`` and
+    names the same source and target.
+    """
+    try:
+        with open(path, encoding="utf-8") as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict):
+        return None
+    m = record.get("target_from_source")
+    if not (isinstance(m, list) and len(m) == 4 and all(
+        isinstance(r, list) and len(r) == 4
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
+        for r in m
+    )):
+        return None
+    if record.get("source") != pair.source or record.get("target") != pair.target:
+        return None
+    total = (record.get("timings_s") or {}).get("total")
+    return float(total) if isinstance(total, (int, float)) else 0.0
+
+
+def _finite_or_none(value: Any) -> Any:
+    """NaN and infinities as null, as serde_json writes them (strict JSON for every reader)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def _created_file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+# mkstemp makes 0600 files; results on shared storage should be readable like any new file.
+_FILE_MODE = _created_file_mode()
+
+
+def write_json_atomic(path: str, value: Any, before_rename: Optional[Callable[[], None]] = None) -> None:
+    """Writes ``value`` as JSON to a temporary file beside ``path``, then renames it over ``path``."""
+    text = json.dumps(_finite_or_none(value), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _FILE_MODE)
+        if before_rename is not None:
+            before_rename()
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def pair_record(registration: Any, pair: Pair, config: Optional[str]) -> Dict[str, Any]:
+    """The pair's JSON: the register record with ``name`` and ``gt``, in the command's key order."""
+    out: Dict[str, Any] = {}
+    for key, value in registration.to_dict().items():
+        out[key] = value
+        if key == "version":
+            out["name"] = pair.name
+        elif key == "network_target_from_source" and pair.gt is not None:
+            out["gt"] = pair.gt
+    out["source"], out["target"] = pair.source, pair.target
+    out["options"]["config"] = config
+    return out
+
+
+# Models loaded by this process (a Ray worker process runs many tasks): path -> Model.
+_MODELS: Dict[Optional[str], Any] = {}
+
+
+def _model(path: Optional[str]) -> Any:
+    if path not in _MODELS:
+        _MODELS[path] = Model.default() if path is None else Model.load(path)
+    return _MODELS[path]
+
+
+def _error_text(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    if isinstance(e, PcamError) and text:
+        return text
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _kill_hook(out_dir: str, name: str) -> Optional[Callable[[], None]]:
+    if os.environ.get(KILL_HOOK_ENV) != name:
+        return None
+    marker = os.path.join(out_dir, f".{name}.killed")
+    if os.path.exists(marker):
+        return None
+
+    def kill() -> None:
+        with open(marker, "w", encoding="utf-8") as f:
+            f.write(f"{os.getpid()}\n")
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return kill
+
+
+def register_chunk(
+    pairs: Sequence[Pair],
+    options: Dict[str, Any],
+    config: Optional[str],
+    model_path: Optional[str],
+    threads: int,
+    out_dir: str,
+) -> List[Dict[str, Any]]:
+    """Registers each pair and writes ``out_dir/<name>.json``; one outcome dict per pair.
+
+    The body of a Ray task (and of the in-process batch). A failing pair does not stop the chunk:
+    its outcome holds the error.
+    """
+    node = socket.gethostname()
+    outcomes = []
+    for pair in pairs:
+        started = time.perf_counter()
+        outcome: Dict[str, Any] = {"name": pair.name, "node": node, "pid": os.getpid()}
+        try:
+            model = _model(model_path)
+            (reg,) = register_many([(pair.source, pair.target)], threads=threads, model=model, **options)
+            record = pair_record(reg, pair, config)
+            json_name = pair.name + ".json"
+            write_json_atomic(os.path.join(out_dir, json_name), record,
+                              before_rename=_kill_hook(out_dir, pair.name))
+            outcome.update(status="ok", error=None, json=json_name, model_sha256=model.sha256)
+        except Exception as e:  # every failure of one pair is reported, the others go on
+            outcome.update(status="failed", error=_error_text(e), json=None, model_sha256=None)
+        outcome["time_s"] = time.perf_counter() - started
+        outcomes.append(outcome)
+    return outcomes
+
+
+class _Executor:
+    """Runs chunks of pairs: ``submit`` returns a handle, ``wait`` one finished (handle, outcomes)."""
+
+    concurrency = 1
+    description: Dict[str, Any] = {}
+
+    def submit(self, chunk: Sequence[Pair]) -> Any:
+        raise NotImplementedError
+
+    def wait(self) -> Tuple[Any, List[Dict[str, Any]]]:
+        raise NotImplementedError
+
+    def cancel(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class _InProcess(_Executor):
+    """No Ray: the chunks run one after the other in this process."""
+
+    def __init__(self, run: Callable[[Sequence[Pair]], List[Dict[str, Any]]]):
+        self._run = run
+        self._queue: List[Tuple[int, Sequence[Pair]]] = []
+        self._next = 0
+        self.description = {"kind": "local"}
+
+    def submit(self, chunk: Sequence[Pair]) -> Any:
+        self._next += 1
+        self._queue.append((self._next, chunk))
+        return self._next
+
+    def wait(self) -> Tuple[Any, List[Dict[str, Any]]]:
+        handle, chunk = self._queue.pop(0)
+        return handle, self._run(chunk)
+
+    def cancel(self) -> None:
+        self._queue.clear()
+
+
+def _import_ray(local: bool) -> Any:
+    # No usage reports from this batch's clusters (the machine may have no outside network).
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if local:
+        # Ray binds a local instance to the machine's routable address unless multi-node
+        # clusters are switched off; switched off, it stays on 127.0.0.1.
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    try:
+        import ray
+    except ImportError as e:
+        raise PcamError(
+            f"--ray needs the ray package ({e}); install it with: pip install 'pcam[ray]'"
+        ) from None
+    return ray
+
+
+class _OnRay(_Executor):
+    """Each chunk is one Ray task with ``num_cpus=threads``."""
+
+    def __init__(self, address: str, threads: int, num_cpus: Optional[int],
+                 task_args: Tuple[Any, ...]):
+        local = address == "local"
+        ray = _import_ray(local)
+        self._ray = ray
+        import logging
+
+        clock = time.perf_counter()
+        if not local and num_cpus is not None:
+            raise PcamError("--ray-cpus applies to --ray local only (a running cluster has its own CPUs)")
+        try:
+            if local:
+                ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
+                         object_store_memory=80 * 1024 * 1024, logging_level=logging.WARNING)
+            else:
+                ray.init(address=address, logging_level=logging.WARNING)
+        except Exception as e:
+            where = "start a local Ray instance" if local else f"connect to the Ray cluster at {address}"
+            raise PcamError(f"cannot {where}: {_error_text(e)}") from None
+        self._started = True
+        try:
+            cluster_cpus = int(ray.cluster_resources().get("CPU", 0))
+            if cluster_cpus < threads:
+                raise PcamError(
+                    f"--threads {threads}: the Ray cluster has only {cluster_cpus} CPUs, so no task "
+                    "could ever start; lower --threads"
+                )
+            nodes = [n for n in ray.nodes() if n.get("Alive")]
+            self.concurrency = max(1, cluster_cpus // threads)
+            self.description = {
+                "kind": "ray",
+                "address": address,
+                "ray_version": ray.__version__,
+                "num_nodes": len(nodes),
+                "num_cpus": cluster_cpus,
+                # Seconds to start or join the cluster, part of the batch's elapsed_s.
+                "startup_s": time.perf_counter() - clock,
+            }
+            self._remote = ray.remote(register_chunk).options(
+                num_cpus=threads, max_retries=1, retry_exceptions=False, name="pcam_register"
+            )
+            self._task_args = task_args
+            self._pending: Dict[Any, Sequence[Pair]] = {}
+        except BaseException:
+            self.close()
+            raise
+
+    def submit(self, chunk: Sequence[Pair]) -> Any:
+        ref = self._remote.remote(list(chunk), *self._task_args)
+        self._pending[ref] = chunk
+        return ref
+
+    def wait(self) -> Tuple[Any, List[Dict[str, Any]]]:
+        ray = self._ray
+        (ref,), _ = ray.wait(list(self._pending), num_returns=1)
+        chunk = self._pending.pop(ref)
+        try:
+            return ref, ray.get(ref)
+        except Exception as e:  # the task failed as a whole (its worker died twice, ...)
+            why = _error_text(getattr(e, "cause", None) or e)
+            return ref, [
+                {"name": p.name, "status": "failed", "error": f"Ray task failed: {why}",
+                 "json": None, "time_s": None, "node": None, "model_sha256": None}
+                for p in chunk
+            ]
+
+    def cancel(self) -> None:
+        for ref in list(self._pending):
+            try:
+                self._ray.cancel(ref, force=True)
+            except Exception:
+                pass
+        self._pending.clear()
+
+    def close(self) -> None:
+        if self._started:
+            self._started = False
+            self._ray.shutdown()
+
+
+def _chunks(pairs: Sequence[Pair], size: int) -> List[List[Pair]]:
+    return [list(pairs[k:k + size]) for k in range(0, len(pairs), size)]
+
+
+def run_batch(
+    pairs_file: "os.PathLike[str] | str",
+    out_dir: "os.PathLike[str] | str",
+    *,
+    address: Optional[str] = None,
+    fragments: "os.PathLike[str] | str | None" = None,
+    threads: Optional[int] = None,
+    chunk_size: int = 1,
+    num_cpus: Optional[int] = None,
+    force: bool = False,
+    model: Optional[str] = None,
+    config: Optional[str] = None,
+    options: Optional[Dict[str, Any]] = None,
+    progress: Optional[Callable[[str], None]] = None,
+) -> Dict[str, Any]:
+    """Registers every pair of ``pairs_file`` into ``out_dir``; returns the final summary dict.
+
+    ``address``: None (in this process), ``"local"`` (a Ray instance on this machine, ``num_cpus``
+    CPUs, default all) or a Ray cluster address. ``threads``: threads per registration = CPUs per
+    Ray task (default: 1 on Ray, every core in this process). ``chunk_size``: pairs per task.
+    ``model``: a safetensors path visible to every node (None: the bundled model). ``options``:
+    the keyword options of :func:`pcam.register` (``seed``, ``num_points``, ...); ``config`` is
+    only recorded. ``progress`` receives one line per finished pair (None: quiet).
+    """
+    started = time.perf_counter()
+    say = progress or (lambda line: None)
+    options = dict(options or {})
+    if threads is not None and threads < 1:
+        raise PcamError(f"invalid option --threads: must be at least 1, got {threads}")
+    if chunk_size < 1:
+        raise PcamError(f"invalid option --chunk-size: must be at least 1, got {chunk_size}")
+    if num_cpus is not None and num_cpus < 1:
+        raise PcamError(f"invalid option --ray-cpus: must be at least 1, got {num_cpus}")
+    pairs = read_pairs(pairs_file, fragments)
+    model_path = os.path.abspath(model) if model is not None else None
+    loaded = _model(model_path)  # fails here, once, on a bad model file
+    register_many([], model=loaded, **options)  # and here on a bad option, before any task
+    out_abs = os.path.abspath(os.fspath(out_dir))
+    try:
+        os.makedirs(out_abs, exist_ok=True)
+    except OSError as e:
+        raise PcamError(f"cannot create the output folder {os.fspath(out_dir)}: {e.strerror or e}") from None
+    if threads is None:
+        threads = 1 if address is not None else (os.cpu_count() or 1)
+
+    entries: List[Dict[str, Any]] = [
+        {"name": p.name, "source": p.source, "target": p.target, "status": "pending",
+         "skipped": False, "error": None, "time_s": None, "json": None, "gt": p.gt,
+         "attempts": 0, "node": None}
+        for p in pairs
+    ]
+    todo: List[int] = []
+    for k, p in enumerate(pairs):
+        earlier = None if force else existing_result(os.path.join(out_abs, p.name + ".json"), p)
+        if earlier is None:
+            todo.append(k)
+        else:
+            entries[k].update(status="ok", skipped=True, time_s=earlier, json=p.name + ".json")
+
+    executor: _Executor = _InProcess(lambda chunk: [])
+    summary_state = {"executor": {"kind": "ray" if address is not None else "local"}, "jobs": 1}
+
+    def write_summary(complete: bool) -> Dict[str, Any]:
+        count = lambda s: sum(1 for e in entries if e["status"] == s)  # noqa: E731
+        summary = {
+            "version": __version__,
+            "pairs_file": os.fspath(pairs_file),
+            "out_dir": os.fspath(out_dir),
+            "complete": complete,
+            "num_pairs": len(entries),
+            "num_ok": count("ok"),
+            "num_failed": count("failed"),
+            "num_pending": count("pending"),
+            "num_skipped": sum(1 for e in entries if e["skipped"]),
+            "jobs": summary_state["jobs"],
+            "threads_per_job": threads,
+            "elapsed_s": time.perf_counter() - started,
+            "model": {"name": loaded.name, "sha256": loaded.sha256, "origin": loaded.origin},
+            "settings": settings_record(options, config),
+            "executor": dict(summary_state["executor"], chunk_size=chunk_size,
+                             max_attempts=MAX_ATTEMPTS),
+            "pairs": entries,
+        }
+        write_json_atomic(os.path.join(out_abs, SUMMARY), summary)
+        return summary
+
+    write_summary(not todo)
+    if not todo:
+        say(f"{len(pairs)} pairs: every result is already in {os.fspath(out_dir)}; nothing to run")
+        return write_summary(True)
+
+    task_args = (options, config, model_path, threads, out_abs)
+    if address is None:
+        executor = _InProcess(lambda chunk: register_chunk(chunk, *task_args))
+    else:
+        executor = _OnRay(address, threads, num_cpus, task_args)
+    summary_state["executor"] = executor.description
+    summary_state["jobs"] = executor.concurrency
+    index = {p.name: k for k, p in enumerate(pairs)}
+    done = 0
+    in_flight = 0
+    try:
+        for chunk in _chunks([pairs[k] for k in todo], chunk_size):
+            for p in chunk:
+                entries[index[p.name]]["attempts"] = 1
+            executor.submit(chunk)
+            in_flight += 1
+        while in_flight:
+            _, outcomes = executor.wait()
+            in_flight -= 1
+            for o in outcomes:
+                k = index[o["name"]]
+                e, p = entries[k], pairs[k]
+                error = o["error"]
+                if o["status"] == "ok":
+                    if o["model_sha256"] != loaded.sha256:
+                        error = (f"the worker on {o['node']} ran model sha256 {o['model_sha256']}, "
+                                 f"not {loaded.sha256}: every node needs the same pcam and model file")
+                    elif existing_result(os.path.join(out_abs, o["json"]), p) is None:
+                        error = (f"the result written on {o['node']} is not readable here: "
+                                 "--out-dir must be on storage that every node shares")
+                if error is not None and e["attempts"] < MAX_ATTEMPTS:
+                    say(f"pair {p.name} failed (attempt {e['attempts']} of {MAX_ATTEMPTS}), retrying: {error}")
+                    e["attempts"] += 1
+                    executor.submit([p])
+                    in_flight += 1
+                    continue
+                done += 1
+                e.update(time_s=o["time_s"], node=o["node"])
+                if error is None:
+                    e.update(status="ok", error=None, json=o["json"])
+                    say(f"[{done}/{len(todo)}] {p.name}: ok in {o['time_s']:.2f} s on {o['node']}")
+                else:
+                    e.update(status="failed", error=error, json=None)
+                    # A leftover file from an earlier run does not belong to this result.
+                    try:
+                        os.unlink(os.path.join(out_abs, p.name + ".json"))
+                    except OSError:
+                        pass
+                    say(f"[{done}/{len(todo)}] {p.name}: failed after {e['attempts']} attempts: {error}")
+                write_summary(False)
+    except BaseException:
+        executor.cancel()
+        executor.close()
+        write_summary(False)
+        raise
+    executor.close()
+    _remove_leftover_temporaries(out_abs, pairs)
+    summary = write_summary(True)
+    kept = summary["num_skipped"]
+    say(f"{len(pairs)} pairs: {summary['num_ok']} ok ({kept} kept from an earlier run), "
+        f"{summary['num_failed']} failed; summary in {os.path.join(os.fspath(out_dir), SUMMARY)}")
+    return summary
+
+
+def _remove_leftover_temporaries(out_dir: str, pairs: Sequence[Pair]) -> None:
+    """Temporary files of attempts whose worker died before the rename."""
+    prefixes = tuple("." + p.name + ".json." for p in pairs)
+    for entry in os.listdir(out_dir):
+        if entry.startswith(prefixes) and entry.endswith(".tmp"):
+            try:
+                os.unlink(os.path.join(out_dir, entry))
+            except OSError:
+                pass
+
+
+def stderr_progress(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
