@@ -24,5 +24,7 @@ pub mod knn;
 pub mod network;
 pub mod weights;
 pub mod register;
-pub use register::{Model, RegisterOptions, Refinement, Registration};
+pub use register::{Backend, Model, RegisterOptions, Refinement, Registration};
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub use attention::MatchMap;

@@ -4,7 +4,7 @@
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
 use crate::fkaconv::Neighborhood;
-use crate::knn::{NUM_NEIGHBORS, neighbor_table};
+use crate::knn::{NUM_NEIGHBORS, NeighborTable, neighbor_table};
 use crate::metrics::evaluate_registration;
 use crate::network::{Network, NetworkOutput};
 use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
@@ -159,10 +159,33 @@ pub fn isometry_matrix(t: &Isometry3<f64>) -> [[f64; 4]; 4] {
     out
 }
 
+/// Which implementation runs the network (matcher, map, confidences). Everything around it
+/// (preprocessing, kNN, Procrustes, safeguard, refinement, fitness) is the same for both.
+#[derive(Clone, Debug, Default)]
+pub enum Backend {
+    /// pcam's own engine.
+    #[default]
+    Native,
+    /// An ONNX graph exported from the same weights, run by ONNX Runtime (feature `onnx`).
+    #[cfg(feature = "onnx")]
+    Onnx(std::sync::Arc<crate::onnx::OnnxNetwork>),
+}
+
+impl Backend {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Native => "native",
+            #[cfg(feature = "onnx")]
+            Backend::Onnx(_) => "onnx",
+        }
+    }
+}
+
 /// A loaded PCAM model.
 #[derive(Clone, Debug)]
 pub struct Model {
     network: Network,
+    backend: Backend,
     /// Name from the file's metadata, or the file name.
     pub name: String,
     /// The map the model was trained for (metadata `pcam_map`), soft by default.
@@ -184,6 +207,7 @@ impl Model {
             .unwrap_or_else(|| weights.source_name.clone());
         Model {
             network: Network::from_weights(weights),
+            backend: Backend::Native,
             name,
             default_map,
             metadata: weights.metadata.clone(),
@@ -204,14 +228,59 @@ impl Model {
         &self.network
     }
 
+    /// This model with its network run by `backend`.
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.backend = backend;
+        self
+    }
+
+    pub fn backend(&self) -> &Backend {
+        &self.backend
+    }
+
+    /// Matched points, raw confidences and (sparse) matched indices, timed per stage.
+    fn run_network(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        tables: (NeighborTable, NeighborTable),
+        map: MatchMap,
+        lap: &mut dyn FnMut(&'static str),
+    ) -> Result<NetworkOutput> {
+        match &self.backend {
+            Backend::Native => {
+                let nb_s = Neighborhood::new(source, tables.0);
+                let nb_t = Neighborhood::new(target, tables.1);
+                let combined = self.network.match_features(source, target, &nb_s, &nb_t, None);
+                lap("matcher");
+                let (matched, argmax) = combined.matches(target, map);
+                drop(combined);
+                lap("map");
+                let weights = self.network.confidence(source, &matched, &nb_s);
+                lap("confidence");
+                Ok(NetworkOutput {
+                    matched,
+                    weights,
+                    argmax,
+                })
+            }
+            #[cfg(feature = "onnx")]
+            Backend::Onnx(session) => {
+                let out = session.run(source, target, &tables.0, &tables.1, map)?;
+                lap("onnx");
+                Ok(out)
+            }
+        }
+    }
+
     /// The network on prepared clouds (float32, at least 32 points each): kNN tables, matcher,
     /// map and confidences.
     pub fn infer(&self, source: &[[f32; 3]], target: &[[f32; 3]], map: MatchMap) -> Result<NetworkOutput> {
         check_cloud(source, "source")?;
         check_cloud(target, "target")?;
-        let nb_s = Neighborhood::new(source, neighbor_table(source, NUM_NEIGHBORS).map_err(rename("source"))?);
-        let nb_t = Neighborhood::new(target, neighbor_table(target, NUM_NEIGHBORS).map_err(rename("target"))?);
-        Ok(self.network.forward(source, target, &nb_s, &nb_t, map, None))
+        let table_s = neighbor_table(source, NUM_NEIGHBORS).map_err(rename("source"))?;
+        let table_t = neighbor_table(target, NUM_NEIGHBORS).map_err(rename("target"))?;
+        self.run_network(source, target, (table_s, table_t), map, &mut |_| {})
     }
 
     /// Register `source` onto `target`.
@@ -263,18 +332,16 @@ impl Model {
         let tgt32: Vec<[f32; 3]> = sample_t.iter().map(|p| p.map(|v| v as f32)).collect();
         lap("preprocess", &mut timings);
 
-        let nb_s = Neighborhood::new(&src32, neighbor_table(&src32, NUM_NEIGHBORS).map_err(rename("source"))?);
-        let nb_t = Neighborhood::new(&tgt32, neighbor_table(&tgt32, NUM_NEIGHBORS).map_err(rename("target"))?);
+        let table_s = neighbor_table(&src32, NUM_NEIGHBORS).map_err(rename("source"))?;
+        let table_t = neighbor_table(&tgt32, NUM_NEIGHBORS).map_err(rename("target"))?;
         lap("knn", &mut timings);
 
         let map = opts.map.unwrap_or(self.default_map);
-        let combined = self.network.match_features(&src32, &tgt32, &nb_s, &nb_t, None);
-        lap("matcher", &mut timings);
-        let (matched32, matched_indices) = combined.matches(&tgt32, map);
-        drop(combined);
-        lap("map", &mut timings);
-        let weights_raw = self.network.confidence(&src32, &matched32, &nb_s);
-        lap("confidence", &mut timings);
+        let NetworkOutput {
+            matched: matched32,
+            weights: weights_raw,
+            argmax: matched_indices,
+        } = self.run_network(&src32, &tgt32, (table_s, table_t), map, &mut |stage| lap(stage, &mut timings))?;
 
         let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
         let src_net: Vec<Point3> = src32.iter().map(|p| p.map(|v| v as f64)).collect();
