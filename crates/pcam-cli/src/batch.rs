@@ -129,6 +129,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create the output folder {}", out_dir.display()))?;
     let model = load_model(args.pipeline.model.as_deref())?;
+    remove_stale_temporaries(&out_dir, &pairs);
     let model_record = ModelRecord {
         name: model.name.clone(),
         sha256: model.sha256.clone(),
@@ -311,6 +312,30 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Removes the temporary files that an earlier batch killed while writing left in DIR
+/// (`.<name>.json.<random>.tmp`, `.summary.json.<random>.tmp`, see `output::temp_beside`): they
+/// were never renamed into place, so no result is lost. One batch at a time per folder.
+fn remove_stale_temporaries(out_dir: &Path, pairs: &[PairSpec]) {
+    let Ok(dir) = std::fs::read_dir(out_dir) else {
+        return;
+    };
+    let prefixes: Vec<String> = pairs
+        .iter()
+        .map(|p| format!(".{}.json.", p.name))
+        .chain([format!(".{SUMMARY}.")])
+        .collect();
+    for entry in dir.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.ends_with(".tmp")
+            && prefixes.iter().any(|p| name.starts_with(p.as_str()))
+            && entry.file_type().is_ok_and(|t| t.is_file())
+        {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 /// Registers one pair and writes DIR/<name>.json; returns the JSON's file name.

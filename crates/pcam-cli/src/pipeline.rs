@@ -205,15 +205,20 @@ impl Settings {
     }
 }
 
-/// Reads a cloud, with a clearer message for an empty file.
-pub fn read_cloud(path: &Path) -> Result<Vec<Point3>> {
+/// Reads a cloud, with a clearer message for an empty file; a file that declares more than
+/// `max_points` points is refused before its points are parsed (the memory guard).
+pub fn read_cloud(path: &Path, max_points: usize) -> Result<Vec<Point3>> {
     if let Ok(meta) = std::fs::metadata(path)
         && meta.is_file()
         && meta.len() == 0
     {
         bail!("cannot read {}: the file is empty", path.display());
     }
-    Ok(pcam_core::io::read_point_cloud(path)?)
+    match pcam_core::io::read_point_cloud_limited(path, max_points) {
+        Err(e @ pcam_core::PcamError::TooManyPoints { .. }) => Err(anyhow::Error::new(e)
+            .context(format!("{} is larger than --max-points allows", path.display()))),
+        r => Ok(r?),
+    }
 }
 
 /// One pair to register.
@@ -242,10 +247,10 @@ pub fn run_pair(
     let started = Instant::now();
     let mut timings: Vec<(String, f64)> = Vec::new();
     let clock = Instant::now();
-    let source_points = read_cloud(input.source)?;
+    let source_points = read_cloud(input.source, settings.max_points)?;
     timings.push(("read_source".into(), clock.elapsed().as_secs_f64()));
     let clock = Instant::now();
-    let target_points = read_cloud(input.target)?;
+    let target_points = read_cloud(input.target, settings.max_points)?;
     timings.push(("read_target".into(), clock.elapsed().as_secs_f64()));
 
     let opts = settings.register_options(&target_points);

@@ -75,6 +75,13 @@ const SUPPORTED_EXTENSIONS: &str =
 
 /// Reads the points of a cloud file, choosing the format from the extension (case-insensitive).
 pub fn read_point_cloud(path: &Path) -> Result<Vec<Point3>> {
+    read_point_cloud_limited(path, usize::MAX)
+}
+
+/// [`read_point_cloud`] with a memory guard: a file that declares (or holds) more than
+/// `max_points` points is refused with [`PcamError::TooManyPoints`] before its points are
+/// parsed (formats with a count in the header: PLY, PCD, NPY, OFF, `.pts`, KITTI by file size).
+pub fn read_point_cloud_limited(path: &Path, max_points: usize) -> Result<Vec<Point3>> {
     check_readable(path)?;
     let Some(format) = PointCloudFormat::from_path(path) else {
         let reason = match path.extension() {
@@ -89,19 +96,32 @@ pub fn read_point_cloud(path: &Path) -> Result<Vec<Point3>> {
             reason,
         });
     };
-    read_point_cloud_as(path, format)
+    read_limited_as(path, format, max_points)
 }
 
 /// Reads the points of a cloud file in the given format, whatever its extension.
 pub fn read_point_cloud_as(path: &Path, format: PointCloudFormat) -> Result<Vec<Point3>> {
+    read_limited_as(path, format, usize::MAX)
+}
+
+fn read_limited_as(path: &Path, format: PointCloudFormat, max_points: usize) -> Result<Vec<Point3>> {
     check_readable(path)?;
     let bytes = fs::read(path).map_err(|e| PcamError::io(path, e))?;
-    parse_with_path(&bytes, format, path)
+    parse_with_path(&bytes, format, path, max_points)
 }
 
 /// Parses an in-memory file (errors name the path `<memory>`).
 pub fn parse_point_cloud(bytes: &[u8], format: PointCloudFormat) -> Result<Vec<Point3>> {
-    parse_with_path(bytes, format, Path::new("<memory>"))
+    parse_with_path(bytes, format, Path::new("<memory>"), usize::MAX)
+}
+
+/// [`parse_point_cloud`] with the memory guard of [`read_point_cloud_limited`].
+pub fn parse_point_cloud_limited(
+    bytes: &[u8],
+    format: PointCloudFormat,
+    max_points: usize,
+) -> Result<Vec<Point3>> {
+    parse_with_path(bytes, format, Path::new("<memory>"), max_points)
 }
 
 fn check_readable(path: &Path) -> Result<()> {
@@ -123,6 +143,8 @@ fn check_readable(path: &Path) -> Result<()> {
 enum Fail {
     Malformed(String),
     Unsupported(String),
+    /// The file declares or holds this many points, more than the caller's limit.
+    TooMany(usize),
 }
 
 type Parsed = std::result::Result<Vec<Point3>, Fail>;
@@ -131,15 +153,38 @@ fn malformed<T>(reason: impl Into<String>) -> std::result::Result<T, Fail> {
     Err(Fail::Malformed(reason.into()))
 }
 
-fn parse_with_path(bytes: &[u8], format: PointCloudFormat, path: &Path) -> Result<Vec<Point3>> {
+/// The memory guard on a declared point count.
+fn check_count(declared: usize, limit: usize) -> std::result::Result<(), Fail> {
+    if declared > limit {
+        return Err(Fail::TooMany(declared));
+    }
+    Ok(())
+}
+
+/// The memory guard for formats without a count: once `kept` points exceed the limit, the
+/// remaining data lines are counted (not parsed) for the message.
+fn too_many_lines<'a>(kept: usize, rest: impl Iterator<Item = &'a str>) -> Fail {
+    let more = rest
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        .count();
+    Fail::TooMany(kept + more)
+}
+
+fn parse_with_path(
+    bytes: &[u8],
+    format: PointCloudFormat,
+    path: &Path,
+    limit: usize,
+) -> Result<Vec<Point3>> {
     let parsed = match format {
-        PointCloudFormat::Ply => parse_ply(bytes),
-        PointCloudFormat::Text => parse_text(bytes),
-        PointCloudFormat::Npy => parse_npy(bytes),
-        PointCloudFormat::Pcd => parse_pcd(bytes),
-        PointCloudFormat::KittiBin => parse_kitti_bin(bytes),
-        PointCloudFormat::Off => parse_off(bytes),
-        PointCloudFormat::Obj => parse_obj(bytes),
+        PointCloudFormat::Ply => parse_ply(bytes, limit),
+        PointCloudFormat::Text => parse_text(bytes, limit),
+        PointCloudFormat::Npy => parse_npy(bytes, limit),
+        PointCloudFormat::Pcd => parse_pcd(bytes, limit),
+        PointCloudFormat::KittiBin => parse_kitti_bin(bytes, limit),
+        PointCloudFormat::Off => parse_off(bytes, limit),
+        PointCloudFormat::Obj => parse_obj(bytes, limit),
     };
     let points = match parsed {
         Ok(p) => p,
@@ -150,6 +195,13 @@ fn parse_with_path(bytes: &[u8], format: PointCloudFormat, path: &Path) -> Resul
             return Err(PcamError::UnsupportedFormat {
                 path: path.to_path_buf(),
                 reason: format!("{}: {reason}", format.name()),
+            });
+        }
+        Err(Fail::TooMany(num_points)) => {
+            return Err(PcamError::TooManyPoints {
+                which: "input",
+                num_points,
+                limit,
             });
         }
     };
@@ -310,18 +362,18 @@ fn clip_long(s: &str) -> String {
     }
 }
 
-fn parse_ply(bytes: &[u8]) -> Parsed {
+fn parse_ply(bytes: &[u8], limit: usize) -> Parsed {
     if !bytes.starts_with(b"ply") {
         return malformed("the file does not start with the 'ply' magic line");
     }
     // ply-rs-bw is fuzzed upstream; this is a last line of defence, not an expected path.
-    match std::panic::catch_unwind(|| parse_ply_unguarded(bytes)) {
+    match std::panic::catch_unwind(|| parse_ply_unguarded(bytes, limit)) {
         Ok(r) => r,
         Err(_) => malformed("the PLY parser failed on this file (internal panic)"),
     }
 }
 
-fn parse_ply_unguarded(bytes: &[u8]) -> Parsed {
+fn parse_ply_unguarded(bytes: &[u8], limit: usize) -> Parsed {
     let mut reader = Reader::new(Cursor::new(bytes));
     let header = Parser::<PlyXyz>::new()
         .read_header(&mut reader)
@@ -338,6 +390,7 @@ fn parse_ply_unguarded(bytes: &[u8]) -> Parsed {
             Some(PropertyType::Scalar(_)) => {}
         }
     }
+    check_count(vertex.count, limit)?;
     let binary = header.encoding != Encoding::Ascii;
     let header_end = reader.get_ref().position() as usize;
     if binary {
@@ -422,12 +475,13 @@ fn parse_coord(tok: &str, line: usize) -> std::result::Result<f64, Fail> {
     })
 }
 
-fn parse_text(bytes: &[u8]) -> Parsed {
+fn parse_text(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;
     let mut points = Vec::new();
     let mut declared: Option<usize> = None;
     let mut first = true;
-    for (i, line) in text.lines().enumerate() {
+    let mut lines = text.lines().enumerate();
+    while let Some((i, line)) = lines.next() {
         let lineno = i + 1;
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {
@@ -442,6 +496,7 @@ fn parse_text(bytes: &[u8]) -> Parsed {
             if toks.len() == 1
                 && let Ok(n) = toks[0].parse::<usize>()
             {
+                check_count(n, limit)?;
                 declared = Some(n); // .pts point count
                 continue;
             }
@@ -455,6 +510,9 @@ fn parse_text(bytes: &[u8]) -> Parsed {
                 toks.len(),
                 clip(l)
             ));
+        }
+        if points.len() == limit {
+            return Err(too_many_lines(limit + 1, lines.map(|(_, l)| l)));
         }
         points.push([
             parse_coord(toks[0], lineno)?,
@@ -619,8 +677,9 @@ fn read_f(bytes: &[u8], item: usize, le: bool) -> f64 {
     }
 }
 
-fn parse_npy(bytes: &[u8]) -> Parsed {
+fn parse_npy(bytes: &[u8], limit: usize) -> Parsed {
     let h = parse_npy_header(bytes)?;
+    check_count(h.rows, limit)?;
     let data = &bytes[h.data_start..];
     let needed = (h.rows as u128) * (h.cols as u128) * (h.item as u128);
     if (data.len() as u128) < needed {
@@ -658,7 +717,7 @@ fn parse_npy(bytes: &[u8]) -> Parsed {
 // PCD
 // ------------------------------------------------------------------------------------------------
 
-fn parse_pcd(bytes: &[u8]) -> Parsed {
+fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
     let mut fields: Option<Vec<String>> = None;
     let mut sizes: Option<Vec<usize>> = None;
     let mut types: Option<Vec<String>> = None;
@@ -778,6 +837,7 @@ fn parse_pcd(bytes: &[u8]) -> Parsed {
         },
         (None, None, _) => return malformed("the header has neither POINTS nor WIDTH"),
     };
+    check_count(n, limit)?;
     let mut xyz = [0usize; 3];
     for (slot, name) in xyz.iter_mut().zip(["x", "y", "z"]) {
         let Some(k) = fields.iter().position(|f| f == name) else {
@@ -873,13 +933,14 @@ fn parse_pcd(bytes: &[u8]) -> Parsed {
 // KITTI .bin, OFF, OBJ
 // ------------------------------------------------------------------------------------------------
 
-fn parse_kitti_bin(bytes: &[u8]) -> Parsed {
+fn parse_kitti_bin(bytes: &[u8], limit: usize) -> Parsed {
     if !bytes.len().is_multiple_of(16) {
         return malformed(format!(
             "{} bytes is not a multiple of 16 (4 float32 per point: x, y, z, reflectance)",
             bytes.len()
         ));
     }
+    check_count(bytes.len() / 16, limit)?;
     Ok(bytes
         .chunks_exact(16)
         .map(|c| {
@@ -897,7 +958,7 @@ fn content_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
     })
 }
 
-fn parse_off(bytes: &[u8]) -> Parsed {
+fn parse_off(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;
     let mut lines = content_lines(text);
     let Some((_, first)) = lines.next() else {
@@ -925,6 +986,7 @@ fn parse_off(bytes: &[u8]) -> Parsed {
         Some(Ok(v)) => v,
         _ => return malformed(format!("bad count line '{}'", clip(&counts_line))),
     };
+    check_count(nv, limit)?;
     let mut points = Vec::with_capacity(nv.min(1 << 20));
     for (lineno, l) in lines.take(nv) {
         let toks: Vec<&str> = l.split_whitespace().collect();
@@ -946,13 +1008,20 @@ fn parse_off(bytes: &[u8]) -> Parsed {
     Ok(points)
 }
 
-fn parse_obj(bytes: &[u8]) -> Parsed {
+fn parse_obj(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;
     let mut points = Vec::new();
-    for (lineno, l) in content_lines(text) {
+    let mut lines = content_lines(text);
+    while let Some((lineno, l)) = lines.next() {
         let mut toks = l.split_whitespace();
         if toks.next() != Some("v") {
             continue;
+        }
+        if points.len() == limit {
+            let more = lines
+                .filter(|(_, l)| l.split_whitespace().next() == Some("v"))
+                .count();
+            return Err(Fail::TooMany(limit + 1 + more));
         }
         let c: Vec<&str> = toks.take(3).collect();
         if c.len() < 3 {

@@ -295,12 +295,17 @@ impl Model {
             clock = Instant::now();
         };
 
-        // Preprocessing in float64: centring, voxels, sampling.
+        // Preprocessing in float64: centring (or the precision offset), voxels, sampling.
         let zero = [0.0; 3];
-        let mu_s = if opts.center { sampling::centroid(source) } else { zero };
-        let mu_t = if opts.center { sampling::centroid(target) } else { zero };
+        let (mu_s, mu_t) = if opts.center {
+            (sampling::centroid(source), sampling::centroid(target))
+        } else {
+            let offset = precision_offset(source, target);
+            (offset, offset)
+        };
+        let shifted = mu_s != zero || mu_t != zero;
         let prep = |pts: &[Point3], mu: [f64; 3], seed: u64| -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
-            let centred: Vec<Point3> = if opts.center {
+            let centred: Vec<Point3> = if mu != zero {
                 pts.iter().map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]]).collect()
             } else {
                 pts.to_vec()
@@ -328,8 +333,12 @@ impl Model {
                 });
             }
         }
+        check_float32_range(&full_s, "source")?;
+        check_float32_range(&full_t, "target")?;
         let src32: Vec<[f32; 3]> = sample_s.iter().map(|p| p.map(|v| v as f32)).collect();
         let tgt32: Vec<[f32; 3]> = sample_t.iter().map(|p| p.map(|v| v as f32)).collect();
+        check_distinct_f32(&src32, "source")?;
+        check_distinct_f32(&tgt32, "target")?;
         lap("preprocess", &mut timings);
 
         let table_s = neighbor_table(&src32, NUM_NEIGHBORS).map_err(rename("source"))?;
@@ -435,7 +444,7 @@ impl Model {
 
         // Back to the input frames: p_t = R (p_s − μ_s) + t + μ_t.
         let uncentre = |iso: &Isometry3<f64>| -> Isometry3<f64> {
-            if !opts.center {
+            if !shifted {
                 return *iso;
             }
             let t = iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
@@ -546,6 +555,87 @@ fn check_input(points: &[Point3], which: &'static str, limit: usize) -> Result<(
     if points.iter().all(|p| *p == first) {
         return Err(PcamError::DegenerateGeometry {
             reason: format!("every point of the {which} cloud is identical"),
+        });
+    }
+    if is_collinear(points) {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "the points of the {which} cloud are collinear: the rotation about their line is undetermined"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Relative size of the second principal variance below which a cloud counts as collinear (the
+/// same tolerance as the rank test of the Procrustes fit).
+const COLLINEAR_TOLERANCE: f64 = 1e-9;
+
+/// True when the covariance of the points (float64, about their centroid) has rank ≤ 1. A planar
+/// cloud (rank 2) is valid input: its registration carries the planar warning instead.
+fn is_collinear(points: &[Point3]) -> bool {
+    let c = sampling::centroid(points);
+    let mut cov = nalgebra::Matrix3::<f64>::zeros();
+    for p in points {
+        let d = Vector3::new(p[0] - c[0], p[1] - c[1], p[2] - c[2]);
+        cov += d * d.transpose();
+    }
+    if cov.iter().any(|v| !v.is_finite()) {
+        return false; // out of range: check_float32_range reports it with a clearer message
+    }
+    let mut eig: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
+    eig.sort_by(|a, b| b.total_cmp(a));
+    !(eig[1] > COLLINEAR_TOLERANCE * eig[0])
+}
+
+/// Clouds whose centroid lies farther from the origin than this many times their bounding-box
+/// diagonal are moved near it (in float64) before anything is rounded to float32.
+const FAR_FROM_ORIGIN: f64 = 100.0;
+
+/// The common translation subtracted from both clouds (in float64, and added back to the result)
+/// when they lie far from the origin relative to their size, e.g. georeferenced scans near 1e7:
+/// float32 keeps only about 1 m of resolution there. It is zero for clouds near the origin (the
+/// network sees the input frame unchanged), and otherwise the midpoint of the two centroids
+/// rounded to a multiple of a power of two at least as large as the clouds, so that the same
+/// clouds moved by such a multiple are seen by the network exactly where they were. Per-cloud
+/// centring ([`RegisterOptions::center`]) replaces it when asked for.
+fn precision_offset(source: &[Point3], target: &[Point3]) -> [f64; 3] {
+    let (cs, ct) = (sampling::centroid(source), sampling::centroid(target));
+    let mid: [f64; 3] = std::array::from_fn(|k| 0.5 * cs[k] + 0.5 * ct[k]);
+    let extent = sampling::bounding_extent(source).max(sampling::bounding_extent(target));
+    let distance = mid.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !(extent > 0.0 && extent.is_finite() && distance > FAR_FROM_ORIGIN * extent) {
+        return [0.0; 3];
+    }
+    let period = 2f64.powi(extent.log2().ceil() as i32);
+    mid.map(|m| (m / period).round() * period)
+}
+
+/// Largest coordinate magnitude (after centring) that the float32 network accepts: its squared
+/// distances and moments must stay far from float32 overflow.
+const MAX_NETWORK_COORDINATE: f64 = 1e15;
+
+fn check_float32_range(points: &[Point3], which: &'static str) -> Result<()> {
+    if let Some(p) = points.iter().find(|p| p.iter().any(|v| !(v.abs() <= MAX_NETWORK_COORDINATE))) {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "the {which} cloud spans coordinates up to {:e} (after centring), beyond the {MAX_NETWORK_COORDINATE:e} the float32 network accepts; rescale it",
+                p.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Distinct float64 points can round to a single float32 point (extents near 1e-40).
+fn check_distinct_f32(points: &[[f32; 3]], which: &'static str) -> Result<()> {
+    if let Some(first) = points.first()
+        && points.iter().all(|p| p == first)
+    {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "every point of the {which} cloud is identical at float32 precision (the cloud is too small; rescale it)"
+            ),
         });
     }
     Ok(())
