@@ -3,7 +3,11 @@
 #   1. the Rust workspace: cargo test --workspace --release (the numeric tests are slow unoptimised);
 #   2. the Python package: scripts/test_python.sh builds the extension with maturin into a fresh
 #      virtualenv (.venv-py) and runs crates/pcam-py/tests;
-#   3. the torch side: training/tests in a virtualenv (.venv-train) with torch, numpy, safetensors.
+#   3. the torch side: training/tests in a virtualenv (.venv-train) with torch, numpy, safetensors,
+#      onnx and onnxruntime (incl. the ONNX export checked by onnxruntime against torch);
+#   4. the ONNX Runtime backend (feature onnx): the graphs exported in that venv, ORT_DYLIB_PATH
+#      pointed at the onnxruntime wheel's library, then the ONNX tests of pcam-core, the
+#      integration suite and the CLI (see docs/onnx.md).
 # The torch install (large) runs in the background while the Rust tests build.
 # Usage: bash scripts/test.sh
 set -euo pipefail
@@ -37,4 +41,21 @@ if ! wait "$TRAIN_SETUP"; then
 fi
 rm -f "$TRAIN_LOG"
 (cd training && "$TRAIN_VENV/bin/python" -m pytest -q tests)
+
+echo "== ONNX Runtime backend (cargo test --features onnx) =="
+ONNX_DIR="$ROOT/target/onnx-test"
+mkdir -p "$ONNX_DIR"
+(cd training && "$TRAIN_VENV/bin/python" -m pcam_train.export_onnx --synthetic-seed 1234 \
+    --out "$ONNX_DIR/synthetic-1234.onnx" >/dev/null 2>"$ONNX_DIR/export.log" \
+    && "$TRAIN_VENV/bin/python" -m pcam_train.export_onnx --weights ../models/pcam-default.safetensors \
+    --out "$ONNX_DIR/pcam-default.onnx" >/dev/null 2>>"$ONNX_DIR/export.log") \
+    || { cat "$ONNX_DIR/export.log" >&2; echo "error: the ONNX export failed" >&2; exit 1; }
+ORT_DYLIB_PATH="$("$TRAIN_VENV/bin/python" -c 'import glob, os, onnxruntime; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so*")))[0])')"
+export ORT_DYLIB_PATH
+export PCAM_ONNX_SYNTHETIC="$ONNX_DIR/synthetic-1234.onnx"
+export PCAM_ONNX_DEFAULT="$ONNX_DIR/pcam-default.onnx"
+export PCAM_ONNX_REQUIRED=1
+cargo test --release -p pcam-core --features onnx --lib onnx
+cargo test --release --features onnx --test onnx_parity
+cargo test --release -p pcam-cli --features onnx --test onnx_backend
 echo "== all tests passed =="

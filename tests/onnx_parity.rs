@@ -201,7 +201,8 @@ fn bad_graphs_tables_and_providers_are_errors() {
     let err = OnnxNetwork::load(&graph, &other).unwrap_err();
     assert!(err.to_string().contains("already loaded"), "{err}");
 
-    // The graph records the synthetic seed, not a weight file's sha256: any sha is accepted,
-    // and a graph that records one refuses other weights (checked in the CLI tests).
-    assert!(onnx.check_weights("00").is_ok());
+    // The graph records the synthetic seed, not a weight file's sha256: it cannot vouch for
+    // any weight file.
+    let err = onnx.check_weights("00").unwrap_err();
+    assert!(err.to_string().contains("records no weight file (synthetic seed 1234)"), "{err}");
 }

@@ -128,7 +128,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     let out_dir = args.out_dir.clone();
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create the output folder {}", out_dir.display()))?;
-    let model = load_model(args.pipeline.model.as_deref())?;
+    let model = load_model(&args.pipeline)?;
     remove_stale_temporaries(&out_dir, &pairs);
     let model_record = ModelRecord {
         name: model.name.clone(),

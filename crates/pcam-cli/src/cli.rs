@@ -138,6 +138,28 @@ pub struct PipelineArgs {
     /// Refuse input clouds with more points than this (memory guard).
     #[arg(long, value_name = "N", default_value_t = 50_000_000)]
     pub max_points: usize,
+    /// What runs the network: native (pcam's engine) or onnx (ONNX Runtime on a graph exported
+    /// from the same weights with `python -m pcam_train.export_onnx`; only in builds with the
+    /// `onnx` feature, see docs/onnx.md). Everything else is the same for both.
+    #[arg(long, value_enum, default_value_t = BackendArg::Native)]
+    pub backend: BackendArg,
+    /// The ONNX graph for --backend onnx. Default: env PCAM_ONNX_MODEL.
+    #[arg(long, value_name = "FILE")]
+    pub onnx_model: Option<PathBuf>,
+    /// ONNX Runtime execution provider for --backend onnx: cpu, cuda or cuda:N (GPU N; needs
+    /// an ONNX Runtime built with CUDA, e.g. the onnxruntime-gpu wheel's library).
+    #[arg(long, value_name = "P", default_value = "cpu")]
+    pub onnx_provider: String,
+    /// The ONNX Runtime shared library (libonnxruntime.so*). Default: env ORT_DYLIB_PATH, else
+    /// libonnxruntime.so on the loader path.
+    #[arg(long, value_name = "PATH")]
+    pub onnx_library: Option<PathBuf>,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BackendArg {
+    Native,
+    Onnx,
 }
 
 #[derive(Args, Debug)]

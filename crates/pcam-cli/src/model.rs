@@ -6,6 +6,8 @@ use anyhow::{Context, Result, bail};
 use pcam_core::Model;
 use sha2::{Digest, Sha256};
 
+use crate::cli::{BackendArg, PipelineArgs};
+
 /// The embedded default model (repo `models/pcam-default.safetensors` at build time).
 #[cfg(bundled_model)]
 static BUNDLED_MODEL: Option<&[u8]> = Some(include_bytes!(env!("PCAM_BUNDLED_MODEL_PATH")));
@@ -31,8 +33,64 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The model of `--model` (see [`load_weights`]) with the network backend of `--backend`.
+pub fn load_model(args: &PipelineArgs) -> Result<LoadedModel> {
+    let onnx_options_given = args.onnx_model.is_some()
+        || args.onnx_library.is_some()
+        || args.onnx_provider != "cpu";
+    if args.backend == BackendArg::Native && onnx_options_given {
+        bail!("--onnx-model, --onnx-provider and --onnx-library need --backend onnx");
+    }
+    let loaded = load_weights(args.model.as_deref())?;
+    match args.backend {
+        BackendArg::Native => Ok(loaded),
+        BackendArg::Onnx => with_onnx(loaded, args),
+    }
+}
+
+#[cfg(not(feature = "onnx"))]
+fn with_onnx(_: LoadedModel, _: &PipelineArgs) -> Result<LoadedModel> {
+    bail!(
+        "this pcam was built without the ONNX Runtime backend; rebuild it with \
+         `cargo build --release -p pcam-cli --features onnx` (see docs/onnx.md)"
+    )
+}
+
+#[cfg(feature = "onnx")]
+fn with_onnx(mut loaded: LoadedModel, args: &PipelineArgs) -> Result<LoadedModel> {
+    use pcam_core::onnx::{OnnxNetwork, OnnxOptions, OnnxProvider};
+    let provider: OnnxProvider = args
+        .onnx_provider
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("invalid option --onnx-provider: {e}"))?;
+    let graph = args
+        .onnx_model
+        .clone()
+        .or_else(|| std::env::var_os("PCAM_ONNX_MODEL").filter(|v| !v.is_empty()).map(PathBuf::from))
+        .context(
+            "--backend onnx needs the ONNX graph: --onnx-model FILE or env PCAM_ONNX_MODEL \
+             (export it with `python -m pcam_train.export_onnx --weights MODEL.safetensors --out FILE`)",
+        )?;
+    let options = OnnxOptions {
+        library: args.onnx_library.clone(),
+        provider,
+        threads: None,
+    };
+    let network = OnnxNetwork::load(&graph, &options)?;
+    network.check_weights(&loaded.sha256)?;
+    loaded.origin = format!(
+        "{}; network: ONNX Runtime ({provider}) on {}",
+        loaded.origin,
+        graph.display()
+    );
+    loaded.model = loaded
+        .model
+        .with_backend(pcam_core::Backend::Onnx(std::sync::Arc::new(network)));
+    Ok(loaded)
+}
+
 /// `--model`, else `PCAM_MODEL`, else the embedded model.
-pub fn load_model(explicit: Option<&Path>) -> Result<LoadedModel> {
+pub fn load_weights(explicit: Option<&Path>) -> Result<LoadedModel> {
     let env = std::env::var_os("PCAM_MODEL")
         .filter(|v| !v.is_empty())
         .map(PathBuf::from);

@@ -218,15 +218,23 @@ impl OnnxNetwork {
         })
     }
 
-    /// Error when the graph records the sha256 of other weights than `sha256` (hex).
+    /// Error unless the graph was exported from the weight file of sha256 `sha256` (hex), as
+    /// its metadata `pcam_weights_sha256` records; a graph of synthetic test weights records
+    /// no file and is refused too.
     pub fn check_weights(&self, sha256: &str) -> Result<()> {
-        match self.metadata.get("pcam_weights_sha256") {
-            Some(theirs) if !theirs.eq_ignore_ascii_case(sha256) => Err(PcamError::Onnx(format!(
+        match (self.metadata.get("pcam_weights_sha256"), self.metadata.get("pcam_synthetic_seed")) {
+            (Some(theirs), _) if theirs.eq_ignore_ascii_case(sha256) => Ok(()),
+            (Some(theirs), _) => Err(PcamError::Onnx(format!(
                 "{} was exported from other weights (sha256 {theirs}) than the model in use \
                  (sha256 {sha256}); export it again from this model",
                 self.path.display()
             ))),
-            _ => Ok(()),
+            (None, seed) => Err(PcamError::Onnx(format!(
+                "{} records no weight file (synthetic seed {}), so it cannot be checked against \
+                 the model in use; export it with --weights MODEL.safetensors",
+                self.path.display(),
+                seed.map(String::as_str).unwrap_or("unknown")
+            ))),
         }
     }
 
