@@ -197,6 +197,18 @@ def _kill_hook(out_dir: str, name: str) -> Optional[Callable[[], None]]:
     return kill
 
 
+def _node_label() -> str:
+    """This machine's name, with the Ray node's id when running in a Ray worker."""
+    host = socket.gethostname()
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        try:
+            return f"{host}/{ray.get_runtime_context().get_node_id()[:8]}"
+        except Exception:
+            pass
+    return host
+
+
 def register_chunk(
     pairs: Sequence[Pair],
     options: Dict[str, Any],
@@ -210,7 +222,7 @@ def register_chunk(
     The body of a Ray task (and of the in-process batch). A failing pair does not stop the chunk:
     its outcome holds the error.
     """
-    node = socket.gethostname()
+    node = _node_label()
     outcomes = []
     for pair in pairs:
         started = time.perf_counter()
