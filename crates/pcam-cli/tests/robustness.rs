@@ -274,12 +274,22 @@ fn transform_text(json: &str) -> String {
     format!("{}\n{fitness}", &json[start..end])
 }
 
+/// The record without what may differ between runs: the timings and the thread count.
+fn without_run_details(mut v: Value) -> Value {
+    let o = v.as_object_mut().unwrap();
+    o.remove("timings_s");
+    if let Some(opts) = o.get_mut("options").and_then(Value::as_object_mut) {
+        opts.remove("threads");
+    }
+    v
+}
+
 #[test]
 fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (demo("bun000.ply"), demo("bun045.ply"));
     let base = ["register", s(&a), s(&b), "--model", s(model()), "--num-points", "1024", "--seed", "5", "-q"];
-    let mut runs: Vec<(String, String)> = Vec::new();
+    let mut runs: Vec<(String, String, Value)> = Vec::new();
     for (k, (label, extra, env)) in [
         ("RAYON_NUM_THREADS=1", vec![], vec![("RAYON_NUM_THREADS", "1")]),
         ("RAYON_NUM_THREADS=2", vec![], vec![("RAYON_NUM_THREADS", "2")]),
@@ -301,10 +311,12 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
         let v = record(&out);
         let m = matrix(&v);
         assert!(m.iter().flatten().all(|x| x.is_finite()));
-        runs.push((label.to_string(), transform_text(&json)));
+        runs.push((label.to_string(), transform_text(&json), without_run_details(v)));
     }
-    for (label, text) in &runs[1..] {
+    for (label, text, rest) in &runs[1..] {
         assert_eq!(text, &runs[0].1, "{label} differs from {}", runs[0].0);
+        // Everything else too (fitness, inlier RMSE, confidences), but the timings.
+        assert_eq!(rest, &runs[0].2, "{label} differs from {}", runs[0].0);
     }
     // With ICP and a voxel size too (more stages, same rule).
     let icp = |threads: &str, out: &Path| {
