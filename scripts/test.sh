@@ -7,7 +7,7 @@
 #      onnx and onnxruntime (incl. the ONNX export checked by onnxruntime against torch);
 #   4. the ONNX Runtime backend (feature onnx): the graphs exported in that venv, ORT_DYLIB_PATH
 #      pointed at the onnxruntime wheel's library, then the ONNX tests of pcam-core, the
-#      integration suite and the CLI (see docs/onnx.md).
+#      integration suite, the CLI and the Python bindings (an onnx wheel; see docs/onnx.md).
 # The torch install (large) runs in the background while the Rust tests build.
 # Usage: bash scripts/test.sh
 set -euo pipefail
@@ -58,4 +58,11 @@ export PCAM_ONNX_REQUIRED=1
 cargo test --release -p pcam-core --features onnx --lib onnx
 cargo test --release --features onnx --test onnx_parity
 cargo test --release -p pcam-cli --features onnx --test onnx_backend
+# The Python bindings with the onnx feature: a second wheel, into the torch venv (numpy, pytest).
+ONNX_WHEELS="$(mktemp -d)"
+"${PCAM_PY_VENV:-$ROOT/.venv-py}/bin/maturin" build --release --quiet --features onnx \
+    -o "$ONNX_WHEELS" --interpreter "$TRAIN_VENV/bin/python"
+"$TRAIN_VENV/bin/python" -m pip install --quiet --force-reinstall --no-deps "$ONNX_WHEELS"/pcam-*.whl
+rm -rf "$ONNX_WHEELS"
+"$TRAIN_VENV/bin/python" -m pytest -q crates/pcam-py/tests/test_onnx_backend.py
 echo "== all tests passed =="

@@ -112,16 +112,58 @@ pub struct PyModel {
 impl PyModel {
     /// Load a safetensors weight file.
     ///
+    /// ``backend``: 'native' (default) or 'onnx'; with 'onnx', the network runs in ONNX Runtime
+    /// on the graph ``onnx_model`` exported from this file (see :meth:`Model.with_backend`).
+    ///
     /// Raises FileReadError when the file cannot be read, SafetensorsError when it is not a
     /// safetensors file and InvalidWeightsError when tensors are missing or mis-shaped.
     #[staticmethod]
-    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+    #[pyo3(signature = (path, *, backend="native", onnx_model=None, onnx_provider="cpu", onnx_library=None))]
+    fn load(
+        py: Python<'_>,
+        path: PathBuf,
+        backend: &str,
+        onnx_model: Option<PathBuf>,
+        onnx_provider: &str,
+        onnx_library: Option<PathBuf>,
+    ) -> PyResult<Self> {
+        let choice = BackendChoice::parse(backend, onnx_model, onnx_provider, onnx_library)
+            .map_err(|e| Failure::from(e).to_pyerr(py))?;
         let inner = py
             .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
             .map_err(|f| f.to_pyerr(py))?;
-        Ok(PyModel {
-            inner: Arc::new(inner),
-        })
+        choice.apply(py, Arc::new(inner))
+    }
+
+    /// This model with its network run by ``backend``: 'native' (pcam's engine) or 'onnx'
+    /// (ONNX Runtime on ``onnx_model``, a graph exported from the same weights with
+    /// ``python -m pcam_train.export_onnx --weights MODEL.safetensors --out FILE``).
+    ///
+    /// ``onnx_provider``: 'cpu', 'cuda' or 'cuda:N'; ``onnx_library``: the ONNX Runtime shared
+    /// library (default: env ORT_DYLIB_PATH, else libonnxruntime.so on the loader path).
+    /// Everything around the network (sampling, kNN, Procrustes, refinement) is the same.
+    ///
+    /// Raises OnnxError when this build has no ONNX backend (the ``onnx`` cargo feature), when
+    /// the library or graph cannot be loaded, the provider is unavailable, or the graph was
+    /// exported from other weights; InvalidOptionError for an unknown backend or provider.
+    #[pyo3(signature = (backend, *, onnx_model=None, onnx_provider="cpu", onnx_library=None))]
+    fn with_backend(
+        &self,
+        py: Python<'_>,
+        backend: &str,
+        onnx_model: Option<PathBuf>,
+        onnx_provider: &str,
+        onnx_library: Option<PathBuf>,
+    ) -> PyResult<Self> {
+        let choice = BackendChoice::parse(backend, onnx_model, onnx_provider, onnx_library)
+            .map_err(|e| Failure::from(e).to_pyerr(py))?;
+        choice.apply(py, self.inner.clone())
+    }
+
+    /// 'native' or 'onnx': what runs the network.
+    #[getter]
+    fn backend(&self) -> &'static str {
+        self.inner.model.backend().name()
     }
 
     /// Load safetensors weights from memory; ``name`` is used in messages and as the model's
@@ -140,13 +182,22 @@ impl PyModel {
 
     /// The model bundled at build time (``models/pcam-default.safetensors``).
     ///
+    /// ``backend`` and the ``onnx_*`` options as in :meth:`Model.with_backend`.
+    ///
     /// Raises PcamError when this build has no bundled model. The model is parsed once per
     /// process; every call returns the same weights.
     #[staticmethod]
-    fn default(py: Python<'_>) -> PyResult<Self> {
-        Ok(PyModel {
-            inner: default_model(py)?,
-        })
+    #[pyo3(signature = (*, backend="native", onnx_model=None, onnx_provider="cpu", onnx_library=None))]
+    fn default(
+        py: Python<'_>,
+        backend: &str,
+        onnx_model: Option<PathBuf>,
+        onnx_provider: &str,
+        onnx_library: Option<PathBuf>,
+    ) -> PyResult<Self> {
+        let choice = BackendChoice::parse(backend, onnx_model, onnx_provider, onnx_library)
+            .map_err(|e| Failure::from(e).to_pyerr(py))?;
+        choice.apply(py, default_model(py)?)
     }
 
     /// The model's name: metadata ``pcam_name``, else the file name.
@@ -227,9 +278,124 @@ impl PyModel {
 
     fn __repr__(&self) -> String {
         format!(
-            "Model(name={:?}, default_map='{}', origin={:?})",
-            self.inner.model.name, self.inner.model.default_map, self.inner.origin
+            "Model(name={:?}, default_map='{}', origin={:?}, backend='{}')",
+            self.inner.model.name,
+            self.inner.model.default_map,
+            self.inner.origin,
+            self.inner.model.backend().name()
         )
+    }
+}
+
+/// A checked `backend=` choice.
+enum BackendChoice {
+    Native,
+    #[cfg_attr(not(feature = "onnx"), allow(dead_code))]
+    Onnx {
+        graph: PathBuf,
+        provider: String,
+        library: Option<PathBuf>,
+    },
+}
+
+impl BackendChoice {
+    fn parse(
+        backend: &str,
+        onnx_model: Option<PathBuf>,
+        onnx_provider: &str,
+        onnx_library: Option<PathBuf>,
+    ) -> Result<Self, PcamError> {
+        match backend {
+            "native" => {
+                if onnx_model.is_some() || onnx_library.is_some() || onnx_provider != "cpu" {
+                    return Err(PcamError::InvalidOption {
+                        name: "backend",
+                        reason: "onnx_model, onnx_provider and onnx_library need backend='onnx'".into(),
+                    });
+                }
+                Ok(BackendChoice::Native)
+            }
+            "onnx" => {
+                if cfg!(not(feature = "onnx")) {
+                    return Err(PcamError::Onnx(
+                        "this build of pcam has no ONNX Runtime backend; build the wheel with \
+                         `maturin build --release --features onnx` (see docs/onnx.md)"
+                            .into(),
+                    ));
+                }
+                let graph = onnx_model.ok_or_else(|| PcamError::InvalidOption {
+                    name: "onnx_model",
+                    reason: "backend='onnx' needs onnx_model=PATH, a graph exported with \
+                             `python -m pcam_train.export_onnx --weights MODEL --out PATH`"
+                        .into(),
+                })?;
+                Ok(BackendChoice::Onnx {
+                    graph,
+                    provider: onnx_provider.to_string(),
+                    library: onnx_library,
+                })
+            }
+            other => Err(PcamError::InvalidOption {
+                name: "backend",
+                reason: format!("must be 'native' or 'onnx', got {other:?}"),
+            }),
+        }
+    }
+
+    fn apply(self, py: Python<'_>, inner: Arc<ModelInner>) -> PyResult<PyModel> {
+        match self {
+            BackendChoice::Native if inner.model.backend().name() == "native" => Ok(PyModel { inner }),
+            BackendChoice::Native => Ok(PyModel {
+                inner: Arc::new(ModelInner {
+                    model: inner.model.clone().with_backend(pcam_core::Backend::Native),
+                    sha256: inner.sha256.clone(),
+                    origin: inner.origin.clone(),
+                }),
+            }),
+            #[cfg(feature = "onnx")]
+            BackendChoice::Onnx {
+                graph,
+                provider,
+                library,
+            } => {
+                use pcam_core::onnx::{OnnxNetwork, OnnxOptions, OnnxProvider};
+                let built = py
+                    .detach(|| {
+                        guarded(|| {
+                            let provider: OnnxProvider = provider.parse().map_err(|reason| {
+                                PcamError::InvalidOption {
+                                    name: "onnx_provider",
+                                    reason,
+                                }
+                            })?;
+                            let options = OnnxOptions {
+                                library,
+                                provider,
+                                threads: None,
+                            };
+                            let network = OnnxNetwork::load(&graph, &options)?;
+                            network.check_weights(&inner.sha256)?;
+                            Ok(ModelInner {
+                                model: inner
+                                    .model
+                                    .clone()
+                                    .with_backend(pcam_core::Backend::Onnx(Arc::new(network))),
+                                sha256: inner.sha256.clone(),
+                                origin: inner.origin.clone(),
+                            })
+                        })
+                    })
+                    .map_err(|f| f.to_pyerr(py))?;
+                Ok(PyModel {
+                    inner: Arc::new(built),
+                })
+            }
+            #[cfg(not(feature = "onnx"))]
+            BackendChoice::Onnx { .. } => Err(Failure::from(PcamError::Onnx(
+                "this build of pcam has no ONNX Runtime backend".into(),
+            ))
+            .to_pyerr(py)),
+        }
     }
 }
 

@@ -188,11 +188,34 @@ class Model:
     """A PCAM network loaded from safetensors weights; immutable and thread-safe."""
 
     @staticmethod
-    def load(path: _PathLike) -> "Model": ...
+    def load(
+        path: _PathLike,
+        *,
+        backend: Literal["native", "onnx"] = "native",
+        onnx_model: Optional[_PathLike] = None,
+        onnx_provider: str = "cpu",
+        onnx_library: Optional[_PathLike] = None,
+    ) -> "Model": ...
     @staticmethod
     def from_bytes(data: bytes, name: str = "<bytes>") -> "Model": ...
     @staticmethod
-    def default() -> "Model": ...
+    def default(
+        *,
+        backend: Literal["native", "onnx"] = "native",
+        onnx_model: Optional[_PathLike] = None,
+        onnx_provider: str = "cpu",
+        onnx_library: Optional[_PathLike] = None,
+    ) -> "Model": ...
+    def with_backend(
+        self,
+        backend: Literal["native", "onnx"],
+        *,
+        onnx_model: Optional[_PathLike] = None,
+        onnx_provider: str = "cpu",
+        onnx_library: Optional[_PathLike] = None,
+    ) -> "Model": ...
+    @property
+    def backend(self) -> Literal["native", "onnx"]: ...
     @property
     def name(self) -> str: ...
     @property
