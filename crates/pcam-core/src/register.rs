@@ -571,13 +571,18 @@ fn check_input(points: &[Point3], which: &'static str, limit: usize) -> Result<(
 /// same tolerance as the rank test of the Procrustes fit).
 const COLLINEAR_TOLERANCE: f64 = 1e-9;
 
-/// True when the covariance of the points (float64, about their centroid) has rank ≤ 1. A planar
-/// cloud (rank 2) is valid input: its registration carries the planar warning instead.
+/// True when the covariance of the points (float64, about their centroid, in units of the
+/// bounding-box diagonal so that tiny and huge clouds neither underflow nor overflow) has rank
+/// ≤ 1. A planar cloud (rank 2) is valid input: its registration carries the planar warning.
 fn is_collinear(points: &[Point3]) -> bool {
     let c = sampling::centroid(points);
+    let extent = sampling::bounding_extent(points);
+    if !(extent > 0.0 && extent.is_finite()) {
+        return false; // identical points or out of range: reported by the other checks
+    }
     let mut cov = nalgebra::Matrix3::<f64>::zeros();
     for p in points {
-        let d = Vector3::new(p[0] - c[0], p[1] - c[1], p[2] - c[2]);
+        let d = Vector3::new(p[0] - c[0], p[1] - c[1], p[2] - c[2]) / extent;
         cov += d * d.transpose();
     }
     if cov.iter().any(|v| !v.is_finite()) {
