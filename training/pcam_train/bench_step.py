@@ -30,6 +30,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--literal", action="store_true", help="time the literal layer code")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast of the forward (AMX/AVX-512 bf16)")
+    ap.add_argument("--profile", action="store_true", help="print torch.profiler's top operators")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -49,8 +51,9 @@ def main(argv=None):
     times, fwd = [], []
     for s in range(args.warmup + args.steps):
         t0 = time.perf_counter()
-        out = model(P, Q, nP, nQ, both_directions=True)
-        L = pcam_losses(out, P[0].t(), Q[0].t(), R, tt, gi, gj, 0.06)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            out = model(P, Q, nP, nQ, both_directions=True)
+            L = pcam_losses(out, P[0].t(), Q[0].t(), R, tt, gi, gj, 0.06)
         t1 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         L["total"].backward()
@@ -61,6 +64,16 @@ def main(argv=None):
             fwd.append(t1 - t0)
         print(f"step {s}{' (warm-up)' if s < args.warmup else ''}: {t2 - t0:.3f} s "
               f"(forward+loss {t1 - t0:.3f} s) loss {float(L['total']):.3f}", flush=True)
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                out = model(P, Q, nP, nQ, both_directions=True)
+                L = pcam_losses(out, P[0].t(), Q[0].t(), R, tt, gi, gj, 0.06)
+            opt.zero_grad(set_to_none=True)
+            L["total"].backward()
+            opt.step()
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
     med = statistics.median(times)
     print(f"N = M = {args.points}, threads {args.threads}, {'literal' if args.literal else 'fast'} path: "
           f"median step {med:.3f} s (forward+loss {statistics.median(fwd):.3f} s), "
