@@ -11,7 +11,6 @@ import logging
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,6 +110,36 @@ def test_batch_errors_are_one_line(tmp_path, model_file):
     p = pcam_py("batch", tsv, "--out-dir", tmp_path / "out", "--model", model_file, "--voxel", "-1")
     assert p.returncode == 1 and p.stderr.startswith("error: ") and "voxel" in p.stderr, p.stderr
     assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_in_process_batch_matches_the_rust_batch_and_reruns(tmp_path, model_file):
+    binary = cli_binary()
+    if not binary.is_file():
+        pytest.skip(f"the Rust command is not built ({binary})")
+    rows = scans()[:2] + [("missing", tmp_path / "does-not-exist.ply", DEMO / "bun045.ply")]
+    tsv = write_tsv(tmp_path / "pairs.tsv", rows)
+    common = ["--model", model_file, "--num-points", NUM_POINTS]
+    ok(pcam_py("batch", tsv, "--out-dir", tmp_path / "py", *common))
+    ok(subprocess.run([binary, "batch", tsv, "--out-dir", tmp_path / "rs", *common],
+                      capture_output=True, text=True, timeout=300))
+    py, rs = read_json(tmp_path / "py" / "summary.json"), read_json(tmp_path / "rs" / "summary.json")
+    assert py["executor"]["kind"] == "local" and py["complete"]
+    for a, b in zip(py["pairs"], rs["pairs"]):
+        assert (a["name"], a["status"], a["json"], a["gt"]) == (b["name"], b["status"], b["json"], b["gt"])
+        if a["status"] == "ok":
+            ra, rb = read_json(tmp_path / "py" / a["json"]), read_json(tmp_path / "rs" / b["json"])
+            assert ra["target_from_source"] == rb["target_from_source"]
+            assert set(ra) == set(rb) and ra["options"] == rb["options"]
+        else:
+            assert "does-not-exist.ply" in a["error"] and "does-not-exist.ply" in b["error"]
+    # The Rust batch keeps the Python results on a rerun (same validity rule), and back.
+    p = subprocess.run([binary, "batch", tsv, "--out-dir", tmp_path / "py", *common],
+                       capture_output=True, text=True, timeout=300)
+    assert read_json(tmp_path / "py" / "summary.json")["num_skipped"] == 2, p.stderr
+    ok(pcam_py("batch", tsv, "--out-dir", tmp_path / "rs", *common))
+    assert read_json(tmp_path / "rs" / "summary.json")["num_skipped"] == 2
+    ok(pcam_py("batch", tsv, "--out-dir", tmp_path / "rs", "--force", *common))
+    assert read_json(tmp_path / "rs" / "summary.json")["num_skipped"] == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -314,7 +314,8 @@ class _OnRay(_Executor):
             raise PcamError("--ray-cpus applies to --ray local only (a running cluster has its own CPUs)")
         try:
             if local:
-                ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
+                ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
+                         include_dashboard=False,
                          object_store_memory=80 * 1024 * 1024, logging_level=logging.WARNING)
             else:
                 ray.init(address=address, logging_level=logging.WARNING)
@@ -445,7 +446,6 @@ def run_batch(
         else:
             entries[k].update(status="ok", skipped=True, time_s=earlier, json=p.name + ".json")
 
-    executor: _Executor = _InProcess(lambda chunk: [])
     summary_state = {"executor": {"kind": "ray" if address is not None else "local"}, "jobs": 1}
 
     def write_summary(complete: bool) -> Dict[str, Any]:
@@ -478,6 +478,7 @@ def run_batch(
         return write_summary(True)
 
     task_args = (options, config, model_path, threads, out_abs)
+    executor: _Executor
     if address is None:
         executor = _InProcess(lambda chunk: register_chunk(chunk, *task_args))
     else:
