@@ -24,7 +24,9 @@ fn graph_path() -> Option<PathBuf> {
     let graph = std::env::var_os("PCAM_ONNX_SYNTHETIC").map(PathBuf::from);
     let library = std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from);
     let missing = match (&graph, &library) {
-        (Some(g), _) if !g.is_file() => Some(format!("PCAM_ONNX_SYNTHETIC={} is not a file", g.display())),
+        (Some(g), _) if !g.is_file() => {
+            Some(format!("PCAM_ONNX_SYNTHETIC={} is not a file", g.display()))
+        }
         (None, _) => Some("PCAM_ONNX_SYNTHETIC is not set".to_string()),
         (_, None) => Some("ORT_DYLIB_PATH is not set".to_string()),
         _ => None,
@@ -65,11 +67,16 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
     let onnx = load(&graph);
     for case in ParityCase::all() {
         let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
-        assert_eq!(onnx.metadata.get("pcam_synthetic_seed").map(String::as_str), Some(seed.to_string().as_str()));
+        assert_eq!(
+            onnx.metadata.get("pcam_synthetic_seed").map(String::as_str),
+            Some(seed.to_string().as_str())
+        );
         let native = Model::from_weights(&Weights::synthetic(seed));
         let source = case.get("P").points();
         let target = case.get("Q").points();
-        let table = |name: &str, n: usize| NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap();
+        let table = |name: &str, n: usize| {
+            NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap()
+        };
         let (table_s, table_t) = (table("nbr_P", source.len()), table("nbr_Q", target.len()));
         let ext = extent(&target);
         for map in [MatchMap::Soft, MatchMap::Sparse] {
@@ -84,10 +91,17 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
             );
             let mut flips = 0;
             if map == MatchMap::Sparse {
-                let (a, b) = (theirs.argmax.as_ref().unwrap(), ours.argmax.as_ref().unwrap());
+                let (a, b) = (
+                    theirs.argmax.as_ref().unwrap(),
+                    ours.argmax.as_ref().unwrap(),
+                );
                 flips = a.iter().zip(b).filter(|(x, y)| x != y).count();
                 let same = 1.0 - flips as f64 / a.len() as f64;
-                assert!(same >= 0.999, "{}: sparse argmax equal on {same:.4}", case.name);
+                assert!(
+                    same >= 0.999,
+                    "{}: sparse argmax equal on {same:.4}",
+                    case.name
+                );
             } else {
                 assert!(theirs.argmax.is_none());
             }
@@ -95,7 +109,13 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
                 .matched
                 .iter()
                 .zip(&ours.matched)
-                .map(|(a, b)| (0..3).map(|k| (a[k] as f64 - b[k] as f64).powi(2)).sum::<f64>().sqrt() / ext)
+                .map(|(a, b)| {
+                    (0..3)
+                        .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+                        / ext
+                })
                 .filter(|&d| map == MatchMap::Soft || d == 0.0)
                 .fold(0.0, f64::max);
             let (worst_weight, at) = max_scaled_error(&theirs.weights, &ours.weights);
@@ -103,9 +123,17 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
                 "{} {map}: ONNX vs native matched {worst_match:.2e} of extent, weights {worst_weight:.2e} ({flips} flipped argmax)",
                 case.name
             );
-            assert!(worst_match < 1e-4, "{} {map}: matched error {worst_match:.3e}", case.name);
+            assert!(
+                worst_match < 1e-4,
+                "{} {map}: matched error {worst_match:.3e}",
+                case.name
+            );
             if flips == 0 {
-                assert!(worst_weight < 1e-4, "{} {map}: weights error {worst_weight:.3e} at {at}", case.name);
+                assert!(
+                    worst_weight < 1e-4,
+                    "{} {map}: weights error {worst_weight:.3e} at {at}",
+                    case.name
+                );
             }
 
             // The pose both backends' outputs lead to (the same float64 Procrustes).
@@ -114,15 +142,30 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
                 let s: f64 = w.iter().map(|&v| v as f64).sum();
                 w.iter().map(|&v| v as f64 / s).collect()
             };
-            let fit_onnx = weighted_procrustes(&x, &to64(&theirs.matched), &normalise(&theirs.weights)).unwrap();
-            let fit_native = weighted_procrustes(&x, &to64(&ours.matched), &normalise(&ours.weights)).unwrap();
-            let cos = (((fit_onnx.rotation.transpose() * fit_native.rotation).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+            let fit_onnx =
+                weighted_procrustes(&x, &to64(&theirs.matched), &normalise(&theirs.weights))
+                    .unwrap();
+            let fit_native =
+                weighted_procrustes(&x, &to64(&ours.matched), &normalise(&ours.weights)).unwrap();
+            let cos = (((fit_onnx.rotation.transpose() * fit_native.rotation).trace() - 1.0) / 2.0)
+                .clamp(-1.0, 1.0);
             let angle = cos.acos().to_degrees();
             let dt = (fit_onnx.translation - fit_native.translation).norm() / ext;
-            eprintln!("{} {map}: ONNX vs native pose {angle:.2e}°, translation {dt:.2e} of extent", case.name);
+            eprintln!(
+                "{} {map}: ONNX vs native pose {angle:.2e}°, translation {dt:.2e} of extent",
+                case.name
+            );
             if flips == 0 {
-                assert!(angle < 1e-3, "{} {map}: rotation off by {angle:.3e}°", case.name);
-                assert!(dt < 1e-5, "{} {map}: translation off by {dt:.3e} of extent", case.name);
+                assert!(
+                    angle < 1e-3,
+                    "{} {map}: rotation off by {angle:.3e}°",
+                    case.name
+                );
+                assert!(
+                    dt < 1e-5,
+                    "{} {map}: translation off by {dt:.3e} of extent",
+                    case.name
+                );
             }
         }
     }
@@ -144,13 +187,19 @@ fn register_with_the_onnx_backend_gives_the_native_pose() {
     };
     let a = native.register(&source, &target, &opts).unwrap();
     let b = onnx.register(&source, &target, &opts).unwrap();
-    assert!(b.timings.iter().any(|(stage, _)| *stage == "onnx"), "{:?}", b.timings);
+    assert!(
+        b.timings.iter().any(|(stage, _)| *stage == "onnx"),
+        "{:?}",
+        b.timings
+    );
     assert!(!a.timings.iter().any(|(stage, _)| *stage == "onnx"));
     let ra = a.target_from_source.rotation;
     let rb = b.target_from_source.rotation;
     let angle = ra.angle_to(&rb).to_degrees();
     let ext = extent(&case.get("Q").points());
-    let dt = (a.target_from_source.translation.vector - b.target_from_source.translation.vector).norm() / ext;
+    let dt = (a.target_from_source.translation.vector - b.target_from_source.translation.vector)
+        .norm()
+        / ext;
     eprintln!("register: ONNX vs native {angle:.2e}°, translation {dt:.2e} of extent");
     assert!(angle < 1e-3 && dt < 1e-5, "{angle:.3e}° {dt:.3e}");
     assert_eq!(a.num_confident, b.num_confident);
@@ -167,10 +216,14 @@ fn bad_graphs_tables_and_providers_are_errors() {
     let Some(graph) = graph_path() else { return };
     let onnx = load(&graph);
     // A table of the wrong size.
-    let pts: Vec<[f32; 3]> = (0..40).map(|i| [i as f32, (i * i) as f32 * 0.01, 0.5]).collect();
+    let pts: Vec<[f32; 3]> = (0..40)
+        .map(|i| [i as f32, (i * i) as f32 * 0.01, 0.5])
+        .collect();
     let table = NeighborTable::from_indices(40, 32, vec![0; 40 * 32]).unwrap();
     let short = NeighborTable::from_indices(39, 32, vec![0; 39 * 32]).unwrap();
-    let err = onnx.run(&pts, &pts, &short, &table, MatchMap::Soft).unwrap_err();
+    let err = onnx
+        .run(&pts, &pts, &short, &table, MatchMap::Soft)
+        .unwrap_err();
     assert!(err.to_string().contains("source table"), "{err}");
 
     // Not a pcam graph: a file that is not ONNX at all.
@@ -178,7 +231,10 @@ fn bad_graphs_tables_and_providers_are_errors() {
     let junk = dir.path().join("junk.onnx");
     std::fs::write(&junk, b"not an onnx file").unwrap();
     let err = OnnxNetwork::load(&junk, &OnnxOptions::default()).unwrap_err();
-    assert!(err.to_string().starts_with("ONNX Runtime: cannot open"), "{err}");
+    assert!(
+        err.to_string().starts_with("ONNX Runtime: cannot open"),
+        "{err}"
+    );
 
     // The CPU-only wheel has no CUDA provider: a clear error, not a silent CPU fallback.
     let cuda = OnnxOptions {
@@ -204,5 +260,9 @@ fn bad_graphs_tables_and_providers_are_errors() {
     // The graph records the synthetic seed, not a weight file's sha256: it cannot vouch for
     // any weight file.
     let err = onnx.check_weights("00").unwrap_err();
-    assert!(err.to_string().contains("records no weight file (synthetic seed 1234)"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("records no weight file (synthetic seed 1234)"),
+        "{err}"
+    );
 }

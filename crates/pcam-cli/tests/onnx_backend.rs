@@ -31,7 +31,10 @@ fn demo_args() -> Vec<String> {
         "--num-points".into(),
         "1024".into(),
         "--model".into(),
-        repo_root().join("models/pcam-default.safetensors").display().to_string(),
+        repo_root()
+            .join("models/pcam-default.safetensors")
+            .display()
+            .to_string(),
     ]
 }
 
@@ -54,7 +57,10 @@ fn failure_line(o: &Output) -> String {
 #[test]
 fn backend_onnx_without_the_feature_is_a_clear_error() {
     let err = failure_line(&run(&["--backend", "onnx", "--onnx-model", "x.onnx"]));
-    assert!(err.contains("built without the ONNX Runtime backend"), "{err}");
+    assert!(
+        err.contains("built without the ONNX Runtime backend"),
+        "{err}"
+    );
     assert!(err.contains("--features onnx"), "{err}");
 }
 
@@ -67,11 +73,15 @@ fn onnx_options_need_the_onnx_backend() {
 #[cfg(feature = "onnx")]
 fn default_graph() -> Option<PathBuf> {
     let required = std::env::var_os("PCAM_ONNX_REQUIRED").is_some_and(|v| v == "1");
-    let graph = std::env::var_os("PCAM_ONNX_DEFAULT").map(PathBuf::from).filter(|p| p.is_file());
+    let graph = std::env::var_os("PCAM_ONNX_DEFAULT")
+        .map(PathBuf::from)
+        .filter(|p| p.is_file());
     let library = std::env::var_os("ORT_DYLIB_PATH");
     match (graph, library) {
         (Some(g), Some(_)) => Some(g),
-        _ if required => panic!("ONNX tests required but PCAM_ONNX_DEFAULT or ORT_DYLIB_PATH is missing"),
+        _ if required => {
+            panic!("ONNX tests required but PCAM_ONNX_DEFAULT or ORT_DYLIB_PATH is missing")
+        }
         _ => {
             eprintln!("skipped: PCAM_ONNX_DEFAULT / ORT_DYLIB_PATH not set (see docs/onnx.md)");
             None
@@ -90,18 +100,38 @@ fn record(o: &Output) -> serde_json::Value {
 fn onnx_backend_gives_the_native_pose_on_the_demo_pair() {
     let Some(graph) = default_graph() else { return };
     let native = record(&run(&[]));
-    let onnx = record(&run(&["--backend", "onnx", "--onnx-model", graph.to_str().unwrap(), "--onnx-provider", "cpu"]));
+    let onnx = record(&run(&[
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        graph.to_str().unwrap(),
+        "--onnx-provider",
+        "cpu",
+    ]));
     let m = |v: &serde_json::Value| -> Vec<f64> {
-        v["target_from_source"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect()
+        v["target_from_source"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+            .collect()
     };
-    let worst = m(&native).iter().zip(m(&onnx)).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-    eprintln!("demo pair, 1024 points: ONNX vs native pose, largest matrix entry difference {worst:.2e}");
+    let worst = m(&native)
+        .iter()
+        .zip(m(&onnx))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "demo pair, 1024 points: ONNX vs native pose, largest matrix entry difference {worst:.2e}"
+    );
     assert!(worst < 1e-4, "{worst:.3e}");
     assert_eq!(native["model"]["sha256"], onnx["model"]["sha256"]);
     let origin = onnx["model"]["origin"].as_str().unwrap();
     assert!(origin.contains("ONNX Runtime (cpu)"), "{origin}");
     assert!(onnx["timings_s"].get("onnx").is_some() && onnx["timings_s"].get("matcher").is_none());
-    assert!(native["timings_s"].get("matcher").is_some() && native["timings_s"].get("onnx").is_none());
+    assert!(
+        native["timings_s"].get("matcher").is_some() && native["timings_s"].get("onnx").is_none()
+    );
 }
 
 #[cfg(feature = "onnx")]
@@ -111,20 +141,61 @@ fn onnx_backend_errors_are_one_clear_line() {
     let g = graph.to_str().unwrap();
     let err = failure_line(&run(&["--backend", "onnx"]));
     assert!(err.contains("needs the ONNX graph"), "{err}");
-    let err = failure_line(&run(&["--backend", "onnx", "--onnx-model", "/nonexistent/m.onnx"]));
-    assert!(err.contains("no ONNX graph at /nonexistent/m.onnx"), "{err}");
-    let err = failure_line(&run(&["--backend", "onnx", "--onnx-model", g, "--onnx-provider", "tpu"]));
+    let err = failure_line(&run(&[
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        "/nonexistent/m.onnx",
+    ]));
+    assert!(
+        err.contains("no ONNX graph at /nonexistent/m.onnx"),
+        "{err}"
+    );
+    let err = failure_line(&run(&[
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        g,
+        "--onnx-provider",
+        "tpu",
+    ]));
     assert!(err.contains("invalid option --onnx-provider"), "{err}");
     // The onnxruntime wheel is CPU-only: CUDA is refused, not silently replaced by the CPU.
-    let err = failure_line(&run(&["--backend", "onnx", "--onnx-model", g, "--onnx-provider", "cuda"]));
-    assert!(err.contains("CUDA execution provider is not available"), "{err}");
-    let err = failure_line(&run(&["--backend", "onnx", "--onnx-model", g, "--onnx-library", "/nonexistent/libonnxruntime.so"]));
-    assert!(err.contains("cannot load the ONNX Runtime library"), "{err}");
+    let err = failure_line(&run(&[
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        g,
+        "--onnx-provider",
+        "cuda",
+    ]));
+    assert!(
+        err.contains("CUDA execution provider is not available"),
+        "{err}"
+    );
+    let err = failure_line(&run(&[
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        g,
+        "--onnx-library",
+        "/nonexistent/libonnxruntime.so",
+    ]));
+    assert!(
+        err.contains("cannot load the ONNX Runtime library"),
+        "{err}"
+    );
 
     // A graph of other weights than --model.
     let dir = tempfile::tempdir().unwrap();
     let other = dir.path().join("synthetic.safetensors");
-    std::fs::write(&other, pcam_core::weights::Weights::synthetic(7).to_safetensors().unwrap()).unwrap();
+    std::fs::write(
+        &other,
+        pcam_core::weights::Weights::synthetic(7)
+            .to_safetensors()
+            .unwrap(),
+    )
+    .unwrap();
     let mut args = demo_args();
     let at = args.iter().position(|a| a == "--model").unwrap();
     args[at + 1] = other.display().to_string();

@@ -112,7 +112,11 @@ impl std::fmt::Debug for OnnxNetwork {
 pub fn library_path(explicit: Option<&Path>) -> PathBuf {
     explicit
         .map(Path::to_path_buf)
-        .or_else(|| std::env::var_os(DYLIB_ENV).filter(|v| !v.is_empty()).map(PathBuf::from))
+        .or_else(|| {
+            std::env::var_os(DYLIB_ENV)
+                .filter(|v| !v.is_empty())
+                .map(PathBuf::from)
+        })
         .unwrap_or_else(|| PathBuf::from("libonnxruntime.so"))
 }
 
@@ -222,7 +226,10 @@ impl OnnxNetwork {
     /// its metadata `pcam_weights_sha256` records; a graph of synthetic test weights records
     /// no file and is refused too.
     pub fn check_weights(&self, sha256: &str) -> Result<()> {
-        match (self.metadata.get("pcam_weights_sha256"), self.metadata.get("pcam_synthetic_seed")) {
+        match (
+            self.metadata.get("pcam_weights_sha256"),
+            self.metadata.get("pcam_synthetic_seed"),
+        ) {
             (Some(theirs), _) if theirs.eq_ignore_ascii_case(sha256) => Ok(()),
             (Some(theirs), _) => Err(PcamError::Onnx(format!(
                 "{} was exported from other weights (sha256 {theirs}) than the model in use \
@@ -261,12 +268,14 @@ impl OnnxNetwork {
             }
         }
         let flat = |pts: &[[f32; 3]]| -> Vec<f32> { pts.iter().flatten().copied().collect() };
-        let wide = |t: &NeighborTable| -> Vec<i64> { t.indices.iter().map(|&i| i as i64).collect() };
+        let wide =
+            |t: &NeighborTable| -> Vec<i64> { t.indices.iter().map(|&i| i as i64).collect() };
         let (p, q) = (flat(source), flat(target));
         let (nbr_p, nbr_q) = (wide(table_source), wide(table_target));
         let sparse = [i64::from(map == MatchMap::Sparse)];
         let shape_err = |e: ndarray::ShapeError| PcamError::Onnx(format!("input shape: {e}"));
-        let ort_err = |e: ort::Error| PcamError::Onnx(format!("running {}: {e}", self.path.display()));
+        let ort_err =
+            |e: ort::Error| PcamError::Onnx(format!("running {}: {e}", self.path.display()));
         let p = ArrayView2::from_shape((n, 3), &p).map_err(shape_err)?;
         let q = ArrayView2::from_shape((m, 3), &q).map_err(shape_err)?;
         let nbr_p = ArrayView2::from_shape((n, NUM_NEIGHBORS), &nbr_p).map_err(shape_err)?;
@@ -286,7 +295,10 @@ impl OnnxNetwork {
         let output = |name: &str, len: usize| -> Result<Vec<f32>> {
             let (_, data) = outputs[name].try_extract_tensor::<f32>().map_err(ort_err)?;
             if data.len() != len {
-                return Err(PcamError::Onnx(format!("output {name} has {} values, expected {len}", data.len())));
+                return Err(PcamError::Onnx(format!(
+                    "output {name} has {} values, expected {len}",
+                    data.len()
+                )));
             }
             Ok(data.to_vec())
         };
@@ -296,7 +308,9 @@ impl OnnxNetwork {
             .collect();
         let weights = output("weights", n)?;
         let argmax = if map == MatchMap::Sparse {
-            let (_, idx) = outputs["argmax"].try_extract_tensor::<i64>().map_err(ort_err)?;
+            let (_, idx) = outputs["argmax"]
+                .try_extract_tensor::<i64>()
+                .map_err(ort_err)?;
             if idx.len() != n || idx.iter().any(|&i| i < 0 || i as usize >= m) {
                 return Err(PcamError::Onnx("output argmax is out of range".into()));
             }
@@ -321,7 +335,10 @@ fn check_interface(session: &Session, path: &Path) -> Result<()> {
     };
     let inputs = describe(session.inputs());
     let outputs = describe(session.outputs());
-    for (kind, have, want) in [("input", &inputs, &INPUTS[..]), ("output", &outputs, &OUTPUTS[..])] {
+    for (kind, have, want) in [
+        ("input", &inputs, &INPUTS[..]),
+        ("output", &outputs, &OUTPUTS[..]),
+    ] {
         for (name, ty) in want {
             match have.iter().find(|(n, _)| n == name) {
                 Some((_, Some(t))) if t == ty => {}
@@ -362,8 +379,14 @@ mod tests {
     #[test]
     fn providers_parse_and_print() {
         assert_eq!("cpu".parse::<OnnxProvider>().unwrap(), OnnxProvider::Cpu);
-        assert_eq!("CUDA".parse::<OnnxProvider>().unwrap(), OnnxProvider::Cuda { device_id: 0 });
-        assert_eq!("cuda:2".parse::<OnnxProvider>().unwrap(), OnnxProvider::Cuda { device_id: 2 });
+        assert_eq!(
+            "CUDA".parse::<OnnxProvider>().unwrap(),
+            OnnxProvider::Cuda { device_id: 0 }
+        );
+        assert_eq!(
+            "cuda:2".parse::<OnnxProvider>().unwrap(),
+            OnnxProvider::Cuda { device_id: 2 }
+        );
         assert_eq!(OnnxProvider::Cuda { device_id: 2 }.to_string(), "cuda:2");
         for bad in ["tpu", "cuda:", "cuda:-1", "cuda:x"] {
             assert!(bad.parse::<OnnxProvider>().is_err(), "{bad}");
@@ -373,13 +396,21 @@ mod tests {
     #[test]
     fn a_missing_library_is_an_error_not_a_panic() {
         let err = environment(Path::new("/nonexistent/libonnxruntime.so.1")).unwrap_err();
-        assert!(err.to_string().contains("cannot load the ONNX Runtime library"), "{err}");
+        assert!(
+            err.to_string()
+                .contains("cannot load the ONNX Runtime library"),
+            "{err}"
+        );
         assert!(err.to_string().contains(DYLIB_ENV), "{err}");
     }
 
     #[test]
     fn a_missing_graph_is_an_error() {
-        let err = OnnxNetwork::load(Path::new("/nonexistent/model.onnx"), &OnnxOptions::default()).unwrap_err();
+        let err = OnnxNetwork::load(
+            Path::new("/nonexistent/model.onnx"),
+            &OnnxOptions::default(),
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("no ONNX graph"), "{err}");
     }
 }
