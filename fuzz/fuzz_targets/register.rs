@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 use libfuzzer_sys::fuzz_target;
 use pcam_core::refine::IcpMethod;
 use pcam_core::weights::Weights;
-use pcam_core::{MatchMap, Model, RegisterOptions, Refinement};
+use pcam_core::{MatchMap, Model, Refinement, RegisterOptions};
 
 fn model() -> &'static Model {
     static MODEL: OnceLock<Model> = OnceLock::new();
@@ -24,12 +24,16 @@ fn decode(bytes: &[u8], raw: bool) -> Vec<[f64; 3]> {
     if raw {
         bytes
             .chunks_exact(24)
-            .map(|c| std::array::from_fn(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap())))
+            .map(|c| {
+                std::array::from_fn(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()))
+            })
             .collect()
     } else {
         bytes
             .chunks_exact(6)
-            .map(|c| std::array::from_fn(|k| i16::from_le_bytes([c[2 * k], c[2 * k + 1]]) as f64 / 256.0))
+            .map(|c| {
+                std::array::from_fn(|k| i16::from_le_bytes([c[2 * k], c[2 * k + 1]]) as f64 / 256.0)
+            })
             .collect()
     }
 }
@@ -44,12 +48,22 @@ fuzz_target!(|data: &[u8]| {
     // At most 96 points per cloud keeps one run in the milliseconds.
     let split = num_source.min(points.len());
     let (source, target) = points.split_at(split);
-    let (source, target) = (&source[..source.len().min(96)], &target[..target.len().min(96)]);
+    let (source, target) = (
+        &source[..source.len().min(96)],
+        &target[..target.len().min(96)],
+    );
     let opts = RegisterOptions {
-        map: Some(if flags & 1 != 0 { MatchMap::Sparse } else { MatchMap::Soft }),
+        map: Some(if flags & 1 != 0 {
+            MatchMap::Sparse
+        } else {
+            MatchMap::Soft
+        }),
         center: flags & 2 != 0,
         refinement: if flags & 8 != 0 {
-            Refinement::Icp { method: IcpMethod::PointToPoint, max_distance: 0.5 }
+            Refinement::Icp {
+                method: IcpMethod::PointToPoint,
+                max_distance: 0.5,
+            }
         } else {
             Refinement::None
         },
@@ -61,7 +75,10 @@ fuzz_target!(|data: &[u8]| {
     };
     if let Ok(r) = model().register(source, target, &opts) {
         let m = r.matrix();
-        assert!(m.iter().flatten().all(|v| v.is_finite()), "non-finite transform {m:?}");
+        assert!(
+            m.iter().flatten().all(|v| v.is_finite()),
+            "non-finite transform {m:?}"
+        );
         let rot = r.target_from_source.rotation.to_rotation_matrix();
         let det = rot.matrix().determinant();
         assert!((det - 1.0).abs() < 1e-6, "rotation determinant {det}");

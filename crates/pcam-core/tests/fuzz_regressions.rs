@@ -8,12 +8,17 @@ use std::path::{Path, PathBuf};
 use pcam_core::io::{PointCloudFormat, parse_point_cloud};
 use pcam_core::refine::IcpMethod;
 use pcam_core::weights::Weights;
-use pcam_core::{MatchMap, Model, RegisterOptions, Refinement};
+use pcam_core::{MatchMap, Model, Refinement, RegisterOptions};
 
 fn inputs(target: &str) -> Vec<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_regressions").join(target);
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fuzz_regressions")
+        .join(target);
     let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
-        Ok(d) => d.map(|e| e.unwrap().path()).filter(|p| p.is_file()).collect(),
+        Ok(d) => d
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_file())
+            .collect(),
         Err(_) => Vec::new(),
     };
     files.sort();
@@ -30,7 +35,11 @@ fn replay_reader(target: &str, format: PointCloudFormat) -> usize {
             Err(_) => panic!("{}: the reader panicked", path.display()),
             Ok(Ok(points)) => {
                 assert!(!points.is_empty(), "{}", path.display());
-                assert!(points.iter().flatten().all(|v| v.is_finite()), "{}", path.display());
+                assert!(
+                    points.iter().flatten().all(|v| v.is_finite()),
+                    "{}",
+                    path.display()
+                );
             }
             Ok(Err(e)) => {
                 eprintln!("{}: {e}", path.display());
@@ -65,21 +74,32 @@ fn decode_register_input(data: &[u8]) -> Option<(Vec<[f64; 3]>, Vec<[f64; 3]>, R
     let points: Vec<[f64; 3]> = if flags & 4 != 0 {
         data[2..]
             .chunks_exact(24)
-            .map(|c| std::array::from_fn(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap())))
+            .map(|c| {
+                std::array::from_fn(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()))
+            })
             .collect()
     } else {
         data[2..]
             .chunks_exact(6)
-            .map(|c| std::array::from_fn(|k| i16::from_le_bytes([c[2 * k], c[2 * k + 1]]) as f64 / 256.0))
+            .map(|c| {
+                std::array::from_fn(|k| i16::from_le_bytes([c[2 * k], c[2 * k + 1]]) as f64 / 256.0)
+            })
             .collect()
     };
     let split = num_source.min(points.len());
     let (s, t) = points.split_at(split);
     let opts = RegisterOptions {
-        map: Some(if flags & 1 != 0 { MatchMap::Sparse } else { MatchMap::Soft }),
+        map: Some(if flags & 1 != 0 {
+            MatchMap::Sparse
+        } else {
+            MatchMap::Soft
+        }),
         center: flags & 2 != 0,
         refinement: if flags & 8 != 0 {
-            Refinement::Icp { method: IcpMethod::PointToPoint, max_distance: 0.5 }
+            Refinement::Icp {
+                method: IcpMethod::PointToPoint,
+                max_distance: 0.5,
+            }
         } else {
             Refinement::None
         },
@@ -89,7 +109,11 @@ fn decode_register_input(data: &[u8]) -> Option<(Vec<[f64; 3]>, Vec<[f64; 3]>, R
         num_points: 0,
         ..RegisterOptions::default()
     };
-    Some((s[..s.len().min(96)].to_vec(), t[..t.len().min(96)].to_vec(), opts))
+    Some((
+        s[..s.len().min(96)].to_vec(),
+        t[..t.len().min(96)].to_vec(),
+        opts,
+    ))
 }
 
 #[test]
@@ -97,14 +121,31 @@ fn register_inputs() {
     let model = Model::from_weights(&Weights::synthetic(7));
     for path in inputs("register") {
         let data = std::fs::read(&path).unwrap();
-        let Some((s, t, opts)) = decode_register_input(&data) else { continue };
-        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| model.register(&s, &t, &opts))) {
+        let Some((s, t, opts)) = decode_register_input(&data) else {
+            continue;
+        };
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            model.register(&s, &t, &opts)
+        })) {
             Err(_) => panic!("{}: register panicked", path.display()),
             Ok(Ok(r)) => {
-                eprintln!("{}: registered (planar warning: {})", path.display(), r.planar_warning);
+                eprintln!(
+                    "{}: registered (planar warning: {})",
+                    path.display(),
+                    r.planar_warning
+                );
                 let m = r.matrix();
-                assert!(m.iter().flatten().all(|v| v.is_finite()), "{}: {m:?}", path.display());
-                let det = r.target_from_source.rotation.to_rotation_matrix().matrix().determinant();
+                assert!(
+                    m.iter().flatten().all(|v| v.is_finite()),
+                    "{}: {m:?}",
+                    path.display()
+                );
+                let det = r
+                    .target_from_source
+                    .rotation
+                    .to_rotation_matrix()
+                    .matrix()
+                    .determinant();
                 assert!((det - 1.0).abs() < 1e-6, "{}: det {det}", path.display());
             }
             Ok(Err(e)) => {

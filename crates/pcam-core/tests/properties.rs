@@ -47,7 +47,10 @@ fn spread_points() -> impl Strategy<Value = Vec<[f64; 3]>> {
         "points nearly collinear",
         |pts| {
             let n = pts.len() as f64;
-            let c = pts.iter().fold(Vector3::zeros(), |a, p| a + Vector3::from(*p)) / n;
+            let c = pts
+                .iter()
+                .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p))
+                / n;
             let cov = pts.iter().fold(Matrix3::zeros(), |a, p| {
                 let d = Vector3::from(*p) - c;
                 a + d * d.transpose()
@@ -128,25 +131,53 @@ fn check_against_brute_force(points: &[[f32; 3]], k: usize) -> Result<(), TestCa
         let row = table.row(i);
         let mut brute: Vec<f32> = points.iter().map(|q| squared_distance(p, q)).collect();
         brute.sort_by(f32::total_cmp);
-        let dists: Vec<f32> = row.iter().map(|&j| squared_distance(p, &points[j as usize])).collect();
-        prop_assert!(row.contains(&(i as u32)), "row {} lacks the point itself", i);
+        let dists: Vec<f32> = row
+            .iter()
+            .map(|&j| squared_distance(p, &points[j as usize]))
+            .collect();
+        prop_assert!(
+            row.contains(&(i as u32)),
+            "row {} lacks the point itself",
+            i
+        );
         let mut unique = row.to_vec();
         unique.sort_unstable();
         unique.dedup();
         prop_assert_eq!(unique.len(), k, "row {} repeats an index", i);
-        prop_assert!(dists.windows(2).all(|w| w[0] <= w[1]), "row {} is not in ascending distance: {:?}", i, dists);
-        prop_assert_eq!(&dists[..], &brute[..k], "row {} distances differ from brute force", i);
+        prop_assert!(
+            dists.windows(2).all(|w| w[0] <= w[1]),
+            "row {} is not in ascending distance: {:?}",
+            i,
+            dists
+        );
+        prop_assert_eq!(
+            &dists[..],
+            &brute[..k],
+            "row {} distances differ from brute force",
+            i
+        );
         // Every point left out is at least as far as every point kept.
         let kth = dists[k - 1];
         for (j, q) in points.iter().enumerate() {
             if !row.contains(&(j as u32)) {
-                prop_assert!(squared_distance(p, q) >= kth, "row {} leaves out nearer point {}", i, j);
+                prop_assert!(
+                    squared_distance(p, q) >= kth,
+                    "row {} leaves out nearer point {}",
+                    i,
+                    j
+                );
             }
         }
     }
     // The same table with one and with two threads.
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
     prop_assert_eq!(
         one.install(|| neighbor_table(points, k).unwrap()),
         two.install(|| neighbor_table(points, k).unwrap())
