@@ -142,6 +142,32 @@ def test_in_process_batch_matches_the_rust_batch_and_reruns(tmp_path, model_file
     assert read_json(tmp_path / "rs" / "summary.json")["num_skipped"] == 0
 
 
+def test_the_driver_rejects_results_it_cannot_trust(tmp_path, model_file, monkeypatch):
+    """A node that wrote its result elsewhere, or ran another model: failed, after a retry."""
+    tsv = write_tsv(tmp_path / "pairs.tsv", scans()[:2])
+    sha = pcam.Model.load(model_file).sha256
+    calls = []
+
+    def fake_chunk(pairs, options, config, model_path, threads, out_dir):
+        calls.append([p.name for p in pairs])
+        unshared, other_model = pairs[0].name == scans()[0][0], pairs[0].name == scans()[1][0]
+        return [{"name": p.name, "status": "ok", "error": None, "json": p.name + ".json",
+                 "time_s": 0.1, "node": "elsewhere", "model_sha256": "0" * 64 if other_model else sha}
+                for p in pairs if unshared or other_model]
+
+    monkeypatch.setattr(distributed, "register_chunk", fake_chunk)
+    lines = []
+    summary = distributed.run_batch(tsv, tmp_path / "out", model=str(model_file),
+                                    options={"num_points": 64}, progress=lines.append)
+    assert calls == [[scans()[0][0]], [scans()[1][0]], [scans()[0][0]], [scans()[1][0]]]
+    unshared, other = summary["pairs"]
+    assert unshared["status"] == "failed" and unshared["attempts"] == 2
+    assert "must be on storage that every node shares" in unshared["error"]
+    assert other["status"] == "failed" and "0" * 64 in other["error"]
+    assert summary["complete"] and summary["num_failed"] == 2
+    assert sum("retrying" in l for l in lines) == 2, lines
+
+
 # --------------------------------------------------------------------------------------------
 # On Ray
 # --------------------------------------------------------------------------------------------
