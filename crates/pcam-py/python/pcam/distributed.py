@@ -31,6 +31,7 @@ import socket
 import sys
 import tempfile
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -489,11 +490,22 @@ def run_batch(
     done = 0
     in_flight = 0
     try:
-        for chunk in _chunks([pairs[k] for k in todo], chunk_size):
-            for p in chunk:
-                entries[index[p.name]]["attempts"] = 1
-            executor.submit(chunk)
-            in_flight += 1
+        # A few tasks per slot are in flight, the rest wait here (retries join the end), so a
+        # list of many thousand pairs does not become as many queued Ray tasks at once.
+        queue = deque(_chunks([pairs[k] for k in todo], chunk_size))
+        window = max(2, 4 * executor.concurrency)
+
+        def top_up() -> int:
+            submitted = 0
+            while queue and in_flight + submitted < window:
+                chunk = queue.popleft()
+                for p in chunk:
+                    entries[index[p.name]]["attempts"] += 1
+                executor.submit(chunk)
+                submitted += 1
+            return submitted
+
+        in_flight += top_up()
         while in_flight:
             _, outcomes = executor.wait()
             in_flight -= 1
@@ -510,9 +522,7 @@ def run_batch(
                                  "--out-dir must be on storage that every node shares")
                 if error is not None and e["attempts"] < MAX_ATTEMPTS:
                     say(f"pair {p.name} failed (attempt {e['attempts']} of {MAX_ATTEMPTS}), retrying: {error}")
-                    e["attempts"] += 1
-                    executor.submit([p])
-                    in_flight += 1
+                    queue.append([p])
                     continue
                 done += 1
                 e.update(time_s=o["time_s"], node=o["node"])
@@ -528,6 +538,7 @@ def run_batch(
                         pass
                     say(f"[{done}/{len(todo)}] {p.name}: failed after {e['attempts']} attempts: {error}")
                 write_summary(False)
+            in_flight += top_up()
     except BaseException:
         executor.cancel()
         executor.close()
