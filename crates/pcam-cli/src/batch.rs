@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
 use crate::output::write_text;
-use crate::pairs::{PairSpec, read_pairs};
+use pcam_pairs::{PairSpec, read_pairs};
 use crate::pipeline::{ModelRecord, PairInput, Settings, run_pair};
 
 pub const SUMMARY: &str = "summary.json";

@@ -18,7 +18,7 @@ use serde::Serialize;
 use crate::batch::{Entry, SUMMARY};
 use crate::cli::{EvalArgs, GtFormat};
 use crate::output::write_text;
-use crate::pairs::{
+use pcam_pairs::{
     Mat4, looks_like_gt_log, looks_like_kitti_poses, parse_gt_log, parse_kitti_calib,
     parse_kitti_pairs, parse_kitti_poses, parse_matrix16, rigid_inverse, to_array, trailing_index,
 };
@@ -230,7 +230,7 @@ fn parse_gt_table(text: &str, base: &Path) -> Result<GtSource> {
             .and_then(|c| cells.get(c))
             .filter(|c| !c.is_empty())
         {
-            by_name.insert(crate::pairs::sanitize_name(n), gt);
+            by_name.insert(pcam_pairs::sanitize_name(n), gt);
         }
         if let (Some(s), Some(t)) = (
             src_col.and_then(|c| cells.get(c)),

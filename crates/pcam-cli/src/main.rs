@@ -8,7 +8,6 @@ mod cli;
 mod eval;
 mod model;
 mod output;
-mod pairs;
 mod pipeline;
 mod plot;
 mod register;

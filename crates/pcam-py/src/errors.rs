@@ -223,6 +223,16 @@ pub fn base_err(py: Python<'_>, msg: &str) -> PyErr {
     new_err(py, Kind::Base, msg, Vec::new())
 }
 
+/// The Python exception of a pair-list error: the list could not be read, or is malformed
+/// (a ground truth that is not rigid is reported through the core error's own class).
+pub fn pairs_to_pyerr(py: Python<'_>, e: &pcam_pairs::PairsError) -> PyErr {
+    match e {
+        pcam_pairs::PairsError::Geometry(core) => to_pyerr(py, core),
+        _ if e.is_read_error() => new_err(py, Kind::FileRead, &e.to_string(), Vec::new()),
+        _ => new_err(py, Kind::MalformedFile, &e.to_string(), Vec::new()),
+    }
+}
+
 /// The Python exception of a core error: one arm per variant, no wildcard.
 pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
     let msg = e.to_string();

@@ -12,24 +12,6 @@ mod model;
 mod registration;
 mod settings;
 
-/// The pair-list parser of the `pcam` command, compiled into the bindings too, so that
-/// `python -m pcam batch` reads a TSV or gt.log exactly as `pcam batch` does (one parser).
-#[allow(dead_code)]
-#[path = "../../pcam-cli/src/pairs.rs"]
-mod pairs;
-
-/// The one helper that pairs.rs takes from the command's `output` module.
-mod output {
-    use std::path::{Path, PathBuf};
-
-    pub fn parent_dir(path: &Path) -> PathBuf {
-        match path.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        }
-    }
-}
-
 use std::ffi::CString;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -410,8 +392,8 @@ fn _read_pairs(
     fragments: Option<PathBuf>,
 ) -> PyResult<Vec<(String, String, String, Option<Vec<Vec<f64>>>)>> {
     let pairs = py
-        .detach(|| pairs::read_pairs(&path, fragments.as_deref()))
-        .map_err(|e| errors::base_err(py, &format!("{e:#}")))?;
+        .detach(|| pcam_pairs::read_pairs(&path, fragments.as_deref()))
+        .map_err(|e| errors::pairs_to_pyerr(py, &e))?;
     Ok(pairs
         .into_iter()
         .map(|p| {

@@ -37,6 +37,7 @@ __all__ = [
     "has_bundled_model",
     "_synthetic_model_bytes",
     "_panic_for_test",
+    "_read_pairs",
     "_core_error_for_test",
     "_EXCEPTION_NAMES",
     "_CORE_VARIANTS",
@@ -314,6 +315,9 @@ def evaluate(
 def has_bundled_model() -> bool: ...
 def _synthetic_model_bytes(seed: int) -> bytes: ...
 def _panic_for_test(message: str) -> None: ...
+def _read_pairs(
+    path: _PathLike, fragments: Optional[_PathLike] = None
+) -> List[Tuple[str, str, str, Optional[List[List[float]]]]]: ...
 
 _EXCEPTION_NAMES: List[str]
 _CORE_VARIANTS: List[str]

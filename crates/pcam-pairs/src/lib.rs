@@ -1,9 +1,13 @@
-//! Pair lists and ground-truth files: pair TSVs, 3DMatch `gt.log`, KITTI poses.
+//! Pair lists and ground-truth files: pair TSVs, 3DMatch `gt.log`, KITTI poses. Shared by the
+//! `pcam` command (`batch`, `eval`) and the Python package (`python -m pcam batch`).
+
+mod error;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use crate::error::{Context, bail};
+pub use crate::error::{PairsError, Result};
 use nalgebra::Matrix4;
 
 pub type Mat4 = [[f64; 4]; 4];
@@ -39,6 +43,14 @@ pub fn parse_matrix16(text: &str) -> Result<Mat4> {
     }
     check_rigid(&m)?;
     Ok(m)
+}
+
+/// The folder of `path` ("." for a bare file name).
+fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
 }
 
 pub fn check_rigid(m: &Mat4) -> Result<()> {
@@ -116,10 +128,12 @@ pub fn looks_like_gt_log(path: &Path, text: &str) -> bool {
 
 /// Reads a pair list: a TSV or a 3DMatch gt.log (`fragments`: the cloud_bin_*.ply folder).
 pub fn read_pairs(path: &Path, fragments: Option<&Path>) -> Result<Vec<PairSpec>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text = std::fs::read_to_string(path).map_err(|cause| PairsError::Read {
+        path: path.to_path_buf(),
+        cause,
+    })?;
     // Absolute, so that the records name the clouds whatever the working folder.
-    let base = crate::output::parent_dir(path);
+    let base = parent_dir(path);
     let base = std::path::absolute(&base).unwrap_or(base);
     let mut pairs = if looks_like_gt_log(path, &text) {
         let frag = fragments.map(Path::to_path_buf).unwrap_or(base);
@@ -256,7 +270,9 @@ pub fn parse_gt_log(text: &str) -> Result<Vec<GtLogEntry>> {
             .map(|t| t.parse::<u64>())
             .collect::<Result<_, _>>()
             .map_err(|_| {
-                anyhow::anyhow!("line {ln}: expected 'i j N' (three integers), got '{head}'")
+                PairsError::Malformed(format!(
+                    "line {ln}: expected 'i j N' (three integers), got '{head}'"
+                ))
             })?;
         if ints.len() != 3 {
             bail!("line {ln}: expected 'i j N' (three integers), got '{head}'");
@@ -313,7 +329,9 @@ pub fn parse_kitti_poses(text: &str) -> Result<Vec<Matrix4<f64>>> {
             .split_whitespace()
             .map(|t| t.parse::<f64>())
             .collect::<Result<_, _>>()
-            .map_err(|_| anyhow::anyhow!("line {}: cannot parse the pose numbers", k + 1))?;
+            .map_err(|_| {
+                PairsError::Malformed(format!("line {}: cannot parse the pose numbers", k + 1))
+            })?;
         if v.len() != 12 {
             bail!(
                 "line {}: expected 12 numbers (a row-major 3x4 pose), got {}",
@@ -361,7 +379,7 @@ pub fn parse_kitti_calib(text: &str) -> Result<Matrix4<f64>> {
         .split_whitespace()
         .map(|t| t.parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("cannot parse the Tr line"))?;
+        .map_err(|_| PairsError::Malformed("cannot parse the Tr line".into()))?;
     if v.len() != 12 {
         bail!("expected a 'Tr:' line of 12 numbers, got {}", v.len());
     }
@@ -407,7 +425,9 @@ pub fn parse_kitti_pairs(text: &str) -> Result<Vec<(Option<String>, u64, u64)>> 
             .parse::<u64>()
             .ok()
             .or_else(|| trailing_index(s.trim()))
-            .with_context(|| format!("line {line}: '{s}' is not a frame number"))
+            .ok_or_else(|| {
+                PairsError::Malformed(format!("line {line}: '{s}' is not a frame number"))
+            })
     };
     let first_tokens: Vec<&str> = first.split_whitespace().collect();
     let numeric_first = first_tokens.len() >= 2
