@@ -590,7 +590,7 @@ fn is_collinear(points: &[Point3]) -> bool {
     }
     let mut eig: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
     eig.sort_by(|a, b| b.total_cmp(a));
-    !(eig[1] > COLLINEAR_TOLERANCE * eig[0])
+    eig[1] <= COLLINEAR_TOLERANCE * eig[0]
 }
 
 /// Clouds whose centroid lies farther from the origin than this many times their bounding-box
@@ -621,7 +621,7 @@ fn precision_offset(source: &[Point3], target: &[Point3]) -> [f64; 3] {
 const MAX_NETWORK_COORDINATE: f64 = 1e15;
 
 fn check_float32_range(points: &[Point3], which: &'static str) -> Result<()> {
-    if let Some(p) = points.iter().find(|p| p.iter().any(|v| !(v.abs() <= MAX_NETWORK_COORDINATE))) {
+    if let Some(p) = points.iter().find(|p| p.iter().any(|v| v.abs() > MAX_NETWORK_COORDINATE)) {
         return Err(PcamError::DegenerateGeometry {
             reason: format!(
                 "the {which} cloud spans coordinates up to {:e} (after centring), beyond the {MAX_NETWORK_COORDINATE:e} the float32 network accepts; rescale it",

@@ -65,8 +65,11 @@ fn xyz_reader_inputs() {
     replay_reader("read_xyz", PointCloudFormat::Text);
 }
 
+/// Source, target and options of one `register` input.
+type RegisterCase = (Vec<[f64; 3]>, Vec<[f64; 3]>, RegisterOptions);
+
 /// The decoding of `fuzz/fuzz_targets/register.rs`, kept in step with it.
-fn decode_register_input(data: &[u8]) -> Option<(Vec<[f64; 3]>, Vec<[f64; 3]>, RegisterOptions)> {
+fn decode_register_input(data: &[u8]) -> Option<RegisterCase> {
     if data.len() < 2 {
         return None;
     }
