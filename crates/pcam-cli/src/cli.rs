@@ -238,12 +238,13 @@ pub enum RefineArg {
 }
 
 impl RefineArg {
-    pub fn name(self) -> &'static str {
+    pub fn method(self) -> pcam_core::RefineMethod {
+        use pcam_core::RefineMethod;
         match self {
-            RefineArg::None => "none",
-            RefineArg::Icp => "icp",
-            RefineArg::IcpPlane => "icp-plane",
-            RefineArg::Opt => "opt",
+            RefineArg::None => RefineMethod::None,
+            RefineArg::Icp => RefineMethod::Icp,
+            RefineArg::IcpPlane => RefineMethod::IcpPlane,
+            RefineArg::Opt => RefineMethod::Opt,
         }
     }
 }

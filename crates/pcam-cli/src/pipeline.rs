@@ -5,34 +5,34 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use pcam_core::metrics::{euler_zyx_deg, matrix_from_isometry};
-use pcam_core::refine::IcpMethod;
 use pcam_core::register::PointCounts;
-use pcam_core::{MatchMap, Point3, Refinement, RegisterOptions, Registration};
+use pcam_core::{MatchMap, Point3, Registration};
+use pcam_core::{PcamError, PipelineSettings};
 use serde::Serialize;
 use serde::ser::SerializeMap;
 
 use crate::cli::{MapArg, PipelineArgs, Preset, RefineArg};
 use crate::model::LoadedModel;
 
+/// The ICP-distance rule recorded when the user gave the distance.
+const ICP_DISTANCE_RULE: &str = "--icp-distance";
+
 pub const CONVENTION: &str =
     "p_target = R p_source + t; target_from_source is row-major 4x4 [R t; 0 0 0 1]";
 
-/// The resolved pipeline settings (explicit options over the --config preset over defaults).
+/// The resolved pipeline settings (explicit options over the --config preset over defaults):
+/// the core's [`PipelineSettings`] plus the preset they came from.
 #[derive(Clone, Debug)]
 pub struct Settings {
     pub preset: Option<Preset>,
-    pub map: Option<MatchMap>,
-    pub threshold: Option<f64>,
-    pub top_n: Option<usize>,
-    pub voxel: Option<f64>,
-    pub num_points: usize,
-    pub center: bool,
-    pub refine: RefineArg,
-    pub icp_distance: Option<f64>,
-    pub fitness_distance: Option<f64>,
-    pub safeguard: Option<f64>,
-    pub seed: u64,
-    pub max_points: usize,
+    pub pipeline: PipelineSettings,
+}
+
+impl std::ops::Deref for Settings {
+    type Target = PipelineSettings;
+    fn deref(&self) -> &PipelineSettings {
+        &self.pipeline
+    }
 }
 
 /// What a preset sets (None: leave the default).
@@ -96,8 +96,7 @@ fn preset_values(p: Preset) -> PresetValues {
 impl Settings {
     pub fn from_args(a: &PipelineArgs) -> Result<Self> {
         let p = a.config.map(preset_values).unwrap_or_default();
-        let s = Settings {
-            preset: a.config,
+        let pipeline = PipelineSettings {
             map: a
                 .map
                 .map(|m| match m {
@@ -116,92 +115,36 @@ impl Settings {
             } else {
                 p.center
             },
-            refine: a.refine.or(p.refine).unwrap_or(RefineArg::None),
+            refine: a.refine.or(p.refine).unwrap_or(RefineArg::None).method(),
             icp_distance: a.icp_distance.or(p.icp_distance),
             fitness_distance: a.fitness_distance,
             safeguard: a.safeguard.map(|m| m.0).unwrap_or(p.safeguard),
             seed: a.seed,
             max_points: a.max_points,
         };
-        s.validate()?;
-        Ok(s)
-    }
-
-    /// Checks what can be checked before reading any file.
-    fn validate(&self) -> Result<()> {
-        let positive = |name: &str, v: Option<f64>| -> Result<()> {
-            if let Some(v) = v
-                && !(v > 0.0 && v.is_finite())
-            {
-                bail!("invalid option --{name}: must be a positive finite number, got {v}");
+        // Checks what can be checked before reading any file, naming the option as typed.
+        pipeline.validate().map_err(|e| match e {
+            PcamError::InvalidOption { name, reason } => {
+                let flag = if name == "top_n" {
+                    "top".to_string()
+                } else {
+                    name.replace('_', "-")
+                };
+                anyhow::anyhow!("invalid option --{flag}: {reason}")
             }
-            Ok(())
-        };
-        positive("voxel", self.voxel)?;
-        positive("icp-distance", self.icp_distance)?;
-        positive("fitness-distance", self.fitness_distance)?;
-        if let Some(t) = self.threshold
-            && !t.is_finite()
-        {
-            bail!("invalid option --threshold: must be finite, got {t}");
-        }
-        if let Some(w) = self.safeguard
-            && !w.is_finite()
-        {
-            bail!("invalid option --safeguard: must be finite, got {w}");
-        }
-        if self.top_n == Some(0) {
-            bail!("invalid option --top: must be at least 1");
-        }
-        if self.max_points == 0 {
-            bail!("invalid option --max-points: must be at least 1");
-        }
-        if self.icp_distance.is_some()
-            && !matches!(self.refine, RefineArg::Icp | RefineArg::IcpPlane)
-        {
+            other => anyhow::Error::new(other),
+        })?;
+        if pipeline.unused_icp_distance() {
             // Harmless, but probably a mistake: say so without failing.
             crate::warn(&format!(
                 "--icp-distance has no effect with --refine {}",
-                self.refine.name()
+                pipeline.refine.name()
             ));
         }
-        Ok(())
-    }
-
-    /// The ICP distance actually used, and the rule that gave it.
-    pub fn icp_distance_for(&self, target: &[Point3]) -> (f64, &'static str) {
-        match self.icp_distance {
-            Some(d) => (d, "--icp-distance"),
-            None => pcam_core::register::default_icp_distance(self.voxel, target),
-        }
-    }
-
-    pub fn register_options(&self, target: &[Point3]) -> RegisterOptions {
-        let refinement = match self.refine {
-            RefineArg::None => Refinement::None,
-            RefineArg::Opt => Refinement::Opt,
-            RefineArg::Icp | RefineArg::IcpPlane => Refinement::Icp {
-                method: if self.refine == RefineArg::Icp {
-                    IcpMethod::PointToPoint
-                } else {
-                    IcpMethod::PointToPlane
-                },
-                max_distance: self.icp_distance_for(target).0,
-            },
-        };
-        RegisterOptions {
-            map: self.map,
-            threshold: self.threshold,
-            top_n: self.top_n,
-            voxel: self.voxel,
-            num_points: self.num_points,
-            center: self.center,
-            seed: self.seed,
-            refinement,
-            safeguard: self.safeguard,
-            fitness_distance: self.fitness_distance,
-            max_input_points: self.max_points,
-        }
+        Ok(Settings {
+            preset: a.config,
+            pipeline,
+        })
     }
 }
 
@@ -215,8 +158,9 @@ pub fn read_cloud(path: &Path, max_points: usize) -> Result<Vec<Point3>> {
         bail!("cannot read {}: the file is empty", path.display());
     }
     match pcam_core::io::read_point_cloud_limited(path, max_points) {
-        Err(e @ pcam_core::PcamError::TooManyPoints { .. }) => Err(anyhow::Error::new(e)
-            .context(format!("{} is larger than --max-points allows", path.display()))),
+        Err(e @ pcam_core::PcamError::TooManyPoints { .. }) => Err(anyhow::Error::new(e).context(
+            format!("{} is larger than --max-points allows", path.display()),
+        )),
         r => Ok(r?),
     }
 }
@@ -278,10 +222,7 @@ pub fn run_pair(
     for (stage, t) in &registration.timings {
         timings.push(((*stage).to_string(), *t));
     }
-    let icp = match settings.refine {
-        RefineArg::Icp | RefineArg::IcpPlane => Some(settings.icp_distance_for(&target_points)),
-        _ => None,
-    };
+    let icp = settings.icp_for(&target_points, ICP_DISTANCE_RULE);
     let record = Record::new(
         model,
         settings,
@@ -462,8 +403,7 @@ impl Record {
                 method: s.refine.name(),
                 icp_distance: icp.map(|x| x.0),
                 icp_distance_rule: icp.map(|x| x.1),
-                applied: !(s.refine == RefineArg::None
-                    || (s.refine == RefineArg::Opt && r.safeguard_fired)),
+                applied: s.refinement_applied(r.safeguard_fired),
             },
             safeguard: s.safeguard,
             safeguard_fired: r.safeguard_fired,
@@ -628,7 +568,7 @@ mod tests {
         assert_eq!(s.voxel, Some(0.05));
         assert_eq!(s.threshold, None);
         assert_eq!(s.safeguard, Some(930.0));
-        assert_eq!(s.refine, RefineArg::Opt);
+        assert_eq!(s.refine, pcam_core::RefineMethod::Opt);
         assert!(s.center);
         let t = T::parse_from([
             "t",
@@ -641,18 +581,18 @@ mod tests {
         let s = Settings::from_args(&t.p).unwrap();
         assert_eq!(s.num_points, 0);
         assert_eq!(s.icp_distance, Some(0.6));
-        assert_eq!(s.refine, RefineArg::Icp);
+        assert_eq!(s.refine, pcam_core::RefineMethod::Icp);
         assert!(!s.center);
         let t = T::parse_from(["t"]);
         let s = Settings::from_args(&t.p).unwrap();
         assert_eq!(s.num_points, 4096);
         assert_eq!(s.voxel, None);
         assert_eq!(s.map, None);
-        let (d, rule) = s.icp_distance_for(&[[0.0; 3], [3.0, 4.0, 0.0]]);
+        let (d, rule) = s.icp_distance_for(&[[0.0; 3], [3.0, 4.0, 0.0]], ICP_DISTANCE_RULE);
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
         let t = T::parse_from(["t", "--voxel", "0.1"]);
         let s = Settings::from_args(&t.p).unwrap();
-        assert_eq!(s.icp_distance_for(&[]).0, 0.2);
+        assert_eq!(s.icp_distance_for(&[], ICP_DISTANCE_RULE).0, 0.2);
         let t = T::parse_from(["t", "--top", "0"]);
         assert!(Settings::from_args(&t.p).is_err());
     }

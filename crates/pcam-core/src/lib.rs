@@ -3,7 +3,8 @@
 //! The pipeline, in file order: [`io`] reads clouds, [`sampling`] voxelises and samples, [`knn`]
 //! builds one neighbour table per cloud, [`fkaconv`] and [`network`] compute the point features,
 //! [`attention`] forms the cross-attention exchanges and the combined matching, [`procrustes`]
-//! fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties it all together.
+//! fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties it all together;
+//! [`options`] holds the user-facing settings every front end validates the same way.
 
 pub mod error;
 pub mod io;
@@ -24,6 +25,8 @@ pub mod knn;
 pub mod network;
 pub mod weights;
 pub mod register;
+pub mod options;
+pub use options::{PipelineSettings, RefineMethod};
 pub use register::{Backend, Model, RegisterOptions, Refinement, Registration};
 #[cfg(feature = "onnx")]
 pub mod onnx;

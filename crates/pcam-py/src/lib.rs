@@ -30,11 +30,11 @@ use crate::convert::{Cloud, cloud_arg, pair_items, type_name};
 use crate::errors::{Failure, guarded, to_pyerr};
 use crate::model::{ModelInner, PyModel, resolve_model};
 use crate::registration::{Outcome, PyRegistration, run_pair};
-use crate::settings::{RawOptions, Settings};
+use crate::settings::{RawOptions, Settings, settings_from_raw};
 
 /// Validates the options (InvalidOptionError) and warns about an unused icp_distance.
 fn settings_from(py: Python<'_>, raw: &RawOptions<'_>) -> PyResult<Settings> {
-    let s = Settings::from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
+    let s = settings_from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
     if s.unused_icp_distance() {
         let msg = CString::new(format!(
             "icp_distance has no effect with refine={:?}",

@@ -13,7 +13,7 @@ use pyo3::types::{PyDict, PyList, PyTuple};
 
 use crate::convert::Cloud;
 use crate::model::ModelInner;
-use crate::settings::{Refine, Settings};
+use crate::settings::{ICP_DISTANCE_RULE, Settings};
 
 /// The convention string of the JSON record (the Rust command's).
 pub const CONVENTION: &str =
@@ -72,7 +72,7 @@ pub fn run_pair(
         timings.push(((*stage).to_string(), *t));
     }
     timings.push(("total".to_string(), started.elapsed().as_secs_f64()));
-    let icp = settings.icp_for(&tgt);
+    let icp = settings.icp_for(&tgt, ICP_DISTANCE_RULE);
     Ok(Outcome {
         context: RecordContext {
             source: source.describe(),
@@ -136,8 +136,7 @@ impl PyRegistration {
     }
 
     fn refinement_applied(&self) -> bool {
-        let refine = self.ctx.settings.refine;
-        !(refine == Refine::None || (refine == Refine::Opt && self.r.safeguard_fired))
+        self.ctx.settings.refinement_applied(self.r.safeguard_fired)
     }
 }
 

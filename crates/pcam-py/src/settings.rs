@@ -1,44 +1,13 @@
-//! The keyword options of `register` / `register_many`, validated as the Rust command validates
-//! them, and their translation into [`RegisterOptions`].
+//! The keyword options of `register` / `register_many`: converted from Python's integers and
+//! strings, then validated by the core's [`PipelineSettings`], exactly as the Rust command does.
 
-use pcam_core::refine::IcpMethod;
-use pcam_core::{MatchMap, PcamError, Point3, Refinement, RegisterOptions};
+use pcam_core::{MatchMap, PcamError, PipelineSettings, RefineMethod};
 
-/// `refine=`: none, icp, icp-plane or opt.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Refine {
-    None,
-    Icp,
-    IcpPlane,
-    Opt,
-}
+/// The settings of one registration (the core's, shared with the command).
+pub type Settings = PipelineSettings;
 
-impl Refine {
-    pub fn name(self) -> &'static str {
-        match self {
-            Refine::None => "none",
-            Refine::Icp => "icp",
-            Refine::IcpPlane => "icp-plane",
-            Refine::Opt => "opt",
-        }
-    }
-
-    fn parse(s: Option<&str>) -> Result<Self, PcamError> {
-        let Some(s) = s else { return Ok(Refine::None) };
-        match s.trim().to_ascii_lowercase().as_str() {
-            "none" => Ok(Refine::None),
-            "icp" => Ok(Refine::Icp),
-            "icp-plane" | "icp_plane" => Ok(Refine::IcpPlane),
-            "opt" => Ok(Refine::Opt),
-            other => Err(PcamError::InvalidOption {
-                name: "refine",
-                reason: format!(
-                    "unknown method '{other}' (expected None, 'icp', 'icp-plane' or 'opt')"
-                ),
-            }),
-        }
-    }
-}
+/// The ICP-distance rule recorded when the user gave the distance.
+pub const ICP_DISTANCE_RULE: &str = "icp_distance";
 
 /// The options as given to Python, before validation.
 pub struct RawOptions<'a> {
@@ -56,23 +25,6 @@ pub struct RawOptions<'a> {
     pub max_points: i64,
 }
 
-/// Validated pipeline settings.
-#[derive(Clone, Debug)]
-pub struct Settings {
-    pub map: Option<MatchMap>,
-    pub threshold: Option<f64>,
-    pub top_n: Option<usize>,
-    pub voxel: Option<f64>,
-    pub num_points: usize,
-    pub center: bool,
-    pub refine: Refine,
-    pub icp_distance: Option<f64>,
-    pub fitness_distance: Option<f64>,
-    pub safeguard: Option<f64>,
-    pub seed: u64,
-    pub max_points: usize,
-}
-
 fn invalid(name: &'static str, reason: impl Into<String>) -> PcamError {
     PcamError::InvalidOption {
         name,
@@ -80,121 +32,63 @@ fn invalid(name: &'static str, reason: impl Into<String>) -> PcamError {
     }
 }
 
-impl Settings {
-    pub fn from_raw(r: &RawOptions<'_>) -> Result<Self, PcamError> {
-        let positive = |name: &'static str, v: Option<f64>| -> Result<Option<f64>, PcamError> {
-            match v {
-                Some(x) if !(x > 0.0 && x.is_finite()) => Err(invalid(
-                    name,
-                    format!("must be a positive finite number, got {x}"),
-                )),
-                _ => Ok(v),
-            }
-        };
-        let finite = |name: &'static str, v: Option<f64>| -> Result<Option<f64>, PcamError> {
-            match v {
-                Some(x) if !x.is_finite() => Err(invalid(name, format!("must be finite, got {x}"))),
-                _ => Ok(v),
-            }
-        };
-        let map = match r.map {
-            None => None,
-            Some(m) => Some(
-                m.trim()
-                    .parse::<MatchMap>()
-                    .map_err(|e| invalid("map", e))?,
-            ),
-        };
-        let num_points = usize::try_from(r.num_points).map_err(|_| {
-            invalid(
-                "num_points",
-                format!("must be >= 0 (0 keeps every point), got {}", r.num_points),
-            )
-        })?;
-        let top_n = match r.top_n {
-            None => None,
-            Some(n) if n < 1 => {
-                return Err(invalid("top_n", format!("must be at least 1, got {n}")));
-            }
-            Some(n) => Some(n as usize),
-        };
-        if r.max_points < 1 {
-            return Err(invalid(
-                "max_points",
-                format!("must be at least 1, got {}", r.max_points),
-            ));
-        }
-        let seed = u64::try_from(r.seed)
-            .map_err(|_| invalid("seed", format!("must be in [0, 2**64), got {}", r.seed)))?;
-        Ok(Settings {
-            map,
-            threshold: finite("threshold", r.threshold)?,
-            top_n,
-            voxel: positive("voxel", r.voxel)?,
-            num_points,
-            center: r.center,
-            refine: Refine::parse(r.refine)?,
-            icp_distance: positive("icp_distance", r.icp_distance)?,
-            fitness_distance: positive("fitness_distance", r.fitness_distance)?,
-            safeguard: finite("safeguard", r.safeguard)?,
-            seed,
-            max_points: r.max_points as usize,
-        })
+/// Python's values into the core's settings: integer ranges and names here, every other
+/// domain check in [`PipelineSettings::validate`].
+pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
+    let map = match r.map {
+        None => None,
+        Some(m) => Some(
+            m.trim()
+                .parse::<MatchMap>()
+                .map_err(|e| invalid("map", e))?,
+        ),
+    };
+    let refine = match r.refine {
+        None => RefineMethod::None,
+        Some(m) => m.parse::<RefineMethod>()?,
+    };
+    let num_points = usize::try_from(r.num_points).map_err(|_| {
+        invalid(
+            "num_points",
+            format!("must be >= 0 (0 keeps every point), got {}", r.num_points),
+        )
+    })?;
+    let top_n = match r.top_n {
+        None => None,
+        Some(n) if n < 1 => return Err(invalid("top_n", format!("must be at least 1, got {n}"))),
+        Some(n) => Some(n as usize),
+    };
+    if r.max_points < 1 {
+        return Err(invalid(
+            "max_points",
+            format!("must be at least 1, got {}", r.max_points),
+        ));
     }
-
-    /// `icp_distance` given without ICP refinement (harmless, probably a mistake).
-    pub fn unused_icp_distance(&self) -> bool {
-        self.icp_distance.is_some() && !matches!(self.refine, Refine::Icp | Refine::IcpPlane)
-    }
-
-    /// The ICP distance actually used, and the rule that gave it (the Rust command's rule).
-    pub fn icp_distance_for(&self, target: &[Point3]) -> (f64, &'static str) {
-        match self.icp_distance {
-            Some(d) => (d, "icp_distance"),
-            None => pcam_core::register::default_icp_distance(self.voxel, target),
-        }
-    }
-
-    /// The ICP distance and its rule when ICP runs.
-    pub fn icp_for(&self, target: &[Point3]) -> Option<(f64, &'static str)> {
-        match self.refine {
-            Refine::Icp | Refine::IcpPlane => Some(self.icp_distance_for(target)),
-            Refine::None | Refine::Opt => None,
-        }
-    }
-
-    pub fn register_options(&self, target: &[Point3]) -> RegisterOptions {
-        let refinement = match self.refine {
-            Refine::None => Refinement::None,
-            Refine::Opt => Refinement::Opt,
-            Refine::Icp | Refine::IcpPlane => Refinement::Icp {
-                method: if self.refine == Refine::Icp {
-                    IcpMethod::PointToPoint
-                } else {
-                    IcpMethod::PointToPlane
-                },
-                max_distance: self.icp_distance_for(target).0,
-            },
-        };
-        RegisterOptions {
-            map: self.map,
-            threshold: self.threshold,
-            top_n: self.top_n,
-            voxel: self.voxel,
-            num_points: self.num_points,
-            center: self.center,
-            seed: self.seed,
-            refinement,
-            safeguard: self.safeguard,
-            fitness_distance: self.fitness_distance,
-            max_input_points: self.max_points,
-        }
-    }
+    let seed = u64::try_from(r.seed)
+        .map_err(|_| invalid("seed", format!("must be in [0, 2**64), got {}", r.seed)))?;
+    let s = PipelineSettings {
+        map,
+        threshold: r.threshold,
+        top_n,
+        voxel: r.voxel,
+        num_points,
+        center: r.center,
+        refine,
+        icp_distance: r.icp_distance,
+        fitness_distance: r.fitness_distance,
+        safeguard: r.safeguard,
+        seed,
+        max_points: r.max_points as usize,
+    };
+    s.validate()?;
+    Ok(s)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pcam_core::refine::IcpMethod;
+    use pcam_core::{Refinement, RegisterOptions};
 
     fn raw() -> RawOptions<'static> {
         RawOptions {
@@ -214,7 +108,7 @@ mod tests {
     }
 
     fn option_name(r: &RawOptions<'_>) -> &'static str {
-        match Settings::from_raw(r) {
+        match settings_from_raw(r) {
             Err(PcamError::InvalidOption { name, .. }) => name,
             other => panic!("expected InvalidOption, got {other:?}"),
         }
@@ -222,7 +116,7 @@ mod tests {
 
     #[test]
     fn defaults_match_register_options_defaults() {
-        let s = Settings::from_raw(&raw()).unwrap();
+        let s = settings_from_raw(&raw()).unwrap();
         let o = s.register_options(&[[0.0; 3], [1.0, 0.0, 0.0]]);
         let d = RegisterOptions::default();
         assert_eq!(o.num_points, d.num_points);
@@ -241,8 +135,8 @@ mod tests {
             refine: Some("icp-plane"),
             ..raw()
         };
-        let s = Settings::from_raw(&r).unwrap();
-        let (d, rule) = s.icp_distance_for(&target);
+        let s = settings_from_raw(&r).unwrap();
+        let (d, rule) = s.icp_distance_for(&target, ICP_DISTANCE_RULE);
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
         assert!(matches!(
             s.register_options(&target).refinement,
@@ -251,20 +145,23 @@ mod tests {
                 ..
             }
         ));
-        let s = Settings::from_raw(&RawOptions {
+        let s = settings_from_raw(&RawOptions {
             voxel: Some(0.1),
             refine: Some("icp"),
             ..raw()
         })
         .unwrap();
-        assert_eq!(s.icp_for(&target), Some((0.2, "2·voxel")));
-        let s = Settings::from_raw(&RawOptions {
+        assert_eq!(
+            s.icp_for(&target, ICP_DISTANCE_RULE),
+            Some((0.2, "2·voxel"))
+        );
+        let s = settings_from_raw(&RawOptions {
             icp_distance: Some(0.6),
             ..raw()
         })
         .unwrap();
         assert!(s.unused_icp_distance());
-        assert_eq!(s.icp_for(&target), None);
+        assert_eq!(s.icp_for(&target, ICP_DISTANCE_RULE), None);
     }
 
     #[test]
@@ -333,7 +230,7 @@ mod tests {
             }),
             "threshold"
         );
-        let s = Settings::from_raw(&RawOptions {
+        let s = settings_from_raw(&RawOptions {
             map: Some(" Sparse "),
             seed: (1 << 64) - 1,
             ..raw()
