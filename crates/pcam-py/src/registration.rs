@@ -40,6 +40,7 @@ pub struct Outcome {
 
 fn read<'a>(
     cloud: &'a Cloud,
+    max_points: usize,
     stage: &str,
     timings: &mut Vec<(String, f64)>,
 ) -> Result<Cow<'a, [Point3]>, PcamError> {
@@ -47,7 +48,8 @@ fn read<'a>(
         Cloud::Points(p) => Ok(Cow::Borrowed(p.as_slice())),
         Cloud::Path(path) => {
             let clock = Instant::now();
-            let pts = pcam_core::io::read_point_cloud(path)?;
+            // The memory guard applies from the file's header, before any point is parsed.
+            let pts = pcam_core::io::read_point_cloud_limited(path, max_points)?;
             timings.push((stage.to_string(), clock.elapsed().as_secs_f64()));
             Ok(Cow::Owned(pts))
         }
@@ -64,8 +66,8 @@ pub fn run_pair(
 ) -> Result<Outcome, PcamError> {
     let started = Instant::now();
     let mut timings = Vec::new();
-    let src = read(source, "read_source", &mut timings)?;
-    let tgt = read(target, "read_target", &mut timings)?;
+    let src = read(source, settings.max_points, "read_source", &mut timings)?;
+    let tgt = read(target, settings.max_points, "read_target", &mut timings)?;
     let opts = settings.register_options(&tgt);
     let registration = model.model.register(&src, &tgt, &opts)?;
     for (stage, t) in &registration.timings {

@@ -62,16 +62,13 @@ def cli_binary():
 
 
 def same_result(a, b):
-    """Bit-identical registrations (transform, weights, matches, fitness).
-
-    inlier_rmse only to 1e-12: pcam-core sums its squared distances with a rayon `reduce`, whose
-    association depends on how the work was split between threads (last-bit differences).
-    """
+    """Bit-identical registrations (transform, weights, matches, fitness, inlier RMSE: pcam-core
+    sums the squared distances over fixed chunks in order, whatever the thread count)."""
     assert np.array_equal(a.target_from_source, b.target_from_source)
     assert np.array_equal(a.weights, b.weights)
     assert np.array_equal(a.weights_raw, b.weights_raw)
     for x, y in zip(a.matches, b.matches):
         assert np.array_equal(x, y)
     assert a.fitness == b.fitness
-    assert a.inlier_rmse == pytest.approx(b.inlier_rmse, rel=1e-12, abs=0)
+    assert a.inlier_rmse == b.inlier_rmse
     assert a.confidence_mass == b.confidence_mass

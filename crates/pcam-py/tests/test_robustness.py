@@ -113,6 +113,17 @@ def test_bad_clouds_raise_typed_errors(model, source, target):
     assert (e.value.num_points, e.value.limit) == (40256, 40000)
 
 
+def test_the_memory_guard_reads_only_the_header_of_a_path(tmp_path, model, target):
+    # A header declaring 10^7 vertices over a 24-byte body: refused as too large from the header
+    # (a reader that parsed first would report the truncation instead).
+    huge = tmp_path / "huge.ply"
+    huge.write_bytes(binary_ply(10_000_000, struct.pack("<6f", 0, 0, 0, 1, 1, 1)))
+    with pytest.raises(pcam.TooManyPointsError) as e:
+        pcam.register(str(huge), target, num_points=256, model=model, max_points=1_000_000)
+    assert (e.value.num_points, e.value.limit) == (10_000_000, 1_000_000)
+    print(f"| header declaring 10^7 vertices, max_points=10^6 | register(path) | {type(e.value).__name__} | {e.value} |")
+
+
 def test_bad_weight_files_raise_typed_errors(tmp_path, model_bytes):
     header = b'{"encoder.weight":{"dtype":"F32","shape":[4,4],"data_offsets":[0,64]}}'
     other = struct.pack("<Q", len(header)) + header + bytes(64)
