@@ -244,12 +244,18 @@ SETS = {
 }
 
 
-def run_set(name: str, count: int, model) -> Dict[str, Dict]:
+def run_set(name: str, count: int, model, only=None, earlier=None) -> Dict[str, Dict]:
+    """Runs every method on the set; with ``only``, the others are taken from ``earlier`` (a
+    previous run's results for this set, e.g. the baselines when only the model changed)."""
     build, prm, _ = SETS[name]
     pairs = build(count)
     methods = make_methods(model, prm)
     results = {}
     for method, fn in methods.items():
+        if only is not None and method not in only:
+            if earlier and method in earlier:
+                results[method] = earlier[method]
+            continue
         records = []
         for k, (pair_name, P, Q, R, t) in enumerate(pairs):
             t0 = time.perf_counter()
@@ -303,12 +309,21 @@ def main(argv=None):
     ap.add_argument("--model", default=None, help="safetensors weights (default: the bundled model)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--markdown", default=None)
+    ap.add_argument("--methods", default=None,
+                    help="comma-separated subset of the methods to run (e.g. 'PCAM,PCAM + ICP')")
+    ap.add_argument("--reuse", default=None,
+                    help="a previous --json: the methods not run are copied from it")
     args = ap.parse_args(argv)
+    only = set(args.methods.split(",")) if args.methods else None
+    earlier = {}
+    if args.reuse:
+        with open(args.reuse) as f:
+            earlier = json.load(f)
     model = pcam.Model.load(args.model) if args.model else pcam.Model.default()
     all_results = {}
     for name in args.sets.split(","):
         count = args.count if name in ("procedural", "procedural_noise", "meshes", "meshes_noise") else 1000
-        all_results[name] = run_set(name, count, model)
+        all_results[name] = run_set(name, count, model, only, earlier.get(name))
     md = markdown(all_results)
     print(md)
     if args.markdown:
