@@ -44,6 +44,7 @@ trap 'rm -rf "$WHEELS"' EXIT
 t2=$(date +%s)
 
 echo "== pytest crates/pcam-py/tests =="
-"$PY" -m pytest -q crates/pcam-py/tests "$@"
+# This venv has ray (installed above): the Ray tests must run, not skip.
+PCAM_RAY_REQUIRED=1 "$PY" -m pytest -q crates/pcam-py/tests "$@"
 t3=$(date +%s)
 echo "== python tests passed: venv $((t1 - t0)) s, build + install $((t2 - t1)) s, tests $((t3 - t2)) s =="

@@ -3,7 +3,8 @@
 The Ray tests start one Ray instance on 127.0.0.1 (2 CPUs, no dashboard) for the module and run
 ``python -m pcam batch ... --ray ADDRESS`` against it in subprocesses, on real bunny range scans
 (the demo pair of the repository, plus scans of ../shared/data when it is there) at 1024 points
-with synthetic weights. They are skipped only when ray is not importable.
+with synthetic weights. They are skipped only when ray is not importable (and never under
+PCAM_RAY_REQUIRED=1, which scripts/test_python.sh sets).
 """
 
 import json
@@ -25,6 +26,10 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 try:
     import ray
 except ImportError:
+    # scripts/test_python.sh installs ray and sets PCAM_RAY_REQUIRED=1: there, a missing ray
+    # fails the run instead of skipping the Ray tests.
+    if os.environ.get("PCAM_RAY_REQUIRED") == "1":
+        raise
     ray = None
 
 needs_ray = pytest.mark.skipif(ray is None, reason="ray is not installed (pip install 'pcam[ray]')")

@@ -41,10 +41,11 @@ def test_unknown_backend_and_stray_options_are_invalid_options():
     assert model.with_backend("native").backend == "native"
 
 
-@pytest.mark.skipif(ONNX_BUILD, reason="this wheel has the ONNX backend")
-def test_default_wheel_refuses_the_onnx_backend_clearly():
-    with pytest.raises(pcam.OnnxError, match="--features onnx"):
-        pcam.Model.load(WEIGHTS, backend="onnx", onnx_model="model.onnx")
+def test_onnx_backend_errors_are_clear_in_either_build():
+    # The default wheel names the missing feature; an onnx wheel names the missing graph file.
+    expected = "no ONNX graph at /nonexistent/model.onnx" if ONNX_BUILD else "--features onnx"
+    with pytest.raises(pcam.OnnxError, match=expected):
+        pcam.Model.load(WEIGHTS, backend="onnx", onnx_model="/nonexistent/model.onnx")
 
 
 def onnx_graph():

@@ -21,6 +21,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from . import PcamError, read_point_cloud, register, register_many, write_point_cloud
+from ._files import write_text_atomic
 
 # The released configurations (spec §13), as in the Rust command's --config (pipeline.rs).
 _THREEDMATCH = {"voxel": 0.05, "num_points": 4096, "center": True}
@@ -205,23 +206,6 @@ def matrix_text(m: Sequence[Sequence[float]]) -> str:
     return "".join(" ".join(format_number(float(x)) for x in row) + "\n" for row in m)
 
 
-def _write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def _check_output(path: str, what: str = "result") -> None:
     if os.path.isdir(path):
         raise SystemExit(f"error: cannot write the {what} to {path}: is a directory")
@@ -242,7 +226,7 @@ def _write_matches(path: str, reg: Any) -> None:
     else:
         header = "source_x\tsource_y\tsource_z\tmatched_x\tmatched_y\tmatched_z\tweight_raw\tweight\n"
         rows = "".join("\t".join(repr(float(x)) for x in row) + "\n" for row in table)
-        _write_atomic(path, header + rows)
+        write_text_atomic(path, header + rows)
 
 
 def run_register(args: argparse.Namespace) -> int:
@@ -269,7 +253,7 @@ def run_register(args: argparse.Namespace) -> int:
     else:
         text = matrix_text(record["target_from_source"])
     if args.output:
-        _write_atomic(args.output, text)
+        write_text_atomic(args.output, text)
     if args.transformed:
         points = read_point_cloud(args.source)
         write_point_cloud(args.transformed, points @ reg.rotation.T + reg.translation)

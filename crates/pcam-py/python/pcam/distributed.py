@@ -23,19 +23,20 @@ Ray is an optional dependency: ``pip install "pcam[ray]"``. See docs/distributed
 
 from __future__ import annotations
 
+import abc
 import json
 import math
 import os
 import signal
 import socket
 import sys
-import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from . import Model, PcamError, __version__, register_many
+from ._files import write_text_atomic
 from ._pcam import _read_pairs
 
 SUMMARY = "summary.json"
@@ -120,36 +121,10 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def _created_file_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-# mkstemp makes 0600 files; results on shared storage should be readable like any new file.
-_FILE_MODE = _created_file_mode()
-
-
 def write_json_atomic(path: str, value: Any, before_rename: Optional[Callable[[], None]] = None) -> None:
-    """Writes ``value`` as JSON to a temporary file beside ``path``, then renames it over ``path``."""
+    """Writes ``value`` as strict JSON, whole (see :func:`pcam._files.write_text_atomic`)."""
     text = json.dumps(_finite_or_none(value), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, _FILE_MODE)
-        if before_rename is not None:
-            before_rename()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_text_atomic(path, text, before_rename)
 
 
 def pair_record(registration: Any, pair: Pair, config: Optional[str]) -> Dict[str, Any]:
@@ -243,17 +218,18 @@ def register_chunk(
     return outcomes
 
 
-class _Executor:
-    """Runs chunks of pairs: ``submit`` returns a handle, ``wait`` one finished (handle, outcomes)."""
+class _Executor(abc.ABC):
+    """Runs chunks of pairs: ``submit`` returns a handle, ``wait`` one finished (handle, outcomes).
+    Two implementations: :class:`_InProcess` and :class:`_OnRay`."""
 
     concurrency = 1
     description: Dict[str, Any] = {}
 
-    def submit(self, chunk: Sequence[Pair]) -> Any:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def submit(self, chunk: Sequence[Pair]) -> Any: ...
 
-    def wait(self) -> Tuple[Any, List[Dict[str, Any]]]:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def wait(self) -> Tuple[Any, List[Dict[str, Any]]]: ...
 
     def cancel(self) -> None:
         pass
