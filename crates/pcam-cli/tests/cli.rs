@@ -10,42 +10,13 @@ use std::sync::OnceLock;
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pcam");
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn demo(name: &str) -> PathBuf {
-    repo_root().join("data/demo").join(name)
-}
-
-/// `../shared/data` beside the repository, if present.
-fn shared_data() -> Option<PathBuf> {
-    let p = repo_root().join("../shared/data");
-    p.is_dir().then_some(p)
-}
+mod common;
+use common::{BIN, demo, s, shared_data, stderr};
 
 /// The synthetic model file, written once per test process.
 fn model() -> &'static Path {
     static MODEL: OnceLock<PathBuf> = OnceLock::new();
-    MODEL.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"));
-        fs::create_dir_all(dir).unwrap();
-        let path = dir.join("pcam-cli-synthetic-1234.safetensors");
-        let bytes = pcam_core::weights::Weights::synthetic(1234)
-            .to_safetensors()
-            .unwrap();
-        if fs::read(&path).ok().as_deref() != Some(&bytes[..]) {
-            let tmp = dir.join(format!(
-                "pcam-cli-synthetic-1234.{}.tmp",
-                std::process::id()
-            ));
-            fs::write(&tmp, &bytes).unwrap();
-            fs::rename(&tmp, &path).unwrap();
-        }
-        path
-    })
+    MODEL.get_or_init(|| common::synthetic_model(1234))
 }
 
 fn pcam(args: &[&str]) -> Output {
@@ -54,14 +25,6 @@ fn pcam(args: &[&str]) -> Output {
         .env_remove("PCAM_MODEL")
         .output()
         .expect("run pcam")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn assert_ok(o: &Output) {

@@ -3,14 +3,12 @@
 //! `ORT_DYLIB_PATH`, both provided by scripts/test.sh; without them the tests say so and pass
 //! unless `PCAM_ONNX_REQUIRED=1`); without the feature, the clear refusal.
 
-use std::path::{Path, PathBuf};
+#[cfg(feature = "onnx")]
+use std::path::PathBuf;
 use std::process::{Command, Output};
 
-const BIN: &str = env!("CARGO_BIN_EXE_pcam");
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::{BIN, repo_root};
 
 fn pcam(args: &[&str]) -> Output {
     Command::new(BIN)

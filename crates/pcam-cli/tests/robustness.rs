@@ -14,40 +14,13 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_pcam");
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn demo(name: &str) -> PathBuf {
-    repo().join("data/demo").join(name)
-}
+mod common;
+use common::{BIN, demo, repo_root, s, stderr};
 
 /// The synthetic model (pcam-core's `Weights::synthetic`) as a file, written once per process.
 fn model() -> &'static Path {
     static MODEL: OnceLock<PathBuf> = OnceLock::new();
-    MODEL.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"));
-        fs::create_dir_all(dir).unwrap();
-        let path = dir.join("pcam-robustness-synthetic-77.safetensors");
-        let bytes = pcam_core::weights::Weights::synthetic(77)
-            .to_safetensors()
-            .unwrap();
-        if fs::read(&path).ok().as_deref() != Some(&bytes[..]) {
-            let tmp = dir.join(format!(
-                "pcam-robustness-synthetic-77.{}.tmp",
-                std::process::id()
-            ));
-            fs::write(&tmp, &bytes).unwrap();
-            fs::rename(&tmp, &path).unwrap();
-        }
-        path
-    })
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
+    MODEL.get_or_init(|| common::synthetic_model(77))
 }
 
 fn pcam(args: &[&str], env: &[(&str, &str)]) -> Output {
@@ -59,10 +32,6 @@ fn pcam(args: &[&str], env: &[(&str, &str)]) -> Output {
         c.env(k, v);
     }
     c.output().expect("run pcam")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 fn files_in(dir: &Path) -> Vec<String> {
@@ -620,7 +589,7 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
 /// Several real pairs: the bunny scans of ../shared/data when present, else the demo pair in
 /// both directions and with itself.
 fn batch_pairs(dir: &Path) -> Vec<String> {
-    let shared = repo().join("../shared/data/stanford_bunny");
+    let shared = repo_root().join("../shared/data/stanford_bunny");
     let mut pairs: Vec<(String, PathBuf, PathBuf)> = Vec::new();
     if let Ok(text) = fs::read_to_string(shared.join("pairs.tsv")) {
         let scan = |n: &str| shared.join("range_scans").join(format!("{n}.ply"));
