@@ -17,7 +17,7 @@ use pcam_core::onnx::{OnnxNetwork, OnnxOptions, OnnxProvider};
 use pcam_core::procrustes::weighted_procrustes;
 use pcam_core::weights::Weights;
 use pcam_core::{Backend, MatchMap, Model, RegisterOptions};
-use pcam_suite::{ParityCase, max_scaled_error};
+use pcam_suite::{ParityCase, extent, max_scaled_error};
 
 fn graph_path() -> Option<PathBuf> {
     let required = std::env::var_os("PCAM_ONNX_REQUIRED").is_some_and(|v| v == "1");
@@ -45,17 +45,6 @@ fn load(graph: &PathBuf) -> Arc<OnnxNetwork> {
     Arc::new(OnnxNetwork::load(graph, &OnnxOptions::default()).expect("open the ONNX graph"))
 }
 
-fn extent(points: &[[f32; 3]]) -> f64 {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for d in 0..3 {
-            lo[d] = lo[d].min(p[d] as f64);
-            hi[d] = hi[d].max(p[d] as f64);
-        }
-    }
-    (0..3).map(|d| (hi[d] - lo[d]).powi(2)).sum::<f64>().sqrt()
-}
 
 fn to64(points: &[[f32; 3]]) -> Vec<[f64; 3]> {
     points.iter().map(|p| p.map(|v| v as f64)).collect()

@@ -11,7 +11,7 @@ use pcam_core::knn::{NeighborTable, neighbor_table};
 use pcam_core::network::{Intermediates, Network};
 use pcam_core::procrustes::{WeightFilter, filter_weights, weighted_procrustes};
 use pcam_core::weights::Weights;
-use pcam_suite::{ParityCase, max_scaled_error};
+use pcam_suite::{ParityCase, extent, max_scaled_error};
 
 const FEATURE_TOL: f64 = 1e-4;
 
@@ -49,17 +49,6 @@ fn runs() -> Vec<Run> {
         .collect()
 }
 
-fn extent(points: &[[f32; 3]]) -> f64 {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for d in 0..3 {
-            lo[d] = lo[d].min(p[d] as f64);
-            hi[d] = hi[d].max(p[d] as f64);
-        }
-    }
-    ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt()
-}
 
 fn gather_rows(x: &[f32], c: usize, rows: &[u32]) -> Vec<f32> {
     rows.iter()

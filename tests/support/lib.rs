@@ -112,6 +112,19 @@ impl ParityCase {
 }
 
 /// Largest `|a − b| / max(1, |b|)` over two equally long slices, and where it occurs.
+/// Bounding-box diagonal of a cloud: the scale the point-error tolerances are relative to.
+pub fn extent(points: &[[f32; 3]]) -> f64 {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d] as f64);
+            hi[d] = hi[d].max(p[d] as f64);
+        }
+    }
+    (0..3).map(|d| (hi[d] - lo[d]).powi(2)).sum::<f64>().sqrt()
+}
+
 pub fn max_scaled_error(a: &[f32], b: &[f32]) -> (f64, usize) {
     assert_eq!(a.len(), b.len());
     let mut worst = (0.0f64, 0usize);
