@@ -32,10 +32,13 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast of the forward (AMX/AVX-512 bf16)")
     ap.add_argument("--profile", action="store_true", help="print torch.profiler's top operators")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the kernel-weight MLP (model.compile_kernel_weights)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     M.set_fast_training(not args.literal)
+    M.compile_kernel_weights(args.compile)
     rng = np.random.default_rng(args.seed)
     v, t = D.procedural_mesh("union", rng)
     pts = D.normalize_unit_sphere(D.sample_surface(v, t, max(1024, args.points), rng))

@@ -137,7 +137,8 @@ class Geometry:
             mu = ld.mean(dim=1, keepdim=True)
             c = ld - mu
             cov = torch.matmul(c.transpose(1, 2), c) / ld.shape[1]
-            st = (mu.to(torch.float32), cov.to(torch.float32), mu, cov)
+            dt = self.local.dtype
+            st = (mu.to(dt), cov.to(dt), mu, cov)
             self._stats = st
         return st
 
@@ -284,37 +285,13 @@ class FKAConv(nn.Module):
         * bn2 uses one var_mean and a single scale/shift.
         """
         j = self.kernel_size
-        k = geom.k
         b = geom.batch
-        dist = geom.dist
         mu, cov, _, _ = geom.local_stats()                    # (B,1,3), (B,3,3)
-        w1 = self.fc1.weight.view(j, 3)
-        w1s = w1.t() / radius                                 # (3, 16): pts = local / r
-        mean_a = torch.matmul(mu, w1s)                        # (B, 1, 16)
-        var_a = (torch.matmul(cov, w1s) * w1s).sum(dim=1, keepdim=True)   # (B, 1, 16)
-        scale1 = self.bn1.weight / torch.sqrt(var_a + self.bn1.eps)       # (B, 1, 16)
-        wa = (w1s * scale1)                                   # (B, 3, 16)
-        ca = self.bn1.bias - mean_a * scale1                  # (B, 1, 16)
-        loc = geom.local.reshape(b, -1, 3)
-        h = torch.relu(torch.baddbmm(ca, loc, wa)).view(b, geom.num_points, k, j)
-
-        dw = torch.sigmoid(-self.alpha * dist + self.beta)    # (B, N, K)
-        sw = dw.sum(dim=2, keepdim=True)
-        sw = sw + (sw == 0).to(sw.dtype) + 1e-6
-        dw4 = (dw / sw * k).unsqueeze(-1)                     # (B, N, K, 1)
-
-        w2 = self.fc2.weight.view(j, 2 * j)
-        w3 = self.fc3.weight.view(j, 2 * j)
-        m = torch.max(h * dw4, dim=2, keepdim=True).values    # (B, N, 1, 16)
-        h = torch.matmul(h, w2[:, :j].t()) + torch.matmul(m, w2[:, j:].t())
-        mean, var = _fast_stats(h.view(b, -1, j))
-        s2 = self.bn2.weight / torch.sqrt(var + self.bn2.eps)
-        h = torch.addcmul((self.bn2.bias - mean * s2).unsqueeze(1), h, s2.unsqueeze(1))
-        h = torch.relu(h)
-        m = torch.max(h * dw4, dim=2, keepdim=True).values
-        h = torch.matmul(h, w3[:, :j].t()) + torch.matmul(m, w3[:, j:].t())
-        wk = torch.relu(h) * dw4                              # (B, N, K, 16)
-
+        kernel_fn = _COMPILED_KERNEL_WEIGHTS or _kernel_weights
+        wk = kernel_fn(geom.local.reshape(b, -1, 3), geom.dist, mu, cov, radius,
+                       self.fc1.weight.view(j, 3), self.fc2.weight.view(j, 2 * j),
+                       self.fc3.weight.view(j, 2 * j), self.bn1.weight, self.bn1.bias,
+                       self.bn2.weight, self.bn2.bias, self.alpha, self.beta)
         xg = geom.gather(x_pm)                                # (B, N, K, C_in)
         z = torch.matmul(wk.transpose(2, 3), xg)              # (B, N, 16, C_in)
         n = z.shape[1]
@@ -322,6 +299,48 @@ class FKAConv(nn.Module):
         wcv = self.cv.weight.view(self.out_channels, self.in_channels, j)
         wcv = wcv.transpose(1, 2).reshape(self.out_channels, j * self.in_channels)
         return torch.matmul(z, wcv.t())
+
+
+def _kernel_weights(loc, dist, mu, cov, radius, w1, w2, w3, g1, b1, g2, b2, alpha, beta):
+    """FKAConv's kernel weights (the fast training path): relu(fc3(...)) * distance weights,
+    (B, N, K, 16).  A pure function of the neighbourhood geometry and the layer's small
+    parameters, with the same shapes in every layer, so one compiled graph serves all layers
+    (see :func:`compile_kernel_weights`).  loc: (B, N*K, 3); dist: (B, N, K)."""
+    b, n, k = dist.shape
+    j = w1.shape[0]
+    w1s = w1.t() / radius                                 # (3, 16): pts = local / r
+    mean_a = torch.matmul(mu, w1s)                        # (B, 1, 16)
+    var_a = (torch.matmul(cov, w1s) * w1s).sum(dim=1, keepdim=True)   # (B, 1, 16)
+    scale1 = g1 / torch.sqrt(var_a + IN_EPS)              # (B, 1, 16)
+    wa = (w1s * scale1)                                   # (B, 3, 16)
+    ca = b1 - mean_a * scale1                             # (B, 1, 16)
+    h = torch.relu(torch.baddbmm(ca, loc, wa)).view(b, n, k, j)
+
+    dw = torch.sigmoid(-alpha * dist + beta)              # (B, N, K)
+    sw = dw.sum(dim=2, keepdim=True)
+    sw = sw + (sw == 0).to(sw.dtype) + 1e-6
+    dw4 = (dw / sw * k).unsqueeze(-1)                     # (B, N, K, 1)
+
+    m = torch.max(h * dw4, dim=2, keepdim=True).values    # (B, N, 1, 16)
+    h = torch.matmul(h, w2[:, :j].t()) + torch.matmul(m, w2[:, j:].t())
+    mean, var = _fast_stats(h.view(b, -1, j))
+    s2 = g2 / torch.sqrt(var + IN_EPS)
+    h = torch.addcmul((b2 - mean * s2).unsqueeze(1), h, s2.unsqueeze(1))
+    h = torch.relu(h)
+    m = torch.max(h * dw4, dim=2, keepdim=True).values
+    h = torch.matmul(h, w3[:, :j].t()) + torch.matmul(m, w3[:, j:].t())
+    return torch.relu(h) * dw4
+
+
+_COMPILED_KERNEL_WEIGHTS = None
+
+
+def compile_kernel_weights(on: bool = True) -> None:
+    """torch.compile (inductor) the kernel-weight MLP of the fast training path.  It fuses the
+    elementwise chains over the (B, N, K, 16) tensors, which dominate the step's non-GEMM time.
+    One graph per crop size (the shapes do not depend on the layer)."""
+    global _COMPILED_KERNEL_WEIGHTS
+    _COMPILED_KERNEL_WEIGHTS = torch.compile(_kernel_weights, dynamic=False) if on else None
 
 
 class Conv(nn.Module):

@@ -28,7 +28,7 @@ import torch
 
 from . import data as D
 from .losses import pcam_losses
-from .model import PoseEstimator, set_fast_training
+from .model import PoseEstimator, compile_kernel_weights, set_fast_training
 
 DEFAULTS: Dict[str, object] = {
     "run_dir": "runs/default",
@@ -62,6 +62,7 @@ DEFAULTS: Dict[str, object] = {
     "val_points": 768,
     "init": None,                  # optional state dict / checkpoint to start from
     "fast": True,                  # fast training path of model.py (same function, faster)
+    "compile": False,              # torch.compile the fast path's kernel-weight MLP (needs a C++ compiler)
 }
 
 
@@ -183,6 +184,7 @@ class Trainer:
         self.config_path = config_path
         torch.set_num_threads(int(cfg["threads"]))
         set_fast_training(bool(cfg.get("fast", True)))
+        compile_kernel_weights(bool(cfg.get("fast", True)) and bool(cfg.get("compile", False)))
         seed = int(cfg["seed"])
         torch.manual_seed(seed)
         random.seed(seed)

@@ -292,6 +292,49 @@ def test_fast_path_matches_literal():
         assert float((a.grad - b.grad).abs().max()) <= 1e-3 * scale + 1e-3 * float(a.grad.abs().max()), name
 
 
+def test_compiled_kernel_weights_match_eager():
+    """model.compile_kernel_weights: the inductor graph computes the same step as the eager
+    fast path.  Compared in float64, where the two agree to ~1e-11: in float32 the gradients
+    of a random-init network at 48 points are too ill-conditioned to tell rounding from error
+    (the eager fast and literal paths already differ by 20 % on some scalar gradients)."""
+    pr = _tiny_pair(48, 1)
+    P, Q, nP, nQ = (x.double() if x.is_floating_point() else x for x in _tensors(pr))
+    R, t = torch.from_numpy(pr["R"]).double(), torch.from_numpy(pr["t"]).double()
+    gi, gj = torch.from_numpy(pr["gt_i"]), torch.from_numpy(pr["gt_j"])
+
+    def step(model):
+        out = model(P, Q, nP, nQ, both_directions=True)
+        L = pcam_losses(out, P[0].t(), Q[0].t(), R, t, gi, gj, 0.06)
+        L["total"].backward()
+        return L, out
+
+    torch.manual_seed(0)
+    m0 = M.PoseEstimator().train().double()
+    m1 = copy.deepcopy(m0)
+    try:
+        M.set_fast_training(True)
+        L0, o0 = step(m0)
+        M.compile_kernel_weights(True)
+        L1, o1 = step(m1)
+    finally:
+        M.compile_kernel_weights(False)
+        M.set_fast_training(False)
+    assert abs(float(L1["total"]) - float(L0["total"])) <= 1e-10 * abs(float(L0["total"]))
+    for k in ("log_attn", "log_attn_col", "m_Q", "m_P", "w_raw", "w_Q_raw", "R", "t"):
+        torch.testing.assert_close(o1[k], o0[k], rtol=1e-9, atol=1e-9)
+    sd0, sd1 = m0.state_dict(), m1.state_dict()
+    for k in sd0:
+        if k.endswith("norm_radius"):
+            torch.testing.assert_close(sd1[k], sd0[k], rtol=1e-12, atol=0)
+    for (name, a), (_, b) in zip(m0.named_parameters(), m1.named_parameters()):
+        if a.grad is None:
+            assert b.grad is None
+            continue
+        if name.endswith("conv.bias"):   # cancelled by the following instance norm: grad ≈ 0
+            continue
+        assert float((a.grad - b.grad).abs().max()) <= 1e-8 * float(a.grad.abs().max()), name
+
+
 # ------------------------------------------------------------------------------------------
 # trainer: loss decreases, resume is exact, export
 # ------------------------------------------------------------------------------------------
