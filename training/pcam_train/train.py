@@ -62,6 +62,7 @@ DEFAULTS: Dict[str, object] = {
     "val_points": 768,
     "init": None,                  # optional state dict / checkpoint to start from
     "fast": True,                  # fast training path of model.py (same function, faster)
+    "device": "cpu",               # torch device of the model and the step ("cuda", "cuda:1", ...)
     "compile": False,              # torch.compile the fast path's kernel-weight MLP (needs a C++ compiler)
 }
 
@@ -108,11 +109,11 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1 + 1e-16, 1 - 1e-16))))
 
 
-def to_tensors(pair):
-    P = torch.from_numpy(pair["P"]).t().unsqueeze(0).contiguous()
-    Q = torch.from_numpy(pair["Q"]).t().unsqueeze(0).contiguous()
-    nP = torch.from_numpy(pair["nbr_P"]).unsqueeze(0)
-    nQ = torch.from_numpy(pair["nbr_Q"]).unsqueeze(0)
+def to_tensors(pair, device="cpu"):
+    P = torch.from_numpy(pair["P"]).t().unsqueeze(0).contiguous().to(device)
+    Q = torch.from_numpy(pair["Q"]).t().unsqueeze(0).contiguous().to(device)
+    nP = torch.from_numpy(pair["nbr_P"]).unsqueeze(0).to(device)
+    nQ = torch.from_numpy(pair["nbr_Q"]).unsqueeze(0).to(device)
     return P, Q, nP, nQ
 
 
@@ -121,12 +122,13 @@ def evaluate(model: PoseEstimator, pairs, thresholds=((1.0, 0.03), (5.0, 0.1), (
     """Eval-mode RE (deg) / TE, recall at (RE < θ_R and TE < θ_t) for each threshold."""
     was = model.training
     model.eval()
+    device = next(model.parameters()).device
     re, te = [], []
     for pr in pairs:
-        P, Q, nP, nQ = to_tensors(pr)
+        P, Q, nP, nQ = to_tensors(pr, device)
         out = model(P, Q, nP, nQ)
-        R = out["R"][0].double().numpy()
-        t = out["t"][0].double().numpy()
+        R = out["R"][0].double().cpu().numpy()
+        t = out["t"][0].double().cpu().numpy()
         re.append(rotation_error_deg(R, pr["R"]))
         te.append(float(np.linalg.norm(t - pr["t"])))
     model.train(was)
@@ -179,9 +181,11 @@ RELOADABLE = ("steps", "milestones", "crop_schedule", "val_every", "max_wall_s",
 
 
 class Trainer:
-    def __init__(self, cfg: Dict[str, object], base_dir: str = ".", config_path: Optional[str] = None):
+    def __init__(self, cfg: Dict[str, object], base_dir: str = ".", config_path: Optional[str] = None,
+                 overrides: Optional[Dict[str, object]] = None):
         self.cfg = cfg
         self.config_path = config_path
+        self.overrides = dict(overrides or {})
         torch.set_num_threads(int(cfg["threads"]))
         set_fast_training(bool(cfg.get("fast", True)))
         compile_kernel_weights(bool(cfg.get("fast", True)) and bool(cfg.get("compile", False)))
@@ -196,6 +200,10 @@ class Trainer:
         if cfg.get("init"):
             from .convert import load_checkpoint as load_sd
             self.model.load_state_dict(load_sd(cfg["init"]), strict=True)
+        self.device = torch.device(str(cfg["device"]))
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(f"config asks for device {cfg['device']!r} but torch sees no CUDA device")
+        self.model.to(self.device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=float(cfg["lr"]),
                                      weight_decay=float(cfg["weight_decay"]))
         self.sched = torch.optim.lr_scheduler.MultiStepLR(self.opt, milestones_in_steps(cfg),
@@ -250,10 +258,12 @@ class Trainer:
 
     # -- one step ----------------------------------------------------------------------------
     def train_step(self, pair) -> Dict[str, float]:
-        P, Q, nP, nQ = to_tensors(pair)
+        dev = self.device
+        P, Q, nP, nQ = to_tensors(pair, dev)
         out = self.model(P, Q, nP, nQ, both_directions=True)
-        L = pcam_losses(out, P[0].t(), Q[0].t(), torch.from_numpy(pair["R"]), torch.from_numpy(pair["t"]),
-                        torch.from_numpy(pair["gt_i"]), torch.from_numpy(pair["gt_j"]),
+        L = pcam_losses(out, P[0].t(), Q[0].t(), torch.from_numpy(pair["R"]).to(dev),
+                        torch.from_numpy(pair["t"]).to(dev), torch.from_numpy(pair["gt_i"]).to(dev),
+                        torch.from_numpy(pair["gt_j"]).to(dev),
                         float(self.cfg["kappa"]), use_ca=self.losses_cfg["ca"],
                         use_cc=self.losses_cfg["cc"], use_gc=self.losses_cfg["gc"],
                         use_ga=self.losses_cfg["ga"])
@@ -269,9 +279,9 @@ class Trainer:
         rec = {k: float(v.detach()) for k, v in L.items()}
         rec["skipped"] = 0.0 if ok else 1.0
         with torch.no_grad():
-            R = out["R"][0].double().numpy()
+            R = out["R"][0].double().cpu().numpy()
             rec["RE_train"] = rotation_error_deg(R, pair["R"])
-            rec["TE_train"] = float(np.linalg.norm(out["t"][0].double().numpy() - pair["t"]))
+            rec["TE_train"] = float(np.linalg.norm(out["t"][0].double().cpu().numpy() - pair["t"]))
         return rec
 
     # -- logging -----------------------------------------------------------------------------
@@ -290,6 +300,7 @@ class Trainer:
             return
         try:
             new = load_config(self.config_path)
+            new.update(self.overrides)      # command-line overrides keep winning
         except Exception as e:          # a half-written file: try again next time
             self.log(f"config reload failed: {e}")
             return
@@ -381,14 +392,16 @@ def main(argv=None):
     ap.add_argument("--config", default=None)
     ap.add_argument("--run-dir", default=None, help="override the config's run_dir")
     ap.add_argument("--steps", type=int, default=None, help="override the config's steps")
+    ap.add_argument("--device", default=None, help="override the config's device (cpu, cuda, cuda:N)")
+    ap.add_argument("--max-wall-s", type=float, default=None, help="override the config's max_wall_s")
     ap.add_argument("--validate-only", action="store_true")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
-    if args.run_dir:
-        cfg["run_dir"] = args.run_dir
-    if args.steps is not None:
-        cfg["steps"] = args.steps
-    tr = Trainer(cfg, config_path=args.config)
+    overrides = {k: v for k, v in (("run_dir", args.run_dir), ("steps", args.steps),
+                                   ("device", args.device), ("max_wall_s", args.max_wall_s))
+                 if v is not None}
+    cfg.update(overrides)
+    tr = Trainer(cfg, config_path=args.config, overrides=overrides)
     if args.validate_only:
         if os.path.exists(tr.ckpt_path):
             load_checkpoint(tr.ckpt_path, tr.model, tr.opt, tr.sched, tr.rng)
