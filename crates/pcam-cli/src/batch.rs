@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
 use crate::output::write_text;
-use pcam_pairs::{PairSpec, read_pairs};
 use crate::pipeline::{ModelRecord, PairInput, Settings, run_pair};
+use pcam_pairs::{PairSpec, read_pairs};
 
 pub const SUMMARY: &str = "summary.json";
 
@@ -71,7 +71,7 @@ struct State {
 
 fn settings_json(s: &Settings) -> serde_json::Value {
     serde_json::json!({
-        "config": s.preset.map(crate::cli::Preset::name),
+        "config": s.preset.map(pcam_core::Preset::name),
         "map": s.map.map(|m| m.to_string()),
         "threshold": s.threshold,
         "top_n": s.top_n,

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::str::FromStr;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use pcam_core::Preset;
 
 #[cfg(bundled_model)]
 const LONG_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (with an embedded model)");
@@ -89,7 +90,7 @@ pub struct PipelineArgs {
     #[arg(long, value_name = "PATH")]
     pub model: Option<PathBuf>,
     /// Start from a released configuration (spec §13); explicit options override it.
-    #[arg(long, value_enum, value_name = "NAME")]
+    #[arg(long, value_parser = preset_parser(), value_name = "NAME")]
     pub config: Option<Preset>,
     /// Soft or sparse map. Default: the model's own (its metadata), soft otherwise.
     #[arg(long, value_enum)]
@@ -249,59 +250,14 @@ impl RefineArg {
     }
 }
 
-/// The released configurations (spec §13).
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Preset {
-    /// 3DMatch: 4096 points, voxel 0.05, soft map, centring.
-    #[value(name = "3dmatch-soft")]
-    ThreeDMatchSoft,
-    /// + φ 0.6.
-    #[value(name = "3dmatch-soft-filter")]
-    ThreeDMatchSoftFilter,
-    /// + φ 0.6, opt.
-    #[value(name = "3dmatch-soft-refinement")]
-    ThreeDMatchSoftRefinement,
-    /// + φ 0.6, opt, safeguard 930.
-    #[value(name = "3dmatch-soft-safeguard")]
-    ThreeDMatchSoftSafeguard,
-    /// 3DMatch: 4096 points, voxel 0.05, sparse map, centring.
-    #[value(name = "3dmatch-sparse")]
-    ThreeDMatchSparse,
-    /// + φ 0.5.
-    #[value(name = "3dmatch-sparse-filter")]
-    ThreeDMatchSparseFilter,
-    /// + φ 0.5, opt.
-    #[value(name = "3dmatch-sparse-refinement")]
-    ThreeDMatchSparseRefinement,
-    /// + φ 0.5, opt, safeguard 930.
-    #[value(name = "3dmatch-sparse-safeguard")]
-    ThreeDMatchSparseSafeguard,
-    /// KITTI: 2048 points, voxel 0.3, soft map.
-    #[value(name = "kitti-soft")]
-    KittiSoft,
-    /// KITTI: 2048 points, voxel 0.3, sparse map.
-    #[value(name = "kitti-sparse")]
-    KittiSparse,
-    /// + point-to-point ICP at 0.6.
-    #[value(name = "kitti-soft-icp")]
-    KittiSoftIcp,
-    /// + point-to-point ICP at 0.6.
-    #[value(name = "kitti-sparse-icp")]
-    KittiSparseIcp,
-    /// ModelNet40 crops: all points, soft map.
-    #[value(name = "modelnet-soft")]
-    ModelnetSoft,
-    /// ModelNet40 crops: all points, sparse map.
-    #[value(name = "modelnet-sparse")]
-    ModelnetSparse,
-}
+/// `--config NAME`: the core's preset table, with each preset's description in `--help`.
+fn preset_parser() -> impl clap::builder::TypedValueParser<Value = Preset> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 
-impl Preset {
-    pub fn name(self) -> String {
-        self.to_possible_value()
-            .map(|v| v.get_name().to_string())
-            .unwrap_or_default()
-    }
+    PossibleValuesParser::new(
+        Preset::ALL.map(|p| PossibleValue::new(p.name()).help(p.description())),
+    )
+    .try_map(|name| name.parse::<Preset>())
 }
 
 /// A value that may also be given as `none` (or `off`) to switch a setting off.

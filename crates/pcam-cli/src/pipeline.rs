@@ -7,11 +7,11 @@ use anyhow::{Result, bail};
 use pcam_core::metrics::{euler_zyx_deg, matrix_from_isometry};
 use pcam_core::register::PointCounts;
 use pcam_core::{MatchMap, Point3, Registration};
-use pcam_core::{PcamError, PipelineSettings};
+use pcam_core::{PcamError, PipelineSettings, Preset};
 use serde::Serialize;
 use serde::ser::SerializeMap;
 
-use crate::cli::{MapArg, PipelineArgs, Preset, RefineArg};
+use crate::cli::{MapArg, PipelineArgs, RefineArg};
 use crate::model::LoadedModel;
 
 /// The ICP-distance rule recorded when the user gave the distance.
@@ -35,67 +35,9 @@ impl std::ops::Deref for Settings {
     }
 }
 
-/// What a preset sets (None: leave the default).
-#[derive(Default)]
-struct PresetValues {
-    map: Option<MatchMap>,
-    threshold: Option<f64>,
-    voxel: Option<f64>,
-    num_points: Option<usize>,
-    center: bool,
-    refine: Option<RefineArg>,
-    icp_distance: Option<f64>,
-    safeguard: Option<f64>,
-}
-
-fn preset_values(p: Preset) -> PresetValues {
-    use Preset::*;
-    let threedmatch =
-        |map: MatchMap, threshold: Option<f64>, opt: bool, safeguard: Option<f64>| PresetValues {
-            map: Some(map),
-            threshold,
-            voxel: Some(0.05),
-            num_points: Some(4096),
-            center: true,
-            refine: opt.then_some(RefineArg::Opt),
-            icp_distance: None,
-            safeguard,
-        };
-    let kitti = |map: MatchMap, icp: bool| PresetValues {
-        map: Some(map),
-        voxel: Some(0.3),
-        num_points: Some(2048),
-        refine: icp.then_some(RefineArg::Icp),
-        icp_distance: icp.then_some(0.6),
-        ..PresetValues::default()
-    };
-    let modelnet = |map: MatchMap| PresetValues {
-        map: Some(map),
-        num_points: Some(0),
-        ..PresetValues::default()
-    };
-    use MatchMap::{Soft, Sparse};
-    match p {
-        ThreeDMatchSoft => threedmatch(Soft, None, false, None),
-        ThreeDMatchSoftFilter => threedmatch(Soft, Some(0.6), false, None),
-        ThreeDMatchSoftRefinement => threedmatch(Soft, Some(0.6), true, None),
-        ThreeDMatchSoftSafeguard => threedmatch(Soft, Some(0.6), true, Some(930.0)),
-        ThreeDMatchSparse => threedmatch(Sparse, None, false, None),
-        ThreeDMatchSparseFilter => threedmatch(Sparse, Some(0.5), false, None),
-        ThreeDMatchSparseRefinement => threedmatch(Sparse, Some(0.5), true, None),
-        ThreeDMatchSparseSafeguard => threedmatch(Sparse, Some(0.5), true, Some(930.0)),
-        KittiSoft => kitti(Soft, false),
-        KittiSparse => kitti(Sparse, false),
-        KittiSoftIcp => kitti(Soft, true),
-        KittiSparseIcp => kitti(Sparse, true),
-        ModelnetSoft => modelnet(Soft),
-        ModelnetSparse => modelnet(Sparse),
-    }
-}
-
 impl Settings {
     pub fn from_args(a: &PipelineArgs) -> Result<Self> {
-        let p = a.config.map(preset_values).unwrap_or_default();
+        let p = a.config.map(Preset::values).unwrap_or_default();
         let pipeline = PipelineSettings {
             map: a
                 .map
@@ -115,7 +57,11 @@ impl Settings {
             } else {
                 p.center
             },
-            refine: a.refine.or(p.refine).unwrap_or(RefineArg::None).method(),
+            refine: a
+                .refine
+                .map(RefineArg::method)
+                .or(p.refine)
+                .unwrap_or_default(),
             icp_distance: a.icp_distance.or(p.icp_distance),
             fitness_distance: a.fitness_distance,
             safeguard: a.safeguard.map(|m| m.0).unwrap_or(p.safeguard),
@@ -298,7 +244,7 @@ pub struct ModelRecord {
 
 #[derive(Serialize, Clone, Debug)]
 pub struct OptionsRecord {
-    pub config: Option<String>,
+    pub config: Option<&'static str>,
     pub voxel: Option<f64>,
     pub num_points: usize,
     pub center: bool,

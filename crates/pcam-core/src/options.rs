@@ -58,6 +58,164 @@ impl FromStr for RefineMethod {
     }
 }
 
+/// The released configurations (spec §13), by the names of the authors' config files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Preset {
+    ThreeDMatchSoft,
+    ThreeDMatchSoftFilter,
+    ThreeDMatchSoftRefinement,
+    ThreeDMatchSoftSafeguard,
+    ThreeDMatchSparse,
+    ThreeDMatchSparseFilter,
+    ThreeDMatchSparseRefinement,
+    ThreeDMatchSparseSafeguard,
+    KittiSoft,
+    KittiSparse,
+    KittiSoftIcp,
+    KittiSparseIcp,
+    ModelnetSoft,
+    ModelnetSparse,
+}
+
+/// What a preset sets; `None` (and `center: false`) leaves the front end's default.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PresetValues {
+    pub map: Option<MatchMap>,
+    pub threshold: Option<f64>,
+    pub voxel: Option<f64>,
+    pub num_points: Option<usize>,
+    pub center: bool,
+    pub refine: Option<RefineMethod>,
+    pub icp_distance: Option<f64>,
+    pub safeguard: Option<f64>,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 14] = [
+        Preset::ThreeDMatchSoft,
+        Preset::ThreeDMatchSoftFilter,
+        Preset::ThreeDMatchSoftRefinement,
+        Preset::ThreeDMatchSoftSafeguard,
+        Preset::ThreeDMatchSparse,
+        Preset::ThreeDMatchSparseFilter,
+        Preset::ThreeDMatchSparseRefinement,
+        Preset::ThreeDMatchSparseSafeguard,
+        Preset::KittiSoft,
+        Preset::KittiSparse,
+        Preset::KittiSoftIcp,
+        Preset::KittiSparseIcp,
+        Preset::ModelnetSoft,
+        Preset::ModelnetSparse,
+    ];
+
+    pub fn name(self) -> &'static str {
+        use Preset::*;
+        match self {
+            ThreeDMatchSoft => "3dmatch-soft",
+            ThreeDMatchSoftFilter => "3dmatch-soft-filter",
+            ThreeDMatchSoftRefinement => "3dmatch-soft-refinement",
+            ThreeDMatchSoftSafeguard => "3dmatch-soft-safeguard",
+            ThreeDMatchSparse => "3dmatch-sparse",
+            ThreeDMatchSparseFilter => "3dmatch-sparse-filter",
+            ThreeDMatchSparseRefinement => "3dmatch-sparse-refinement",
+            ThreeDMatchSparseSafeguard => "3dmatch-sparse-safeguard",
+            KittiSoft => "kitti-soft",
+            KittiSparse => "kitti-sparse",
+            KittiSoftIcp => "kitti-soft-icp",
+            KittiSparseIcp => "kitti-sparse-icp",
+            ModelnetSoft => "modelnet-soft",
+            ModelnetSparse => "modelnet-sparse",
+        }
+    }
+
+    /// One line for help texts.
+    pub fn description(self) -> &'static str {
+        use Preset::*;
+        match self {
+            ThreeDMatchSoft => "3DMatch: 4096 points, voxel 0.05, soft map, centring",
+            ThreeDMatchSoftFilter => "3dmatch-soft + φ 0.6",
+            ThreeDMatchSoftRefinement => "3dmatch-soft + φ 0.6, opt",
+            ThreeDMatchSoftSafeguard => "3dmatch-soft + φ 0.6, opt, safeguard 930",
+            ThreeDMatchSparse => "3DMatch: 4096 points, voxel 0.05, sparse map, centring",
+            ThreeDMatchSparseFilter => "3dmatch-sparse + φ 0.5",
+            ThreeDMatchSparseRefinement => "3dmatch-sparse + φ 0.5, opt",
+            ThreeDMatchSparseSafeguard => "3dmatch-sparse + φ 0.5, opt, safeguard 930",
+            KittiSoft => "KITTI: 2048 points, voxel 0.3, soft map",
+            KittiSparse => "KITTI: 2048 points, voxel 0.3, sparse map",
+            KittiSoftIcp => "kitti-soft + point-to-point ICP at 0.6",
+            KittiSparseIcp => "kitti-sparse + point-to-point ICP at 0.6",
+            ModelnetSoft => "ModelNet40 crops: all points, soft map",
+            ModelnetSparse => "ModelNet40 crops: all points, sparse map",
+        }
+    }
+
+    pub fn values(self) -> PresetValues {
+        use MatchMap::{Soft, Sparse};
+        use Preset::*;
+        let threedmatch =
+            |map: MatchMap, threshold: Option<f64>, opt: bool, safeguard: Option<f64>| {
+                PresetValues {
+                    map: Some(map),
+                    threshold,
+                    voxel: Some(0.05),
+                    num_points: Some(4096),
+                    center: true,
+                    refine: opt.then_some(RefineMethod::Opt),
+                    icp_distance: None,
+                    safeguard,
+                }
+            };
+        let kitti = |map: MatchMap, icp: bool| PresetValues {
+            map: Some(map),
+            voxel: Some(0.3),
+            num_points: Some(2048),
+            refine: icp.then_some(RefineMethod::Icp),
+            icp_distance: icp.then_some(0.6),
+            ..PresetValues::default()
+        };
+        let modelnet = |map: MatchMap| PresetValues {
+            map: Some(map),
+            num_points: Some(0),
+            ..PresetValues::default()
+        };
+        match self {
+            ThreeDMatchSoft => threedmatch(Soft, None, false, None),
+            ThreeDMatchSoftFilter => threedmatch(Soft, Some(0.6), false, None),
+            ThreeDMatchSoftRefinement => threedmatch(Soft, Some(0.6), true, None),
+            ThreeDMatchSoftSafeguard => threedmatch(Soft, Some(0.6), true, Some(930.0)),
+            ThreeDMatchSparse => threedmatch(Sparse, None, false, None),
+            ThreeDMatchSparseFilter => threedmatch(Sparse, Some(0.5), false, None),
+            ThreeDMatchSparseRefinement => threedmatch(Sparse, Some(0.5), true, None),
+            ThreeDMatchSparseSafeguard => threedmatch(Sparse, Some(0.5), true, Some(930.0)),
+            KittiSoft => kitti(Soft, false),
+            KittiSparse => kitti(Sparse, false),
+            KittiSoftIcp => kitti(Soft, true),
+            KittiSparseIcp => kitti(Sparse, true),
+            ModelnetSoft => modelnet(Soft),
+            ModelnetSparse => modelnet(Sparse),
+        }
+    }
+}
+
+impl FromStr for Preset {
+    type Err = PcamError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let key = s.trim().to_ascii_lowercase();
+        Preset::ALL
+            .into_iter()
+            .find(|p| p.name() == key)
+            .ok_or_else(|| PcamError::InvalidOption {
+                name: "config",
+                reason: format!(
+                    "unknown configuration '{}' (expected one of: {})",
+                    s.trim(),
+                    Preset::ALL.map(Preset::name).join(", ")
+                ),
+            })
+    }
+}
+
 /// The options of one registration as a user gives them (before the ICP distance is resolved).
 /// Option names in errors are these field names.
 #[derive(Clone, Debug, PartialEq)]
@@ -210,6 +368,40 @@ mod tests {
             Err(PcamError::InvalidOption { name, .. }) => name,
             other => panic!("expected InvalidOption, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn preset_names_round_trip_and_values() {
+        for p in Preset::ALL {
+            assert_eq!(p.name().parse::<Preset>().unwrap(), p);
+            assert!(!p.description().is_empty());
+        }
+        assert_eq!(
+            " KITTI-Soft-ICP ".parse::<Preset>().unwrap(),
+            Preset::KittiSoftIcp
+        );
+        let e = "3dmatch".parse::<Preset>().unwrap_err().to_string();
+        assert!(
+            e.contains("unknown configuration '3dmatch'") && e.contains("modelnet-sparse"),
+            "{e}"
+        );
+        let v = Preset::ThreeDMatchSparseSafeguard.values();
+        assert_eq!(v.map, Some(MatchMap::Sparse));
+        assert_eq!(
+            (v.threshold, v.voxel, v.num_points),
+            (Some(0.5), Some(0.05), Some(4096))
+        );
+        assert_eq!(
+            (v.refine, v.safeguard, v.center),
+            (Some(RefineMethod::Opt), Some(930.0), true)
+        );
+        let v = Preset::KittiSoftIcp.values();
+        assert_eq!(
+            (v.refine, v.icp_distance, v.num_points),
+            (Some(RefineMethod::Icp), Some(0.6), Some(2048))
+        );
+        assert!(!v.center);
+        assert_eq!(Preset::ModelnetSoft.values().num_points, Some(0));
     }
 
     #[test]

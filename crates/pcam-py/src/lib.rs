@@ -423,6 +423,44 @@ fn _core_error_for_test(py: Python<'_>, variant: &str) -> PyResult<(Py<PyAny>, S
     Ok((to_pyerr(py, &e).into_value(py).into_any(), e.to_string()))
 }
 
+/// The released configurations of the core's preset table (`pcam --config`), as the keyword
+/// options of `register`: {name: {option: value}}, only the options each preset sets.
+#[pyfunction]
+fn _presets(py: Python<'_>) -> PyResult<Py<pyo3::types::PyDict>> {
+    use pyo3::types::PyDict;
+    let all = PyDict::new(py);
+    for preset in pcam_core::Preset::ALL {
+        let v = preset.values();
+        let d = PyDict::new(py);
+        if let Some(map) = v.map {
+            d.set_item("map", map.to_string())?;
+        }
+        if let Some(x) = v.threshold {
+            d.set_item("threshold", x)?;
+        }
+        if let Some(x) = v.voxel {
+            d.set_item("voxel", x)?;
+        }
+        if let Some(x) = v.num_points {
+            d.set_item("num_points", x)?;
+        }
+        if v.center {
+            d.set_item("center", true)?;
+        }
+        if let Some(r) = v.refine {
+            d.set_item("refine", r.name())?;
+        }
+        if let Some(x) = v.icp_distance {
+            d.set_item("icp_distance", x)?;
+        }
+        if let Some(x) = v.safeguard {
+            d.set_item("safeguard", x)?;
+        }
+        all.set_item(preset.name(), d)?;
+    }
+    Ok(all.unbind())
+}
+
 #[pymodule]
 fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -439,6 +477,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(model::has_bundled_model, m)?)?;
     m.add_function(wrap_pyfunction!(model::_synthetic_model_bytes, m)?)?;
     m.add_function(wrap_pyfunction!(_read_pairs, m)?)?;
+    m.add_function(wrap_pyfunction!(_presets, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
     m.add("_EXCEPTION_NAMES", errors::names())?;

@@ -705,3 +705,29 @@ def test_results_equal_the_rust_command(model_file, tmp_path):
         if isinstance(v, dict) and k != "timings_s":
             assert list(cli[k]) == list(v), k
     assert cli["source"] == py["source"] and cli["target"] == py["target"]
+
+
+def test_presets_are_the_core_table(model_file, tmp_path):
+    """python -m pcam --config reads the core's preset table (the one `pcam --config` reads)."""
+    from pcam.cli import PRESETS
+    assert PRESETS["3dmatch-sparse-safeguard"] == {
+        "map": "sparse", "threshold": 0.5, "voxel": 0.05, "num_points": 4096, "center": True,
+        "refine": "opt", "safeguard": 930.0}
+    assert PRESETS["kitti-soft-icp"] == {"map": "soft", "voxel": 0.3, "num_points": 2048,
+                                         "refine": "icp", "icp_distance": 0.6}
+    assert PRESETS["modelnet-soft"] == {"map": "soft", "num_points": 0}
+    assert len(PRESETS) == 14
+    exe = cli_binary()
+    if exe.is_file():
+        help_text = subprocess.run([str(exe), "register", "--help"], capture_output=True, text=True).stdout
+        listed = [line.strip()[2:].split(":")[0] for line in help_text.splitlines()
+                  if line.strip().startswith("- ") and ":" in line]
+        assert listed == list(PRESETS)
+    out = tmp_path / "T.json"
+    cmd = [sys.executable, "-m", "pcam", "register", str(SOURCE), str(TARGET), "-o", str(out), "-q",
+           "--model", str(model_file), "--config", "modelnet-sparse", "--num-points", "64"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads(out.read_text())
+    assert record["map"] == "sparse" and record["options"]["num_points"] == 64
+    assert record["options"]["config"] == "modelnet-sparse"

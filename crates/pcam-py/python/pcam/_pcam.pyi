@@ -38,6 +38,7 @@ __all__ = [
     "_synthetic_model_bytes",
     "_panic_for_test",
     "_read_pairs",
+    "_presets",
     "_core_error_for_test",
     "_EXCEPTION_NAMES",
     "_CORE_VARIANTS",
@@ -318,6 +319,8 @@ def _panic_for_test(message: str) -> None: ...
 def _read_pairs(
     path: _PathLike, fragments: Optional[_PathLike] = None
 ) -> List[Tuple[str, str, str, Optional[List[List[float]]]]]: ...
+
+def _presets() -> Dict[str, Dict[str, Any]]: ...
 
 _EXCEPTION_NAMES: List[str]
 _CORE_VARIANTS: List[str]

@@ -21,33 +21,11 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from . import PcamError, read_point_cloud, register, register_many, write_point_cloud
+from ._pcam import _presets
 from ._files import write_text_atomic
 
-# The released configurations (spec §13), as in the Rust command's --config (pipeline.rs).
-_THREEDMATCH = {"voxel": 0.05, "num_points": 4096, "center": True}
-_KITTI = {"voxel": 0.3, "num_points": 2048}
-PRESETS: Dict[str, Dict[str, Any]] = {
-    "3dmatch-soft": {**_THREEDMATCH, "map": "soft"},
-    "3dmatch-soft-filter": {**_THREEDMATCH, "map": "soft", "threshold": 0.6},
-    "3dmatch-soft-refinement": {**_THREEDMATCH, "map": "soft", "threshold": 0.6, "refine": "opt"},
-    "3dmatch-soft-safeguard": {
-        **_THREEDMATCH, "map": "soft", "threshold": 0.6, "refine": "opt", "safeguard": 930.0,
-    },
-    "3dmatch-sparse": {**_THREEDMATCH, "map": "sparse"},
-    "3dmatch-sparse-filter": {**_THREEDMATCH, "map": "sparse", "threshold": 0.5},
-    "3dmatch-sparse-refinement": {
-        **_THREEDMATCH, "map": "sparse", "threshold": 0.5, "refine": "opt",
-    },
-    "3dmatch-sparse-safeguard": {
-        **_THREEDMATCH, "map": "sparse", "threshold": 0.5, "refine": "opt", "safeguard": 930.0,
-    },
-    "kitti-soft": {**_KITTI, "map": "soft"},
-    "kitti-sparse": {**_KITTI, "map": "sparse"},
-    "kitti-soft-icp": {**_KITTI, "map": "soft", "refine": "icp", "icp_distance": 0.6},
-    "kitti-sparse-icp": {**_KITTI, "map": "sparse", "refine": "icp", "icp_distance": 0.6},
-    "modelnet-soft": {"map": "soft", "num_points": 0},
-    "modelnet-sparse": {"map": "sparse", "num_points": 0},
-}
+# The released configurations (spec §13): the core's preset table, the one `pcam --config` reads.
+PRESETS: Dict[str, Dict[str, Any]] = _presets()
 
 _UNSET = object()
 
