@@ -128,7 +128,12 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     let out_dir = args.out_dir.clone();
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create the output folder {}", out_dir.display()))?;
-    let model = load_model(&args.pipeline)?;
+    let total_threads = threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let model = load_model(&args.pipeline, Some(total_threads))?;
     remove_stale_temporaries(&out_dir, &pairs);
     let model_record = ModelRecord {
         name: model.name.clone(),
@@ -137,11 +142,6 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     };
     let settings_value = settings_json(&settings);
 
-    let total_threads = threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
     let jobs = args.jobs.min(pairs.len()).max(1);
     let per_job = if jobs == 1 {
         total_threads

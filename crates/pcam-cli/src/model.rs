@@ -34,7 +34,9 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// The model of `--model` (see [`load_weights`]) with the network backend of `--backend`.
-pub fn load_model(args: &PipelineArgs) -> Result<LoadedModel> {
+/// The model the options name. `onnx_threads`: ONNX Runtime's intra-op threads (its runs are
+/// serialised, so a batch gives it all of `--threads`); `None`: the current rayon pool's size.
+pub fn load_model(args: &PipelineArgs, onnx_threads: Option<usize>) -> Result<LoadedModel> {
     let onnx_options_given = args.onnx_model.is_some()
         || args.onnx_library.is_some()
         || args.onnx_provider != "cpu";
@@ -44,12 +46,12 @@ pub fn load_model(args: &PipelineArgs) -> Result<LoadedModel> {
     let loaded = load_weights(args.model.as_deref())?;
     match args.backend {
         BackendArg::Native => Ok(loaded),
-        BackendArg::Onnx => with_onnx(loaded, args),
+        BackendArg::Onnx => with_onnx(loaded, args, onnx_threads),
     }
 }
 
 #[cfg(not(feature = "onnx"))]
-fn with_onnx(_: LoadedModel, _: &PipelineArgs) -> Result<LoadedModel> {
+fn with_onnx(_: LoadedModel, _: &PipelineArgs, _: Option<usize>) -> Result<LoadedModel> {
     bail!(
         "this pcam was built without the ONNX Runtime backend; rebuild it with \
          `cargo build --release -p pcam-cli --features onnx` (see docs/onnx.md)"
@@ -57,7 +59,11 @@ fn with_onnx(_: LoadedModel, _: &PipelineArgs) -> Result<LoadedModel> {
 }
 
 #[cfg(feature = "onnx")]
-fn with_onnx(mut loaded: LoadedModel, args: &PipelineArgs) -> Result<LoadedModel> {
+fn with_onnx(
+    mut loaded: LoadedModel,
+    args: &PipelineArgs,
+    threads: Option<usize>,
+) -> Result<LoadedModel> {
     use pcam_core::onnx::{OnnxNetwork, OnnxOptions, OnnxProvider};
     let provider: OnnxProvider = args
         .onnx_provider
@@ -74,13 +80,15 @@ fn with_onnx(mut loaded: LoadedModel, args: &PipelineArgs) -> Result<LoadedModel
     let options = OnnxOptions {
         library: args.onnx_library.clone(),
         provider,
-        threads: None,
+        threads,
     };
     let network = OnnxNetwork::load(&graph, &options)?;
     network.check_weights(&loaded.sha256)?;
     loaded.origin = format!(
-        "{}; network: ONNX Runtime ({provider}) on {}",
+        "{}; network: ONNX Runtime ({provider}, {} thread{}) on {}",
         loaded.origin,
+        network.threads,
+        if network.threads == 1 { "" } else { "s" },
         graph.display()
     );
     loaded.model = loaded

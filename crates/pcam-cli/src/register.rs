@@ -37,7 +37,7 @@ pub fn run(args: RegisterArgs, threads: Option<usize>) -> Result<()> {
     let settings = Settings::from_args(&args.pipeline)?;
     let pool = crate::thread_pool(threads)?;
     let clock = Instant::now();
-    let model = pool.install(|| load_model(&args.pipeline))?;
+    let model = pool.install(|| load_model(&args.pipeline, None))?;
     let load_s = clock.elapsed().as_secs_f64();
     let n_threads = pool.current_num_threads();
 

@@ -125,11 +125,56 @@ fn onnx_backend_gives_the_native_pose_on_the_demo_pair() {
     assert!(worst < 1e-4, "{worst:.3e}");
     assert_eq!(native["model"]["sha256"], onnx["model"]["sha256"]);
     let origin = onnx["model"]["origin"].as_str().unwrap();
-    assert!(origin.contains("ONNX Runtime (cpu)"), "{origin}");
+    assert!(origin.contains("ONNX Runtime (cpu, "), "{origin}");
     assert!(onnx["timings_s"].get("onnx").is_some() && onnx["timings_s"].get("matcher").is_none());
     assert!(
         native["timings_s"].get("matcher").is_some() && native["timings_s"].get("onnx").is_none()
     );
+}
+
+#[cfg(feature = "onnx")]
+#[test]
+fn onnx_batch_follows_threads() {
+    let Some(graph) = default_graph() else { return };
+    let dir = std::env::temp_dir().join(format!("pcam-onnx-batch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let demo = repo_root().join("data/demo");
+    let pairs = dir.join("pairs.tsv");
+    std::fs::write(
+        &pairs,
+        format!(
+            "name\tsource\ttarget\ndemo\t{}\t{}\n",
+            demo.join("bun000.ply").display(),
+            demo.join("bun045.ply").display()
+        ),
+    )
+    .unwrap();
+    let model = repo_root().join("models/pcam-default.safetensors");
+    let out = dir.join("out");
+    let o = pcam(&[
+        "--threads",
+        "1",
+        "batch",
+        pairs.to_str().unwrap(),
+        "--out-dir",
+        out.to_str().unwrap(),
+        "-q",
+        "--num-points",
+        "256",
+        "--model",
+        model.to_str().unwrap(),
+        "--backend",
+        "onnx",
+        "--onnx-model",
+        graph.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("demo.json")).unwrap()).unwrap();
+    let origin = record["model"]["origin"].as_str().unwrap();
+    assert!(origin.contains("ONNX Runtime (cpu, 1 thread)"), "{origin}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[cfg(feature = "onnx")]

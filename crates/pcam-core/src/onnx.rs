@@ -93,6 +93,8 @@ pub struct OnnxNetwork {
     /// The graph's `metadata_props` (`pcam_name`, `pcam_map`, `pcam_weights_sha256`, ...).
     pub metadata: HashMap<String, String>,
     pub provider: OnnxProvider,
+    /// ONNX Runtime's intra-op threads.
+    pub threads: usize,
     /// The ONNX Runtime library that was loaded.
     pub library: PathBuf,
 }
@@ -218,6 +220,7 @@ impl OnnxNetwork {
             path: path.to_path_buf(),
             metadata,
             provider: opts.provider,
+            threads,
             library,
         })
     }
