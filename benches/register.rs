@@ -1,10 +1,9 @@
 //! Full registrations (kNN, network, confidence, Procrustes; no refinement) at N = M = 1024 and
-//! 4096 on two real bunny range scans, with synthetic weights (the cost does not depend on the
-//! weight values). `cargo bench --bench register`; stage breakdown printed once per size.
+//! 4096 on two real bunny range scans, with the bundled model (`PCAM_BENCH_SYNTHETIC=1`:
+//! synthetic weights). `cargo bench --bench register`; stage breakdown printed once per size.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use pcam_core::weights::Weights;
-use pcam_core::{Model, Point3, RegisterOptions};
+use pcam_core::{Point3, RegisterOptions};
 use std::hint::black_box;
 
 fn clouds() -> (Vec<Point3>, Vec<Point3>) {
@@ -16,7 +15,8 @@ fn clouds() -> (Vec<Point3>, Vec<Point3>) {
 }
 
 fn bench(c: &mut Criterion) {
-    let model = Model::from_weights(&Weights::synthetic(1234));
+    let (model, weights) = pcam_suite::bench_model();
+    println!("weights: {weights}");
     let (source, target) = clouds();
     let mut group = c.benchmark_group("register");
     group.sample_size(10);

@@ -1,9 +1,8 @@
 //! One full registration (kNN, network, confidence, Procrustes; no refinement) of the demo pair
-//! at N = M = the given size, with synthetic weights (the cost does not depend on their values).
+//! at N = M = the given size, with the bundled model (`PCAM_BENCH_SYNTHETIC=1`: synthetic weights).
 //! Prints the stage breakdown; run under `/usr/bin/time -v` for the peak RSS:
 //! `cargo run --release --example scaling -- 4096 [repeats]`.
-use pcam_core::weights::Weights;
-use pcam_core::{Model, RegisterOptions};
+use pcam_core::RegisterOptions;
 use std::time::Instant;
 
 fn main() {
@@ -13,7 +12,8 @@ fn main() {
     let dir = pcam_suite::repo_root().join("data/demo");
     let source = pcam_core::io::read_point_cloud(&dir.join("bun000.ply")).expect("demo source");
     let target = pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).expect("demo target");
-    let model = Model::from_weights(&Weights::synthetic(1234));
+    let (model, weights) = pcam_suite::bench_model();
+    println!("weights: {weights}");
     let opts = RegisterOptions { num_points: n, ..RegisterOptions::default() };
     let mut totals = Vec::new();
     for _ in 0..repeats {

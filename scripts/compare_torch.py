@@ -3,7 +3,7 @@ the same thread count, in one run on one machine (issue #3).
 
     python scripts/compare_torch.py --n 4096 --threads 2 --repeats 3
 
-The torch side is `training/pcam_train/model.py` (eval mode, no grad, the same synthetic weights);
+The torch side is `training/pcam_train/model.py` (eval mode, no grad, the bundled model's weights);
 it is the released network's computation, so its time and memory are those of the original code
 up to the kNN backend. The Rust side is `target/release/examples/scaling` (built with
 `cargo build --release --example scaling`). Both do kNN, the network, the confidence and the
@@ -36,7 +36,7 @@ def time_torch(n, threads, repeats):
     import numpy as np
     import torch
     from pcam_train.model import PoseEstimator, knn
-    from pcam_train.synthetic import synthetic_state_dict
+    from pcam_train.convert import load_checkpoint
 
     torch.set_num_threads(threads)
     demo = os.path.join(ROOT, "data", "demo")
@@ -46,7 +46,7 @@ def time_torch(n, threads, repeats):
     p = p[rng.permutation(len(p))[:n]]
     q = q[rng.permutation(len(q))[:n]]
     model = PoseEstimator(nb_encoders=6, sparse=False)
-    model.load_state_dict(synthetic_state_dict(1234), strict=True)
+    model.load_state_dict(load_checkpoint(os.path.join(ROOT, "models", "pcam-default.safetensors")), strict=True)
     model.eval()
     times = []
     with torch.no_grad():

@@ -15,6 +15,20 @@ pub fn shared_data() -> Option<PathBuf> {
     p.is_dir().then_some(p)
 }
 
+/// The model the benchmarks time: the bundled `models/pcam-default.safetensors`, or synthetic
+/// weights (seed 1234) with `PCAM_BENCH_SYNTHETIC=1`. The network's cost does not depend on the
+/// weights, but the fitness evaluation's does: with a poor pose its nearest-neighbour queries
+/// land far from the target and cost about 4× more, so the bundled model is the realistic default.
+pub fn bench_model() -> (pcam_core::Model, &'static str) {
+    if std::env::var_os("PCAM_BENCH_SYNTHETIC").is_some_and(|v| v == "1") {
+        let w = pcam_core::weights::Weights::synthetic(1234);
+        return (pcam_core::Model::from_weights(&w), "synthetic weights (seed 1234)");
+    }
+    let path = repo_root().join("models/pcam-default.safetensors");
+    let model = pcam_core::Model::load(&path).expect("models/pcam-default.safetensors");
+    (model, "models/pcam-default.safetensors")
+}
+
 /// A dense array read from a parity file: f32 data (integers converted) and its shape.
 #[derive(Clone, Debug)]
 pub struct Array {
