@@ -227,10 +227,7 @@ crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f
 #[inline(always)]
 fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize) {
     for (r, srow) in s.chunks_exact_mut(m).enumerate() {
-        let mut max = f32::NEG_INFINITY;
-        for &v in srow.iter() {
-            max = if v > max { v } else { max };
-        }
+        let max = max_16_lanes(srow);
         let mut acc = [0.0f32; 16];
         let mut chunks = srow.chunks_exact_mut(16);
         for ch in &mut chunks {
@@ -252,6 +249,25 @@ fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32],
     }
 }
 crate::simd::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
+
+/// The maximum of `values` (no NaN), taken in 16 independent lanes so that the loop vectorises
+/// (a single running maximum is a loop-carried dependency that stays scalar); the maximum does
+/// not depend on the order, so the result is the plain one.
+#[inline(always)]
+fn max_16_lanes(values: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    let mut chunks = values.chunks_exact(16);
+    for ch in &mut chunks {
+        for (lane, &v) in lanes.iter_mut().zip(ch) {
+            *lane = if v > *lane { v } else { *lane };
+        }
+    }
+    let mut max = f32::NEG_INFINITY;
+    for &v in chunks.remainder().iter().chain(lanes.iter()) {
+        max = if v > max { v } else { max };
+    }
+    max
+}
 
 /// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s` (the last layer,
 /// whose exchange is never used).
@@ -287,32 +303,45 @@ fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize) -> Vec<f32> {
 /// an exact path: each `exp` rounded to a float32 (denormal included), summed in float64.
 #[inline(always)]
 fn soft_match_body(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
-    let mut max = f32::NEG_INFINITY;
-    for &v in scores {
-        let l = v / TEMPERATURE - lse;
-        max = if l > max { l } else { max };
-    }
+    // v ↦ v / s − lse is monotonic under rounding, so the maximum of Λ is that of the scores.
+    let max = max_16_lanes(scores) / TEMPERATURE - lse;
     if max < -50.0 {
         return soft_match_exact(scores, lse, tx, ty, tz);
     }
-    let mut sum = [0.0f32; 16];
-    let mut ax = [0.0f32; 16];
-    let mut ay = [0.0f32; 16];
-    let mut az = [0.0f32; 16];
+    let mut sums = [[0.0f32; 16]; 4];
     let m = scores.len();
     let full = m - m % 16;
     for b in (0..full).step_by(16) {
+        let mut e = [0.0f32; 16];
         for l in 0..16 {
             let x = scores[b + l] / TEMPERATURE - lse;
-            let e = if x > -87.0 { crate::simd::exp(x) } else { 0.0 };
-            sum[l] += e;
-            ax[l] += e * tx[b + l];
-            ay[l] += e * ty[b + l];
-            az[l] += e * tz[b + l];
+            // clamped so that skipped lanes never compute a (slow) denormal
+            let v = crate::simd::exp(if x > -87.0 { x } else { -87.0 });
+            e[l] = if x > -87.0 { v } else { 0.0 };
+        }
+        for l in 0..16 {
+            sums[0][l] += e[l];
+            sums[1][l] += e[l] * tx[b + l];
+            sums[2][l] += e[l] * ty[b + l];
+            sums[3][l] += e[l] * tz[b + l];
         }
     }
+    soft_match_finish(&sums, full, scores, lse, tx, ty, tz)
+}
+
+/// The tail (`full..`) in float64 and the lane sums of the 16-lane blocks, in a fixed order.
+#[inline(always)]
+fn soft_match_finish(
+    sums: &[[f32; 16]; 4],
+    full: usize,
+    scores: &[f32],
+    lse: f32,
+    tx: &[f32],
+    ty: &[f32],
+    tz: &[f32],
+) -> [f32; 3] {
     let mut tail = [0.0f64; 4];
-    for j in full..m {
+    for j in full..scores.len() {
         let x = scores[j] / TEMPERATURE - lse;
         let e = if x > -87.0 { crate::simd::exp(x) as f64 } else { 0.0 };
         tail[0] += e;
@@ -321,12 +350,65 @@ fn soft_match_body(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32])
         tail[3] += e * tz[j] as f64;
     }
     let total = |a: &[f32; 16], t: f64| a.iter().map(|&v| v as f64).sum::<f64>() + t;
-    let denom = total(&sum, tail[0]).max(1e-12);
+    let denom = total(&sums[0], tail[0]).max(1e-12);
     [
-        (total(&ax, tail[1]) / denom) as f32,
-        (total(&ay, tail[2]) / denom) as f32,
-        (total(&az, tail[3]) / denom) as f32,
+        (total(&sums[1], tail[1]) / denom) as f32,
+        (total(&sums[2], tail[2]) / denom) as f32,
+        (total(&sums[3], tail[3]) / denom) as f32,
     ]
+}
+
+/// [`soft_match_body`] with AVX-512 intrinsics (the compiler does not vectorise the body's
+/// masked exp and four accumulators well): the same operations per lane, so the same result.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn soft_match_avx512(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
+    use std::arch::x86_64::*;
+    let max = max_16_lanes(scores) / TEMPERATURE - lse;
+    if max < -50.0 {
+        return soft_match_exact(scores, lse, tx, ty, tz);
+    }
+    let m = scores.len();
+    assert!(tx.len() >= m && ty.len() >= m && tz.len() >= m);
+    let full = m - m % 16;
+    let temperature = _mm512_set1_ps(TEMPERATURE);
+    let lse_v = _mm512_set1_ps(lse);
+    let floor = _mm512_set1_ps(-87.0);
+    let mut acc = [_mm512_setzero_ps(); 4];
+    for b in (0..full).step_by(16) {
+        // SAFETY: b + 16 ≤ full ≤ m ≤ every slice's length (asserted above).
+        let (sv, xv, yv, zv) = unsafe {
+            (
+                _mm512_loadu_ps(scores.as_ptr().add(b)),
+                _mm512_loadu_ps(tx.as_ptr().add(b)),
+                _mm512_loadu_ps(ty.as_ptr().add(b)),
+                _mm512_loadu_ps(tz.as_ptr().add(b)),
+            )
+        };
+        let x = _mm512_sub_ps(_mm512_div_ps(sv, temperature), lse_v);
+        let keep = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, floor);
+        let e = _mm512_maskz_mov_ps(keep, crate::simd::exp_avx512(_mm512_mask_blend_ps(keep, floor, x)));
+        acc[0] = _mm512_add_ps(acc[0], e);
+        acc[1] = _mm512_add_ps(acc[1], _mm512_mul_ps(e, xv));
+        acc[2] = _mm512_add_ps(acc[2], _mm512_mul_ps(e, yv));
+        acc[3] = _mm512_add_ps(acc[3], _mm512_mul_ps(e, zv));
+    }
+    let mut sums = [[0.0f32; 16]; 4];
+    for (out, v) in sums.iter_mut().zip(acc) {
+        // SAFETY: 16 floats.
+        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
+    }
+    soft_match_finish(&sums, full, scores, lse, tx, ty, tz)
+}
+
+/// One soft match (see [`soft_match_body`]), AVX-512 where the CPU has it.
+fn soft_match(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::level() == crate::simd::Level::Avx512 {
+        // SAFETY: avx512f checked at run time by `level`.
+        return unsafe { soft_match_avx512(scores, lse, tx, ty, tz) };
+    }
+    soft_match_vectorised(scores, lse, tx, ty, tz)
 }
 
 #[cold]
@@ -342,7 +424,7 @@ fn soft_match_exact(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]
     let denom = acc[0].max(1e-12);
     [(acc[1] / denom) as f32, (acc[2] / denom) as f32, (acc[3] / denom) as f32]
 }
-crate::simd::dispatch!(soft_match, soft_match_body, (scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3]);
+crate::simd::dispatch!(soft_match_vectorised, soft_match_body, (scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3]);
 
 /// `Λ = Σ_ℓ LA_row(ℓ)`, kept factorised: `Λ_ij = (Σ_ℓ Ê^ℓ_P[i]·Ê^ℓ_Q[j]) / s − Σ_ℓ lse^ℓ_i`. The
 /// concatenated unit features of all layers turn the sum of six score matrices into one product.
@@ -500,6 +582,25 @@ mod tests {
         }
         let (_, argmax) = comb.matches(&target, MatchMap::Sparse);
         assert_eq!(argmax.unwrap(), vec![0, 1]);
+    }
+
+    #[test]
+    fn soft_match_kernels_agree_bitwise() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for (m, spread, lse) in [(4096usize, 0.5f32, 20.0f32), (1000, 2.0, 30.0), (37, 0.3, 5.0), (64, 0.01, 80.0)] {
+            let scores: Vec<f32> = (0..m).map(|_| rng.random_range(-spread..spread)).collect();
+            let t: Vec<[f32; 3]> = (0..m).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect();
+            let (tx, ty, tz): (Vec<f32>, Vec<f32>, Vec<f32>) = (
+                t.iter().map(|p| p[0]).collect(),
+                t.iter().map(|p| p[1]).collect(),
+                t.iter().map(|p| p[2]).collect(),
+            );
+            let generic = soft_match_body(&scores, lse, &tx, &ty, &tz);
+            let dispatched = soft_match(&scores, lse, &tx, &ty, &tz);
+            assert_eq!(generic.map(f32::to_bits), dispatched.map(f32::to_bits), "m = {m}, lse = {lse}");
+            assert!(generic.iter().all(|v| v.is_finite()));
+        }
     }
 
     #[test]
