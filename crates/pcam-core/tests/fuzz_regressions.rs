@@ -5,10 +5,11 @@
 
 use std::path::{Path, PathBuf};
 
+use pcam_core::Model;
 use pcam_core::io::{PointCloudFormat, parse_point_cloud};
-use pcam_core::refine::IcpMethod;
 use pcam_core::weights::Weights;
-use pcam_core::{MatchMap, Model, Refinement, RegisterOptions};
+
+mod fuzz_case;
 
 fn inputs(target: &str) -> Vec<PathBuf> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -65,66 +66,12 @@ fn xyz_reader_inputs() {
     replay_reader("read_xyz", PointCloudFormat::Text);
 }
 
-/// Source, target and options of one `register` input.
-type RegisterCase = (Vec<[f64; 3]>, Vec<[f64; 3]>, RegisterOptions);
-
-/// The decoding of `fuzz/fuzz_targets/register.rs`, kept in step with it.
-fn decode_register_input(data: &[u8]) -> Option<RegisterCase> {
-    if data.len() < 2 {
-        return None;
-    }
-    let (flags, num_source) = (data[0], data[1] as usize);
-    let points: Vec<[f64; 3]> = if flags & 4 != 0 {
-        data[2..]
-            .chunks_exact(24)
-            .map(|c| {
-                std::array::from_fn(|k| f64::from_le_bytes(c[8 * k..8 * k + 8].try_into().unwrap()))
-            })
-            .collect()
-    } else {
-        data[2..]
-            .chunks_exact(6)
-            .map(|c| {
-                std::array::from_fn(|k| i16::from_le_bytes([c[2 * k], c[2 * k + 1]]) as f64 / 256.0)
-            })
-            .collect()
-    };
-    let split = num_source.min(points.len());
-    let (s, t) = points.split_at(split);
-    let opts = RegisterOptions {
-        map: Some(if flags & 1 != 0 {
-            MatchMap::Sparse
-        } else {
-            MatchMap::Soft
-        }),
-        center: flags & 2 != 0,
-        refinement: if flags & 8 != 0 {
-            Refinement::Icp {
-                method: IcpMethod::PointToPoint,
-                max_distance: 0.5,
-            }
-        } else {
-            Refinement::None
-        },
-        voxel: (flags & 16 != 0).then_some(1.0 / 16.0),
-        threshold: (flags & 32 != 0).then_some(0.5),
-        safeguard: (flags & 64 != 0).then_some(0.5),
-        num_points: 0,
-        ..RegisterOptions::default()
-    };
-    Some((
-        s[..s.len().min(96)].to_vec(),
-        t[..t.len().min(96)].to_vec(),
-        opts,
-    ))
-}
-
 #[test]
 fn register_inputs() {
     let model = Model::from_weights(&Weights::synthetic(7));
     for path in inputs("register") {
         let data = std::fs::read(&path).unwrap();
-        let Some((s, t, opts)) = decode_register_input(&data) else {
+        let Some((s, t, opts)) = fuzz_case::decode(&data) else {
             continue;
         };
         match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -137,19 +84,9 @@ fn register_inputs() {
                     path.display(),
                     r.planar_warning
                 );
-                let m = r.matrix();
-                assert!(
-                    m.iter().flatten().all(|v| v.is_finite()),
-                    "{}: {m:?}",
-                    path.display()
-                );
-                let det = r
-                    .target_from_source
-                    .rotation
-                    .to_rotation_matrix()
-                    .matrix()
-                    .determinant();
-                assert!((det - 1.0).abs() < 1e-6, "{}: det {det}", path.display());
+                if let Err(e) = fuzz_case::check(&r) {
+                    panic!("{}: {e}", path.display());
+                }
             }
             Ok(Err(e)) => {
                 eprintln!("{}: {e}", path.display());
