@@ -26,8 +26,7 @@ fn bench(c: &mut Criterion) {
             ..RegisterOptions::default()
         };
         let r = model.register(&source, &target, &opts).expect("registration");
-        let stages: Vec<String> = r.timings.iter().map(|(s, t)| format!("{s} {:.1} ms", t * 1e3)).collect();
-        println!("N = M = {n}: {}", stages.join(", "));
+        println!("N = M = {n}: {}", pcam_suite::stage_breakdown(&r));
         group.bench_function(format!("N=M={n}"), |b| {
             b.iter(|| black_box(model.register(&source, &target, &opts).unwrap()))
         });

@@ -21,8 +21,12 @@ fn main() {
         let r = model.register(&source, &target, &opts).expect("registration");
         let total = t.elapsed().as_secs_f64();
         totals.push(total);
-        let stages: Vec<String> = r.timings.iter().map(|(s, t)| format!("{s} {:.0} ms", t * 1e3)).collect();
-        println!("N = M = {}: total {:.3} s ({})", r.source_counts.sampled, total, stages.join(", "));
+        println!(
+            "N = M = {}: total {:.3} s: {}",
+            r.source_counts.sampled,
+            total,
+            pcam_suite::stage_breakdown(&r)
+        );
     }
     totals.sort_by(f64::total_cmp);
     println!("median {:.3} s over {} run(s), {} threads", totals[totals.len() / 2], repeats, rayon::current_num_threads());

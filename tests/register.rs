@@ -52,6 +52,13 @@ fn demo_pair_gives_a_rigid_transform_and_consistent_outputs() {
     }
     let mat = r.matrix();
     assert_eq!(mat[3], [0.0, 0.0, 0.0, 1.0]);
+    // The matcher's detail: encoder 1, attention 1, ..., attention 6, within the matcher stage.
+    let names: Vec<&str> = r.matcher_timings.iter().map(|(s, _)| *s).collect();
+    let expected: Vec<String> = (1..=6).flat_map(|l| [format!("encoder {l}"), format!("attention {l}")]).collect();
+    assert_eq!(names, expected);
+    let matcher = r.timings.iter().find(|(s, _)| *s == "matcher").unwrap().1;
+    let detail: f64 = r.matcher_timings.iter().map(|(_, t)| t).sum();
+    assert!(detail > 0.0 && detail <= matcher + 1e-9, "{detail} vs {matcher}");
 }
 
 #[test]

@@ -29,6 +29,17 @@ pub fn bench_model() -> (pcam_core::Model, &'static str) {
     (model, "models/pcam-default.safetensors")
 }
 
+/// One line per stage of a registration's timings, then the matcher's per-encoder detail.
+pub fn stage_breakdown(r: &pcam_core::Registration) -> String {
+    let ms = |list: &[(&'static str, f64)]| {
+        list.iter().map(|(s, t)| format!("{s} {:.0} ms", t * 1e3)).collect::<Vec<_>>().join(", ")
+    };
+    if r.matcher_timings.is_empty() {
+        return ms(&r.timings);
+    }
+    format!("{}\n    matcher: {}", ms(&r.timings), ms(&r.matcher_timings))
+}
+
 /// A dense array read from a parity file: f32 data (integers converted) and its shape.
 #[derive(Clone, Debug)]
 pub struct Array {

@@ -138,6 +138,10 @@ pub struct Registration {
     pub fitness_distance: f64,
     /// Seconds per stage, in pipeline order.
     pub timings: Vec<(&'static str, f64)>,
+    /// The native matcher stage in detail, seconds: `encoder N` (FKAConv blocks of both clouds)
+    /// and `attention N` (cross-attention and feature exchange) for each of the six encoders.
+    /// Empty with the ONNX backend.
+    pub matcher_timings: Vec<(&'static str, f64)>,
 }
 
 impl Registration {
@@ -238,7 +242,8 @@ impl Model {
         &self.backend
     }
 
-    /// Matched points, raw confidences and (sparse) matched indices, timed per stage.
+    /// Matched points, raw confidences and (sparse) matched indices, timed per stage (`lap`) and,
+    /// natively, per encoder and attention (`matcher_timings`).
     fn run_network(
         &self,
         source: &[[f32; 3]],
@@ -246,12 +251,17 @@ impl Model {
         tables: (NeighborTable, NeighborTable),
         map: MatchMap,
         lap: &mut dyn FnMut(&'static str),
+        matcher_timings: &mut Vec<(&'static str, f64)>,
     ) -> Result<NetworkOutput> {
         match &self.backend {
             Backend::Native => {
                 let nb_s = Neighborhood::new(source, tables.0);
                 let nb_t = Neighborhood::new(target, tables.1);
-                let combined = self.network.match_features(source, target, &nb_s, &nb_t, None);
+                let mut clock = Instant::now();
+                let combined = self.network.match_features_timed(source, target, &nb_s, &nb_t, None, &mut |stage| {
+                    matcher_timings.push((stage, clock.elapsed().as_secs_f64()));
+                    clock = Instant::now();
+                });
                 lap("matcher");
                 let (matched, argmax) = combined.matches(target, map);
                 drop(combined);
@@ -280,7 +290,7 @@ impl Model {
         check_cloud(target, "target")?;
         let table_s = neighbor_table(source, NUM_NEIGHBORS).map_err(rename("source"))?;
         let table_t = neighbor_table(target, NUM_NEIGHBORS).map_err(rename("target"))?;
-        self.run_network(source, target, (table_s, table_t), map, &mut |_| {})
+        self.run_network(source, target, (table_s, table_t), map, &mut |_| {}, &mut Vec::new())
     }
 
     /// Register `source` onto `target`.
@@ -289,6 +299,7 @@ impl Model {
         check_input(source, "source", opts.max_input_points)?;
         check_input(target, "target", opts.max_input_points)?;
         let mut timings = Vec::new();
+        let mut matcher_timings = Vec::new();
         let mut clock = Instant::now();
         let mut lap = |name: &'static str, timings: &mut Vec<(&'static str, f64)>| {
             timings.push((name, clock.elapsed().as_secs_f64()));
@@ -350,7 +361,7 @@ impl Model {
             matched: matched32,
             weights: weights_raw,
             argmax: matched_indices,
-        } = self.run_network(&src32, &tgt32, (table_s, table_t), map, &mut |stage| lap(stage, &mut timings))?;
+        } = self.run_network(&src32, &tgt32, (table_s, table_t), map, &mut |stage| lap(stage, &mut timings), &mut matcher_timings)?;
 
         let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
         let src_net: Vec<Point3> = src32.iter().map(|p| p.map(|v| v as f64)).collect();
@@ -476,6 +487,7 @@ impl Model {
             inlier_rmse: quality.inlier_rmse,
             fitness_distance,
             timings,
+            matcher_timings,
         })
     }
 }
