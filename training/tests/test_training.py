@@ -261,6 +261,27 @@ def _loss(model, pr):
                        torch.from_numpy(pr["gt_i"]), torch.from_numpy(pr["gt_j"]), 0.06), out
 
 
+def _assert_same_step(m0, m1, o0, o1, out_tol, radius_rtol, grad_bound):
+    """Two models after one step from the same start: the outputs within ``out_tol``, the
+    norm_radius updates within ``radius_rtol``, every gradient within
+    ``grad_bound(max |grad| of the parameter, max |grad| over all parameters)``."""
+    for k in ("log_attn", "log_attn_col", "m_Q", "m_P", "w_raw", "w_Q_raw", "R", "t"):
+        torch.testing.assert_close(o1[k], o0[k], rtol=out_tol[0], atol=out_tol[1])
+    sd0, sd1 = m0.state_dict(), m1.state_dict()
+    for k in sd0:
+        if k.endswith("norm_radius"):
+            torch.testing.assert_close(sd1[k], sd0[k], rtol=radius_rtol, atol=0)
+    scale = float(torch.stack([p.grad.abs().max() for p in m0.parameters() if p.grad is not None]).max())
+    for (name, a), (_, b) in zip(m0.named_parameters(), m1.named_parameters()):
+        if a.grad is None:
+            assert b.grad is None
+            continue
+        if name.endswith("conv.bias"):   # cancelled by the following instance norm: grad ≈ 0
+            continue
+        bound = grad_bound(float(a.grad.abs().max()), scale)
+        assert float((a.grad - b.grad).abs().max()) <= bound, name
+
+
 def test_fast_path_matches_literal():
     pr = _tiny_pair(48, 1)
     torch.manual_seed(0)
@@ -275,21 +296,7 @@ def test_fast_path_matches_literal():
         L1["total"].backward()
     finally:
         M.set_fast_training(False)
-    for k in ("log_attn", "log_attn_col", "m_Q", "m_P", "w_raw", "w_Q_raw", "R", "t"):
-        torch.testing.assert_close(o1[k], o0[k], rtol=1e-4, atol=2e-4)
-    sd0, sd1 = m0.state_dict(), m1.state_dict()
-    for k in sd0:
-        if k.endswith("norm_radius"):
-            torch.testing.assert_close(sd1[k], sd0[k], rtol=1e-6, atol=0)
-    big = [p.grad.abs().max() for _, p in m0.named_parameters() if p.grad is not None]
-    scale = float(torch.stack(big).max())
-    for (name, a), (_, b) in zip(m0.named_parameters(), m1.named_parameters()):
-        if a.grad is None:
-            assert b.grad is None
-            continue
-        if name.endswith("conv.bias"):   # cancelled by the following instance norm: grad ≈ 0
-            continue
-        assert float((a.grad - b.grad).abs().max()) <= 1e-3 * scale + 1e-3 * float(a.grad.abs().max()), name
+    _assert_same_step(m0, m1, o0, o1, (1e-4, 2e-4), 1e-6, lambda own, scale: 1e-3 * scale + 1e-3 * own)
 
 
 def test_compiled_kernel_weights_match_eager():
@@ -320,19 +327,7 @@ def test_compiled_kernel_weights_match_eager():
         M.compile_kernel_weights(False)
         M.set_fast_training(False)
     assert abs(float(L1["total"]) - float(L0["total"])) <= 1e-10 * abs(float(L0["total"]))
-    for k in ("log_attn", "log_attn_col", "m_Q", "m_P", "w_raw", "w_Q_raw", "R", "t"):
-        torch.testing.assert_close(o1[k], o0[k], rtol=1e-9, atol=1e-9)
-    sd0, sd1 = m0.state_dict(), m1.state_dict()
-    for k in sd0:
-        if k.endswith("norm_radius"):
-            torch.testing.assert_close(sd1[k], sd0[k], rtol=1e-12, atol=0)
-    for (name, a), (_, b) in zip(m0.named_parameters(), m1.named_parameters()):
-        if a.grad is None:
-            assert b.grad is None
-            continue
-        if name.endswith("conv.bias"):   # cancelled by the following instance norm: grad ≈ 0
-            continue
-        assert float((a.grad - b.grad).abs().max()) <= 1e-8 * float(a.grad.abs().max()), name
+    _assert_same_step(m0, m1, o0, o1, (1e-9, 1e-9), 1e-12, lambda own, scale: 1e-8 * own)
 
 
 # ------------------------------------------------------------------------------------------
