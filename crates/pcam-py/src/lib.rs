@@ -435,14 +435,14 @@ fn _presets(py: Python<'_>) -> PyResult<Py<pyo3::types::PyDict>> {
         if let Some(map) = v.map {
             d.set_item("map", map.to_string())?;
         }
-        if let Some(x) = v.threshold {
-            d.set_item("threshold", x)?;
-        }
-        if let Some(x) = v.voxel {
-            d.set_item("voxel", x)?;
-        }
-        if let Some(x) = v.num_points {
-            d.set_item("num_points", x)?;
+        let set_number = |key: &str, value: Option<f64>| match value {
+            Some(x) => d.set_item(key, x),
+            None => Ok(()),
+        };
+        set_number("threshold", v.threshold)?;
+        set_number("voxel", v.voxel)?;
+        if let Some(n) = v.num_points {
+            d.set_item("num_points", n)?;
         }
         if v.center {
             d.set_item("center", true)?;
@@ -450,12 +450,8 @@ fn _presets(py: Python<'_>) -> PyResult<Py<pyo3::types::PyDict>> {
         if let Some(r) = v.refine {
             d.set_item("refine", r.name())?;
         }
-        if let Some(x) = v.icp_distance {
-            d.set_item("icp_distance", x)?;
-        }
-        if let Some(x) = v.safeguard {
-            d.set_item("safeguard", x)?;
-        }
+        set_number("icp_distance", v.icp_distance)?;
+        set_number("safeguard", v.safeguard)?;
         all.set_item(preset.name(), d)?;
     }
     Ok(all.unbind())
