@@ -326,7 +326,8 @@ def test_compiled_kernel_weights_match_eager():
     finally:
         M.compile_kernel_weights(False)
         M.set_fast_training(False)
-    assert abs(float(L1["total"]) - float(L0["total"])) <= 1e-10 * abs(float(L0["total"]))
+    l0, l1 = float(L0["total"].detach()), float(L1["total"].detach())
+    assert abs(l1 - l0) <= 1e-10 * abs(l0)
     _assert_same_step(m0, m1, o0, o1, (1e-9, 1e-9), 1e-12, lambda own, scale: 1e-8 * own)
 
 
