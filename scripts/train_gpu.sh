@@ -20,7 +20,6 @@ stage-data)
     src=${PCAM_DATA:-/work/shared/data}
     dest="$ROOT/.gpu-data"
     mkdir -p "$dest"
-    grep -qxF '/.gpu-data/' "$ROOT/.git/info/exclude" 2>/dev/null || echo '/.gpu-data/' >> "$ROOT/.git/info/exclude"
     for d in objects stanford_bunny lidar_pair_koide; do
         [ -d "$src/$d" ] || { echo "error: $src/$d not found (set PCAM_DATA)" >&2; exit 1; }
         cp -r "$src/$d" "$dest/"

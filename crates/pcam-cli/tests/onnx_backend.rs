@@ -136,9 +136,8 @@ fn onnx_backend_gives_the_native_pose_on_the_demo_pair() {
 #[test]
 fn onnx_batch_follows_threads() {
     let Some(graph) = default_graph() else { return };
-    let dir = std::env::temp_dir().join(format!("pcam-onnx-batch-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
     let demo = repo_root().join("data/demo");
     let pairs = dir.join("pairs.tsv");
     std::fs::write(
@@ -174,7 +173,6 @@ fn onnx_batch_follows_threads() {
         serde_json::from_str(&std::fs::read_to_string(out.join("demo.json")).unwrap()).unwrap();
     let origin = record["model"]["origin"].as_str().unwrap();
     assert!(origin.contains("ONNX Runtime (cpu, 1 thread)"), "{origin}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[cfg(feature = "onnx")]

@@ -285,14 +285,10 @@ impl Network {
         mut intermediates: Option<&mut Intermediates>,
         lap: &mut dyn FnMut(&'static str),
     ) -> CombinedAttention {
-        const ENCODER: [&str; 8] = [
-            "encoder 1", "encoder 2", "encoder 3", "encoder 4", "encoder 5", "encoder 6", "encoder 7",
-            "encoder 8",
-        ];
-        const ATTENTION: [&str; 8] = [
-            "attention 1", "attention 2", "attention 3", "attention 4", "attention 5", "attention 6",
-            "attention 7", "attention 8",
-        ];
+        const ENCODER: [&str; MATCHER_CHANNELS.len()] =
+            ["encoder 1", "encoder 2", "encoder 3", "encoder 4", "encoder 5", "encoder 6"];
+        const ATTENTION: [&str; MATCHER_CHANNELS.len()] =
+            ["attention 1", "attention 2", "attention 3", "attention 4", "attention 5", "attention 6"];
         let mut f_p: Vec<f32> = source.iter().flatten().copied().collect();
         let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
         let mut combined = CombinedAttention::new(source.len(), target.len());
@@ -301,7 +297,7 @@ impl Network {
         for (l, enc) in self.encoders.iter().enumerate() {
             let e_p = enc.forward(&f_p, nb_source, &mut scratch);
             let e_q = enc.forward(&f_q, nb_target, &mut scratch);
-            lap(ENCODER[l.min(7)]);
+            lap(ENCODER[l]);
             let c = enc.out_channels;
             let want_exchange = l < last;
             let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
@@ -319,7 +315,7 @@ impl Network {
                     out.exchanged_target.push(x_q);
                 }
             }
-            lap(ATTENTION[l.min(7)]);
+            lap(ATTENTION[l]);
         }
         combined
     }
