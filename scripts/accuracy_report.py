@@ -16,6 +16,16 @@ Sets (nothing in them was used for training, see models/pcam-default.md):
   classic test models of shared/data/objects.
 * ``bunny``: the true Stanford bunny scan pairs with overlap ≥ 30 % (shared/data/stanford_bunny).
 * ``3dmatch``, ``3dlomatch``: the redkitchen pairs of shared/data/3dmatch/pairs.tsv.
+* ``bunny_rotated``: the ``bunny`` pairs with both clouds turned by seeded random rotations of any
+  size (the ground truth follows).
+* ``lidar``, ``lidar_yaw90``, ``lidar_yaw180``: the rotating-LiDAR pair of shared/data/lidar_pair_koide,
+  as given and with the target turned 90° / 180° about z.
+
+Methods: ``PCAM defaults`` is ``pcam.register(P, Q)`` with no option at all (what ``pcam register
+a.ply b.ply`` runs: the model file's input convention, the rotation search, RANSAC on the confident
+matches, point-to-plane ICP at a distance from the sampling density); its records carry the
+reliability verdict, so the report also says how well that flag separates right from wrong poses.
+The other PCAM rows apply the convention by hand, as before.
 
 Metrics: PRNet's RMSE and MAE of the Euler angles (zyx, degrees) and of the translation vector
 components; relative rotation error RE (geodesic, degrees) and translation error TE; recall at
@@ -80,6 +90,16 @@ def summarise(records: List[Dict], thresholds) -> Dict[str, float]:
     }
     for (tr, tt) in thresholds:
         out[f"recall@{tr:g}/{tt:g}"] = float(np.mean((re < tr) & (te < tt)))
+    out["seconds_median"] = float(np.median([r["seconds"] for r in records]))
+    if records and all("reliable" in r for r in records):
+        # the flag against the set's first success criterion
+        tr, tt = thresholds[0]
+        ok = (re < tr) & (te < tt)
+        flag = np.array([bool(r["reliable"]) for r in records])
+        out["wrong_passed"] = int((~ok & flag).sum())
+        out["wrong_total"] = int((~ok).sum())
+        out["right_flagged"] = int((ok & ~flag).sum())
+        out["right_total"] = int(ok.sum())
     return out
 
 
@@ -125,6 +145,13 @@ def o3d_icp(P, Q, init: np.ndarray, distance: float) -> np.ndarray:
     return np.asarray(result.transformation)
 
 
+def run_defaults(model: "pcam.Model", P, Q, seed):
+    """The command's defaults: nothing set but the seed."""
+    reg = model.register(np.ascontiguousarray(P), np.ascontiguousarray(Q), seed=seed)
+    return np.asarray(reg.target_from_source), {"reliable": reg.reliable, "fitness": reg.fitness,
+                                                "reasons": reg.reliability_reasons}
+
+
 def make_methods(model: "pcam.Model", prm: Dict) -> Dict[str, Callable]:
     def run_pcam(P, Q, seed, refine="none"):
         Pn, Qn = prm["pcam_input"](P, Q, seed)
@@ -134,6 +161,7 @@ def make_methods(model: "pcam.Model", prm: Dict) -> Dict[str, Callable]:
         return prm["pcam_output"](reg.target_from_source, Pn, Qn)
 
     return {
+        "PCAM defaults": lambda P, Q, s: run_defaults(model, P, Q, s),
         "PCAM": lambda P, Q, s: run_pcam(P, Q, s),
         "PCAM + ICP": lambda P, Q, s: run_pcam(P, Q, s, refine="icp"),
         "FPFH + RANSAC": lambda P, Q, s: fpfh_ransac(P, Q, prm, s),
@@ -199,6 +227,40 @@ def bunny_set(count: int):
     return out[:count]
 
 
+def rotated_set(base: Callable, seed: int):
+    """``base``'s pairs with both clouds turned by seeded random rotations of any size about
+    their centroids: P' = A P, Q' = B Q, so Q' ≈ B R Aᵀ P' + B t (+ the centroid terms)."""
+
+    def build(count: int):
+        rng = np.random.default_rng(seed)
+        out = []
+        for name, P, Q, R, t in base(count):
+            A, B = D.random_rotation(rng), D.random_rotation(rng)
+            cp, cq = P.mean(0), Q.mean(0)
+            P2 = (P - cp) @ A.T + cp
+            Q2 = (Q - cq) @ B.T + cq
+            # q2 = B (q - cq) + cq, q = R p + t, p = Aᵀ (p2 - cp) + cp
+            R2 = B @ R @ A.T
+            t2 = B @ (R @ (cp - A.T @ cp) + t - cq) + cq
+            out.append((name, P2, Q2, R2, t2))
+        return out
+
+    return build
+
+
+def lidar_set(yaw_deg: float):
+    def build(count: int):
+        root = os.path.join(D.DATA_ROOT, "lidar_pair_koide")
+        P = D.read_ply_xyz(os.path.join(root, "source.ply"))
+        Q = D.read_ply_xyz(os.path.join(root, "target.ply"))
+        T = np.loadtxt(os.path.join(root, "T_target_source.txt"))
+        Y = D.rot_z(np.deg2rad(yaw_deg))
+        # the target turned about its sensor origin: q' = Y q = Y R p + Y t
+        return [(f"source->target yaw {yaw_deg:g}", P, Q @ Y.T, Y @ T[:3, :3], Y @ T[:3, 3])][:count]
+
+    return build
+
+
 def threedmatch_set(benchmark: str, count: int):
     root = os.path.join(D.DATA_ROOT, "3dmatch")
     frag = os.path.join(root, "fragments", "7-scenes-redkitchen")
@@ -242,6 +304,15 @@ SETS = {
                        icp_identity_distance=0.1, thresholds=((15.0, 0.3),), t_unit="m"),
                   "3DLoMatch redkitchen pairs"),
 }
+SETS["bunny_rotated"] = (rotated_set(bunny_set, SEED + 5), SETS["bunny"][1],
+                         "Stanford bunny scan pairs, overlap ≥ 30 %, both clouds turned at random")
+LIDAR = dict(pcam_input=normalised_input(768, 0.3), pcam_output=normalised_output, pcam_icp_distance=0.6,
+             feature_voxel=0.3, downsample=True, icp_distance=0.6, icp_identity_distance=1.0,
+             thresholds=((15.0, 0.3), (5.0, 2.0)), t_unit="m")
+for _yaw in (0, 90, 180):
+    SETS["lidar" + ("" if _yaw == 0 else f"_yaw{_yaw}")] = (
+        lidar_set(_yaw), LIDAR, f"rotating-LiDAR pair (koide), target turned {_yaw}° in yaw")
+SCAN_SETS = ("bunny", "bunny_rotated", "3dmatch", "3dlomatch", "lidar", "lidar_yaw90", "lidar_yaw180")
 
 
 def run_set(name: str, count: int, model, only=None, earlier=None) -> Dict[str, Dict]:
@@ -259,14 +330,19 @@ def run_set(name: str, count: int, model, only=None, earlier=None) -> Dict[str, 
         records = []
         for k, (pair_name, P, Q, R, t) in enumerate(pairs):
             t0 = time.perf_counter()
+            extra = {}
             try:
                 T = fn(P, Q, k)
+                if isinstance(T, tuple):
+                    T, extra = T
             except pcam.PcamError as e:  # a failed registration counts as a miss, at identity
                 print(f"  {name} {method} {pair_name}: {type(e).__name__}: {e}", file=sys.stderr)
                 T = np.eye(4)
+                extra = {"reliable": False, "reasons": [f"{type(e).__name__}: {e}"]}
             dt = time.perf_counter() - t0
             Re, te = T[:3, :3], T[:3, 3]
             records.append({
+                **extra,
                 "pair": pair_name,
                 "re": rotation_error_deg(Re, R),
                 "te": float(np.linalg.norm(te - t)),
@@ -291,13 +367,17 @@ def markdown(all_results: Dict[str, Dict]) -> str:
         n = next(iter(res.values()))["summary"]["n"]
         lines.append(f"**{title}** ({n} pairs; t in {prm['t_unit']})\n")
         lines.append("| method | RMSE(R) ° | MAE(R) ° | RMSE(t) | MAE(t) | RE median ° | TE median | "
-                     + " | ".join(k.replace("recall@", "recall ") for k in rec_keys) + " | s/pair |")
-        lines.append("|---" * (7 + len(rec_keys)) + "|")
+                     + " | ".join(k.replace("recall@", "recall ") for k in rec_keys)
+                     + " | s/pair (median) | flag: wrong passed / right flagged |")
+        lines.append("|---" * (9 + len(rec_keys)) + "|")
         for method, r in res.items():
             s = r["summary"]
+            flag = (f"{s['wrong_passed']}/{s['wrong_total']} · {s['right_flagged']}/{s['right_total']}"
+                    if "wrong_passed" in s else "–")
             lines.append(f"| {method} | {s['rmse_r']:.2f} | {s['mae_r']:.2f} | {s['rmse_t']:.4f} | {s['mae_t']:.4f} | "
                          f"{s['re_median']:.2f} | {s['te_median']:.4f} | "
-                         + " | ".join(f"{100 * s[k]:.0f} %" for k in rec_keys) + f" | {s['seconds_per_pair']:.2f} |")
+                         + " | ".join(f"{100 * s[k]:.0f} % ({round(s[k] * s['n'])})" for k in rec_keys)
+                         + f" | {s.get('seconds_median', s['seconds_per_pair']):.2f} | {flag} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import os
 import re
 from collections import OrderedDict
@@ -84,9 +85,39 @@ def check_state_dict(sd: Dict[str, torch.Tensor], nb_encoders: Optional[int] = N
     return model
 
 
+CONVENTION_VERSION = 1
+
+
+def convention(units: str, voxel: Optional[float], num_points: int, center: bool, map_kind: str,
+               max_rotation_deg: float, threshold: Optional[float] = None,
+               top_n: Optional[int] = None) -> Dict[str, object]:
+    """The input convention recorded as ``pcam_convention`` (read by the engine,
+    crates/pcam-core/src/convention.rs): units 'scale-free' (sizes in units of the clouds' robust
+    radius) or 'metric' (input units)."""
+    if units not in ("scale-free", "metric"):
+        raise ValueError("units must be 'scale-free' or 'metric'")
+    return {"format_version": CONVENTION_VERSION, "units": units, "voxel": voxel,
+            "num_points": int(num_points), "center": bool(center), "map": map_kind,
+            "threshold": threshold, "top_n": top_n, "max_rotation_deg": float(max_rotation_deg)}
+
+
+def released_convention(name: str, map_kind: str) -> Optional[Dict[str, object]]:
+    """The released configuration of a model by its dataset ('3dmatch', 'kitti', 'modelnet*'), as
+    the engine's ``convention::released`` has it; ``None`` for anything else."""
+    n = name.lower()
+    if "3dmatch" in n:
+        return convention("metric", 0.05, 4096, True, map_kind, 180.0)
+    if "kitti" in n:
+        return convention("metric", 0.3, 2048, False, map_kind, 10.0)
+    if "modelnet" in n:
+        return convention("scale-free", None, 0, False, map_kind, 45.0)
+    return None
+
+
 def save_weights(sd: Dict[str, torch.Tensor], output: str, dtype: str = "f32", map_kind: str = "soft",
                  provenance: str = "", name: Optional[str] = None,
-                 nb_encoders: Optional[int] = None) -> Dict[str, str]:
+                 nb_encoders: Optional[int] = None,
+                 input_convention: Optional[Dict[str, object]] = None) -> Dict[str, str]:
     """Check ``sd`` strictly and write it (in state-dict key order) as safetensors."""
     if dtype not in _DTYPES:
         raise ValueError(f"dtype must be one of {list(_DTYPES)}")
@@ -107,6 +138,8 @@ def save_weights(sd: Dict[str, torch.Tensor], output: str, dtype: str = "f32", m
         "pcam_name": name if name is not None else os.path.splitext(os.path.basename(output))[0],
         "pcam_dtype": dtype,
     }
+    if input_convention is not None:
+        metadata["pcam_convention"] = json.dumps(input_convention, sort_keys=True)
     d = os.path.dirname(os.path.abspath(output))
     os.makedirs(d, exist_ok=True)
     save_file(tensors, output, metadata=metadata)
@@ -119,7 +152,9 @@ def guess_map(path: str) -> str:
 
 
 def convert(checkpoint: str, output: str, dtype: str = "f32", map_kind: Optional[str] = None,
-            name: Optional[str] = None) -> Dict[str, str]:
+            name: Optional[str] = None, dataset: Optional[str] = "auto") -> Dict[str, str]:
+    """``dataset``: 'auto' (from the released folder names in the path), '3dmatch', 'kitti',
+    'modelnet', or None (no convention recorded)."""
     if map_kind is None and checkpoint.endswith(".safetensors"):
         from safetensors import safe_open
         with safe_open(checkpoint, "pt") as f:
@@ -128,7 +163,13 @@ def convert(checkpoint: str, output: str, dtype: str = "f32", map_kind: Optional
         map_kind = guess_map(checkpoint)
     sd = load_checkpoint(checkpoint)
     provenance = f"{os.path.abspath(checkpoint)} sha256={sha256_file(checkpoint)}"
-    return save_weights(sd, output, dtype=dtype, map_kind=map_kind, provenance=provenance, name=name)
+    conv = None
+    if dataset is not None:
+        conv = released_convention(os.path.abspath(checkpoint) if dataset == "auto" else dataset, map_kind)
+        if conv is None and dataset != "auto":
+            raise ValueError(f"unknown dataset {dataset!r} (expected 3dmatch, kitti or modelnet)")
+    return save_weights(sd, output, dtype=dtype, map_kind=map_kind, provenance=provenance, name=name,
+                        input_convention=conv)
 
 
 def main(argv=None):
@@ -141,8 +182,12 @@ def main(argv=None):
                          "input's pcam_map metadata (safetensors), else 'sparse' if the checkpoint "
                          "path contains 'sparse', else 'soft'")
     ap.add_argument("--name", default=None)
+    ap.add_argument("--dataset", default="auto", choices=["auto", "3dmatch", "kitti", "modelnet", "none"],
+                    help="the released configuration recorded as the input convention (auto: from the "
+                         "folder names of the released archive in the path; none: no convention)")
     args = ap.parse_args(argv)
-    meta = convert(args.checkpoint, args.output, dtype=args.dtype, map_kind=args.map, name=args.name)
+    meta = convert(args.checkpoint, args.output, dtype=args.dtype, map_kind=args.map, name=args.name,
+                   dataset=None if args.dataset == "none" else args.dataset)
     print(f"wrote {args.output}")
     for k, v in meta.items():
         print(f"  {k}: {v}")

@@ -998,3 +998,99 @@ class KittiPairs:
         p0 = sample_points(voxel_downsample(p0, self.voxel, rng), self.num_points, rng)
         p1 = sample_points(voxel_downsample(p1, self.voxel, rng), self.num_points, rng)
         return {"P": p0, "Q": p1, "R": T[:3, :3], "t": T[:3, 3], "name": f"{s:02d} {i} {j}"}
+
+
+# ---------------------------------------------------------------------------------------------
+# The scale-free scan convention (models/pcam-scan.md; the Rust engine applies the same steps,
+# crates/pcam-core/src/convention.rs): one robust radius for both clouds, voxel and outlier clip
+# in units of it, a seeded sample, each cloud centred on its mean, both scaled by one factor so
+# the larger sample fits the unit sphere.
+# ---------------------------------------------------------------------------------------------
+
+SCAN_RADIUS_QUANTILE = 0.95
+SCAN_CLIP_FACTOR = 2.0
+
+
+def robust_radius(pts: np.ndarray) -> float:
+    """The 95th percentile of the distances of the points to their centroid."""
+    d = np.sqrt(((pts - pts.mean(0)) ** 2).sum(1))
+    return float(np.quantile(d, SCAN_RADIUS_QUANTILE))
+
+
+def scan_convention(P: np.ndarray, Q: np.ndarray, num_points: int, voxel_fraction: float,
+                    rng: np.random.Generator):
+    """(P', Q', (mp, mq, s)) in the scale-free convention: r = max robust radius of P and Q;
+    points farther than 2r from their cloud's centroid dropped; voxel r·voxel_fraction; sample
+    ``num_points``; each sample centred on its mean, both scaled by 1 / (largest radius)."""
+    r = max(robust_radius(P), robust_radius(Q), 1e-12)
+    out = []
+    for X in (P, Q):
+        c = X.mean(0)
+        X = X[((X - c) ** 2).sum(1) <= (SCAN_CLIP_FACTOR * r) ** 2]
+        out.append(sample_points(voxel_downsample(X, r * voxel_fraction), num_points, rng))
+    mp, mq = out[0].mean(0), out[1].mean(0)
+    s = 1.0 / max(np.sqrt(((out[0] - mp) ** 2).sum(1)).max(), np.sqrt(((out[1] - mq) ** 2).sum(1)).max(), 1e-12)
+    return (out[0] - mp) * s, (out[1] - mq) * s, (mp, mq, s)
+
+
+def read_train_real_pairs(root: Optional[str] = None):
+    """The pairs of shared/data/train_real/pairs.tsv (training only), clouds loaded once."""
+    root = root or os.path.join(DATA_ROOT, "train_real")
+    clouds: Dict[str, np.ndarray] = {}
+    pairs = []
+    for r in _read_tsv(os.path.join(root, "pairs.tsv")):
+        for k in ("src", "tgt"):
+            if r[k] not in clouds:
+                clouds[r[k]] = read_ply_xyz(os.path.join(root, r[k]))
+        T = np.array([float(x) for x in r["T_src_to_tgt_rowmajor_16"].split()]).reshape(4, 4)
+        pairs.append((r["dataset"], r["src"], r["tgt"], T))
+    return clouds, pairs
+
+
+class RealPairSource:
+    """Real scan pairs (train_real) in the scan convention: the source is aligned by the ground
+    truth, then turned by a random rotation (up to ``max_angle_deg`` per axis, about its centroid)
+    so that the network sees residual rotations in its trained range; indoor/outdoor alternate."""
+
+    def __init__(self, num_points: int = 768, voxel_fraction: float = 0.025, max_angle_deg: float = 45.0):
+        self.clouds, self.pairs = read_train_real_pairs()
+        self.lidar = [k for k, p in enumerate(self.pairs) if p[0] == "balm_realworld"]
+        self.other = [k for k, p in enumerate(self.pairs) if p[0] != "balm_realworld"]
+        self.num_points = num_points
+        self.voxel_fraction = voxel_fraction
+        self.max_angle_deg = max_angle_deg
+
+    def sample(self, rng: np.random.Generator) -> Pair:
+        group = self.lidar if (not self.other or rng.random() < 0.6) else self.other
+        ds, src, tgt, T = self.pairs[group[int(rng.integers(len(group)))]]
+        if rng.random() < 0.5:   # either direction
+            src, tgt, T = tgt, src, np.linalg.inv(T)
+        P0 = self.clouds[src] @ T[:3, :3].T + T[:3, 3]       # in the target frame
+        Q0 = self.clouds[tgt]
+        a = np.deg2rad(self.max_angle_deg)
+        R = rot_x(rng.uniform(-a, a)) @ rot_y(rng.uniform(-a, a)) @ rot_z(rng.uniform(-a, a))
+        c = P0.mean(0)
+        P1 = (P0 - c) @ R + c                                  # R^T (p - c) + c: Q ≈ R (p1 - c) + c
+        P, Q, (mp, mq, s) = scan_convention(P1, Q0, self.num_points, self.voxel_fraction, rng)
+        # Q0 ≈ R (P1 - c) + c; with P1 = P/s + mp and Q0 = Q/s + mq: Q ≈ R P + s (R (mp - c) + c - mq)
+        t = s * (R @ (mp - c) + c - mq)
+        return {"P": P, "Q": Q, "R": R, "t": t, "name": f"{ds}:{os.path.basename(src)}"}
+
+
+def threedmatch_val_pairs(num_points: int = 768, voxel_fraction: float = 0.025, seed: int = 0,
+                          benchmark: str = "3DMatch") -> List[Pair]:
+    """The redkitchen pairs of shared/data/3dmatch/pairs.tsv in the scan convention (validation only)."""
+    root = os.path.join(DATA_ROOT, "3dmatch")
+    frag = os.path.join(root, "fragments", "7-scenes-redkitchen")
+    out = []
+    for k, r in enumerate(_read_tsv(os.path.join(root, "pairs.tsv"))):
+        if r["benchmark"] != benchmark:
+            continue
+        T = np.array([float(x) for x in r["T_src_to_tgt_rowmajor_16"].split()]).reshape(4, 4)
+        P0 = read_ply_xyz(os.path.join(frag, r["src"] + ".ply"))
+        Q0 = read_ply_xyz(os.path.join(frag, r["tgt"] + ".ply"))
+        rng = np.random.default_rng([seed, k])
+        P, Q, (mp, mq, s) = scan_convention(P0, Q0, num_points, voxel_fraction, rng)
+        R, t0 = T[:3, :3], T[:3, 3]
+        out.append({"P": P, "Q": Q, "R": R, "t": s * (R @ mp + t0 - mq), "name": f"{r['src']}->{r['tgt']}"})
+    return out

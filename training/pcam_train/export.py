@@ -19,7 +19,7 @@ from typing import Dict, Optional
 
 import torch
 
-from .convert import load_checkpoint, save_weights, sha256_file
+from .convert import convention, load_checkpoint, save_weights, sha256_file
 
 
 def export(checkpoint: str, output: str, dtype: str = "f32", map_kind: Optional[str] = None,
@@ -27,6 +27,7 @@ def export(checkpoint: str, output: str, dtype: str = "f32", map_kind: Optional[
     sd = load_checkpoint(checkpoint)
     info = {"checkpoint": os.path.abspath(checkpoint), "sha256": sha256_file(checkpoint)}
     sparse = False
+    cfg = {}
     if not checkpoint.endswith(".safetensors"):
         obj = torch.load(checkpoint, map_location="cpu", weights_only=False)
         if isinstance(obj, dict) and "step" in obj:
@@ -44,7 +45,13 @@ def export(checkpoint: str, output: str, dtype: str = "f32", map_kind: Optional[
     if map_kind is None:
         map_kind = "sparse" if sparse else "soft"
     provenance = "pcam_train.train " + json.dumps(info, sort_keys=True)
-    return save_weights(sd, output, dtype=dtype, map_kind=map_kind, provenance=provenance, name=name)
+    # The trainer's scan convention: unit sphere, voxel a fraction of the robust radius, the last
+    # crop size, rotations up to max_angle_deg per axis.
+    crops = cfg.get("crop_schedule") or [[0, 768]]
+    conv = convention("scale-free", float(cfg.get("voxel_fraction", 0.025)), int(crops[-1][1]), True,
+                      map_kind, float(cfg.get("max_angle_deg", 45.0)))
+    return save_weights(sd, output, dtype=dtype, map_kind=map_kind, provenance=provenance, name=name,
+                        input_convention=conv)
 
 
 def main(argv=None):

@@ -52,12 +52,16 @@ DEFAULTS: Dict[str, object] = {
     "noise_prob": 0.5,
     "random_crop_prob": 0.5,
     "max_angle_deg": 45.0,
+    "real_prob": 0.0,              # share of pairs from shared/data/train_real (scan convention)
+    "voxel_fraction": 0.025,       # scan convention: voxel in units of the robust radius
+    "scan_bunny": True,            # the bunny range scans among the scan crops (they are also a test set)
     # bookkeeping
     "log_every": 10,
     "ckpt_every_s": 300,
     "val_every": 500,
     "val_procedural": 16,
     "val_bunny": 12,
+    "val_3dmatch": 0,              # redkitchen 3DMatch pairs in the scan convention
     "val_seed": 1234,
     "val_points": 768,
     "init": None,                  # optional state dict / checkpoint to start from
@@ -212,6 +216,7 @@ class Trainer:
         self.wall_used = 0.0
         self.synth = None
         self.scans = None
+        self.real = None
         self.val_sets = None
         self.losses_cfg = cfg["losses"]
 
@@ -225,7 +230,10 @@ class Trainer:
                 noise_prob=float(cfg["noise_prob"]), random_crop_prob=float(cfg["random_crop_prob"]),
                 max_angle_deg=float(cfg["max_angle_deg"]))
         if float(cfg["scan_prob"]) > 0 and (self.scans is None or self.scans.num_points != crop):
-            self.scans = D.ScanCropSource(num_points=crop)
+            self.scans = D.ScanCropSource(num_points=crop, use_bunny=bool(cfg["scan_bunny"]))
+        if float(cfg["real_prob"]) > 0 and (self.real is None or self.real.num_points != crop):
+            self.real = D.RealPairSource(num_points=crop, voxel_fraction=float(cfg["voxel_fraction"]),
+                                         max_angle_deg=float(cfg["max_angle_deg"]))
         return self.synth, self.scans
 
     def next_pair(self):
@@ -233,7 +241,10 @@ class Trainer:
         synth, scans = self._sources(crop)
         for _ in range(20):
             try:
-                if scans is not None and self.rng.random() < float(self.cfg["scan_prob"]):
+                u = self.rng.random()
+                if self.real is not None and u < float(self.cfg["real_prob"]):
+                    pair = self.real.sample(self.rng)
+                elif scans is not None and u < float(self.cfg["real_prob"]) + float(self.cfg["scan_prob"]):
                     pair = scans.sample(self.rng)
                 else:
                     pair = synth.sample(self.rng)
@@ -254,6 +265,10 @@ class Trainer:
         if int(cfg["val_bunny"]) > 0:
             bp = D.bunny_val_pairs(num_points=n, seed=int(cfg["val_seed"]))
             sets["val_bunny_pairs"] = [D.prepare(p) for p in bp[: int(cfg["val_bunny"])]]
+        if int(cfg["val_3dmatch"]) > 0:
+            tp = D.threedmatch_val_pairs(num_points=n, voxel_fraction=float(cfg["voxel_fraction"]),
+                                         seed=int(cfg["val_seed"]))
+            sets["val_3dmatch"] = [D.prepare(p) for p in tp[: int(cfg["val_3dmatch"])]]
         self.val_sets = sets
 
     # -- one step ----------------------------------------------------------------------------
@@ -327,7 +342,7 @@ class Trainer:
             rec[name] = r
             parts.append(f"{name}: RE med {r['RE_median']:.2f} mean {r['RE_mean']:.2f} "
                          f"TE med {r['TE_median']:.3f} R@1/.03 {r['recall_1deg_0.03']:.2f} "
-                         f"R@5/.1 {r['recall_5deg_0.1']:.2f}")
+                         f"R@5/.1 {r['recall_5deg_0.1']:.2f} R@15/.3 {r['recall_15deg_0.3']:.2f}")
         rec["val_time_s"] = time.time() - t0
         self.log(f"VAL step {self.step} ({rec['val_time_s']:.0f}s) " + " | ".join(parts), rec)
 

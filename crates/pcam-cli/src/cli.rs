@@ -105,9 +105,21 @@ pub struct PipelineArgs {
     /// Default: none.
     #[arg(long, value_name = "V")]
     pub voxel: Option<Maybe<f64>>,
-    /// Seeded random sample size after voxelisation; 0 keeps all points. Default: 4096.
+    /// Seeded random sample size after voxelisation; 0 keeps all points. Default: the model's
+    /// convention, else 4096.
     #[arg(long, value_name = "N")]
     pub num_points: Option<usize>,
+    /// Units of the sizes given to the network. scale-free: normalised by the clouds' robust
+    /// radius (--voxel is then a fraction of it); metric: the input's own units, as given.
+    /// Default: the model's convention, else metric.
+    #[arg(long, value_enum, value_name = "UNITS")]
+    pub units: Option<UnitsArg>,
+    /// Rotation hypotheses, one network pass each, the best kept by a score that needs no ground
+    /// truth. none: the source as given (the exact PCAM path); yaw: 8 turns about z (gravity-aligned
+    /// data such as LiDAR); full: the 24 rotations of the cube; auto: full when the model was
+    /// trained on a limited rotation range, else none. Default: auto.
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub rotation_search: Option<RotationSearchArg>,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
     #[arg(long, overrides_with = "no_center")]
     pub center: bool,
@@ -116,15 +128,17 @@ pub struct PipelineArgs {
     pub no_center: bool,
     /// Refinement after the network pose. icp / icp-plane: point-to-point / point-to-plane ICP
     /// between the voxelised full clouds; opt: DGR's robust pose optimisation on the weighted
-    /// matches (skipped when the safeguard fires). Default: none.
+    /// matches (skipped when the safeguard fires). Default: icp-plane with a model that carries
+    /// an input convention, else none.
     #[arg(long, value_enum, value_name = "METHOD")]
     pub refine: Option<RefineArg>,
-    /// Maximum ICP correspondence distance. Default: 2·voxel with --voxel, else 2 % of the
-    /// target's bounding-box diagonal.
+    /// Maximum ICP correspondence distance. Default: from the sampling density (2 × the voxel in
+    /// input units), else 2 % of the target's bounding-box diagonal.
     #[arg(long, value_name = "D")]
     pub icp_distance: Option<f64>,
-    /// Distance for the reported fitness / inlier RMSE (Open3D definitions). Default: the ICP
-    /// distance, else 2·voxel, else 1 % of the target's bounding-box diagonal.
+    /// Distance for the reported fitness / inlier RMSE (Open3D definitions). Default: 1.5 × the
+    /// sampling spacing with a convention or a rotation search; else the ICP distance, else
+    /// 2·voxel, else 1 % of the target's bounding-box diagonal.
     #[arg(long, value_name = "D")]
     pub fitness_distance: Option<f64>,
     /// Fall back to RANSAC on the matched pairs when the confidence mass (Σ of the thresholded
@@ -155,6 +169,41 @@ pub struct PipelineArgs {
     /// libonnxruntime.so on the loader path.
     #[arg(long, value_name = "PATH")]
     pub onnx_library: Option<PathBuf>,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum UnitsArg {
+    ScaleFree,
+    Metric,
+}
+
+impl UnitsArg {
+    pub fn units(self) -> pcam_core::Units {
+        match self {
+            UnitsArg::ScaleFree => pcam_core::Units::ScaleFree,
+            UnitsArg::Metric => pcam_core::Units::Metric,
+        }
+    }
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum RotationSearchArg {
+    None,
+    Yaw,
+    Full,
+    Auto,
+}
+
+impl RotationSearchArg {
+    pub fn mode(self) -> pcam_core::RotationSearch {
+        use pcam_core::RotationSearch as R;
+        match self {
+            RotationSearchArg::None => R::None,
+            RotationSearchArg::Yaw => R::Yaw,
+            RotationSearchArg::Full => R::Full,
+            RotationSearchArg::Auto => R::Auto,
+        }
+    }
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]

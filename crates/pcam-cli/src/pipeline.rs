@@ -11,7 +11,7 @@ use pcam_core::{PcamError, PipelineSettings, Preset};
 use serde::Serialize;
 use serde::ser::SerializeMap;
 
-use crate::cli::{MapArg, PipelineArgs, RefineArg};
+use crate::cli::{MapArg, Maybe, PipelineArgs, RefineArg};
 use crate::model::LoadedModel;
 
 /// The ICP-distance rule recorded when the user gave the distance.
@@ -26,6 +26,7 @@ pub const CONVENTION: &str =
 pub struct Settings {
     pub preset: Option<Preset>,
     pub pipeline: PipelineSettings,
+    pub explicit_none: ExplicitNone,
 }
 
 impl std::ops::Deref for Settings {
@@ -37,36 +38,37 @@ impl std::ops::Deref for Settings {
 
 impl Settings {
     pub fn from_args(a: &PipelineArgs) -> Result<Self> {
-        let p = a.config.map(Preset::values).unwrap_or_default();
         let pipeline = PipelineSettings {
-            map: a
-                .map
-                .map(|m| match m {
-                    MapArg::Soft => MatchMap::Soft,
-                    MapArg::Sparse => MatchMap::Sparse,
-                })
-                .or(p.map),
-            threshold: a.threshold.map(|m| m.0).unwrap_or(p.threshold),
+            preset: a.config,
+            map: a.map.map(|m| match m {
+                MapArg::Soft => MatchMap::Soft,
+                MapArg::Sparse => MatchMap::Sparse,
+            }),
+            // "none" given explicitly is a value of its own: it overrides the preset.
+            threshold: a.threshold.map(|m| m.0).unwrap_or(None),
             top_n: a.top.map(|m| m.0).unwrap_or(None),
-            voxel: a.voxel.map(|m| m.0).unwrap_or(p.voxel),
-            num_points: a.num_points.or(p.num_points).unwrap_or(4096),
+            voxel: a.voxel.map(|m| m.0).unwrap_or(None),
+            num_points: a.num_points,
             center: if a.center {
-                true
+                Some(true)
             } else if a.no_center {
-                false
+                Some(false)
             } else {
-                p.center
+                None
             },
-            refine: a
-                .refine
-                .map(RefineArg::method)
-                .or(p.refine)
-                .unwrap_or_default(),
-            icp_distance: a.icp_distance.or(p.icp_distance),
+            refine: a.refine.map(RefineArg::method),
+            icp_distance: a.icp_distance,
             fitness_distance: a.fitness_distance,
-            safeguard: a.safeguard.map(|m| m.0).unwrap_or(p.safeguard),
+            safeguard: a.safeguard.map(|m| m.0).unwrap_or(None),
             seed: a.seed,
             max_points: a.max_points,
+            rotation_search: a.rotation_search.map(|m| m.mode()),
+            units: a.units.map(|u| u.units()),
+        };
+        let explicit_none = ExplicitNone {
+            threshold: matches!(a.threshold, Some(Maybe(None))),
+            voxel: matches!(a.voxel, Some(Maybe(None))),
+            safeguard: matches!(a.safeguard, Some(Maybe(None))),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {
@@ -84,14 +86,46 @@ impl Settings {
             // Harmless, but probably a mistake: say so without failing.
             crate::warn(&format!(
                 "--icp-distance has no effect with --refine {}",
-                pipeline.refine.name()
+                pipeline.refine.map(|r| r.name()).unwrap_or("none")
             ));
         }
         Ok(Settings {
             preset: a.config,
             pipeline,
+            explicit_none,
         })
     }
+
+    /// The one resolution step (core), with "none" given on the command line honoured.
+    pub fn resolve(
+        &self,
+        convention: Option<&pcam_core::InputConvention>,
+        source: &[Point3],
+        target: &[Point3],
+    ) -> pcam_core::Resolved {
+        let mut r = self
+            .pipeline
+            .resolve(convention, source, target, ICP_DISTANCE_RULE);
+        let o = &mut r.options;
+        if self.explicit_none.threshold {
+            o.threshold = None;
+        }
+        if self.explicit_none.voxel {
+            o.voxel = None;
+        }
+        if self.explicit_none.safeguard {
+            o.safeguard = None;
+        }
+        r
+    }
+}
+
+/// Options given as "none" on the command line (they clear a preset's value).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ExplicitNone {
+    pub threshold: bool,
+    pub voxel: bool,
+    pub safeguard: bool,
 }
 
 /// Reads a cloud, with a clearer message for an empty file; a file that declares more than
@@ -143,8 +177,13 @@ pub fn run_pair(
     let target_points = read_cloud(input.target, settings.max_points)?;
     timings.push(("read_target".into(), clock.elapsed().as_secs_f64()));
 
-    let opts = settings.register_options(&target_points);
-    let registration = match model.model.register(&source_points, &target_points, &opts) {
+    let convention = model
+        .model
+        .convention()
+        .map_err(|e| anyhow::Error::new(e).context("the model file"))?;
+    let resolved = settings.resolve(convention.as_ref(), &source_points, &target_points);
+    let opts = &resolved.options;
+    let registration = match model.model.register(&source_points, &target_points, opts) {
         Ok(r) => r,
         Err(pcam_core::PcamError::NoConfidentMatches { threshold, top_n }) => {
             let mut why = Vec::new();
@@ -168,13 +207,26 @@ pub fn run_pair(
     for (stage, t) in &registration.timings {
         timings.push(((*stage).to_string(), *t));
     }
-    let icp = settings.icp_for(&target_points, ICP_DISTANCE_RULE);
+    // Said after a successful registration only: a failure prints its one error line.
+    for w in &resolved.warnings {
+        if !(w.contains("no input convention") && input.name.is_some()) {
+            crate::warn(w);
+        }
+    }
+    if let Some(rel) = &registration.reliability
+        && !rel.reliable
+    {
+        crate::warn(&format!(
+            "the registration looks unreliable: {}",
+            rel.reasons.join("; ")
+        ));
+    }
     let record = Record::new(
         model,
         settings,
+        &resolved,
         input,
         &registration,
-        icp,
         threads,
         timings,
         started,
@@ -230,7 +282,7 @@ pub struct RefinementRecord {
     pub method: &'static str,
     pub icp_distance: Option<f64>,
     /// How the ICP distance was chosen.
-    pub icp_distance_rule: Option<&'static str>,
+    pub icp_distance_rule: Option<String>,
     /// opt is skipped when the safeguard fires.
     pub applied: bool,
 }
@@ -284,6 +336,14 @@ pub struct Record {
     pub model: ModelRecord,
     pub seed: u64,
     pub options: OptionsRecord,
+    /// Whether the pose can be trusted; `null`: not assessed (the exact PCAM path).
+    pub reliable: Option<bool>,
+    /// Why not, when `reliable` is false.
+    pub reliability_reasons: Vec<String>,
+    /// Every setting applied, with its value and origin (explicit, preset, model, data, default).
+    pub applied: Vec<pcam_core::Applied>,
+    /// The rotation search and the convention's scale (`null` on the exact PCAM path).
+    pub search: Option<pcam_core::SearchReport>,
     /// Seconds per stage; `total` is the wall time up to writing this record.
     pub timings_s: Timings,
 }
@@ -293,9 +353,9 @@ impl Record {
     fn new(
         model: &LoadedModel,
         s: &Settings,
+        resolved: &pcam_core::Resolved,
         input: &PairInput<'_>,
         r: &Registration,
-        icp: Option<(f64, &'static str)>,
         threads: usize,
         timings: Vec<(String, f64)>,
         _started: Instant,
@@ -338,20 +398,20 @@ impl Record {
                 mass: r.confidence_mass,
                 num_above_threshold: r.num_confident,
                 num_matches: n,
-                threshold: s.threshold,
-                top_n: s.top_n,
+                threshold: resolved.options.threshold,
+                top_n: resolved.options.top_n,
                 mean_raw: if n > 0 { sum / n as f64 } else { 0.0 },
                 min_raw: lo,
                 max_raw: hi,
             },
             map: r.map.to_string(),
             refinement: RefinementRecord {
-                method: s.refine.name(),
-                icp_distance: icp.map(|x| x.0),
-                icp_distance_rule: icp.map(|x| x.1),
-                applied: s.refinement_applied(r.safeguard_fired),
+                method: resolved.refine.name(),
+                icp_distance: resolved.icp.as_ref().map(|x| x.0),
+                icp_distance_rule: resolved.icp.as_ref().map(|x| x.1.clone()),
+                applied: resolved.refinement_applied(r.safeguard_fired),
             },
-            safeguard: s.safeguard,
+            safeguard: resolved.options.safeguard,
             safeguard_fired: r.safeguard_fired,
             planar_warning: r.planar_warning,
             model: ModelRecord {
@@ -362,12 +422,20 @@ impl Record {
             seed: s.seed,
             options: OptionsRecord {
                 config: s.preset.map(Preset::name),
-                voxel: s.voxel,
-                num_points: s.num_points,
-                center: s.center,
+                voxel: resolved.options.voxel,
+                num_points: resolved.options.num_points,
+                center: resolved.options.center,
                 max_points: s.max_points,
                 threads,
             },
+            reliable: r.reliability.as_ref().map(|x| x.reliable),
+            reliability_reasons: r
+                .reliability
+                .as_ref()
+                .map(|x| x.reasons.clone())
+                .unwrap_or_default(),
+            applied: resolved.applied.clone(),
+            search: r.search.clone(),
             timings_s: Timings(timings),
         }
     }
@@ -509,13 +577,16 @@ mod tests {
             "--threshold",
             "none",
         ]);
+        let pts = [[0.0; 3], [3.0, 4.0, 0.0]];
+        let resolve = |s: &Settings| s.resolve(None, &pts, &pts).options;
         let s = Settings::from_args(&t.p).unwrap();
-        assert_eq!(s.map, Some(MatchMap::Sparse));
-        assert_eq!(s.voxel, Some(0.05));
-        assert_eq!(s.threshold, None);
-        assert_eq!(s.safeguard, Some(930.0));
-        assert_eq!(s.refine, pcam_core::RefineMethod::Opt);
-        assert!(s.center);
+        let o = resolve(&s);
+        assert_eq!(o.map, Some(MatchMap::Sparse));
+        assert_eq!(o.voxel, Some(0.05));
+        assert_eq!(o.threshold, None);
+        assert_eq!(o.safeguard, Some(930.0));
+        assert_eq!(o.refinement, pcam_core::Refinement::Opt);
+        assert!(o.center);
         let t = T::parse_from([
             "t",
             "--config",
@@ -525,20 +596,23 @@ mod tests {
             "0",
         ]);
         let s = Settings::from_args(&t.p).unwrap();
-        assert_eq!(s.num_points, 0);
-        assert_eq!(s.icp_distance, Some(0.6));
-        assert_eq!(s.refine, pcam_core::RefineMethod::Icp);
-        assert!(!s.center);
+        let r = s.resolve(None, &pts, &pts);
+        assert_eq!(r.options.num_points, 0);
+        assert_eq!(r.icp.as_ref().map(|x| x.0), Some(0.6));
+        assert_eq!(r.refine, pcam_core::RefineMethod::Icp);
+        assert!(!r.options.center);
         let t = T::parse_from(["t"]);
         let s = Settings::from_args(&t.p).unwrap();
-        assert_eq!(s.num_points, 4096);
-        assert_eq!(s.voxel, None);
-        assert_eq!(s.map, None);
-        let (d, rule) = s.icp_distance_for(&[[0.0; 3], [3.0, 4.0, 0.0]], ICP_DISTANCE_RULE);
+        let o = resolve(&s);
+        assert_eq!(o.num_points, 4096);
+        assert_eq!(o.voxel, None);
+        assert_eq!(o.map, None);
+        let t = T::parse_from(["t", "--refine", "icp"]);
+        let (d, rule) = Settings::from_args(&t.p).unwrap().resolve(None, &pts, &pts).icp.unwrap();
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
-        let t = T::parse_from(["t", "--voxel", "0.1"]);
+        let t = T::parse_from(["t", "--voxel", "0.1", "--refine", "icp"]);
         let s = Settings::from_args(&t.p).unwrap();
-        assert_eq!(s.icp_distance_for(&[], ICP_DISTANCE_RULE).0, 0.2);
+        assert_eq!(s.resolve(None, &pts, &pts).icp.unwrap().0, 0.2);
         let t = T::parse_from(["t", "--top", "0"]);
         assert!(Settings::from_args(&t.p).is_err());
     }

@@ -23,10 +23,14 @@ mod gemm;
 pub mod knn;
 pub mod network;
 pub mod options;
+pub mod convention;
+pub mod search;
 pub mod register;
 mod simd;
 pub mod weights;
-pub use options::{PipelineSettings, Preset, PresetValues, RefineMethod};
+pub use options::{Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved};
+pub use convention::{InputConvention, Units};
+pub use search::{Reliability, RotationSearch, SearchReport};
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
 #[cfg(feature = "onnx")]
 pub mod onnx;

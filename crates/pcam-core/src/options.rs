@@ -6,6 +6,8 @@ use std::str::FromStr;
 
 use crate::Point3;
 use crate::attention::MatchMap;
+use crate::convention::{self, InputConvention, Units};
+use crate::search::{ICP_SPACINGS, RotationSearch};
 use crate::error::{PcamError, Result};
 use crate::refine::IcpMethod;
 use crate::register::{Refinement, RegisterOptions, default_icp_distance};
@@ -216,50 +218,132 @@ impl FromStr for Preset {
     }
 }
 
-/// The options of one registration as a user gives them (before the ICP distance is resolved).
-/// Option names in errors are these field names.
+/// Where a resolved setting came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Origin {
+    /// Given by the user (flag, keyword).
+    Explicit,
+    /// From the `--config` preset.
+    Preset,
+    /// From the model file's input convention.
+    Model,
+    /// Derived from the data (sampling density, extent).
+    Data,
+    /// The engine's default.
+    Default,
+}
+
+/// One resolved setting, for the record: its name, value and origin.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Applied {
+    pub name: &'static str,
+    pub value: serde_json::Value,
+    pub origin: Origin,
+}
+
+/// The options of one registration as a user gives them: `None` means "not given" (the preset,
+/// then the model's convention, then the default decides). Option names in errors are these
+/// field names.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PipelineSettings {
+    /// A released configuration whose values fill what is not given.
+    pub preset: Option<Preset>,
     /// Soft or sparse map; `None`: the model's own.
     pub map: Option<MatchMap>,
     pub threshold: Option<f64>,
     pub top_n: Option<usize>,
+    /// Voxel size: input units, or a fraction of the robust radius with `units = scale-free`.
     pub voxel: Option<f64>,
     /// Random sample size after voxelisation; 0 keeps every point.
-    pub num_points: usize,
-    pub center: bool,
-    pub refine: RefineMethod,
-    /// ICP's maximum correspondence distance; `None`: [`default_icp_distance`].
+    pub num_points: Option<usize>,
+    pub center: Option<bool>,
+    pub refine: Option<RefineMethod>,
+    /// ICP's maximum correspondence distance; `None`: from the data.
     pub icp_distance: Option<f64>,
     pub fitness_distance: Option<f64>,
     pub safeguard: Option<f64>,
     pub seed: u64,
     /// Memory guard: the largest cloud accepted.
     pub max_points: usize,
+    /// `None`: `auto` (from the model's trained rotation range).
+    pub rotation_search: Option<RotationSearch>,
+    /// `None`: the model's convention (input units without one).
+    pub units: Option<Units>,
 }
+
+/// The default sample size when neither a preset nor the model says.
+pub const DEFAULT_NUM_POINTS: usize = 4096;
 
 impl Default for PipelineSettings {
     fn default() -> Self {
-        let d = RegisterOptions::default();
         PipelineSettings {
-            map: d.map,
-            threshold: d.threshold,
-            top_n: d.top_n,
-            voxel: d.voxel,
-            num_points: d.num_points,
-            center: d.center,
-            refine: RefineMethod::None,
+            preset: None,
+            map: None,
+            threshold: None,
+            top_n: None,
+            voxel: None,
+            num_points: None,
+            center: None,
+            refine: None,
             icp_distance: None,
-            fitness_distance: d.fitness_distance,
-            safeguard: d.safeguard,
-            seed: d.seed,
-            max_points: d.max_input_points,
+            fitness_distance: None,
+            safeguard: None,
+            seed: 0,
+            max_points: RegisterOptions::default().max_input_points,
+            rotation_search: None,
+            units: None,
         }
+    }
+}
+
+/// The settings resolved against a model and a pair of clouds: what the engine runs, and what
+/// the record says about it.
+#[derive(Clone, Debug)]
+pub struct Resolved {
+    pub options: RegisterOptions,
+    pub refine: RefineMethod,
+    /// The ICP distance and the rule that gave it, when ICP runs.
+    pub icp: Option<(f64, String)>,
+    /// Every value applied, with its origin.
+    pub applied: Vec<Applied>,
+    /// Things the user should know (a model without a convention, an unused option).
+    pub warnings: Vec<String>,
+}
+
+impl Resolved {
+    /// Whether the refinement changed the pose (`opt` is skipped when the safeguard fired).
+    pub fn refinement_applied(&self, safeguard_fired: bool) -> bool {
+        !(self.refine == RefineMethod::None
+            || (self.refine == RefineMethod::Opt && safeguard_fired))
+    }
+
+    /// The value applied for `name`, if any.
+    pub fn get(&self, name: &str) -> Option<&Applied> {
+        self.applied.iter().find(|a| a.name == name)
     }
 }
 
 fn invalid(name: &'static str, reason: String) -> PcamError {
     PcamError::InvalidOption { name, reason }
+}
+
+/// Explicit value, else the preset's, else the model's, else the default; with its origin.
+fn pick<T: Clone>(
+    explicit: Option<T>,
+    preset: Option<T>,
+    model: Option<T>,
+    default: T,
+) -> (T, Origin) {
+    if let Some(v) = explicit {
+        (v, Origin::Explicit)
+    } else if let Some(v) = preset {
+        (v, Origin::Preset)
+    } else if let Some(v) = model {
+        (v, Origin::Model)
+    } else {
+        (default, Origin::Default)
+    }
 }
 
 impl PipelineSettings {
@@ -295,66 +379,176 @@ impl PipelineSettings {
         Ok(())
     }
 
-    /// An ICP distance given without ICP refinement: harmless, but probably a mistake.
+    /// An ICP distance given with a refinement other than ICP: harmless, but probably a mistake.
     pub fn unused_icp_distance(&self) -> bool {
-        self.icp_distance.is_some() && !self.refine.runs_icp()
+        self.icp_distance.is_some() && self.refine.is_some_and(|r| !r.runs_icp())
     }
 
-    /// The ICP distance and the rule that gave it; `explicit` names the rule when the user set
-    /// it (the front end's spelling of the option, e.g. `--icp-distance`).
-    pub fn icp_distance_for(
+    /// The one resolution step: explicit values over the preset over the model's input
+    /// convention (`convention`, from the model file) over the defaults, and the distances that
+    /// depend on the data. `explicit_icp_rule` is the front end's spelling of the ICP-distance
+    /// option, recorded as the rule when the user gave it.
+    pub fn resolve(
         &self,
+        convention: Option<&InputConvention>,
+        source: &[Point3],
         target: &[Point3],
-        explicit: &'static str,
-    ) -> (f64, &'static str) {
-        match self.icp_distance {
-            Some(d) => (d, explicit),
-            None => default_icp_distance(self.voxel, target),
+        explicit_icp_rule: &str,
+    ) -> Resolved {
+        let p = self.preset.map(Preset::values).unwrap_or_default();
+        let mut applied = Vec::new();
+        let mut warnings = Vec::new();
+        let mut note = |name: &'static str, value: serde_json::Value, origin: Origin| {
+            applied.push(Applied {
+                name,
+                value,
+                origin,
+            })
+        };
+        // A preset is a metric configuration: the model's convention steps aside for it.
+        let conv = if self.preset.is_some() {
+            None
+        } else {
+            convention
+        };
+        if convention.is_none() && self.preset.is_none() {
+            warnings.push(
+                "the model file carries no input convention (pcam_convention): the clouds go to the network as given, in their own units"
+                    .into(),
+            );
         }
-    }
-
-    /// [`Self::icp_distance_for`] when ICP runs, else `None`.
-    pub fn icp_for(
-        &self,
-        target: &[Point3],
-        explicit: &'static str,
-    ) -> Option<(f64, &'static str)> {
-        self.refine
-            .runs_icp()
-            .then(|| self.icp_distance_for(target, explicit))
-    }
-
-    /// Whether the refinement changed the pose (`opt` is skipped when the safeguard fired).
-    pub fn refinement_applied(&self, safeguard_fired: bool) -> bool {
-        !(self.refine == RefineMethod::None
-            || (self.refine == RefineMethod::Opt && safeguard_fired))
-    }
-
-    pub fn register_options(&self, target: &[Point3]) -> RegisterOptions {
-        let refinement = match self.refine {
+        let (units, o) = pick(
+            self.units,
+            self.preset.map(|_| Units::Metric),
+            conv.map(|c| c.units),
+            Units::Metric,
+        );
+        note("units", units.name().into(), o);
+        // The convention's sizes only mean something in its own units.
+        let conv_sizes = conv.filter(|c| c.units == units);
+        let (voxel, o) = pick(
+            self.voxel.map(Some),
+            p.voxel.map(Some),
+            conv_sizes.map(|c| c.voxel),
+            None,
+        );
+        note("voxel", serde_json::json!(voxel), o);
+        let (num_points, o) = pick(
+            self.num_points,
+            p.num_points,
+            conv_sizes.map(|c| c.num_points),
+            DEFAULT_NUM_POINTS,
+        );
+        note("num_points", num_points.into(), o);
+        let (center, o) = pick(
+            self.center,
+            p.center.then_some(true),
+            conv.map(|c| c.center || c.units == Units::ScaleFree),
+            false,
+        );
+        note("center", center.into(), o);
+        let (map, o) = pick(self.map.map(Some), p.map.map(Some), conv.map(|c| Some(c.match_map())), None);
+        note("map", serde_json::json!(map.map(|m| m.to_string())), o);
+        let (threshold, o) = pick(self.threshold.map(Some), p.threshold.map(Some), conv.map(|c| c.threshold), None);
+        note("threshold", serde_json::json!(threshold), o);
+        let (top_n, o) = pick(self.top_n.map(Some), None, conv.map(|c| c.top_n), None);
+        note("top_n", serde_json::json!(top_n), o);
+        let (search, o) = pick(
+            self.rotation_search,
+            self.preset.map(|_| RotationSearch::None),
+            conv.map(|c| RotationSearch::Auto.resolve(Some(c.max_rotation_deg))),
+            RotationSearch::None,
+        );
+        let search = search.resolve(conv.map(|c| c.max_rotation_deg));
+        note("rotation_search", search.name().into(), o);
+        // With a convention the default pipeline ends with point-to-plane ICP.
+        let (refine, o) = pick(
+            self.refine,
+            p.refine,
+            conv.map(|_| RefineMethod::IcpPlane),
+            RefineMethod::None,
+        );
+        note("refine", refine.name().into(), o);
+        let icp = refine.runs_icp().then(|| match (self.icp_distance, p.icp_distance) {
+            (Some(d), _) => (d, explicit_icp_rule.to_string(), Origin::Explicit),
+            (None, Some(d)) => (d, "preset".to_string(), Origin::Preset),
+            (None, None) => {
+                let (d, rule) = data_icp_distance(units, voxel, source, target);
+                (d, rule, Origin::Data)
+            }
+        });
+        if let Some((d, rule, o)) = &icp {
+            note("icp_distance", (*d).into(), *o);
+            let _ = rule;
+        }
+        if self.unused_icp_distance() {
+            warnings.push(format!(
+                "the ICP distance has no effect with refine {}",
+                refine.name()
+            ));
+        }
+        let (safeguard, o) = pick(self.safeguard.map(Some), p.safeguard.map(Some), None, None);
+        note("safeguard", serde_json::json!(safeguard), o);
+        if let Some(d) = self.fitness_distance {
+            note("fitness_distance", d.into(), Origin::Explicit);
+        }
+        let refinement = match refine {
             RefineMethod::None => Refinement::None,
             RefineMethod::Opt => Refinement::Opt,
             RefineMethod::Icp | RefineMethod::IcpPlane => Refinement::Icp {
-                method: if self.refine == RefineMethod::Icp {
+                method: if refine == RefineMethod::Icp {
                     IcpMethod::PointToPoint
                 } else {
                     IcpMethod::PointToPlane
                 },
-                max_distance: self.icp_distance_for(target, "icp_distance").0,
+                max_distance: icp.as_ref().map(|x| x.0).unwrap_or(1.0),
             },
         };
-        RegisterOptions {
-            map: self.map,
-            threshold: self.threshold,
-            top_n: self.top_n,
-            voxel: self.voxel,
-            num_points: self.num_points,
-            center: self.center,
+        let options = RegisterOptions {
+            map,
+            threshold,
+            top_n,
+            voxel,
+            num_points,
+            center,
             seed: self.seed,
             refinement,
-            safeguard: self.safeguard,
+            safeguard,
             fitness_distance: self.fitness_distance,
             max_input_points: self.max_points,
+            units,
+            rotation_search: search,
+        };
+        Resolved {
+            options,
+            refine,
+            icp: icp.map(|(d, rule, _)| (d, rule)),
+            applied,
+            warnings,
+        }
+    }
+}
+
+/// The ICP distance derived from the data, and its rule: scale-free, `ICP_SPACINGS ×` the voxel
+/// in input units (the voxel fraction times the robust radius); otherwise 2·voxel, else 2 % of
+/// the target's bounding-box diagonal (the exact path's rule).
+pub fn data_icp_distance(
+    units: Units,
+    voxel: Option<f64>,
+    source: &[Point3],
+    target: &[Point3],
+) -> (f64, String) {
+    match (units, voxel) {
+        (Units::ScaleFree, Some(v)) => {
+            let r = convention::shared_radius(source, target);
+            (
+                ICP_SPACINGS * v * r,
+                format!("{ICP_SPACINGS}·voxel (voxel {v} × robust radius {r:.4})"),
+            )
+        }
+        _ => {
+            let (d, rule) = default_icp_distance(voxel, target);
+            (d, rule.to_string())
         }
     }
 }
@@ -404,34 +598,100 @@ mod tests {
         assert_eq!(Preset::ModelnetSoft.values().num_points, Some(0));
     }
 
+    const TARGET: [Point3; 2] = [[0.0; 3], [3.0, 4.0, 0.0]];
+
+    fn resolve(s: &PipelineSettings, conv: Option<&InputConvention>) -> Resolved {
+        s.resolve(conv, &TARGET, &TARGET, "--icp-distance")
+    }
+
+    fn scan_convention() -> InputConvention {
+        InputConvention {
+            format_version: convention::FORMAT_VERSION,
+            units: Units::ScaleFree,
+            voxel: Some(0.025),
+            num_points: 768,
+            center: true,
+            map: "soft".into(),
+            threshold: None,
+            top_n: None,
+            max_rotation_deg: 45.0,
+        }
+    }
+
     #[test]
-    fn defaults_are_register_options_defaults() {
+    fn without_a_convention_the_defaults_are_the_exact_path() {
         let s = PipelineSettings::default();
         s.validate().unwrap();
-        let o = s.register_options(&[[0.0; 3], [1.0, 0.0, 0.0]]);
+        let r = resolve(&s, None);
+        let o = &r.options;
         let d = RegisterOptions::default();
         assert_eq!(
             (o.num_points, o.max_input_points),
             (d.num_points, d.max_input_points)
         );
         assert_eq!(o.refinement, Refinement::None);
+        assert_eq!((o.units, o.rotation_search), (Units::Metric, RotationSearch::None));
         assert_eq!(
             (o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed),
             (None, None, None, None, false, 0)
         );
+        assert!(r.warnings[0].contains("no input convention"), "{:?}", r.warnings);
+        assert_eq!(r.get("num_points").unwrap().origin, Origin::Default);
+    }
+
+    #[test]
+    fn the_model_convention_fills_what_is_not_given() {
+        let conv = scan_convention();
+        let r = resolve(&PipelineSettings::default(), Some(&conv));
+        let o = &r.options;
+        assert!(r.warnings.is_empty());
+        assert_eq!((o.units, o.voxel, o.num_points, o.center), (Units::ScaleFree, Some(0.025), 768, true));
+        assert_eq!(o.rotation_search, RotationSearch::Full);
+        assert_eq!(r.refine, RefineMethod::IcpPlane);
+        assert_eq!(r.get("voxel").unwrap().origin, Origin::Model);
+        // the ICP distance from the data: 2 × 0.025 × robust radius (2.5 for TARGET)
+        let (d, rule) = r.icp.clone().unwrap();
+        assert!((d - 2.0 * 0.025 * 2.5).abs() < 1e-12, "{d} {rule}");
+        assert_eq!(r.get("icp_distance").unwrap().origin, Origin::Data);
+        // explicit values win and say so
+        let s = PipelineSettings {
+            num_points: Some(4096),
+            rotation_search: Some(RotationSearch::None),
+            refine: Some(RefineMethod::None),
+            ..Default::default()
+        };
+        let r = resolve(&s, Some(&conv));
+        assert_eq!((r.options.num_points, r.options.rotation_search), (4096, RotationSearch::None));
+        assert_eq!(r.options.refinement, Refinement::None);
+        assert_eq!(r.get("num_points").unwrap().origin, Origin::Explicit);
+        // a preset is metric and replaces the convention
+        let s = PipelineSettings {
+            preset: Some(Preset::ThreeDMatchSoft),
+            ..Default::default()
+        };
+        let r = resolve(&s, Some(&conv));
+        assert_eq!((r.options.units, r.options.voxel, r.options.num_points), (Units::Metric, Some(0.05), 4096));
+        assert_eq!(r.options.rotation_search, RotationSearch::None);
+        assert_eq!(r.get("voxel").unwrap().origin, Origin::Preset);
+        // metric units forced on a scale-free model: its fractional voxel is not used
+        let s = PipelineSettings {
+            units: Some(Units::Metric),
+            ..Default::default()
+        };
+        assert_eq!(resolve(&s, Some(&conv)).options.voxel, None);
     }
 
     #[test]
     fn icp_distance_rule() {
-        let target = [[0.0; 3], [3.0, 4.0, 0.0]];
         let s = PipelineSettings {
-            refine: RefineMethod::IcpPlane,
+            refine: Some(RefineMethod::IcpPlane),
             ..Default::default()
         };
-        let (d, rule) = s.icp_distance_for(&target, "--icp-distance");
+        let r = resolve(&s, None);
+        let (d, rule) = r.icp.clone().unwrap();
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'), "{d} {rule}");
         assert!(matches!(
-            s.register_options(&target).refinement,
+            r.options.refinement,
             Refinement::Icp {
                 method: IcpMethod::PointToPlane,
                 ..
@@ -439,25 +699,23 @@ mod tests {
         ));
         let s = PipelineSettings {
             voxel: Some(0.1),
-            refine: RefineMethod::Icp,
+            refine: Some(RefineMethod::Icp),
             ..Default::default()
         };
-        assert_eq!(s.icp_for(&target, "x"), Some((0.2, "2·voxel")));
+        assert_eq!(resolve(&s, None).icp, Some((0.2, "2·voxel".to_string())));
         let s = PipelineSettings {
             icp_distance: Some(0.6),
+            refine: Some(RefineMethod::None),
             ..Default::default()
         };
         assert!(s.unused_icp_distance());
-        assert_eq!(s.icp_for(&target, "x"), None);
+        assert_eq!(resolve(&s, None).icp, None);
         let s = PipelineSettings {
             icp_distance: Some(0.6),
-            refine: RefineMethod::Icp,
+            refine: Some(RefineMethod::Icp),
             ..Default::default()
         };
-        assert_eq!(
-            s.icp_for(&target, "--icp-distance"),
-            Some((0.6, "--icp-distance"))
-        );
+        assert_eq!(resolve(&s, None).icp, Some((0.6, "--icp-distance".to_string())));
     }
 
     #[test]
@@ -533,9 +791,10 @@ mod tests {
             Err(PcamError::InvalidOption { name: "refine", .. })
         ));
         let s = PipelineSettings {
-            refine: RefineMethod::Opt,
+            refine: Some(RefineMethod::Opt),
             ..Default::default()
         };
-        assert!(s.refinement_applied(false) && !s.refinement_applied(true));
+        let r = resolve(&s, None);
+        assert!(r.refinement_applied(false) && !r.refinement_applied(true));
     }
 }

@@ -98,19 +98,37 @@ pub fn icp(
         IcpMethod::PointToPlane => Some(estimate_normals(target, ICP_NORMAL_NEIGHBORS)),
         IcpMethod::PointToPoint => None,
     };
+    icp_with_index(source, target, &index, normals.as_deref(), init, opts)
+}
+
+/// [`icp`] against a prebuilt target index (and target normals for point-to-plane; without
+/// them the update is point-to-point), so that many starts share one tree.
+pub(crate) fn icp_with_index(
+    source: &[Point3],
+    target: &[Point3],
+    index: &PointIndex,
+    normals: Option<&[[f64; 3]]>,
+    init: &Isometry3<f64>,
+    opts: &IcpOptions,
+) -> Result<IcpResult> {
+    check_max_distance(opts.max_distance)?;
+    if source.is_empty() {
+        return Err(PcamError::EmptyCloud { which: "source" });
+    }
+    let normals = if opts.method == IcpMethod::PointToPlane { normals } else { None };
     let mut transformation = *init;
     let mut moved = transform_points(&transformation, source);
-    let (mut corr, mut quality) = correspondences(&moved, &index, opts.max_distance);
+    let (mut corr, mut quality) = correspondences(&moved, index, opts.max_distance);
     let mut iterations = 0;
     for _ in 0..opts.max_iterations {
-        let update = match &normals {
+        let update = match normals {
             None => point_to_point_update(&moved, target, &corr),
             Some(n) => point_to_plane_update(&moved, target, n, &corr),
         };
         transformation = update * transformation;
         moved = transform_points(&transformation, source);
         let previous = quality;
-        (corr, quality) = correspondences(&moved, &index, opts.max_distance);
+        (corr, quality) = correspondences(&moved, index, opts.max_distance);
         iterations += 1;
         if (previous.fitness - quality.fitness).abs() < opts.relative_fitness
             && (previous.inlier_rmse - quality.inlier_rmse).abs() < opts.relative_rmse

@@ -12,6 +12,8 @@ use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
 use crate::sampling;
 use crate::weights::Weights;
 use crate::Point3;
+use crate::convention::{InputConvention, Units};
+use crate::search::{Reliability, RotationSearch, SearchReport};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
 use std::time::Instant;
@@ -54,6 +56,11 @@ pub struct RegisterOptions {
     pub fitness_distance: Option<f64>,
     /// Refuse clouds larger than this before voxelisation (memory guard).
     pub max_input_points: usize,
+    /// `Metric`: sizes in the input's units (the exact PCAM path). `ScaleFree`: the model's
+    /// scale-free convention ([`crate::convention`]), `voxel` a fraction of the robust radius.
+    pub units: Units,
+    /// Rotation hypotheses; `Auto` resolves against the model's trained range.
+    pub rotation_search: RotationSearch,
 }
 
 impl RegisterOptions {
@@ -77,6 +84,8 @@ impl Default for RegisterOptions {
             safeguard: None,
             fitness_distance: None,
             max_input_points: 50_000_000,
+            units: Units::Metric,
+            rotation_search: RotationSearch::None,
         }
     }
 }
@@ -140,8 +149,12 @@ pub struct Registration {
     pub timings: Vec<(&'static str, f64)>,
     /// The native matcher stage in detail, seconds: `encoder N` (FKAConv blocks of both clouds)
     /// and `attention N` (cross-attention and feature exchange) for each of the six encoders.
-    /// Empty with the ONNX backend.
+    /// Empty with the ONNX backend and the rotation search.
     pub matcher_timings: Vec<(&'static str, f64)>,
+    /// The rotation search and convention applied (`None` on the exact PCAM path).
+    pub search: Option<SearchReport>,
+    /// Whether the pose can be trusted (`None`: not assessed, the exact PCAM path).
+    pub reliability: Option<Reliability>,
 }
 
 impl Registration {
@@ -228,6 +241,14 @@ impl Model {
         Ok(Self::from_weights(&Weights::from_bytes(bytes, source_name)?))
     }
 
+    /// The input convention of the model file (`pcam_convention`), if it carries one.
+    pub fn convention(&self) -> Result<Option<InputConvention>> {
+        self.metadata
+            .get(crate::convention::METADATA_KEY)
+            .map(|text| InputConvention::from_json(text))
+            .transpose()
+    }
+
     pub fn network(&self) -> &Network {
         &self.network
     }
@@ -283,6 +304,17 @@ impl Model {
         }
     }
 
+    /// The network on prepared float32 clouds with their tables (one rotation hypothesis).
+    pub(crate) fn run_network_plain(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        tables: (&NeighborTable, &NeighborTable),
+        map: MatchMap,
+    ) -> Result<NetworkOutput> {
+        self.run_network(source, target, (tables.0.clone(), tables.1.clone()), map, &mut |_| {}, &mut Vec::new())
+    }
+
     /// The network on prepared clouds (float32, at least 32 points each): kNN tables, matcher,
     /// map and confidences.
     pub fn infer(&self, source: &[[f32; 3]], target: &[[f32; 3]], map: MatchMap) -> Result<NetworkOutput> {
@@ -298,6 +330,11 @@ impl Model {
         validate_options(opts)?;
         check_input(source, "source", opts.max_input_points)?;
         check_input(target, "target", opts.max_input_points)?;
+        let max_rotation = self.convention()?.map(|c| c.max_rotation_deg);
+        let search = opts.rotation_search.resolve(max_rotation);
+        if search != RotationSearch::None || opts.units == Units::ScaleFree {
+            return self.register_search(source, target, opts, search);
+        }
         let mut timings = Vec::new();
         let mut matcher_timings = Vec::new();
         let mut clock = Instant::now();
@@ -488,6 +525,8 @@ impl Model {
             fitness_distance,
             timings,
             matcher_timings,
+            search: None,
+            reliability: None,
         })
     }
 }

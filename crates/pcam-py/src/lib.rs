@@ -38,7 +38,7 @@ fn settings_from(py: Python<'_>, raw: &RawOptions<'_>) -> PyResult<Settings> {
     if s.unused_icp_distance() {
         let msg = CString::new(format!(
             "icp_distance has no effect with refine={:?}",
-            s.refine.name()
+            s.refine.map(|r| r.name()).unwrap_or("none")
         ))
         .expect("no NUL in the message");
         PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
@@ -73,11 +73,17 @@ pub(crate) fn register_with(
 /// Options (keyword-only), as in the Rust command ``pcam register``:
 ///
 /// * ``voxel``: voxel size, one point kept per occupied voxel before sampling (default: none).
-/// * ``num_points``: seeded random sample size after voxelisation; 0 keeps every point (4096).
+/// * ``num_points``: seeded random sample size after voxelisation; 0 keeps every point
+///   (default: the model's input convention, else 4096).
+/// * ``units``: 'scale-free' (sizes in units of the clouds' robust radius; ``voxel`` is then a
+///   fraction of it) or 'metric' (the input's units); default: the model's convention.
+/// * ``rotation_search``: 'none', 'yaw', 'full' or 'auto' (default): one network pass per
+///   rotation hypothesis, the best kept by a score that needs no ground truth.
 /// * ``map``: 'soft' or 'sparse' (default: the model's own, soft otherwise).
 /// * ``threshold``: confidence threshold φ (strict >); ``top_n``: keep the N most confident.
-/// * ``refine``: None, 'icp', 'icp-plane' (ICP between the voxelised full clouds) or 'opt'
-///   (DGR's robust optimisation, skipped when the safeguard fires).
+/// * ``refine``: 'none', 'icp', 'icp-plane' (ICP between the voxelised full clouds) or 'opt'
+///   (DGR's robust optimisation, skipped when the safeguard fires); default: 'icp-plane' with a
+///   model that carries an input convention, else 'none'.
 /// * ``icp_distance``: maximum ICP correspondence distance (default: 2·voxel, else 2 % of the
 ///   target's bounding-box diagonal).
 /// * ``fitness_distance``: distance of the reported fitness / inlier RMSE (default: the ICP
@@ -92,16 +98,16 @@ pub(crate) fn register_with(
 /// :class:`PcamError` subclasses; TypeError for a wrong dtype or argument type, ValueError for a
 /// wrong shape.
 #[pyfunction]
-#[pyo3(signature = (source, target, *, voxel=None, num_points=4096, map=None, threshold=None,
+#[pyo3(signature = (source, target, *, voxel=None, num_points=None, map=None, threshold=None,
                     top_n=None, refine=None, icp_distance=None, fitness_distance=None,
-                    safeguard=None, center=false, seed=0, max_points=50_000_000, model=None))]
+                    safeguard=None, center=None, rotation_search=None, units=None, seed=0, max_points=50_000_000, model=None))]
 #[allow(clippy::too_many_arguments)]
 fn register(
     py: Python<'_>,
     source: &Bound<'_, PyAny>,
     target: &Bound<'_, PyAny>,
     voxel: Option<f64>,
-    num_points: i64,
+    num_points: Option<i64>,
     map: Option<String>,
     threshold: Option<f64>,
     top_n: Option<i64>,
@@ -109,7 +115,9 @@ fn register(
     icp_distance: Option<f64>,
     fitness_distance: Option<f64>,
     safeguard: Option<f64>,
-    center: bool,
+    center: Option<bool>,
+    rotation_search: Option<String>,
+    units: Option<String>,
     seed: i128,
     max_points: i64,
     model: Option<&Bound<'_, PyAny>>,
@@ -125,6 +133,8 @@ fn register(
         fitness_distance,
         safeguard,
         center,
+        rotation_search: rotation_search.as_deref(),
+        units: units.as_deref(),
         seed,
         max_points,
     };
@@ -229,9 +239,9 @@ fn tag_pair(py: Python<'_>, err: &PyErr, index: usize, note: bool) {
 /// pairs not yet started are skipped, the ones in flight finish, then KeyboardInterrupt is raised.
 /// The GIL is released meanwhile.
 #[pyfunction]
-#[pyo3(signature = (pairs, *, threads=None, return_exceptions=false, voxel=None, num_points=4096,
+#[pyo3(signature = (pairs, *, threads=None, return_exceptions=false, voxel=None, num_points=None,
                     map=None, threshold=None, top_n=None, refine=None, icp_distance=None,
-                    fitness_distance=None, safeguard=None, center=false, seed=0,
+                    fitness_distance=None, safeguard=None, center=None, rotation_search=None, units=None, seed=0,
                     max_points=50_000_000, model=None))]
 #[allow(clippy::too_many_arguments)]
 fn register_many<'py>(
@@ -240,7 +250,7 @@ fn register_many<'py>(
     threads: Option<i64>,
     return_exceptions: bool,
     voxel: Option<f64>,
-    num_points: i64,
+    num_points: Option<i64>,
     map: Option<String>,
     threshold: Option<f64>,
     top_n: Option<i64>,
@@ -248,7 +258,9 @@ fn register_many<'py>(
     icp_distance: Option<f64>,
     fitness_distance: Option<f64>,
     safeguard: Option<f64>,
-    center: bool,
+    center: Option<bool>,
+    rotation_search: Option<String>,
+    units: Option<String>,
     seed: i128,
     max_points: i64,
     model: Option<&Bound<'py, PyAny>>,
@@ -264,6 +276,8 @@ fn register_many<'py>(
         fitness_distance,
         safeguard,
         center,
+        rotation_search: rotation_search.as_deref(),
+        units: units.as_deref(),
         seed,
         max_points,
     };

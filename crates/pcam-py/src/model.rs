@@ -237,9 +237,9 @@ impl PyModel {
     }
 
     /// Register ``source`` onto ``target`` with this model; see :func:`pcam.register`.
-    #[pyo3(signature = (source, target, *, voxel=None, num_points=4096, map=None, threshold=None,
+    #[pyo3(signature = (source, target, *, voxel=None, num_points=None, map=None, threshold=None,
                         top_n=None, refine=None, icp_distance=None, fitness_distance=None,
-                        safeguard=None, center=false, seed=0, max_points=50_000_000))]
+                        safeguard=None, center=None, rotation_search=None, units=None, seed=0, max_points=50_000_000))]
     #[allow(clippy::too_many_arguments)]
     fn register(
         &self,
@@ -247,7 +247,7 @@ impl PyModel {
         source: &Bound<'_, PyAny>,
         target: &Bound<'_, PyAny>,
         voxel: Option<f64>,
-        num_points: i64,
+        num_points: Option<i64>,
         map: Option<String>,
         threshold: Option<f64>,
         top_n: Option<i64>,
@@ -255,7 +255,9 @@ impl PyModel {
         icp_distance: Option<f64>,
         fitness_distance: Option<f64>,
         safeguard: Option<f64>,
-        center: bool,
+        center: Option<bool>,
+        rotation_search: Option<String>,
+        units: Option<String>,
         seed: i128,
         max_points: i64,
     ) -> PyResult<crate::registration::PyRegistration> {
@@ -270,6 +272,8 @@ impl PyModel {
             fitness_distance,
             safeguard,
             center,
+            rotation_search: rotation_search.as_deref(),
+            units: units.as_deref(),
             seed,
             max_points,
         };

@@ -24,7 +24,7 @@ pub struct RecordContext {
     pub source: Option<String>,
     pub target: Option<String>,
     pub settings: Settings,
-    pub icp: Option<(f64, &'static str)>,
+    pub resolved: pcam_core::Resolved,
     pub threads: usize,
     pub timings: Vec<(String, f64)>,
     pub model_name: String,
@@ -68,19 +68,19 @@ pub fn run_pair(
     let mut timings = Vec::new();
     let src = read(source, settings.max_points, "read_source", &mut timings)?;
     let tgt = read(target, settings.max_points, "read_target", &mut timings)?;
-    let opts = settings.register_options(&tgt);
-    let registration = model.model.register(&src, &tgt, &opts)?;
+    let convention = model.model.convention()?;
+    let resolved = settings.resolve(convention.as_ref(), &src, &tgt, ICP_DISTANCE_RULE);
+    let registration = model.model.register(&src, &tgt, &resolved.options)?;
     for (stage, t) in &registration.timings {
         timings.push(((*stage).to_string(), *t));
     }
     timings.push(("total".to_string(), started.elapsed().as_secs_f64()));
-    let icp = settings.icp_for(&tgt, ICP_DISTANCE_RULE);
     Ok(Outcome {
         context: RecordContext {
             source: source.describe(),
             target: target.describe(),
             settings: settings.clone(),
-            icp,
+            resolved,
             threads,
             timings,
             model_name: model.model.name.clone(),
@@ -138,7 +138,7 @@ impl PyRegistration {
     }
 
     fn refinement_applied(&self) -> bool {
-        self.ctx.settings.refinement_applied(self.r.safeguard_fired)
+        self.ctx.resolved.refinement_applied(self.r.safeguard_fired)
     }
 }
 
@@ -265,7 +265,24 @@ impl PyRegistration {
     /// The refinement requested: 'none', 'icp', 'icp-plane' or 'opt'.
     #[getter]
     fn refinement(&self) -> &'static str {
-        self.ctx.settings.refine.name()
+        self.ctx.resolved.refine.name()
+    }
+
+    /// Whether the pose can be trusted (None: not assessed, the exact PCAM path). The verdict
+    /// is False on a low fitness at the data's own scale or when rotation hypotheses disagree.
+    #[getter]
+    fn reliable(&self) -> Option<bool> {
+        self.r.reliability.as_ref().map(|x| x.reliable)
+    }
+
+    /// Why the pose looks unreliable (empty when it does not).
+    #[getter]
+    fn reliability_reasons(&self) -> Vec<String> {
+        self.r
+            .reliability
+            .as_ref()
+            .map(|x| x.reasons.clone())
+            .unwrap_or_default()
     }
 
     /// The weighted points are (nearly) planar: the rotation is less well determined.
@@ -350,8 +367,9 @@ impl PyRegistration {
         conf.set_item("mass", r.confidence_mass)?;
         conf.set_item("num_above_threshold", r.num_confident)?;
         conf.set_item("num_matches", n)?;
-        conf.set_item("threshold", s.threshold)?;
-        conf.set_item("top_n", s.top_n)?;
+        let o = &self.ctx.resolved.options;
+        conf.set_item("threshold", o.threshold)?;
+        conf.set_item("top_n", o.top_n)?;
         conf.set_item("mean_raw", if n > 0 { sum / n as f64 } else { 0.0 })?;
         conf.set_item("min_raw", lo)?;
         conf.set_item("max_raw", hi)?;
@@ -359,12 +377,13 @@ impl PyRegistration {
         d.set_item("map", r.map.to_string())?;
 
         let refinement = PyDict::new(py);
-        refinement.set_item("method", s.refine.name())?;
-        refinement.set_item("icp_distance", self.ctx.icp.map(|x| x.0))?;
-        refinement.set_item("icp_distance_rule", self.ctx.icp.map(|x| x.1))?;
+        refinement.set_item("method", self.ctx.resolved.refine.name())?;
+        let icp = self.ctx.resolved.icp.as_ref();
+        refinement.set_item("icp_distance", icp.map(|x| x.0))?;
+        refinement.set_item("icp_distance_rule", icp.map(|x| x.1.clone()))?;
         refinement.set_item("applied", self.refinement_applied())?;
         d.set_item("refinement", refinement)?;
-        d.set_item("safeguard", s.safeguard)?;
+        d.set_item("safeguard", o.safeguard)?;
         d.set_item("safeguard_fired", r.safeguard_fired)?;
         d.set_item("planar_warning", r.planar_warning)?;
 
@@ -377,12 +396,28 @@ impl PyRegistration {
 
         let options = PyDict::new(py);
         options.set_item("config", py.None())?;
-        options.set_item("voxel", s.voxel)?;
-        options.set_item("num_points", s.num_points)?;
-        options.set_item("center", s.center)?;
+        options.set_item("voxel", o.voxel)?;
+        options.set_item("num_points", o.num_points)?;
+        options.set_item("center", o.center)?;
         options.set_item("max_points", s.max_points)?;
         options.set_item("threads", self.ctx.threads)?;
         d.set_item("options", options)?;
+        let rel = r.reliability.as_ref();
+        d.set_item("reliable", rel.map(|x| x.reliable))?;
+        d.set_item(
+            "reliability_reasons",
+            rel.map(|x| x.reasons.clone()).unwrap_or_default(),
+        )?;
+        let json = py.import("json")?;
+        let loads = |v: String| json.call_method1("loads", (v,));
+        d.set_item(
+            "applied",
+            loads(serde_json::to_string(&self.ctx.resolved.applied).expect("serialises"))?,
+        )?;
+        d.set_item(
+            "search",
+            loads(serde_json::to_string(&r.search).expect("serialises"))?,
+        )?;
         d.set_item("timings_s", self.timings(py)?)?;
         Ok(d)
     }

@@ -12,7 +12,7 @@ pub const ICP_DISTANCE_RULE: &str = "icp_distance";
 /// The options as given to Python, before validation.
 pub struct RawOptions<'a> {
     pub voxel: Option<f64>,
-    pub num_points: i64,
+    pub num_points: Option<i64>,
     pub map: Option<&'a str>,
     pub threshold: Option<f64>,
     pub top_n: Option<i64>,
@@ -20,7 +20,9 @@ pub struct RawOptions<'a> {
     pub icp_distance: Option<f64>,
     pub fitness_distance: Option<f64>,
     pub safeguard: Option<f64>,
-    pub center: bool,
+    pub center: Option<bool>,
+    pub rotation_search: Option<&'a str>,
+    pub units: Option<&'a str>,
     pub seed: i128,
     pub max_points: i64,
 }
@@ -43,16 +45,33 @@ pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
                 .map_err(|e| invalid("map", e))?,
         ),
     };
-    let refine = match r.refine {
-        None => RefineMethod::None,
-        Some(m) => m.parse::<RefineMethod>()?,
+    let refine = r.refine.map(str::parse::<RefineMethod>).transpose()?;
+    let num_points = r
+        .num_points
+        .map(|n| {
+            usize::try_from(n).map_err(|_| {
+                invalid(
+                    "num_points",
+                    format!("must be >= 0 (0 keeps every point), got {n}"),
+                )
+            })
+        })
+        .transpose()?;
+    let rotation_search = r
+        .rotation_search
+        .map(str::parse::<pcam_core::RotationSearch>)
+        .transpose()?;
+    let units = match r.units.map(|u| u.trim().to_ascii_lowercase()) {
+        None => None,
+        Some(u) if u == "scale-free" || u == "scale_free" => Some(pcam_core::Units::ScaleFree),
+        Some(u) if u == "metric" => Some(pcam_core::Units::Metric),
+        Some(u) => {
+            return Err(invalid(
+                "units",
+                format!("unknown units '{u}' (expected 'scale-free' or 'metric')"),
+            ));
+        }
     };
-    let num_points = usize::try_from(r.num_points).map_err(|_| {
-        invalid(
-            "num_points",
-            format!("must be >= 0 (0 keeps every point), got {}", r.num_points),
-        )
-    })?;
     let top_n = match r.top_n {
         None => None,
         Some(n) if n < 1 => return Err(invalid("top_n", format!("must be at least 1, got {n}"))),
@@ -67,6 +86,9 @@ pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
     let seed = u64::try_from(r.seed)
         .map_err(|_| invalid("seed", format!("must be in [0, 2**64), got {}", r.seed)))?;
     let s = PipelineSettings {
+        preset: None,
+        rotation_search,
+        units,
         map,
         threshold: r.threshold,
         top_n,
@@ -93,7 +115,7 @@ mod tests {
     fn raw() -> RawOptions<'static> {
         RawOptions {
             voxel: None,
-            num_points: 4096,
+            num_points: None,
             map: None,
             threshold: None,
             top_n: None,
@@ -101,7 +123,9 @@ mod tests {
             icp_distance: None,
             fitness_distance: None,
             safeguard: None,
-            center: false,
+            center: None,
+            rotation_search: None,
+            units: None,
             seed: 0,
             max_points: 50_000_000,
         }
@@ -117,7 +141,8 @@ mod tests {
     #[test]
     fn defaults_match_register_options_defaults() {
         let s = settings_from_raw(&raw()).unwrap();
-        let o = s.register_options(&[[0.0; 3], [1.0, 0.0, 0.0]]);
+        let t = [[0.0; 3], [1.0, 0.0, 0.0]];
+        let o = s.resolve(None, &t, &t, ICP_DISTANCE_RULE).options;
         let d = RegisterOptions::default();
         assert_eq!(o.num_points, d.num_points);
         assert_eq!(o.max_input_points, d.max_input_points);
@@ -131,37 +156,63 @@ mod tests {
     #[test]
     fn icp_distance_rule_is_the_commands() {
         let target = [[0.0; 3], [3.0, 4.0, 0.0]];
-        let r = RawOptions {
+        let resolve = |r: &RawOptions<'_>| {
+            settings_from_raw(r)
+                .unwrap()
+                .resolve(None, &target, &target, ICP_DISTANCE_RULE)
+        };
+        let r = resolve(&RawOptions {
             refine: Some("icp-plane"),
             ..raw()
-        };
-        let s = settings_from_raw(&r).unwrap();
-        let (d, rule) = s.icp_distance_for(&target, ICP_DISTANCE_RULE);
+        });
+        let (d, rule) = r.icp.clone().unwrap();
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
         assert!(matches!(
-            s.register_options(&target).refinement,
+            r.options.refinement,
             Refinement::Icp {
                 method: IcpMethod::PointToPlane,
                 ..
             }
         ));
-        let s = settings_from_raw(&RawOptions {
+        let r = resolve(&RawOptions {
             voxel: Some(0.1),
             refine: Some("icp"),
             ..raw()
-        })
-        .unwrap();
-        assert_eq!(
-            s.icp_for(&target, ICP_DISTANCE_RULE),
-            Some((0.2, "2·voxel"))
-        );
-        let s = settings_from_raw(&RawOptions {
+        });
+        assert_eq!(r.icp, Some((0.2, "2·voxel".to_string())));
+        let raw_unused = RawOptions {
             icp_distance: Some(0.6),
+            refine: Some("none"),
+            ..raw()
+        };
+        assert!(settings_from_raw(&raw_unused).unwrap().unused_icp_distance());
+        assert_eq!(resolve(&raw_unused).icp, None);
+    }
+
+    #[test]
+    fn new_settings_parse() {
+        let s = settings_from_raw(&RawOptions {
+            rotation_search: Some("yaw"),
+            units: Some("scale-free"),
             ..raw()
         })
         .unwrap();
-        assert!(s.unused_icp_distance());
-        assert_eq!(s.icp_for(&target, ICP_DISTANCE_RULE), None);
+        assert_eq!(s.rotation_search, Some(pcam_core::RotationSearch::Yaw));
+        assert_eq!(s.units, Some(pcam_core::Units::ScaleFree));
+        assert_eq!(
+            option_name(&RawOptions {
+                rotation_search: Some("spin"),
+                ..raw()
+            }),
+            "rotation_search"
+        );
+        assert_eq!(
+            option_name(&RawOptions {
+                units: Some("feet"),
+                ..raw()
+            }),
+            "units"
+        );
     }
 
     #[test]
@@ -196,7 +247,7 @@ mod tests {
         );
         assert_eq!(
             option_name(&RawOptions {
-                num_points: -3,
+                num_points: Some(-3),
                 ..raw()
             }),
             "num_points"

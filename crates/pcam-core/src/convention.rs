@@ -1,0 +1,207 @@
+//! The input convention a model was trained in, carried in its safetensors metadata
+//! (`pcam_convention`, JSON), and the scale-free normalisation that applies it.
+//!
+//! A model trained on clouds normalised by their extent (`units: "scale-free"`) sees any input
+//! the same way whatever its units: one robust radius `r` for both clouds (the larger of the two
+//! 95th-percentile distances to the cloud's centroid), points beyond `2r` from their centroid
+//! dropped, a voxel of `r · voxel`, a seeded sample of `num_points`, each sample centred on its
+//! mean and both scaled by one factor so that the larger fits the unit sphere. `training/pcam_train/
+//! data.py::scan_convention` makes the training pairs the same way.
+
+use serde::{Deserialize, Serialize};
+
+use crate::Point3;
+use crate::attention::MatchMap;
+use crate::error::{PcamError, Result};
+use crate::sampling;
+
+/// Metadata key of the convention.
+pub const METADATA_KEY: &str = "pcam_convention";
+/// The format version this engine writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// Quantile of the point-to-centroid distances that defines a cloud's robust radius.
+pub const RADIUS_QUANTILE: f64 = 0.95;
+/// Points farther than this many robust radii from their cloud's centroid are left out.
+pub const CLIP_FACTOR: f64 = 2.0;
+
+/// Units of the convention's sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Units {
+    /// Sizes are fractions of the robust radius; the input's units do not matter.
+    ScaleFree,
+    /// Sizes are in the input's units (metres for the released 3DMatch and KITTI models).
+    Metric,
+}
+
+impl Units {
+    pub fn name(self) -> &'static str {
+        match self {
+            Units::ScaleFree => "scale-free",
+            Units::Metric => "metric",
+        }
+    }
+}
+
+/// How a model expects its input (written by `pcam_train.export` / `pcam_train.convert`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputConvention {
+    pub format_version: u32,
+    pub units: Units,
+    /// Voxel size in `units` (a fraction of the robust radius when scale-free); `None`: none.
+    pub voxel: Option<f64>,
+    /// Points sampled per cloud after voxelisation; 0 keeps every point.
+    pub num_points: usize,
+    /// Each cloud centred on its own mean (always so when scale-free).
+    pub center: bool,
+    /// `"soft"` or `"sparse"`.
+    pub map: String,
+    /// Confidence threshold φ of the model's best configuration, if any.
+    pub threshold: Option<f64>,
+    pub top_n: Option<usize>,
+    /// The largest rotation per axis (degrees) of the training pairs; 180: any rotation.
+    pub max_rotation_deg: f64,
+}
+
+impl InputConvention {
+    /// Parses and checks the metadata value.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let c: InputConvention = serde_json::from_str(text).map_err(|e| PcamError::InvalidOption {
+            name: "pcam_convention",
+            reason: format!("the model's input convention is malformed: {e}"),
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("the convention serialises")
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |reason: String| {
+            Err(PcamError::InvalidOption {
+                name: "pcam_convention",
+                reason,
+            })
+        };
+        if self.format_version != FORMAT_VERSION {
+            return bad(format!(
+                "format version {} is not supported (this engine reads {FORMAT_VERSION})",
+                self.format_version
+            ));
+        }
+        if let Some(v) = self.voxel
+            && !(v > 0.0 && v.is_finite())
+        {
+            return bad(format!("voxel must be positive, got {v}"));
+        }
+        if self.map.parse::<MatchMap>().is_err() {
+            return bad(format!("unknown map '{}'", self.map));
+        }
+        if !(self.max_rotation_deg > 0.0 && self.max_rotation_deg <= 180.0) {
+            return bad(format!(
+                "max_rotation_deg must lie in (0, 180], got {}",
+                self.max_rotation_deg
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn match_map(&self) -> MatchMap {
+        self.map.parse().unwrap_or_default()
+    }
+}
+
+/// The `q`-quantile of the distances of `points` to their centroid (linear interpolation between
+/// order statistics, as numpy's default).
+pub fn radius_quantile(points: &[Point3], q: f64) -> f64 {
+    if points.is_empty() {
+        return 0.0;
+    }
+    let c = sampling::centroid(points);
+    let mut d: Vec<f64> = points
+        .iter()
+        .map(|p| ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt())
+        .collect();
+    let pos = q.clamp(0.0, 1.0) * (d.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let (_, &mut a, upper) = d.select_nth_unstable_by(lo, f64::total_cmp);
+    let frac = pos - lo as f64;
+    if frac == 0.0 || upper.is_empty() {
+        return a;
+    }
+    let b = upper.iter().copied().fold(f64::INFINITY, f64::min);
+    a + frac * (b - a)
+}
+
+/// The robust radius shared by both clouds.
+pub fn shared_radius(source: &[Point3], target: &[Point3]) -> f64 {
+    radius_quantile(source, RADIUS_QUANTILE).max(radius_quantile(target, RADIUS_QUANTILE))
+}
+
+/// The points within `CLIP_FACTOR · radius` of the cloud's centroid.
+pub fn clip_outliers(points: &[Point3], radius: f64) -> Vec<Point3> {
+    let c = sampling::centroid(points);
+    let r2 = (CLIP_FACTOR * radius).powi(2);
+    points
+        .iter()
+        .filter(|p| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2) <= r2)
+        .copied()
+        .collect()
+}
+
+/// The released configurations and the bundled model, as conventions.
+pub fn released(dataset: &str, map: MatchMap) -> Option<InputConvention> {
+    let base = |units, voxel, num_points, center, max_rotation_deg| InputConvention {
+        format_version: FORMAT_VERSION,
+        units,
+        voxel,
+        num_points,
+        center,
+        map: map.to_string(),
+        threshold: None,
+        top_n: None,
+        max_rotation_deg,
+    };
+    match dataset {
+        // 3DMatch: 5 cm voxel, 4096 points, centring; trained on any rotation (spec §11.1).
+        "3dmatch" => Some(base(Units::Metric, Some(0.05), 4096, true, 180.0)),
+        // KITTI: 0.3 m voxel, 2048 points; small relative rotations between sweeps.
+        "kitti" => Some(base(Units::Metric, Some(0.3), 2048, false, 10.0)),
+        // ModelNet: unit sphere, all points, rotations up to 45° per axis.
+        "modelnet" => Some(base(Units::ScaleFree, None, 0, false, 45.0)),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_round_trip_and_errors() {
+        let c = released("3dmatch", MatchMap::Soft).unwrap();
+        assert_eq!(InputConvention::from_json(&c.to_json()).unwrap(), c);
+        let bad = c.to_json().replace("\"format_version\":1", "\"format_version\":9");
+        let e = InputConvention::from_json(&bad).unwrap_err().to_string();
+        assert!(e.contains("format version 9"), "{e}");
+        let e = InputConvention::from_json("{\"units\":\"parsecs\"}")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("malformed"), "{e}");
+    }
+
+    #[test]
+    fn quantile_matches_numpy_linear_interpolation() {
+        // distances 0..=10 along x about centroid 5: |x - 5| = 5,4,3,2,1,0,1,2,3,4,5
+        let pts: Vec<Point3> = (0..=10).map(|i| [i as f64, 0.0, 0.0]).collect();
+        // numpy.quantile([0,1,1,2,2,3,3,4,4,5,5], 0.95) = 5.0; at 0.5 = 3.0; at 0.25 = 1.5
+        assert!((radius_quantile(&pts, 0.95) - 5.0).abs() < 1e-12);
+        assert!((radius_quantile(&pts, 0.5) - 3.0).abs() < 1e-12);
+        assert!((radius_quantile(&pts, 0.25) - 1.5).abs() < 1e-12);
+        let clipped = clip_outliers(&pts, 1.0);
+        assert_eq!(clipped.len(), 5); // |x - 5| <= 2
+    }
+}

@@ -1,0 +1,617 @@
+//! The real-scan pipeline: the model's input convention, a search over rotation hypotheses
+//! (one network pass each, the kNN tables shared), RANSAC on each pass's confident matches, a
+//! ground-truth-free score for every candidate pose, ICP at a distance derived from the sampling
+//! density, and a reliability verdict.
+
+use std::str::FromStr;
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::Point3;
+use crate::convention::{self, Units};
+use crate::error::{PcamError, Result};
+use crate::knn::{NUM_NEIGHBORS, neighbor_table};
+use crate::metrics::quality_with_index;
+use crate::network::NetworkOutput;
+use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
+use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
+use crate::register::{Model, PointCounts, Refinement, RegisterOptions, Registration};
+use crate::sampling::{self, PointIndex};
+
+/// Which rotations of the source are tried.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RotationSearch {
+    /// One pass, the source as given (the exact PCAM path).
+    None,
+    /// Turns about the z axis (gravity-aligned data such as LiDAR): [`YAW_HYPOTHESES`].
+    Yaw,
+    /// The 24 rotations of the cube, covering SO(3).
+    Full,
+    /// `full` when the model was trained on a limited rotation range, else `none`.
+    #[default]
+    Auto,
+}
+
+/// Number of yaw hypotheses (45° apart).
+pub const YAW_HYPOTHESES: usize = 8;
+
+impl RotationSearch {
+    pub fn name(self) -> &'static str {
+        match self {
+            RotationSearch::None => "none",
+            RotationSearch::Yaw => "yaw",
+            RotationSearch::Full => "full",
+            RotationSearch::Auto => "auto",
+        }
+    }
+
+    /// `auto` resolved against the model's trained range (degrees per axis).
+    pub fn resolve(self, max_rotation_deg: Option<f64>) -> RotationSearch {
+        match self {
+            RotationSearch::Auto => match max_rotation_deg {
+                Some(a) if a < 180.0 => RotationSearch::Full,
+                _ => RotationSearch::None,
+            },
+            other => other,
+        }
+    }
+
+    /// The hypotheses, identity first.
+    pub fn rotations(self) -> Vec<Rotation3<f64>> {
+        match self {
+            RotationSearch::None | RotationSearch::Auto => vec![Rotation3::identity()],
+            RotationSearch::Yaw => (0..YAW_HYPOTHESES)
+                .map(|k| {
+                    let a = k as f64 * std::f64::consts::TAU / YAW_HYPOTHESES as f64;
+                    Rotation3::from_axis_angle(&Vector3::z_axis(), a)
+                })
+                .collect(),
+            RotationSearch::Full => cube_rotations(),
+        }
+    }
+}
+
+impl FromStr for RotationSearch {
+    type Err = PcamError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "none" => Ok(RotationSearch::None),
+            "yaw" => Ok(RotationSearch::Yaw),
+            "full" => Ok(RotationSearch::Full),
+            "auto" => Ok(RotationSearch::Auto),
+            other => Err(PcamError::InvalidOption {
+                name: "rotation_search",
+                reason: format!(
+                    "unknown mode '{other}' (expected 'none', 'yaw', 'full' or 'auto')"
+                ),
+            }),
+        }
+    }
+}
+
+/// The 24 proper rotations that map the coordinate axes onto themselves (signed permutation
+/// matrices of determinant +1), identity first. Every rotation lies within 62.8° of one of them.
+pub fn cube_rotations() -> Vec<Rotation3<f64>> {
+    let perms = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    let mut out = Vec::with_capacity(24);
+    for p in perms {
+        for signs in 0..8u32 {
+            let mut m = nalgebra::Matrix3::<f64>::zeros();
+            for (row, &col) in p.iter().enumerate() {
+                m[(row, col)] = if signs & (1 << row) != 0 { -1.0 } else { 1.0 };
+            }
+            if m.determinant() > 0.0 {
+                out.push(Rotation3::from_matrix_unchecked(m));
+            }
+        }
+    }
+    out
+}
+
+/// How one candidate pose scored.
+#[derive(Clone, Debug, Serialize)]
+pub struct HypothesisScore {
+    /// Index of the rotation hypothesis.
+    pub hypothesis: usize,
+    /// `network` (weighted Procrustes) or `ransac` (RANSAC on the confident matches).
+    pub estimator: &'static str,
+    /// Share of the scoring points within the score distance after a short ICP.
+    pub score: f64,
+    pub rmse: f64,
+    /// Σ of the thresholded confidences of that pass.
+    pub confidence_mass: f64,
+}
+
+/// What the search did (recorded in the JSON record).
+#[derive(Clone, Debug, Serialize)]
+pub struct SearchReport {
+    pub mode: RotationSearch,
+    pub hypotheses: usize,
+    /// The winning candidate, an index into `candidates`.
+    pub best: usize,
+    pub candidates: Vec<HypothesisScore>,
+    /// The robust radius of the inputs (scale-free convention), input units.
+    pub radius: Option<f64>,
+    /// Network coordinates = (input − mean) · scale.
+    pub scale: f64,
+    /// The voxel in input units (`None`: no voxelisation).
+    pub voxel: Option<f64>,
+    /// Sampling density of the (voxelised) target, input units: the voxel, else the median
+    /// nearest-neighbour spacing. Score, ICP and fitness distances are multiples of it.
+    pub spacing: f64,
+    pub score_distance: f64,
+}
+
+/// Whether the result can be trusted, and why not.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Reliability {
+    pub reliable: bool,
+    pub reasons: Vec<String>,
+}
+
+/// Fitness (at the data-derived distance) below which a pose is flagged.
+pub const MIN_RELIABLE_FITNESS: f64 = 0.25;
+/// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
+pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.9;
+/// Two candidates are "different poses" beyond this rotation (degrees) ...
+const DISTINCT_ROTATION_DEG: f64 = 10.0;
+/// ... or this translation, in multiples of the spacing.
+const DISTINCT_TRANSLATION_SPACINGS: f64 = 5.0;
+
+/// Score distance, ICP distance and fitness distance in multiples of the spacing.
+pub const SCORE_SPACINGS: f64 = 1.5;
+pub const ICP_SPACINGS: f64 = 2.0;
+pub const FITNESS_SPACINGS: f64 = 1.5;
+/// At most this many source points score a candidate.
+const SCORE_POINTS: usize = 2000;
+const SCORE_ICP_ITERATIONS: usize = 10;
+
+/// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
+fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
+    let idx = sampling::random_sample_indices(points.len(), 1000, seed);
+    let mut d: Vec<f64> = idx
+        .iter()
+        .filter_map(|&i| index.knn(&points[i], 2).get(1).map(|r| r.1.sqrt()))
+        .collect();
+    if d.is_empty() {
+        return 0.0;
+    }
+    let mid = d.len() / 2;
+    *d.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+fn isometry(r: &Rotation3<f64>, t: Vector3<f64>) -> Isometry3<f64> {
+    Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(r))
+}
+
+fn distinct(a: &Isometry3<f64>, b: &Isometry3<f64>, spacing: f64) -> bool {
+    a.rotation.angle_to(&b.rotation).to_degrees() > DISTINCT_ROTATION_DEG
+        || (a.translation.vector - b.translation.vector).norm()
+            > DISTINCT_TRANSLATION_SPACINGS * spacing
+}
+
+struct Candidate {
+    hypothesis: usize,
+    estimator: &'static str,
+    /// Input-frame pose before the short ICP.
+    pose: Isometry3<f64>,
+    /// After the short ICP.
+    refined: Isometry3<f64>,
+    score: f64,
+    rmse: f64,
+}
+
+struct Pass {
+    output: NetworkOutput,
+    filtered: FilteredWeights,
+    rotated: Vec<[f32; 3]>,
+}
+
+impl Model {
+    /// [`Model::register`] when a rotation search or the scale-free convention is asked for.
+    pub(crate) fn register_search(
+        &self,
+        source: &[Point3],
+        target: &[Point3],
+        opts: &RegisterOptions,
+        mode: RotationSearch,
+    ) -> Result<Registration> {
+        let mut timings: Vec<(&'static str, f64)> = Vec::new();
+        let mut clock = Instant::now();
+        let mut lap = |name: &'static str, timings: &mut Vec<(&'static str, f64)>| {
+            timings.push((name, clock.elapsed().as_secs_f64()));
+            clock = Instant::now();
+        };
+
+        // 1. The convention: one radius, outlier clip, voxel, sample, centre, one scale.
+        let (radius, voxel, clipped_s, clipped_t) = match opts.units {
+            Units::ScaleFree => {
+                let r = convention::shared_radius(source, target);
+                if !(r > 0.0 && r.is_finite()) {
+                    return Err(PcamError::DegenerateGeometry {
+                        reason: "the clouds have no extent (robust radius 0)".into(),
+                    });
+                }
+                (
+                    Some(r),
+                    opts.voxel.map(|v| v * r),
+                    convention::clip_outliers(source, r),
+                    convention::clip_outliers(target, r),
+                )
+            }
+            Units::Metric => (None, opts.voxel, source.to_vec(), target.to_vec()),
+        };
+        let voxelise = |pts: Vec<Point3>| -> Result<Vec<Point3>> {
+            match voxel {
+                Some(v) => sampling::voxel_downsample(&pts, v),
+                None => Ok(pts),
+            }
+        };
+        let full_s = voxelise(clipped_s)?;
+        let full_t = voxelise(clipped_t)?;
+        let sample_s = sampling::random_sample(&full_s, opts.num_points, opts.seed);
+        let sample_t = sampling::random_sample(&full_t, opts.num_points, opts.seed.wrapping_add(1));
+        for (pts, which) in [(&sample_s, "source"), (&sample_t, "target")] {
+            if pts.len() < NUM_NEIGHBORS {
+                return Err(PcamError::TooFewPoints {
+                    which,
+                    num_points: pts.len(),
+                    num_neighbors: NUM_NEIGHBORS,
+                });
+            }
+        }
+        let mu_s = Vector3::from(sampling::centroid(&sample_s));
+        let mu_t = Vector3::from(sampling::centroid(&sample_t));
+        let max_radius = |pts: &[Point3], mu: &Vector3<f64>| {
+            pts.iter()
+                .map(|p| (Vector3::from(*p) - mu).norm())
+                .fold(0.0f64, f64::max)
+        };
+        let scale = match opts.units {
+            Units::ScaleFree => 1.0 / max_radius(&sample_s, &mu_s).max(max_radius(&sample_t, &mu_t)),
+            Units::Metric => 1.0,
+        };
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(PcamError::DegenerateGeometry {
+                reason: "the sampled clouds have no extent".into(),
+            });
+        }
+        let normalise = |pts: &[Point3], mu: &Vector3<f64>| -> Vec<Point3> {
+            pts.iter()
+                .map(|p| ((Vector3::from(*p) - mu) * scale).into())
+                .collect()
+        };
+        let net_s = normalise(&sample_s, &mu_s);
+        let net_t = normalise(&sample_t, &mu_t);
+        let src32: Vec<[f32; 3]> = net_s.iter().map(|p| p.map(|v| v as f32)).collect();
+        let tgt32: Vec<[f32; 3]> = net_t.iter().map(|p| p.map(|v| v as f32)).collect();
+        let index_t = PointIndex::new(&full_t)?;
+        let spacing = match voxel {
+            Some(v) => v,
+            None => median_spacing(&full_t, &index_t, opts.seed),
+        };
+        if !(spacing > 0.0 && spacing.is_finite()) {
+            return Err(PcamError::DegenerateGeometry {
+                reason: "the target's points have no spacing (duplicates only)".into(),
+            });
+        }
+        let score_s = sampling::random_sample(&full_s, SCORE_POINTS, opts.seed.wrapping_add(2));
+        lap("preprocess", &mut timings);
+
+        // 2. One kNN table per cloud: distances, hence the tables, do not change under rotation.
+        let table_s = neighbor_table(&src32, NUM_NEIGHBORS)?;
+        let table_t = neighbor_table(&tgt32, NUM_NEIGHBORS)?;
+        lap("knn", &mut timings);
+
+        // 3. One pass per hypothesis: the normalised source turned about its centre.
+        let rotations = mode.rotations();
+        let map = opts.map.unwrap_or(self.default_map);
+        let filter = WeightFilter {
+            top_n: opts.top_n,
+            threshold: opts.threshold,
+        };
+        let passes: Vec<Pass> = rotations
+            .par_iter()
+            .map(|r| -> Result<Pass> {
+                let rotated: Vec<[f32; 3]> = net_s
+                    .iter()
+                    .map(|p| {
+                        let q = r * Vector3::from(*p);
+                        [q.x as f32, q.y as f32, q.z as f32]
+                    })
+                    .collect();
+                let output = self.run_network_plain(&rotated, &tgt32, (&table_s, &table_t), map)?;
+                let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
+                let filtered = filter_weights(&raw, &filter);
+                Ok(Pass {
+                    output,
+                    filtered,
+                    rotated,
+                })
+            })
+            .collect::<Result<_>>()?;
+        lap("network", &mut timings);
+
+        // 4. Candidate poses (network and RANSAC), in input frames, scored without ground truth.
+        let score_distance = SCORE_SPACINGS * spacing;
+        let ransac_distance = 2.0 * spacing * scale;
+        // q = R' (Rh (p − μs) s) + t' over s + μt  ⇒  R = R' Rh, t = t'/s + μt − R μs.
+        let to_input = |net: &Isometry3<f64>, rh: &Rotation3<f64>| -> Isometry3<f64> {
+            let r = net.rotation.to_rotation_matrix() * rh;
+            let t = net.translation.vector / scale + mu_t - r * mu_s;
+            isometry(&r, t)
+        };
+        let estimates: Vec<(usize, &'static str, Isometry3<f64>)> = passes
+            .par_iter()
+            .enumerate()
+            .map(|(h, pass)| {
+                let rotated: Vec<Point3> =
+                    pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
+                let matched: Vec<Point3> = pass
+                    .output
+                    .matched
+                    .iter()
+                    .map(|p| p.map(|v| v as f64))
+                    .collect();
+                let mut out = Vec::new();
+                if pass.filtered.num_kept > 0
+                    && let Ok(fit) = weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
+                {
+                    out.push((h, "network", to_input(&fit.isometry(), &rotations[h])));
+                }
+                let kept: Vec<usize> = (0..rotated.len())
+                    .filter(|&i| pass.filtered.thresholded[i] > 0.0)
+                    .collect();
+                if kept.len() >= 8 {
+                    let xs: Vec<Point3> = kept.iter().map(|&i| rotated[i]).collect();
+                    let ys: Vec<Point3> = kept.iter().map(|&i| matched[i]).collect();
+                    if let Ok(r) = refine::ransac_correspondences(
+                        &xs,
+                        &ys,
+                        &RansacOptions {
+                            max_distance: ransac_distance,
+                            max_iterations: 2000,
+                            seed: opts.seed.wrapping_add(h as u64),
+                            ..RansacOptions::default()
+                        },
+                    ) {
+                        out.push((h, "ransac", to_input(&r.target_from_source, &rotations[h])));
+                    }
+                }
+                out
+            })
+            .flatten()
+            .collect();
+        if estimates.is_empty() {
+            return Err(PcamError::NoConfidentMatches {
+                threshold: opts.threshold.map(|v| v as f32),
+                top_n: opts.top_n,
+            });
+        }
+        let short_icp = IcpOptions {
+            max_distance: 2.0 * score_distance,
+            max_iterations: SCORE_ICP_ITERATIONS,
+            method: IcpMethod::PointToPoint,
+            ..IcpOptions::default()
+        };
+        let candidates: Vec<Candidate> = estimates
+            .into_par_iter()
+            .map(|(hypothesis, estimator, pose)| {
+                let refined = refine::icp_with_index(&score_s, &full_t, &index_t, None, &pose, &short_icp)
+                    .map(|r| r.target_from_source)
+                    .unwrap_or(pose);
+                let q = quality_with_index(&score_s, &index_t, &refined, score_distance);
+                Candidate {
+                    hypothesis,
+                    estimator,
+                    pose,
+                    refined,
+                    score: q.fitness,
+                    rmse: q.inlier_rmse,
+                }
+            })
+            .collect();
+        // Highest score, then lowest rmse, then the first: the same at any thread count.
+        let best = (0..candidates.len())
+            .reduce(|a, b| {
+                let (ca, cb) = (&candidates[a], &candidates[b]);
+                if cb.score > ca.score || (cb.score == ca.score && cb.rmse < ca.rmse) {
+                    b
+                } else {
+                    a
+                }
+            })
+            .expect("at least one candidate");
+        lap("score", &mut timings);
+
+        // 5. Refinement from the best candidate.
+        let chosen = &candidates[best];
+        let pass = &passes[chosen.hypothesis];
+        let mut pose = chosen.pose;
+        match opts.refinement {
+            Refinement::None => {}
+            Refinement::Opt => {
+                let rotated: Vec<Point3> =
+                    pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
+                let matched: Vec<Point3> =
+                    pass.output.matched.iter().map(|p| p.map(|v| v as f64)).collect();
+                // The DGR step works in the network coordinates of the chosen pass.
+                let start = {
+                    let r = pose.rotation.to_rotation_matrix() * rotations[chosen.hypothesis].inverse();
+                    let t = (pose.translation.vector - mu_t + pose.rotation * mu_s) * scale;
+                    isometry(&r, t)
+                };
+                let opt = refine::dgr_optimize(
+                    &rotated,
+                    &matched,
+                    &pass.filtered.normalized,
+                    &start,
+                    voxel.map(|v| v * scale).unwrap_or(spacing * scale),
+                    &DgrOptions::default(),
+                )?;
+                pose = to_input(&opt, &rotations[chosen.hypothesis]);
+                lap("opt", &mut timings);
+            }
+            Refinement::Icp {
+                method,
+                max_distance,
+            } => {
+                let r = refine::icp(
+                    &full_s,
+                    &full_t,
+                    &chosen.refined,
+                    &IcpOptions {
+                        max_distance,
+                        method,
+                        ..IcpOptions::default()
+                    },
+                )?;
+                pose = r.target_from_source;
+                lap("icp", &mut timings);
+            }
+        }
+
+        // 6. Fitness at the data's own scale, and the verdict.
+        let fitness_distance = opts
+            .fitness_distance
+            .unwrap_or(FITNESS_SPACINGS * spacing);
+        let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
+        let mut reasons = Vec::new();
+        if quality.fitness < MIN_RELIABLE_FITNESS {
+            reasons.push(format!(
+                "low fitness: {:.2} of the source points lie within {:.3} of the target (below {MIN_RELIABLE_FITNESS})",
+                quality.fitness, fitness_distance
+            ));
+        }
+        if let Some(rival) = candidates
+            .iter()
+            .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
+            .max_by(|a, b| a.score.total_cmp(&b.score))
+            && chosen.score > 0.0
+            && rival.score >= AMBIGUOUS_SCORE_RATIO * chosen.score
+        {
+            reasons.push(format!(
+                "ambiguous: hypothesis {} scores {:.2} against the best's {:.2} at a different pose",
+                rival.hypothesis, rival.score, chosen.score
+            ));
+        }
+        lap("evaluate", &mut timings);
+
+        let fit_mass = pass.filtered.mass;
+        let network_pose = candidates
+            .iter()
+            .find(|c| c.hypothesis == chosen.hypothesis && c.estimator == "network")
+            .map(|c| c.pose)
+            .unwrap_or(chosen.pose);
+        let unnormalise = |pts: &[[f32; 3]], mu: &Vector3<f64>, rot: Option<&Rotation3<f64>>| -> Vec<Point3> {
+            pts.iter()
+                .map(|p| {
+                    let mut v = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                    if let Some(r) = rot {
+                        v = r.inverse() * v;
+                    }
+                    (v / scale + mu).into()
+                })
+                .collect()
+        };
+        let counts = |input: usize, voxelized: usize, sampled: usize| PointCounts {
+            input,
+            voxelized,
+            sampled,
+        };
+        let report = SearchReport {
+            mode,
+            hypotheses: rotations.len(),
+            best,
+            candidates: candidates
+                .iter()
+                .map(|c| HypothesisScore {
+                    hypothesis: c.hypothesis,
+                    estimator: c.estimator,
+                    score: c.score,
+                    rmse: c.rmse,
+                    confidence_mass: passes[c.hypothesis].filtered.mass,
+                })
+                .collect(),
+            radius,
+            scale,
+            voxel,
+            spacing,
+            score_distance,
+        };
+        let planar_warning = false;
+        let target_counts = counts(target.len(), full_t.len(), sample_t.len());
+        Ok(Registration {
+            target_from_source: pose,
+            network_target_from_source: network_pose,
+            source_points: unnormalise(&pass.rotated, &mu_s, Some(&rotations[chosen.hypothesis])),
+            matched_points: unnormalise(&pass.output.matched, &mu_t, None),
+            matched_indices: pass.output.argmax.clone(),
+            target_points: sample_t,
+            weights_raw: pass.output.weights.clone(),
+            weights: pass.filtered.normalized.clone(),
+            confidence_mass: fit_mass,
+            num_confident: pass.filtered.num_kept,
+            map,
+            safeguard_fired: false,
+            refinement: opts.refinement,
+            planar_warning,
+            source_counts: counts(source.len(), full_s.len(), sample_s.len()),
+            target_counts,
+            fitness: quality.fitness,
+            inlier_rmse: quality.inlier_rmse,
+            fitness_distance,
+            timings,
+            matcher_timings: Vec::new(),
+            search: Some(report),
+            reliability: Some(Reliability {
+                reliable: reasons.is_empty(),
+                reasons,
+            }),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cube_group_has_24_distinct_proper_rotations_covering_so3() {
+        let g = cube_rotations();
+        assert_eq!(g.len(), 24);
+        assert!(g[0].angle().abs() < 1e-12);
+        for (i, a) in g.iter().enumerate() {
+            assert!((a.matrix().determinant() - 1.0).abs() < 1e-12);
+            for b in &g[i + 1..] {
+                assert!(a.angle_to(b) > 1.0);
+            }
+        }
+        // covering radius: random rotations are within 62.8° of the group
+        let mut worst = 0.0f64;
+        for k in 0..2000 {
+            let axis = Vector3::new((k as f64 * 0.37).sin(), (k as f64 * 0.71).cos(), (k as f64 * 1.3).sin());
+            let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), (k as f64 * 0.113) % std::f64::consts::PI);
+            let d = g.iter().map(|h| h.angle_to(&r)).fold(f64::INFINITY, f64::min);
+            worst = worst.max(d);
+        }
+        assert!(worst.to_degrees() < 62.9, "{}", worst.to_degrees());
+    }
+
+    #[test]
+    fn modes_parse_and_resolve() {
+        for m in [RotationSearch::None, RotationSearch::Yaw, RotationSearch::Full, RotationSearch::Auto] {
+            assert_eq!(m.name().parse::<RotationSearch>().unwrap(), m);
+        }
+        assert!(" x ".parse::<RotationSearch>().is_err());
+        assert_eq!(RotationSearch::Auto.resolve(Some(45.0)), RotationSearch::Full);
+        assert_eq!(RotationSearch::Auto.resolve(Some(180.0)), RotationSearch::None);
+        assert_eq!(RotationSearch::Auto.resolve(None), RotationSearch::None);
+        assert_eq!(RotationSearch::Yaw.rotations().len(), YAW_HYPOTHESES);
+        assert_eq!(RotationSearch::None.rotations().len(), 1);
+    }
+}
