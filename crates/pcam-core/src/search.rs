@@ -117,13 +117,16 @@ pub fn cube_rotations() -> Vec<Rotation3<f64>> {
 pub struct HypothesisScore {
     /// Index of the rotation hypothesis.
     pub hypothesis: usize,
-    /// `network` (weighted Procrustes) or `ransac` (RANSAC on the confident matches).
+    /// `network` (weighted Procrustes), `ransac` (RANSAC on the confident matches), and each
+    /// with `+vote` (its rotation, the translation most matches agree on).
     pub estimator: &'static str,
     /// Share of the scoring points within the score distance after a short ICP.
     pub score: f64,
     pub rmse: f64,
     /// Σ of the thresholded confidences of that pass.
     pub confidence_mass: f64,
+    /// The candidate after the short ICP (row-major 4×4 `target_from_source`).
+    pub target_from_source: [[f64; 4]; 4],
 }
 
 /// What the search did (recorded in the JSON record).
@@ -167,7 +170,7 @@ pub const SCORE_SPACINGS: f64 = 1.5;
 pub const ICP_SPACINGS: f64 = 2.0;
 pub const FITNESS_SPACINGS: f64 = 1.5;
 /// At most this many source points score a candidate.
-const SCORE_POINTS: usize = 2000;
+const SCORE_POINTS: usize = 1500;
 const SCORE_ICP_ITERATIONS: usize = 10;
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
@@ -192,6 +195,39 @@ fn distinct(a: &Isometry3<f64>, b: &Isometry3<f64>, spacing: f64) -> bool {
     a.rotation.angle_to(&b.rotation).to_degrees() > DISTINCT_ROTATION_DEG
         || (a.translation.vector - b.translation.vector).norm()
             > DISTINCT_TRANSLATION_SPACINGS * spacing
+}
+
+/// The pose's rotation with the translation most matches agree on: every pair proposes
+/// `t_i = m_i − R x_i`; the proposal with the most others within `radius` wins (the first on
+/// ties), and the mean of those is the translation. A soft map's Procrustes pulls the
+/// translation towards the overlap's centroid on partial scans; this does not.
+fn voted_translation(
+    xs: &[Point3],
+    ys: &[Point3],
+    pose: &Isometry3<f64>,
+    radius: f64,
+) -> Option<Isometry3<f64>> {
+    if xs.len() < 3 {
+        return None;
+    }
+    let r = pose.rotation;
+    let ts: Vec<Vector3<f64>> = xs
+        .iter()
+        .zip(ys)
+        .map(|(x, y)| Vector3::from(*y) - r * Vector3::from(*x))
+        .collect();
+    let r2 = radius * radius;
+    let counts: Vec<usize> = ts
+        .par_iter()
+        .map(|a| ts.iter().filter(|b| (*a - *b).norm_squared() < r2).count())
+        .collect();
+    let best = (0..ts.len()).max_by(|&a, &b| counts[a].cmp(&counts[b]).then(b.cmp(&a)))?;
+    let inliers: Vec<&Vector3<f64>> = ts
+        .iter()
+        .filter(|b| (ts[best] - *b).norm_squared() < r2)
+        .collect();
+    let t = inliers.iter().fold(Vector3::zeros(), |acc, v| acc + *v) / inliers.len() as f64;
+    Some(Isometry3::from_parts(Translation3::from(t), r))
 }
 
 struct Candidate {
@@ -358,18 +394,25 @@ impl Model {
                     .map(|p| p.map(|v| v as f64))
                     .collect();
                 let mut out = Vec::new();
-                if pass.filtered.num_kept > 0
-                    && let Ok(fit) = weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
-                {
-                    out.push((h, "network", to_input(&fit.isometry(), &rotations[h])));
-                }
                 let kept: Vec<usize> = (0..rotated.len())
                     .filter(|&i| pass.filtered.thresholded[i] > 0.0)
                     .collect();
-                if kept.len() >= 8 {
-                    let xs: Vec<Point3> = kept.iter().map(|&i| rotated[i]).collect();
-                    let ys: Vec<Point3> = kept.iter().map(|&i| matched[i]).collect();
-                    if let Ok(r) = refine::ransac_correspondences(
+                let xs: Vec<Point3> = kept.iter().map(|&i| rotated[i]).collect();
+                let ys: Vec<Point3> = kept.iter().map(|&i| matched[i]).collect();
+                let mut push = |estimator: &'static str, net: Isometry3<f64>| {
+                    out.push((h, estimator, to_input(&net, &rotations[h])));
+                };
+                if pass.filtered.num_kept > 0
+                    && let Ok(fit) = weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
+                {
+                    let net = fit.isometry();
+                    push("network", net);
+                    if let Some(v) = voted_translation(&xs, &ys, &net, ransac_distance) {
+                        push("network+vote", v);
+                    }
+                }
+                if kept.len() >= 8
+                    && let Ok(r) = refine::ransac_correspondences(
                         &xs,
                         &ys,
                         &RansacOptions {
@@ -378,8 +421,11 @@ impl Model {
                             seed: opts.seed.wrapping_add(h as u64),
                             ..RansacOptions::default()
                         },
-                    ) {
-                        out.push((h, "ransac", to_input(&r.target_from_source, &rotations[h])));
+                    )
+                {
+                    push("ransac", r.target_from_source);
+                    if let Some(v) = voted_translation(&xs, &ys, &r.target_from_source, ransac_distance) {
+                        push("ransac+vote", v);
                     }
                 }
                 out
@@ -535,6 +581,7 @@ impl Model {
                     score: c.score,
                     rmse: c.rmse,
                     confidence_mass: passes[c.hypothesis].filtered.mass,
+                    target_from_source: crate::metrics::matrix_from_isometry(&c.refined),
                 })
                 .collect(),
             radius,

@@ -283,7 +283,7 @@ def test_invalid_option_fails_before_loading_the_model(source, target):
 def test_unused_icp_distance_warns(model, source):
     with pytest.warns(UserWarning, match="icp_distance"):
         with pytest.raises(pcam.TooFewPointsError):
-            pcam.register(source[:10], source[:10], icp_distance=0.1, model=model)
+            pcam.register(source[:10], source[:10], icp_distance=0.1, refine="none", model=model)
 
 
 def test_model_errors(tmp_path):
@@ -382,7 +382,8 @@ RECORD_KEYS = [
     "version", "source", "target", "convention", "target_from_source", "rotation_angle_deg",
     "translation_norm", "euler_zyx_deg", "network_target_from_source", "points", "fitness",
     "inlier_rmse", "fitness_distance", "confidence", "map", "refinement", "safeguard",
-    "safeguard_fired", "planar_warning", "model", "seed", "options", "timings_s",
+    "safeguard_fired", "planar_warning", "model", "seed", "options", "reliable",
+    "reliability_reasons", "applied", "search", "timings_s",
 ]
 
 

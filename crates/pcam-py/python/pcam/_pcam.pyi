@@ -173,6 +173,10 @@ class Registration:
     @property
     def refinement(self) -> _RefineName: ...
     @property
+    def reliable(self) -> Optional[bool]: ...
+    @property
+    def reliability_reasons(self) -> List[str]: ...
+    @property
     def planar_warning(self) -> bool: ...
     @property
     def source_counts(self) -> _PointCounts: ...
@@ -234,7 +238,7 @@ class Model:
         target: _CloudLike,
         *,
         voxel: Optional[float] = None,
-        num_points: int = 4096,
+        num_points: Optional[int] = None,
         map: Optional[_MapName] = None,
         threshold: Optional[float] = None,
         top_n: Optional[int] = None,
@@ -242,7 +246,9 @@ class Model:
         icp_distance: Optional[float] = None,
         fitness_distance: Optional[float] = None,
         safeguard: Optional[float] = None,
-        center: bool = False,
+        center: Optional[bool] = None,
+    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+    units: Optional[Literal["scale-free", "metric"]] = None,
         seed: int = 0,
         max_points: int = 50_000_000,
     ) -> Registration: ...
@@ -252,7 +258,7 @@ def register(
     target: _CloudLike,
     *,
     voxel: Optional[float] = None,
-    num_points: int = 4096,
+    num_points: Optional[int] = None,
     map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
@@ -260,7 +266,9 @@ def register(
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
-    center: bool = False,
+    center: Optional[bool] = None,
+    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+    units: Optional[Literal["scale-free", "metric"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
     model: _ModelLike = None,
@@ -272,7 +280,7 @@ def register_many(
     threads: Optional[int] = None,
     return_exceptions: Literal[False] = False,
     voxel: Optional[float] = None,
-    num_points: int = 4096,
+    num_points: Optional[int] = None,
     map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
@@ -280,7 +288,9 @@ def register_many(
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
-    center: bool = False,
+    center: Optional[bool] = None,
+    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+    units: Optional[Literal["scale-free", "metric"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
     model: _ModelLike = None,
@@ -292,7 +302,7 @@ def register_many(
     threads: Optional[int] = None,
     return_exceptions: bool,
     voxel: Optional[float] = None,
-    num_points: int = 4096,
+    num_points: Optional[int] = None,
     map: Optional[_MapName] = None,
     threshold: Optional[float] = None,
     top_n: Optional[int] = None,
@@ -300,7 +310,9 @@ def register_many(
     icp_distance: Optional[float] = None,
     fitness_distance: Optional[float] = None,
     safeguard: Optional[float] = None,
-    center: bool = False,
+    center: Optional[bool] = None,
+    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+    units: Optional[Literal["scale-free", "metric"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
     model: _ModelLike = None,

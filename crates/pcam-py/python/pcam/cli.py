@@ -60,7 +60,8 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--voxel", type=_maybe(float), default=_UNSET, metavar="V",
                    help="voxel size before sampling; 'none' disables it")
     p.add_argument("--num-points", type=int, default=_UNSET, metavar="N",
-                   help="random sample size after voxelisation; 0 keeps all points (4096)")
+                   help="random sample size after voxelisation; 0 keeps all points "
+                   "(default: the model's convention, else 4096)")
     centre = p.add_mutually_exclusive_group()
     centre.add_argument("--center", action="store_const", const=True, default=_UNSET,
                         dest="center", help="centre each cloud on its mean first")
@@ -68,6 +69,10 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                         help="do not centre (overrides a --config that centres)")
     p.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
                    metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
+    p.add_argument("--rotation-search", choices=["none", "yaw", "full", "auto"], default=_UNSET,
+                   metavar="MODE", help="rotation hypotheses: none, yaw, full or auto (default)")
+    p.add_argument("--units", choices=["scale-free", "metric"], default=_UNSET,
+                   help="units of the network's input sizes (default: the model's convention)")
     p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
                    help="maximum ICP correspondence distance")
     p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
@@ -148,6 +153,8 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
         "num_points": args.num_points,
         "center": args.center,
         "refine": args.refine,
+        "rotation_search": args.rotation_search,
+        "units": args.units,
         "icp_distance": args.icp_distance,
         "fitness_distance": args.fitness_distance,
         "safeguard": args.safeguard,
@@ -155,8 +162,11 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
     for key, value in explicit.items():
         if value is not _UNSET:
             opts[key] = value
-    if opts.get("refine") == "none":
-        opts["refine"] = None
+    if args.config:
+        # A released configuration is metric and runs the exact PCAM path, as in the Rust command.
+        opts.setdefault("units", "metric")
+        opts.setdefault("rotation_search", "none")
+        opts.setdefault("refine", "none")
     opts["seed"] = args.seed
     opts["max_points"] = args.max_points
     return opts
