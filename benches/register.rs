@@ -25,7 +25,9 @@ fn bench(c: &mut Criterion) {
             num_points: n,
             ..RegisterOptions::default()
         };
-        let r = model.register(&source, &target, &opts).expect("registration");
+        let r = model
+            .register(&source, &target, &opts)
+            .expect("registration");
         println!("N = M = {n}: {}", pcam_suite::stage_breakdown(&r));
         group.bench_function(format!("N=M={n}"), |b| {
             b.iter(|| black_box(model.register(&source, &target, &opts).unwrap()))

@@ -11,13 +11,28 @@ fn main() {
     let mut c = Mat::<f32>::zeros(m, n);
     let flops = 2.0 * (m * n * k) as f64;
     for threads in [1usize, 2] {
-        let par = if threads == 1 { Par::Seq } else { Par::rayon(threads) };
+        let par = if threads == 1 {
+            Par::Seq
+        } else {
+            Par::rayon(threads)
+        };
         let mut best = f64::INFINITY;
         for _ in 0..5 {
             let t = Instant::now();
-            faer::linalg::matmul::matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.transpose(), 1.0f32, par);
+            faer::linalg::matmul::matmul(
+                c.as_mut(),
+                Accum::Replace,
+                a.as_ref(),
+                b.transpose(),
+                1.0f32,
+                par,
+            );
             best = best.min(t.elapsed().as_secs_f64());
         }
-        println!("{threads} thread(s): {:.1} ms, {:.0} GFLOP/s", best * 1e3, flops / best / 1e9);
+        println!(
+            "{threads} thread(s): {:.1} ms, {:.0} GFLOP/s",
+            best * 1e3,
+            flops / best / 1e9
+        );
     }
 }

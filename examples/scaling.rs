@@ -14,11 +14,16 @@ fn main() {
     let target = pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).expect("demo target");
     let (model, weights) = pcam_suite::bench_model();
     println!("weights: {weights}");
-    let opts = RegisterOptions { num_points: n, ..RegisterOptions::default() };
+    let opts = RegisterOptions {
+        num_points: n,
+        ..RegisterOptions::default()
+    };
     let mut totals = Vec::new();
     for _ in 0..repeats {
         let t = Instant::now();
-        let r = model.register(&source, &target, &opts).expect("registration");
+        let r = model
+            .register(&source, &target, &opts)
+            .expect("registration");
         let total = t.elapsed().as_secs_f64();
         totals.push(total);
         println!(
@@ -29,5 +34,10 @@ fn main() {
         );
     }
     totals.sort_by(f64::total_cmp);
-    println!("median {:.3} s over {} run(s), {} threads", totals[totals.len() / 2], repeats, rayon::current_num_threads());
+    println!(
+        "median {:.3} s over {} run(s), {} threads",
+        totals[totals.len() / 2],
+        repeats,
+        rayon::current_num_threads()
+    );
 }

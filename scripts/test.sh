@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Runs every test of the project:
+#   0. formatting (cargo fmt --check) and lints (clippy, warnings are errors);
 #   1. the Rust workspace: cargo test --workspace --release (the numeric tests are slow unoptimised);
 #   2. the Python package: scripts/test_python.sh builds the extension with maturin into a fresh
 #      virtualenv (.venv-py) and runs crates/pcam-py/tests;
@@ -26,6 +27,10 @@ TRAIN_LOG="$(mktemp)"
     "$TRAIN_VENV/bin/python" -m pip install --quiet -r training/requirements.txt pytest
 ) >"$TRAIN_LOG" 2>&1 &
 TRAIN_SETUP=$!
+
+echo "== cargo fmt --check, cargo clippy -D warnings =="
+cargo fmt --all --check
+cargo clippy --workspace --all-targets --release -- -D warnings
 
 echo "== cargo test --workspace --release =="
 cargo test --workspace --release

@@ -45,7 +45,6 @@ fn load(graph: &PathBuf) -> Arc<OnnxNetwork> {
     Arc::new(OnnxNetwork::load(graph, &OnnxOptions::default()).expect("open the ONNX graph"))
 }
 
-
 fn to64(points: &[[f32; 3]]) -> Vec<[f64; 3]> {
     points.iter().map(|p| p.map(|v| v as f64)).collect()
 }

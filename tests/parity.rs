@@ -49,7 +49,6 @@ fn runs() -> Vec<Run> {
         .collect()
 }
 
-
 fn gather_rows(x: &[f32], c: usize, rows: &[u32]) -> Vec<f32> {
     rows.iter()
         .flat_map(|&r| x[r as usize * c..(r as usize + 1) * c].iter().copied())
@@ -96,8 +95,13 @@ fn features_log_attention_matches_weights_and_pose() {
                 (&inter.encoded_source[l], &rows_p, format!("enc{l}_P")),
                 (&inter.encoded_target[l], &rows_q, format!("enc{l}_Q")),
             ] {
-                let (err, at) = max_scaled_error(&gather_rows(ours, c, rows), &case.get(&name).as_f32());
-                assert!(err < FEATURE_TOL, "{}: {name} error {err:.3e} at {at}", case.name);
+                let (err, at) =
+                    max_scaled_error(&gather_rows(ours, c, rows), &case.get(&name).as_f32());
+                assert!(
+                    err < FEATURE_TOL,
+                    "{}: {name} error {err:.3e} at {at}",
+                    case.name
+                );
                 worst_feature = worst_feature.max(err);
             }
             if l < 5 {
@@ -107,12 +111,19 @@ fn features_log_attention_matches_weights_and_pose() {
                 ] {
                     let (err, at) =
                         max_scaled_error(&gather_rows(ours, c, rows), &case.get(&name).as_f32());
-                    assert!(err < FEATURE_TOL, "{}: {name} error {err:.3e} at {at}", case.name);
+                    assert!(
+                        err < FEATURE_TOL,
+                        "{}: {name} error {err:.3e} at {at}",
+                        case.name
+                    );
                     worst_feature = worst_feature.max(err);
                 }
             }
         }
-        eprintln!("{}: encoder and exchange features, worst scaled error {worst_feature:.2e}", case.name);
+        eprintln!(
+            "{}: encoder and exchange features, worst scaled error {worst_feature:.2e}",
+            case.name
+        );
 
         // Λ: the 0.03 temperature and the sum of six layers amplify feature rounding (spec §15),
         // so compare relative to the row's magnitude.
@@ -127,8 +138,15 @@ fn features_log_attention_matches_weights_and_pose() {
                 worst = worst.max((*x as f64 - *y as f64).abs() / scale);
             }
         }
-        assert!(worst < FEATURE_TOL, "{}: log-attention error {worst:.3e}", case.name);
-        eprintln!("{}: log-attention rows, worst error relative to the row scale {worst:.2e}", case.name);
+        assert!(
+            worst < FEATURE_TOL,
+            "{}: log-attention error {worst:.3e}",
+            case.name
+        );
+        eprintln!(
+            "{}: log-attention rows, worst error relative to the row scale {worst:.2e}",
+            case.name
+        );
 
         let ext = extent(&run.target);
         for map in [MatchMap::Soft, MatchMap::Sparse] {
@@ -139,14 +157,22 @@ fn features_log_attention_matches_weights_and_pose() {
                 let theirs = case.get("sparse_argmax").as_u32();
                 let same = ours.iter().zip(&theirs).filter(|(a, b)| a == b).count();
                 let frac = same as f64 / ours.len() as f64;
-                assert!(frac >= 0.999, "{}: sparse argmax equal on {:.4}", case.name, frac);
+                assert!(
+                    frac >= 0.999,
+                    "{}: sparse argmax equal on {:.4}",
+                    case.name,
+                    frac
+                );
             }
             let reference = case.get(&format!("{prefix}_matched")).points();
             let mut worst = 0.0f64;
             let mut flips = 0;
             let argmax_ref = case.get("sparse_argmax").as_u32();
             for (i, (a, b)) in matched.iter().zip(&reference).enumerate() {
-                let d = (0..3).map(|k| (a[k] as f64 - b[k] as f64).powi(2)).sum::<f64>().sqrt();
+                let d = (0..3)
+                    .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
                 if map == MatchMap::Sparse && d > 0.0 {
                     // A flipped argmax moves the match entirely: those rows are counted above.
                     flips += 1;
@@ -155,18 +181,33 @@ fn features_log_attention_matches_weights_and_pose() {
                 }
                 worst = worst.max(d / ext);
             }
-            assert!(worst < 1e-4, "{}: {prefix} matched error {worst:.3e} of extent", case.name);
-            eprintln!("{}: {prefix} matched points, worst error {worst:.2e} of the extent ({flips} flipped argmax)", case.name);
+            assert!(
+                worst < 1e-4,
+                "{}: {prefix} matched error {worst:.3e} of extent",
+                case.name
+            );
+            eprintln!(
+                "{}: {prefix} matched points, worst error {worst:.2e} of the extent ({flips} flipped argmax)",
+                case.name
+            );
 
             // Confidence on the reference matches, so a flipped sparse match cannot hide a bug.
-            let weights = run.network.confidence(&run.source, &reference, &run.nb_source);
+            let weights = run
+                .network
+                .confidence(&run.source, &reference, &run.nb_source);
             let reference_w = case.get(&format!("{prefix}_weights_raw")).as_f32();
             let (err, at) = max_scaled_error(&weights, &reference_w);
-            assert!(err < FEATURE_TOL, "{}: {prefix} weights error {err:.3e} at {at}", case.name);
+            assert!(
+                err < FEATURE_TOL,
+                "{}: {prefix} weights error {err:.3e} at {at}",
+                case.name
+            );
 
             // Pose from our weights and matches.
             let x: Vec<[f64; 3]> = run.source.iter().map(|p| p.map(|v| v as f64)).collect();
-            let ours_w = run.network.confidence(&run.source, &matched, &run.nb_source);
+            let ours_w = run
+                .network
+                .confidence(&run.source, &matched, &run.nb_source);
             let y: Vec<[f64; 3]> = matched.iter().map(|p| p.map(|v| v as f64)).collect();
             let raw: Vec<f64> = ours_w.iter().map(|&v| v as f64).collect();
             let mut variants = vec![(None, String::new())];
@@ -176,7 +217,10 @@ fn features_log_attention_matches_weights_and_pose() {
             }
             let raw_on_reference: Vec<f64> = weights.iter().map(|&v| v as f64).collect();
             for (threshold, suffix) in variants {
-                let filter = WeightFilter { top_n: None, threshold };
+                let filter = WeightFilter {
+                    top_n: None,
+                    threshold,
+                };
                 let filtered = filter_weights(&raw, &filter);
                 let ref_norm = case.get(&format!("{prefix}{suffix}_weights")).as_f32();
                 // Normalised weights are ~1/N: compare them relative to max(|w|, 1/N), i.e. as
@@ -192,10 +236,21 @@ fn features_log_attention_matches_weights_and_pose() {
                 };
                 let isolated = worst(&filter_weights(&raw_on_reference, &filter).normalized);
                 let end_to_end = worst(&filtered.normalized);
-                eprintln!("{}: {prefix}{suffix} normalised weights error {isolated:.2e} (reference matches), {end_to_end:.2e} (ours)", case.name);
-                assert!(isolated < FEATURE_TOL, "{}: {prefix}{suffix} normalised weights error {isolated:.3e}", case.name);
+                eprintln!(
+                    "{}: {prefix}{suffix} normalised weights error {isolated:.2e} (reference matches), {end_to_end:.2e} (ours)",
+                    case.name
+                );
+                assert!(
+                    isolated < FEATURE_TOL,
+                    "{}: {prefix}{suffix} normalised weights error {isolated:.3e}",
+                    case.name
+                );
                 if flips == 0 {
-                    assert!(end_to_end < 1e-3, "{}: {prefix}{suffix} end-to-end normalised weights error {end_to_end:.3e}", case.name);
+                    assert!(
+                        end_to_end < 1e-3,
+                        "{}: {prefix}{suffix} end-to-end normalised weights error {end_to_end:.3e}",
+                        case.name
+                    );
                 }
                 let fit = weighted_procrustes(&x, &y, &filtered.normalized).unwrap();
                 // `_R64`/`_t64`: the reference's Procrustes redone in float64 from its own matches
@@ -205,14 +260,23 @@ fn features_log_attention_matches_weights_and_pose() {
                     let r_ref = case.get(&format!("{prefix}{suffix}_R{tag}")).data.clone();
                     let t_ref = case.get(&format!("{prefix}{suffix}_t{tag}")).data.clone();
                     let r_ref = nalgebra::Matrix3::from_row_slice(&r_ref);
-                    let cos = (((fit.rotation.transpose() * r_ref).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+                    let cos =
+                        (((fit.rotation.transpose() * r_ref).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
                     let angle = cos.acos().to_degrees();
                     let dt = (0..3)
                         .map(|k| (fit.translation[k] - t_ref[k]).powi(2))
                         .sum::<f64>()
                         .sqrt();
-                    assert!(angle < rot_tol, "{}: {prefix}{suffix} rotation off by {angle:.3e}° from R{tag}", case.name);
-                    eprintln!("{}: {prefix}{suffix} pose vs R{tag}: {angle:.2e}°, translation {:.2e} of extent", case.name, dt / ext);
+                    assert!(
+                        angle < rot_tol,
+                        "{}: {prefix}{suffix} rotation off by {angle:.3e}° from R{tag}",
+                        case.name
+                    );
+                    eprintln!(
+                        "{}: {prefix}{suffix} pose vs R{tag}: {angle:.2e}°, translation {:.2e} of extent",
+                        case.name,
+                        dt / ext
+                    );
                     assert!(
                         dt / ext < trans_tol,
                         "{}: {prefix}{suffix} translation off by {:.3e} of extent from t{tag}",

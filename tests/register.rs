@@ -54,11 +54,16 @@ fn demo_pair_gives_a_rigid_transform_and_consistent_outputs() {
     assert_eq!(mat[3], [0.0, 0.0, 0.0, 1.0]);
     // The matcher's detail: encoder 1, attention 1, ..., attention 6, within the matcher stage.
     let names: Vec<&str> = r.matcher_timings.iter().map(|(s, _)| *s).collect();
-    let expected: Vec<String> = (1..=6).flat_map(|l| [format!("encoder {l}"), format!("attention {l}")]).collect();
+    let expected: Vec<String> = (1..=6)
+        .flat_map(|l| [format!("encoder {l}"), format!("attention {l}")])
+        .collect();
     assert_eq!(names, expected);
     let matcher = r.timings.iter().find(|(s, _)| *s == "matcher").unwrap().1;
     let detail: f64 = r.matcher_timings.iter().map(|(_, t)| t).sum();
-    assert!(detail > 0.0 && detail <= matcher + 1e-9, "{detail} vs {matcher}");
+    assert!(
+        detail > 0.0 && detail <= matcher + 1e-9,
+        "{detail} vs {matcher}"
+    );
 }
 
 #[test]
@@ -69,7 +74,14 @@ fn same_seed_same_result_and_sparse_matches_are_target_points() {
     let b = model.register(&s, &t, &small_opts()).unwrap();
     assert_eq!(a.matrix(), b.matrix());
     let sparse = model
-        .register(&s, &t, &RegisterOptions { map: Some(MatchMap::Sparse), ..small_opts() })
+        .register(
+            &s,
+            &t,
+            &RegisterOptions {
+                map: Some(MatchMap::Sparse),
+                ..small_opts()
+            },
+        )
         .unwrap();
     let idx = sparse.matched_indices.as_ref().unwrap();
     for (m, &j) in sparse.matched_points.iter().zip(idx) {
@@ -85,12 +97,19 @@ fn centring_is_undone_on_the_result() {
     let shift_s = [10.0, -4.0, 3.0];
     let shift_t = [-2.0, 7.0, 1.0];
     let moved = |pts: &[Point3], d: [f64; 3]| -> Vec<Point3> {
-        pts.iter().map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]).collect()
+        pts.iter()
+            .map(|p| [p[0] + d[0], p[1] + d[1], p[2] + d[2]])
+            .collect()
     };
-    let opts = RegisterOptions { center: true, ..small_opts() };
+    let opts = RegisterOptions {
+        center: true,
+        ..small_opts()
+    };
     let model = model();
     let a = model.register(&s, &t, &opts).unwrap();
-    let b = model.register(&moved(&s, shift_s), &moved(&t, shift_t), &opts).unwrap();
+    let b = model
+        .register(&moved(&s, shift_s), &moved(&t, shift_t), &opts)
+        .unwrap();
     // b = T_t ∘ a ∘ T_s⁻¹
     let p = nalgebra::Point3::new(0.3, -0.2, 0.1);
     let expect = a.target_from_source * p + nalgebra::Vector3::from(shift_t);
@@ -103,38 +122,86 @@ fn bad_inputs_are_typed_errors() {
     let model = model();
     let (s, t) = demo();
     let opts = small_opts();
-    assert!(matches!(model.register(&[], &t, &opts), Err(PcamError::EmptyCloud { which: "source" })));
+    assert!(matches!(
+        model.register(&[], &t, &opts),
+        Err(PcamError::EmptyCloud { which: "source" })
+    ));
     let mut nan = s.clone();
     nan[5][1] = f64::NAN;
     assert!(matches!(
         model.register(&nan, &t, &opts),
-        Err(PcamError::NonFiniteCoordinate { which: "source", index: 5 })
+        Err(PcamError::NonFiniteCoordinate {
+            which: "source",
+            index: 5
+        })
     ));
     let mut inf = t.clone();
     inf[2][0] = f64::INFINITY;
-    assert!(matches!(model.register(&s, &inf, &opts), Err(PcamError::NonFiniteCoordinate { which: "target", .. })));
+    assert!(matches!(
+        model.register(&s, &inf, &opts),
+        Err(PcamError::NonFiniteCoordinate {
+            which: "target",
+            ..
+        })
+    ));
     assert!(matches!(
         model.register(&s[..20], &t, &opts),
-        Err(PcamError::TooFewPoints { which: "source", num_points: 20, .. })
+        Err(PcamError::TooFewPoints {
+            which: "source",
+            num_points: 20,
+            ..
+        })
     ));
     let same = vec![[1.0, 2.0, 3.0]; 100];
-    assert!(matches!(model.register(&same, &t, &opts), Err(PcamError::DegenerateGeometry { .. })));
+    assert!(matches!(
+        model.register(&same, &t, &opts),
+        Err(PcamError::DegenerateGeometry { .. })
+    ));
     let line: Vec<Point3> = (0..200).map(|i| [i as f64 * 0.01, 0.0, 0.0]).collect();
-    assert!(matches!(model.register(&line, &line, &opts), Err(PcamError::DegenerateGeometry { .. })));
-    let phi = RegisterOptions { threshold: Some(1.5), ..small_opts() };
-    assert!(matches!(model.register(&s, &t, &phi), Err(PcamError::NoConfidentMatches { .. })));
-    let voxel = RegisterOptions { voxel: Some(-1.0), ..small_opts() };
-    assert!(matches!(model.register(&s, &t, &voxel), Err(PcamError::InvalidOption { name: "voxel", .. })));
+    assert!(matches!(
+        model.register(&line, &line, &opts),
+        Err(PcamError::DegenerateGeometry { .. })
+    ));
+    let phi = RegisterOptions {
+        threshold: Some(1.5),
+        ..small_opts()
+    };
+    assert!(matches!(
+        model.register(&s, &t, &phi),
+        Err(PcamError::NoConfidentMatches { .. })
+    ));
+    let voxel = RegisterOptions {
+        voxel: Some(-1.0),
+        ..small_opts()
+    };
+    assert!(matches!(
+        model.register(&s, &t, &voxel),
+        Err(PcamError::InvalidOption { name: "voxel", .. })
+    ));
     // Voxels so coarse that fewer than 32 points remain.
-    let coarse = RegisterOptions { voxel: Some(0.05), ..small_opts() };
-    assert!(matches!(model.register(&s, &t, &coarse), Err(PcamError::TooFewPoints { .. })));
+    let coarse = RegisterOptions {
+        voxel: Some(0.05),
+        ..small_opts()
+    };
+    assert!(matches!(
+        model.register(&s, &t, &coarse),
+        Err(PcamError::TooFewPoints { .. })
+    ));
 }
 
 #[test]
 fn planar_input_is_registered_with_a_warning() {
     let model = model();
     let plane: Vec<Point3> = (0..40)
-        .flat_map(|i| (0..40).map(move |j| [i as f64 * 0.01 + 0.001 * (j % 3) as f64, j as f64 * 0.01, 0.0]))
+        .flat_map(|i| {
+            (0..40).map(move |j| {
+                [
+                    i as f64 * 0.01 + 0.001 * (j % 3) as f64,
+                    j as f64 * 0.01,
+                    0.0,
+                ]
+            })
+        })
         .collect();
     let r = model.register(&plane, &plane, &small_opts()).unwrap();
     assert!(r.planar_warning);
@@ -157,7 +224,10 @@ fn one_and_two_threads_give_bitwise_identical_results() {
     let (s, t) = demo();
     let model = model();
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         pool.install(|| model.register(&s, &t, &small_opts()).unwrap())
     };
     let one = run(1);

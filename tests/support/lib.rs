@@ -22,7 +22,10 @@ pub fn shared_data() -> Option<PathBuf> {
 pub fn bench_model() -> (pcam_core::Model, &'static str) {
     if std::env::var_os("PCAM_BENCH_SYNTHETIC").is_some_and(|v| v == "1") {
         let w = pcam_core::weights::Weights::synthetic(1234);
-        return (pcam_core::Model::from_weights(&w), "synthetic weights (seed 1234)");
+        return (
+            pcam_core::Model::from_weights(&w),
+            "synthetic weights (seed 1234)",
+        );
     }
     let path = repo_root().join("models/pcam-default.safetensors");
     let model = pcam_core::Model::load(&path).expect("models/pcam-default.safetensors");
@@ -32,12 +35,19 @@ pub fn bench_model() -> (pcam_core::Model, &'static str) {
 /// One line per stage of a registration's timings, then the matcher's per-encoder detail.
 pub fn stage_breakdown(r: &pcam_core::Registration) -> String {
     let ms = |list: &[(&'static str, f64)]| {
-        list.iter().map(|(s, t)| format!("{s} {:.0} ms", t * 1e3)).collect::<Vec<_>>().join(", ")
+        list.iter()
+            .map(|(s, t)| format!("{s} {:.0} ms", t * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
     };
     if r.matcher_timings.is_empty() {
         return ms(&r.timings);
     }
-    format!("{}\n    matcher: {}", ms(&r.timings), ms(&r.matcher_timings))
+    format!(
+        "{}\n    matcher: {}",
+        ms(&r.timings),
+        ms(&r.matcher_timings)
+    )
 }
 
 /// A dense array read from a parity file: f32 data (integers converted) and its shape.
@@ -131,7 +141,11 @@ impl ParityCase {
             })
             .collect();
         paths.sort();
-        assert!(paths.len() >= 2, "expected at least two parity files in {}", dir.display());
+        assert!(
+            paths.len() >= 2,
+            "expected at least two parity files in {}",
+            dir.display()
+        );
         paths.iter().map(|p| ParityCase::load(p)).collect()
     }
 }

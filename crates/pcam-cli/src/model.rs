@@ -37,9 +37,8 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 /// The model the options name. `onnx_threads`: ONNX Runtime's intra-op threads (its runs are
 /// serialised, so a batch gives it all of `--threads`); `None`: the current rayon pool's size.
 pub fn load_model(args: &PipelineArgs, onnx_threads: Option<usize>) -> Result<LoadedModel> {
-    let onnx_options_given = args.onnx_model.is_some()
-        || args.onnx_library.is_some()
-        || args.onnx_provider != "cpu";
+    let onnx_options_given =
+        args.onnx_model.is_some() || args.onnx_library.is_some() || args.onnx_provider != "cpu";
     if args.backend == BackendArg::Native && onnx_options_given {
         bail!("--onnx-model, --onnx-provider and --onnx-library need --backend onnx");
     }

@@ -608,7 +608,11 @@ mod tests {
         assert_eq!(o.voxel, None);
         assert_eq!(o.map, None);
         let t = T::parse_from(["t", "--refine", "icp"]);
-        let (d, rule) = Settings::from_args(&t.p).unwrap().resolve(None, &pts, &pts).icp.unwrap();
+        let (d, rule) = Settings::from_args(&t.p)
+            .unwrap()
+            .resolve(None, &pts, &pts)
+            .icp
+            .unwrap();
         assert!((d - 0.1).abs() < 1e-12 && rule.contains('%'));
         let t = T::parse_from(["t", "--voxel", "0.1", "--refine", "icp"]);
         let s = Settings::from_args(&t.p).unwrap();

@@ -116,7 +116,10 @@ impl ColumnState {
             let b = (other.max[j] - m).exp();
             self.max[j] = m;
             self.sum[j] = self.sum[j] * a + other.sum[j] * b;
-            for (x, y) in self.acc[j * c..(j + 1) * c].iter_mut().zip(&other.acc[j * c..(j + 1) * c]) {
+            for (x, y) in self.acc[j * c..(j + 1) * c]
+                .iter_mut()
+                .zip(&other.acc[j * c..(j + 1) * c])
+            {
                 *x = *x * a + *y * b;
             }
         }
@@ -127,7 +130,13 @@ impl ColumnState {
 /// Both directions of one layer from one score tile per block of source rows: the row softmax
 /// gives `lse` and `X_P` directly; the column softmax is accumulated online (running max with
 /// rescaling), so `S` is formed once instead of twice. Returns `(lse, X_P, X_Q)`.
-fn attend_both(p_hat: &[f32], q_hat: &[f32], e_p: &[f32], e_q: &[f32], c: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+fn attend_both(
+    p_hat: &[f32],
+    q_hat: &[f32],
+    e_p: &[f32],
+    e_q: &[f32],
+    c: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let n = p_hat.len() / c;
     let m = q_hat.len() / c;
     let mut lse = vec![0.0f32; n];
@@ -146,13 +155,25 @@ fn attend_both(p_hat: &[f32], q_hat: &[f32], e_p: &[f32], e_q: &[f32], c: usize)
             let mut s = vec![0.0f32; ROW_BLOCK * m];
             let mut f = vec![0.0f32; ROW_BLOCK * m];
             let mut tile_max = vec![0.0f32; m];
-            for (t, (lse_t, x_t)) in lse_w.chunks_mut(ROW_BLOCK).zip(x_w.chunks_mut(ROW_BLOCK * c)).enumerate() {
+            for (t, (lse_t, x_t)) in lse_w
+                .chunks_mut(ROW_BLOCK)
+                .zip(x_w.chunks_mut(ROW_BLOCK * c))
+                .enumerate()
+            {
                 let rows = lse_t.len();
                 let i0 = w * rows_per_worker + t * ROW_BLOCK;
                 let s = &mut s[..rows * m];
                 let f = &mut f[..rows * m];
                 matmul_a_bt(s, &p_hat[i0 * c..(i0 + rows) * c], q_hat, rows, m, c);
-                column_tile(s, f, &mut tile_max, &mut state.max, &mut state.sum, &mut state.acc, c);
+                column_tile(
+                    s,
+                    f,
+                    &mut tile_max,
+                    &mut state.max,
+                    &mut state.sum,
+                    &mut state.acc,
+                    c,
+                );
                 matmul_at_b_add(&mut state.acc, f, &e_p[i0 * c..(i0 + rows) * c], m, c, rows);
                 let mut inv_sum = [0.0f32; ROW_BLOCK];
                 softmax_scaled_rows(s, lse_t, &mut inv_sum[..rows], m);
@@ -201,7 +222,11 @@ fn column_tile_body(
         }
     }
     for j in 0..m {
-        let new_max = if tile_max[j] > max[j] { tile_max[j] } else { max[j] };
+        let new_max = if tile_max[j] > max[j] {
+            tile_max[j]
+        } else {
+            max[j]
+        };
         if new_max > max[j] {
             let scale = crate::simd::exp(max[j] - new_max);
             sum[j] *= scale;
@@ -212,7 +237,11 @@ fn column_tile_body(
         }
     }
     for (srow, frow) in s.chunks_exact(m).zip(f.chunks_exact_mut(m)) {
-        for ((v, o), (mx, sm)) in srow.iter().zip(frow.iter_mut()).zip(max.iter().zip(sum.iter_mut())) {
+        for ((v, o), (mx, sm)) in srow
+            .iter()
+            .zip(frow.iter_mut())
+            .zip(max.iter().zip(sum.iter_mut()))
+        {
             let e = crate::simd::exp(*v - *mx);
             *o = e;
             *sm += e;
@@ -292,7 +321,6 @@ fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize) -> Vec<f32> {
     lse
 }
 
-
 /// One soft match: `Σ_j exp(Λ_j) q_j / max(Σ_j exp(Λ_j), 1e-12)` with `Λ_j = t_j / s − lse`,
 /// unstabilised as in the released code.
 ///
@@ -343,7 +371,11 @@ fn soft_match_finish(
     let mut tail = [0.0f64; 4];
     for j in full..scores.len() {
         let x = scores[j] / TEMPERATURE - lse;
-        let e = if x > -87.0 { crate::simd::exp(x) as f64 } else { 0.0 };
+        let e = if x > -87.0 {
+            crate::simd::exp(x) as f64
+        } else {
+            0.0
+        };
         tail[0] += e;
         tail[1] += e * tx[j] as f64;
         tail[2] += e * ty[j] as f64;
@@ -387,7 +419,10 @@ fn soft_match_avx512(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32
         };
         let x = _mm512_sub_ps(_mm512_div_ps(sv, temperature), lse_v);
         let keep = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, floor);
-        let e = _mm512_maskz_mov_ps(keep, crate::simd::exp_avx512(_mm512_mask_blend_ps(keep, floor, x)));
+        let e = _mm512_maskz_mov_ps(
+            keep,
+            crate::simd::exp_avx512(_mm512_mask_blend_ps(keep, floor, x)),
+        );
         acc[0] = _mm512_add_ps(acc[0], e);
         acc[1] = _mm512_add_ps(acc[1], _mm512_mul_ps(e, xv));
         acc[2] = _mm512_add_ps(acc[2], _mm512_mul_ps(e, yv));
@@ -422,7 +457,11 @@ fn soft_match_exact(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]
         acc[3] += e * tz[j] as f64;
     }
     let denom = acc[0].max(1e-12);
-    [(acc[1] / denom) as f32, (acc[2] / denom) as f32, (acc[3] / denom) as f32]
+    [
+        (acc[1] / denom) as f32,
+        (acc[2] / denom) as f32,
+        (acc[3] / denom) as f32,
+    ]
 }
 crate::simd::dispatch!(soft_match_vectorised, soft_match_body, (scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3]);
 
@@ -457,8 +496,10 @@ impl CombinedAttention {
         for (s, l) in self.lse_sum.iter_mut().zip(&layer.row_lse) {
             *s += l;
         }
-        self.source_features.push(std::mem::take(&mut layer.normalized_source));
-        self.target_features.push(std::mem::take(&mut layer.normalized_target));
+        self.source_features
+            .push(std::mem::take(&mut layer.normalized_source));
+        self.target_features
+            .push(std::mem::take(&mut layer.normalized_target));
         self.widths.push(layer.channels);
         self.width += layer.channels;
     }
@@ -478,7 +519,10 @@ impl CombinedAttention {
         let d = self.width;
         let p = self.concatenated(&self.source_features, self.num_source);
         let q = self.concatenated(&self.target_features, self.num_target);
-        let a: Vec<f32> = rows.iter().flat_map(|&i| p[i * d..(i + 1) * d].iter().copied()).collect();
+        let a: Vec<f32> = rows
+            .iter()
+            .flat_map(|&i| p[i * d..(i + 1) * d].iter().copied())
+            .collect();
         let mut out = vec![0.0f32; rows.len() * self.num_target];
         matmul_a_bt(&mut out, &a, &q, rows.len(), self.num_target, d);
         for (r, row) in out.chunks_exact_mut(self.num_target).enumerate() {
@@ -574,7 +618,10 @@ mod tests {
             for d in 0..3 {
                 let expect: f64 = (0..3).map(|j| e[j] / denom * target[j][d] as f64).sum();
                 let tol = 1e-5 * expect.abs().max(1e-3);
-                assert!((matched[i][d] as f64 - expect).abs() < tol, "row {i} dim {d}");
+                assert!(
+                    (matched[i][d] as f64 - expect).abs() < tol,
+                    "row {i} dim {d}"
+                );
             }
             if i == 1 {
                 assert!(sum < 1e-12);
@@ -588,9 +635,16 @@ mod tests {
     fn soft_match_kernels_agree_bitwise() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-        for (m, spread, lse) in [(4096usize, 0.5f32, 20.0f32), (1000, 2.0, 30.0), (37, 0.3, 5.0), (64, 0.01, 80.0)] {
+        for (m, spread, lse) in [
+            (4096usize, 0.5f32, 20.0f32),
+            (1000, 2.0, 30.0),
+            (37, 0.3, 5.0),
+            (64, 0.01, 80.0),
+        ] {
             let scores: Vec<f32> = (0..m).map(|_| rng.random_range(-spread..spread)).collect();
-            let t: Vec<[f32; 3]> = (0..m).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect();
+            let t: Vec<[f32; 3]> = (0..m)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
             let (tx, ty, tz): (Vec<f32>, Vec<f32>, Vec<f32>) = (
                 t.iter().map(|p| p[0]).collect(),
                 t.iter().map(|p| p[1]).collect(),
@@ -598,7 +652,11 @@ mod tests {
             );
             let generic = soft_match_body(&scores, lse, &tx, &ty, &tz);
             let dispatched = soft_match(&scores, lse, &tx, &ty, &tz);
-            assert_eq!(generic.map(f32::to_bits), dispatched.map(f32::to_bits), "m = {m}, lse = {lse}");
+            assert_eq!(
+                generic.map(f32::to_bits),
+                dispatched.map(f32::to_bits),
+                "m = {m}, lse = {lse}"
+            );
             assert!(generic.iter().all(|v| v.is_finite()));
         }
     }

@@ -67,10 +67,11 @@ pub struct InputConvention {
 impl InputConvention {
     /// Parses and checks the metadata value.
     pub fn from_json(text: &str) -> Result<Self> {
-        let c: InputConvention = serde_json::from_str(text).map_err(|e| PcamError::InvalidOption {
-            name: "pcam_convention",
-            reason: format!("the model's input convention is malformed: {e}"),
-        })?;
+        let c: InputConvention =
+            serde_json::from_str(text).map_err(|e| PcamError::InvalidOption {
+                name: "pcam_convention",
+                reason: format!("the model's input convention is malformed: {e}"),
+            })?;
         c.validate()?;
         Ok(c)
     }
@@ -184,7 +185,9 @@ mod tests {
     fn json_round_trip_and_errors() {
         let c = released("3dmatch", MatchMap::Soft).unwrap();
         assert_eq!(InputConvention::from_json(&c.to_json()).unwrap(), c);
-        let bad = c.to_json().replace("\"format_version\":1", "\"format_version\":9");
+        let bad = c
+            .to_json()
+            .replace("\"format_version\":1", "\"format_version\":9");
         let e = InputConvention::from_json(&bad).unwrap_err().to_string();
         assert!(e.contains("format version 9"), "{e}");
         let e = InputConvention::from_json("{\"units\":\"parsecs\"}")

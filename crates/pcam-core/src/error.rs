@@ -31,7 +31,9 @@ pub enum PcamError {
     EmptyCloud { which: &'static str },
 
     /// A cloud has fewer points than the neighbourhood size the network needs.
-    #[error("the {which} cloud has {num_points} points, fewer than the {num_neighbors} neighbours the network needs")]
+    #[error(
+        "the {which} cloud has {num_points} points, fewer than the {num_neighbors} neighbours the network needs"
+    )]
     TooFewPoints {
         which: &'static str,
         num_points: usize,
@@ -66,7 +68,9 @@ pub enum PcamError {
     InvalidOption { name: &'static str, reason: String },
 
     /// The input is larger than the configured memory guard allows.
-    #[error("the {which} cloud has {num_points} points, more than the limit of {limit}; downsample it first (e.g. a voxel size)")]
+    #[error(
+        "the {which} cloud has {num_points} points, more than the limit of {limit}; downsample it first (e.g. a voxel size)"
+    )]
     TooManyPoints {
         which: &'static str,
         num_points: usize,

@@ -132,7 +132,11 @@ impl FkaConv {
         let cv = t("cv.weight");
         let (c_out, c_in) = (cv.shape[0], cv.shape[1]);
         let rows = |name: &str, width: usize| -> Vec<Vec<f32>> {
-            t(name).data.chunks_exact(width).map(|r| r.to_vec()).collect()
+            t(name)
+                .data
+                .chunks_exact(width)
+                .map(|r| r.to_vec())
+                .collect()
         };
         let mut fc1 = [[0.0; 3]; J];
         for (dst, src) in fc1.iter_mut().zip(rows("fc1.weight", 3)) {
@@ -252,7 +256,17 @@ impl FkaConv {
             .zip(dw.par_chunks(k * ROWS_PER_TASK))
             .zip(m1.par_chunks_mut(ROWS_PER_TASK))
             .for_each(|(((hrows, offs), d), ms)| {
-                first_stage(hrows, offs, d, ms, &self.fc1, self.norm_radius, &norm1, &self.bn1, k)
+                first_stage(
+                    hrows,
+                    offs,
+                    d,
+                    ms,
+                    &self.fc1,
+                    self.norm_radius,
+                    &norm1,
+                    &self.bn1,
+                    k,
+                )
             });
 
         // fc2 on [H1, m1], then its instance norm, ReLU and max-pool (stats pass + one fused pass).
@@ -267,7 +281,9 @@ impl FkaConv {
             .zip(h2.par_chunks(row * ROWS_PER_TASK))
             .zip(m2.par_chunks(ROWS_PER_TASK))
             .zip(dw.par_chunks(k * ROWS_PER_TASK))
-            .for_each(|(((orows, hrows), ms), d)| mix_features(orows, hrows, ms, &self.fc3, Some(d), k));
+            .for_each(|(((orows, hrows), ms), d)| {
+                mix_features(orows, hrows, ms, &self.fc3, Some(d), k)
+            });
     }
 }
 
@@ -282,14 +298,23 @@ pub struct Scratch {
 /// Points per rayon task in the alignment MLP.
 const ROWS_PER_TASK: usize = 32;
 
-fn project_neighborhoods_body(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+fn project_neighborhoods_body(
+    z: &mut [f32],
+    x: &[f32],
+    c_in: usize,
+    nbrs: &[u32],
+    wk: &[f32],
+    k: usize,
+) {
     let width = c_in * J;
     z.fill(0.0);
     for (bi, zrow) in z.chunks_exact_mut(width).enumerate() {
         for kk in 0..k {
             let src = nbrs[bi * k + kk] as usize;
             let xrow = &x[src * c_in..(src + 1) * c_in];
-            let w: &[f32; J] = wk[(bi * k + kk) * J..(bi * k + kk + 1) * J].try_into().expect("16");
+            let w: &[f32; J] = wk[(bi * k + kk) * J..(bi * k + kk + 1) * J]
+                .try_into()
+                .expect("16");
             for (zc, &xv) in zrow.chunks_exact_mut(J).zip(xrow) {
                 let zc: &mut [f32; J] = zc.try_into().expect("16");
                 for j in 0..J {
@@ -303,13 +328,22 @@ fn project_neighborhoods_body(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32
 /// `Z[i, c, :] = Σ_k X[nbr[i,k], c] · Wk[i, k, :]` for a block of points: 16 kernel elements fill
 /// one AVX-512 register (two AVX2 ones); eight channels are accumulated in registers over the
 /// 32 neighbours, so Z is written once.
-fn project_neighborhoods(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+fn project_neighborhoods(
+    z: &mut [f32],
+    x: &[f32],
+    c_in: usize,
+    nbrs: &[u32],
+    wk: &[f32],
+    k: usize,
+) {
     debug_assert!(nbrs.iter().all(|&n| (n as usize + 1) * c_in <= x.len()));
     #[cfg(target_arch = "x86_64")]
-    if c_in % 8 == 0 {
+    if c_in.is_multiple_of(8) {
         match crate::simd::level() {
             // SAFETY: features checked at run time; indices are in range (table validated).
-            crate::simd::Level::Avx512 => return unsafe { project_avx512(z, x, c_in, nbrs, wk, k) },
+            crate::simd::Level::Avx512 => {
+                return unsafe { project_avx512(z, x, c_in, nbrs, wk, k) };
+            }
             crate::simd::Level::Avx2 => return unsafe { project_avx2(z, x, c_in, nbrs, wk, k) },
             crate::simd::Level::Generic => {}
         }
@@ -319,7 +353,14 @@ fn project_neighborhoods(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn project_avx512(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
+unsafe fn project_avx512(
+    z: &mut [f32],
+    x: &[f32],
+    c_in: usize,
+    nbrs: &[u32],
+    wk: &[f32],
+    k: usize,
+) {
     // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
     // (sizes asserted below, neighbour indices validated by NeighborTable).
     unsafe {
@@ -452,7 +493,14 @@ fn normalize_relu_max_16(h: &mut [f32], affine: &Affine16, dw: &[f32], k: usize)
 }
 
 #[inline(always)]
-fn normalize_max_chunk_body(hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize) {
+fn normalize_max_chunk_body(
+    hrows: &mut [f32],
+    dw: &[f32],
+    ms: &mut [[f32; J]],
+    scale: &[f32; J],
+    shift: &[f32; J],
+    k: usize,
+) {
     for (p, m) in ms.iter_mut().enumerate() {
         let mut mx = [f32::NEG_INFINITY; J];
         for kk in 0..k {
@@ -513,7 +561,14 @@ fn mix_features_body(
         }
     }
 }
-fn mix_features(orows: &mut [f32], hrows: &[f32], ms: &[[f32; J]], fc: &[[f32; 2 * J]; J], dw: Option<&[f32]>, k: usize) {
+fn mix_features(
+    orows: &mut [f32],
+    hrows: &[f32],
+    ms: &[[f32; J]],
+    fc: &[[f32; 2 * J]; J],
+    dw: Option<&[f32]>,
+    k: usize,
+) {
     #[cfg(target_arch = "x86_64")]
     if crate::simd::level() == crate::simd::Level::Avx512 {
         // SAFETY: AVX-512F checked at run time.
@@ -556,7 +611,10 @@ unsafe fn mix_features_avx512(
             let finish = |acc: __m512, kk: usize| {
                 let at = (base + kk) * J;
                 let acc = match dw {
-                    Some(d) => _mm512_mul_ps(_mm512_max_ps(acc, zero), _mm512_set1_ps(*d.get_unchecked(base + kk))),
+                    Some(d) => _mm512_mul_ps(
+                        _mm512_max_ps(acc, zero),
+                        _mm512_set1_ps(*d.get_unchecked(base + kk)),
+                    ),
                     None => acc,
                 };
                 _mm512_storeu_ps(out_ptr.add(at), acc);
@@ -672,13 +730,16 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
         .collect::<Vec<_>>()
         .into_iter()
         // Partial sums combined in a fixed order: results do not depend on the thread count.
-        .fold((vec![0.0; channels], vec![0.0; channels]), |(mut a, mut b), (c, d)| {
-            for i in 0..channels {
-                a[i] += c[i];
-                b[i] += d[i];
-            }
-            (a, b)
-        });
+        .fold(
+            (vec![0.0; channels], vec![0.0; channels]),
+            |(mut a, mut b), (c, d)| {
+                for i in 0..channels {
+                    a[i] += c[i];
+                    b[i] += d[i];
+                }
+                (a, b)
+            },
+        );
     let mut mean = vec![0.0f32; channels];
     let mut scale = vec![0.0f32; channels];
     for c in 0..channels {
@@ -687,12 +748,13 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
         mean[c] = mu as f32;
         scale[c] = (1.0 / (var + NORM_EPS).sqrt()) as f32;
     }
-    x.par_chunks_mut(channels * rows_per_chunk).for_each(|chunk| {
-        for v in chunk.chunks_exact_mut(channels) {
-            for c in 0..channels {
-                let y = (v[c] - mean[c]) * scale[c] * weight[c] + bias[c];
-                v[c] = if relu { y.max(0.0) } else { y };
+    x.par_chunks_mut(channels * rows_per_chunk)
+        .for_each(|chunk| {
+            for v in chunk.chunks_exact_mut(channels) {
+                for c in 0..channels {
+                    let y = (v[c] - mean[c]) * scale[c] * weight[c] + bias[c];
+                    v[c] = if relu { y.max(0.0) } else { y };
+                }
             }
-        }
-    });
+        });
 }

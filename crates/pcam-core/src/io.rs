@@ -104,7 +104,11 @@ pub fn read_point_cloud_as(path: &Path, format: PointCloudFormat) -> Result<Vec<
     read_limited_as(path, format, usize::MAX)
 }
 
-fn read_limited_as(path: &Path, format: PointCloudFormat, max_points: usize) -> Result<Vec<Point3>> {
+fn read_limited_as(
+    path: &Path,
+    format: PointCloudFormat,
+    max_points: usize,
+) -> Result<Vec<Point3>> {
     check_readable(path)?;
     let bytes = fs::read(path).map_err(|e| PcamError::io(path, e))?;
     parse_with_path(&bytes, format, path, max_points)

@@ -21,7 +21,11 @@ pub struct NeighborTable {
 impl NeighborTable {
     /// Wrap an existing table (e.g. one exported from the reference implementation), checking
     /// that every index is in range.
-    pub fn from_indices(num_points: usize, num_neighbors: usize, indices: Vec<u32>) -> Result<Self> {
+    pub fn from_indices(
+        num_points: usize,
+        num_neighbors: usize,
+        indices: Vec<u32>,
+    ) -> Result<Self> {
         if indices.len() != num_points * num_neighbors {
             return Err(PcamError::InvalidOption {
                 name: "neighbor table",
@@ -80,7 +84,7 @@ pub fn neighbor_table(points: &[[f32; 3]], num_neighbors: usize) -> Result<Neigh
                 .nearest_n::<SquaredEuclidean<f32>>(k)
                 .execute();
             for (slot, item) in row.iter_mut().zip(found.iter()) {
-                *slot = item.item as u32;
+                *slot = item.item;
             }
             // With exact duplicates the point itself may be returned after (or instead of) its
             // twin; make sure it is present, as in the reference table.

@@ -18,20 +18,22 @@ pub use error::{PcamError, Result};
 /// A 3-D point.
 pub type Point3 = [f64; 3];
 pub mod attention;
+pub mod convention;
 pub mod fkaconv;
 mod gemm;
 pub mod knn;
 pub mod network;
 pub mod options;
-pub mod convention;
-pub mod search;
 pub mod register;
+pub mod search;
 mod simd;
 pub mod weights;
-pub use options::{Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved};
 pub use convention::{InputConvention, Units};
-pub use search::{Reliability, RotationSearch, SearchReport};
+pub use options::{
+    Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved,
+};
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
+pub use search::{Reliability, RotationSearch, SearchReport};
 #[cfg(feature = "onnx")]
 pub mod onnx;
 pub use attention::MatchMap;

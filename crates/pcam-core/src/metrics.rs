@@ -66,7 +66,11 @@ pub(crate) fn quality_with_index(
             chunk.iter().fold((0usize, 0.0f64), |acc, p| {
                 let q = transform_point(target_from_source, p);
                 let (_, d2) = index.nearest(&q);
-                if d2 <= max_d2 { (acc.0 + 1, acc.1 + d2) } else { acc }
+                if d2 <= max_d2 {
+                    (acc.0 + 1, acc.1 + d2)
+                } else {
+                    acc
+                }
             })
         })
         .collect::<Vec<_>>()

@@ -24,7 +24,12 @@ pub fn state_dict_spec() -> Vec<(String, Vec<usize>)> {
     let mut spec = Vec::with_capacity(741);
     for (l, ch) in MATCHER_CHANNELS.iter().enumerate() {
         for b in 0..3 {
-            push_block(&mut spec, &format!("matcher.encoders.{l}.layers.{b}"), ch[b], ch[b + 1]);
+            push_block(
+                &mut spec,
+                &format!("matcher.encoders.{l}.layers.{b}"),
+                ch[b],
+                ch[b + 1],
+            );
         }
     }
     for b in 0..9 {
@@ -97,7 +102,13 @@ struct NormedConv {
 impl NormedConv {
     fn forward(&self, x: &[f32], nb: &Neighborhood, relu: bool, scratch: &mut Scratch) -> Vec<f32> {
         let mut y = self.conv.forward_with(x, nb, scratch);
-        instance_norm(&mut y, self.conv.c_out, &self.norm.weight, &self.norm.bias, relu);
+        instance_norm(
+            &mut y,
+            self.conv.c_out,
+            &self.norm.weight,
+            &self.norm.bias,
+            relu,
+        );
         y
     }
 }
@@ -235,7 +246,12 @@ impl Network {
             .map(|(l, ch)| Encoder {
                 blocks: (0..3)
                     .map(|b| {
-                        Block::from_weights(w, &format!("matcher.encoders.{l}.layers.{b}"), ch[b], ch[b + 1])
+                        Block::from_weights(
+                            w,
+                            &format!("matcher.encoders.{l}.layers.{b}"),
+                            ch[b],
+                            ch[b + 1],
+                        )
                     })
                     .collect(),
                 out_channels: ch[3],
@@ -271,7 +287,14 @@ impl Network {
         nb_target: &Neighborhood,
         intermediates: Option<&mut Intermediates>,
     ) -> CombinedAttention {
-        self.match_features_timed(source, target, nb_source, nb_target, intermediates, &mut |_| {})
+        self.match_features_timed(
+            source,
+            target,
+            nb_source,
+            nb_target,
+            intermediates,
+            &mut |_| {},
+        )
     }
 
     /// [`Network::match_features`], calling `lap` after each encoder (both clouds:
@@ -285,10 +308,22 @@ impl Network {
         mut intermediates: Option<&mut Intermediates>,
         lap: &mut dyn FnMut(&'static str),
     ) -> CombinedAttention {
-        const ENCODER: [&str; MATCHER_CHANNELS.len()] =
-            ["encoder 1", "encoder 2", "encoder 3", "encoder 4", "encoder 5", "encoder 6"];
-        const ATTENTION: [&str; MATCHER_CHANNELS.len()] =
-            ["attention 1", "attention 2", "attention 3", "attention 4", "attention 5", "attention 6"];
+        const ENCODER: [&str; MATCHER_CHANNELS.len()] = [
+            "encoder 1",
+            "encoder 2",
+            "encoder 3",
+            "encoder 4",
+            "encoder 5",
+            "encoder 6",
+        ];
+        const ATTENTION: [&str; MATCHER_CHANNELS.len()] = [
+            "attention 1",
+            "attention 2",
+            "attention 3",
+            "attention 4",
+            "attention 5",
+            "attention 6",
+        ];
         let mut f_p: Vec<f32> = source.iter().flatten().copied().collect();
         let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
         let mut combined = CombinedAttention::new(source.len(), target.len());
@@ -321,7 +356,12 @@ impl Network {
     }
 
     /// The confidence `w_P` of every matched pair (spec §7).
-    pub fn confidence(&self, source: &[[f32; 3]], matched: &[[f32; 3]], nb_source: &Neighborhood) -> Vec<f32> {
+    pub fn confidence(
+        &self,
+        source: &[[f32; 3]],
+        matched: &[[f32; 3]],
+        nb_source: &Neighborhood,
+    ) -> Vec<f32> {
         let input: Vec<f32> = source
             .iter()
             .zip(matched)
@@ -329,7 +369,9 @@ impl Network {
             .collect();
         let mut scratch = Scratch::default();
         let h = self.confidence.forward(&input, nb_source, &mut scratch);
-        let logits = self.confidence_head.forward_with(&h, nb_source, &mut scratch);
+        let logits = self
+            .confidence_head
+            .forward_with(&h, nb_source, &mut scratch);
         logits.iter().map(|&x| 1.0 / (1.0 + (-x).exp())).collect()
     }
 
@@ -373,7 +415,10 @@ mod tests {
         assert_eq!(spec.len(), 741);
         let scalars: usize = spec.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
         assert_eq!(scalars, 4_762_117);
-        let radii = spec.iter().filter(|(k, _)| k.ends_with("norm_radius")).count();
+        let radii = spec
+            .iter()
+            .filter(|(k, _)| k.ends_with("norm_radius"))
+            .count();
         assert_eq!(radii, 55);
     }
 }

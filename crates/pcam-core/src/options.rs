@@ -7,10 +7,10 @@ use std::str::FromStr;
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::convention::{self, InputConvention, Units};
-use crate::search::{ICP_SPACINGS, RotationSearch};
 use crate::error::{PcamError, Result};
 use crate::refine::IcpMethod;
 use crate::register::{Refinement, RegisterOptions, default_icp_distance};
+use crate::search::{ICP_SPACINGS, RotationSearch};
 
 /// Refinement as users name it: `none`, `icp`, `icp-plane` or `opt`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -447,9 +447,19 @@ impl PipelineSettings {
             false,
         );
         note("center", center.into(), o);
-        let (map, o) = pick(self.map.map(Some), p.map.map(Some), conv.map(|c| Some(c.match_map())), None);
+        let (map, o) = pick(
+            self.map.map(Some),
+            p.map.map(Some),
+            conv.map(|c| Some(c.match_map())),
+            None,
+        );
         note("map", serde_json::json!(map.map(|m| m.to_string())), o);
-        let (threshold, o) = pick(self.threshold.map(Some), p.threshold.map(Some), conv.map(|c| c.threshold), None);
+        let (threshold, o) = pick(
+            self.threshold.map(Some),
+            p.threshold.map(Some),
+            conv.map(|c| c.threshold),
+            None,
+        );
         note("threshold", serde_json::json!(threshold), o);
         let (top_n, o) = pick(self.top_n.map(Some), None, conv.map(|c| c.top_n), None);
         note("top_n", serde_json::json!(top_n), o);
@@ -469,14 +479,16 @@ impl PipelineSettings {
             RefineMethod::None,
         );
         note("refine", refine.name().into(), o);
-        let icp = refine.runs_icp().then(|| match (self.icp_distance, p.icp_distance) {
-            (Some(d), _) => (d, explicit_icp_rule.to_string(), Origin::Explicit),
-            (None, Some(d)) => (d, "preset".to_string(), Origin::Preset),
-            (None, None) => {
-                let (d, rule) = data_icp_distance(units, voxel, source, target);
-                (d, rule, Origin::Data)
-            }
-        });
+        let icp = refine
+            .runs_icp()
+            .then(|| match (self.icp_distance, p.icp_distance) {
+                (Some(d), _) => (d, explicit_icp_rule.to_string(), Origin::Explicit),
+                (None, Some(d)) => (d, "preset".to_string(), Origin::Preset),
+                (None, None) => {
+                    let (d, rule) = data_icp_distance(units, voxel, source, target);
+                    (d, rule, Origin::Data)
+                }
+            });
         if let Some((d, rule, o)) = &icp {
             note("icp_distance", (*d).into(), *o);
             let _ = rule;
@@ -630,12 +642,19 @@ mod tests {
             (d.num_points, d.max_input_points)
         );
         assert_eq!(o.refinement, Refinement::None);
-        assert_eq!((o.units, o.rotation_search), (Units::Metric, RotationSearch::None));
+        assert_eq!(
+            (o.units, o.rotation_search),
+            (Units::Metric, RotationSearch::None)
+        );
         assert_eq!(
             (o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed),
             (None, None, None, None, false, 0)
         );
-        assert!(r.warnings[0].contains("no input convention"), "{:?}", r.warnings);
+        assert!(
+            r.warnings[0].contains("no input convention"),
+            "{:?}",
+            r.warnings
+        );
         assert_eq!(r.get("num_points").unwrap().origin, Origin::Default);
     }
 
@@ -645,7 +664,10 @@ mod tests {
         let r = resolve(&PipelineSettings::default(), Some(&conv));
         let o = &r.options;
         assert!(r.warnings.is_empty());
-        assert_eq!((o.units, o.voxel, o.num_points, o.center), (Units::ScaleFree, Some(0.025), 768, true));
+        assert_eq!(
+            (o.units, o.voxel, o.num_points, o.center),
+            (Units::ScaleFree, Some(0.025), 768, true)
+        );
         assert_eq!(o.rotation_search, RotationSearch::Full);
         assert_eq!(r.refine, RefineMethod::IcpPlane);
         assert_eq!(r.get("voxel").unwrap().origin, Origin::Model);
@@ -661,7 +683,10 @@ mod tests {
             ..Default::default()
         };
         let r = resolve(&s, Some(&conv));
-        assert_eq!((r.options.num_points, r.options.rotation_search), (4096, RotationSearch::None));
+        assert_eq!(
+            (r.options.num_points, r.options.rotation_search),
+            (4096, RotationSearch::None)
+        );
         assert_eq!(r.options.refinement, Refinement::None);
         assert_eq!(r.get("num_points").unwrap().origin, Origin::Explicit);
         // a preset is metric and replaces the convention
@@ -670,7 +695,10 @@ mod tests {
             ..Default::default()
         };
         let r = resolve(&s, Some(&conv));
-        assert_eq!((r.options.units, r.options.voxel, r.options.num_points), (Units::Metric, Some(0.05), 4096));
+        assert_eq!(
+            (r.options.units, r.options.voxel, r.options.num_points),
+            (Units::Metric, Some(0.05), 4096)
+        );
         assert_eq!(r.options.rotation_search, RotationSearch::None);
         assert_eq!(r.get("voxel").unwrap().origin, Origin::Preset);
         // metric units forced on a scale-free model: its fractional voxel is not used
@@ -715,7 +743,10 @@ mod tests {
             refine: Some(RefineMethod::Icp),
             ..Default::default()
         };
-        assert_eq!(resolve(&s, None).icp, Some((0.6, "--icp-distance".to_string())));
+        assert_eq!(
+            resolve(&s, None).icp,
+            Some((0.6, "--icp-distance".to_string()))
+        );
     }
 
     #[test]

@@ -29,14 +29,14 @@ pub struct FilteredWeights {
 /// Apply top-N and φ, then L1-normalise with the released 1e-12 floor.
 pub fn filter_weights(raw: &[f64], filter: &WeightFilter) -> FilteredWeights {
     let mut w: Vec<f64> = raw.to_vec();
-    if let Some(n) = filter.top_n {
-        if n < w.len() {
-            let mut order: Vec<usize> = (0..w.len()).collect();
-            // Descending by weight; ties keep the lower index (stable sort).
-            order.sort_by(|&a, &b| w[b].total_cmp(&w[a]));
-            for &i in &order[n..] {
-                w[i] = 0.0;
-            }
+    if let Some(n) = filter.top_n
+        && n < w.len()
+    {
+        let mut order: Vec<usize> = (0..w.len()).collect();
+        // Descending by weight; ties keep the lower index (stable sort).
+        order.sort_by(|&a, &b| w[b].total_cmp(&w[a]));
+        for &i in &order[n..] {
+            w[i] = 0.0;
         }
     }
     if let Some(phi) = filter.threshold {
@@ -220,7 +220,13 @@ mod tests {
     #[test]
     fn reflection_is_corrected() {
         // A mirrored copy: the best proper rotation must still be a rotation.
-        let x: Vec<[f64; 3]> = vec![[0., 0., 0.], [1., 0., 0.], [0., 1., 0.], [0., 0., 1.], [1., 1., 1.]];
+        let x: Vec<[f64; 3]> = vec![
+            [0., 0., 0.],
+            [1., 0., 0.],
+            [0., 1., 0.],
+            [0., 0., 1.],
+            [1., 1., 1.],
+        ];
         let y: Vec<[f64; 3]> = x.iter().map(|p| [p[0], p[1], -p[2]]).collect();
         let fit = weighted_procrustes(&x, &y, &[1.0; 5]).unwrap();
         assert!((fit.rotation.determinant() - 1.0).abs() < 1e-12);
@@ -252,14 +258,32 @@ mod tests {
 
     #[test]
     fn threshold_is_strict_and_normalisation_floored() {
-        let f = filter_weights(&[0.5, 0.6, 0.7], &WeightFilter { top_n: None, threshold: Some(0.6) });
+        let f = filter_weights(
+            &[0.5, 0.6, 0.7],
+            &WeightFilter {
+                top_n: None,
+                threshold: Some(0.6),
+            },
+        );
         assert_eq!(f.thresholded, vec![0.0, 0.0, 0.7]);
         assert_eq!(f.num_kept, 1);
         assert!((f.normalized[2] - 1.0).abs() < 1e-15);
-        let none = filter_weights(&[0.1, 0.2], &WeightFilter { top_n: None, threshold: Some(0.9) });
+        let none = filter_weights(
+            &[0.1, 0.2],
+            &WeightFilter {
+                top_n: None,
+                threshold: Some(0.9),
+            },
+        );
         assert_eq!(none.mass, 0.0);
         assert_eq!(none.normalized, vec![0.0, 0.0]);
-        let top = filter_weights(&[0.3, 0.9, 0.5, 0.1], &WeightFilter { top_n: Some(2), threshold: None });
+        let top = filter_weights(
+            &[0.3, 0.9, 0.5, 0.1],
+            &WeightFilter {
+                top_n: Some(2),
+                threshold: None,
+            },
+        );
         assert_eq!(top.thresholded, vec![0.0, 0.9, 0.5, 0.0]);
     }
 }

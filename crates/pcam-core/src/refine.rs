@@ -115,7 +115,11 @@ pub(crate) fn icp_with_index(
     if source.is_empty() {
         return Err(PcamError::EmptyCloud { which: "source" });
     }
-    let normals = if opts.method == IcpMethod::PointToPlane { normals } else { None };
+    let normals = if opts.method == IcpMethod::PointToPlane {
+        normals
+    } else {
+        None
+    };
     let mut transformation = *init;
     let mut moved = transform_points(&transformation, source);
     let (mut corr, mut quality) = correspondences(&moved, index, opts.max_distance);

@@ -1,7 +1,9 @@
 //! The registration pipeline: preprocessing, network, weighted Procrustes, safeguard and
 //! refinement. [`Model::register`] is the one public entry point.
 
+use crate::Point3;
 use crate::attention::MatchMap;
+use crate::convention::{InputConvention, Units};
 use crate::error::{PcamError, Result};
 use crate::fkaconv::Neighborhood;
 use crate::knn::{NUM_NEIGHBORS, NeighborTable, neighbor_table};
@@ -10,10 +12,8 @@ use crate::network::{Network, NetworkOutput};
 use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
 use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
 use crate::sampling;
-use crate::weights::Weights;
-use crate::Point3;
-use crate::convention::{InputConvention, Units};
 use crate::search::{Reliability, RotationSearch, SearchReport};
+use crate::weights::Weights;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
 use std::time::Instant;
@@ -24,7 +24,10 @@ pub enum Refinement {
     #[default]
     None,
     /// ICP between the (voxelised) full clouds.
-    Icp { method: IcpMethod, max_distance: f64 },
+    Icp {
+        method: IcpMethod,
+        max_distance: f64,
+    },
     /// DGR's robust pose optimisation on the weighted pairs (spec §12.6).
     Opt,
 }
@@ -238,7 +241,10 @@ impl Model {
 
     /// Load safetensors bytes (e.g. an embedded model).
     pub fn from_bytes(bytes: &[u8], source_name: &str) -> Result<Self> {
-        Ok(Self::from_weights(&Weights::from_bytes(bytes, source_name)?))
+        Ok(Self::from_weights(&Weights::from_bytes(
+            bytes,
+            source_name,
+        )?))
     }
 
     /// The input convention of the model file (`pcam_convention`), if it carries one.
@@ -279,10 +285,17 @@ impl Model {
                 let nb_s = Neighborhood::new(source, tables.0);
                 let nb_t = Neighborhood::new(target, tables.1);
                 let mut clock = Instant::now();
-                let combined = self.network.match_features_timed(source, target, &nb_s, &nb_t, None, &mut |stage| {
-                    matcher_timings.push((stage, clock.elapsed().as_secs_f64()));
-                    clock = Instant::now();
-                });
+                let combined = self.network.match_features_timed(
+                    source,
+                    target,
+                    &nb_s,
+                    &nb_t,
+                    None,
+                    &mut |stage| {
+                        matcher_timings.push((stage, clock.elapsed().as_secs_f64()));
+                        clock = Instant::now();
+                    },
+                );
                 lap("matcher");
                 let (matched, argmax) = combined.matches(target, map);
                 drop(combined);
@@ -312,21 +325,45 @@ impl Model {
         tables: (&NeighborTable, &NeighborTable),
         map: MatchMap,
     ) -> Result<NetworkOutput> {
-        self.run_network(source, target, (tables.0.clone(), tables.1.clone()), map, &mut |_| {}, &mut Vec::new())
+        self.run_network(
+            source,
+            target,
+            (tables.0.clone(), tables.1.clone()),
+            map,
+            &mut |_| {},
+            &mut Vec::new(),
+        )
     }
 
     /// The network on prepared clouds (float32, at least 32 points each): kNN tables, matcher,
     /// map and confidences.
-    pub fn infer(&self, source: &[[f32; 3]], target: &[[f32; 3]], map: MatchMap) -> Result<NetworkOutput> {
+    pub fn infer(
+        &self,
+        source: &[[f32; 3]],
+        target: &[[f32; 3]],
+        map: MatchMap,
+    ) -> Result<NetworkOutput> {
         check_cloud(source, "source")?;
         check_cloud(target, "target")?;
         let table_s = neighbor_table(source, NUM_NEIGHBORS).map_err(rename("source"))?;
         let table_t = neighbor_table(target, NUM_NEIGHBORS).map_err(rename("target"))?;
-        self.run_network(source, target, (table_s, table_t), map, &mut |_| {}, &mut Vec::new())
+        self.run_network(
+            source,
+            target,
+            (table_s, table_t),
+            map,
+            &mut |_| {},
+            &mut Vec::new(),
+        )
     }
 
     /// Register `source` onto `target`.
-    pub fn register(&self, source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Result<Registration> {
+    pub fn register(
+        &self,
+        source: &[Point3],
+        target: &[Point3],
+        opts: &RegisterOptions,
+    ) -> Result<Registration> {
         validate_options(opts)?;
         check_input(source, "source", opts.max_input_points)?;
         check_input(target, "target", opts.max_input_points)?;
@@ -352,9 +389,14 @@ impl Model {
             (offset, offset)
         };
         let shifted = mu_s != zero || mu_t != zero;
-        let prep = |pts: &[Point3], mu: [f64; 3], seed: u64| -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
+        let prep = |pts: &[Point3],
+                    mu: [f64; 3],
+                    seed: u64|
+         -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
             let centred: Vec<Point3> = if mu != zero {
-                pts.iter().map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]]).collect()
+                pts.iter()
+                    .map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]])
+                    .collect()
             } else {
                 pts.to_vec()
             };
@@ -398,7 +440,14 @@ impl Model {
             matched: matched32,
             weights: weights_raw,
             argmax: matched_indices,
-        } = self.run_network(&src32, &tgt32, (table_s, table_t), map, &mut |stage| lap(stage, &mut timings), &mut matcher_timings)?;
+        } = self.run_network(
+            &src32,
+            &tgt32,
+            (table_s, table_t),
+            map,
+            &mut |stage| lap(stage, &mut timings),
+            &mut matcher_timings,
+        )?;
 
         let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
         let src_net: Vec<Point3> = src32.iter().map(|p| p.map(|v| v as f64)).collect();
@@ -422,7 +471,10 @@ impl Model {
         };
         lap("procrustes", &mut timings);
 
-        let ransac_distance = 2.0 * opts.voxel.unwrap_or_else(|| 0.025 * sampling::bounding_extent(&sample_t));
+        let ransac_distance = 2.0
+            * opts
+                .voxel
+                .unwrap_or_else(|| 0.025 * sampling::bounding_extent(&sample_t));
         let safeguard_fired = match (opts.safeguard, &fit) {
             (_, None) => {
                 if opts.safeguard.is_none() {
@@ -459,11 +511,21 @@ impl Model {
             Refinement::Opt => {
                 if !safeguard_fired {
                     let voxel = opts.voxel.unwrap_or(ransac_distance / 2.0);
-                    pose = refine::dgr_optimize(&src_net, &matched, &normalized, &pose, voxel, &DgrOptions::default())?;
+                    pose = refine::dgr_optimize(
+                        &src_net,
+                        &matched,
+                        &normalized,
+                        &pose,
+                        voxel,
+                        &DgrOptions::default(),
+                    )?;
                     lap("opt", &mut timings);
                 }
             }
-            Refinement::Icp { method, max_distance } => {
+            Refinement::Icp {
+                method,
+                max_distance,
+            } => {
                 let r = refine::icp(
                     &full_s,
                     &full_t,
@@ -495,14 +557,19 @@ impl Model {
             if !shifted {
                 return *iso;
             }
-            let t = iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
+            let t =
+                iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
             Isometry3::from_parts(Translation3::from(t), iso.rotation)
         };
         let shift = |pts: &[Point3], mu: [f64; 3]| -> Vec<Point3> {
-            pts.iter().map(|p| [p[0] + mu[0], p[1] + mu[1], p[2] + mu[2]]).collect()
+            pts.iter()
+                .map(|p| [p[0] + mu[0], p[1] + mu[1], p[2] + mu[2]])
+                .collect()
         };
         let target_from_source = uncentre(&pose);
-        let network_target_from_source = network_pose.map(|p| uncentre(&p)).unwrap_or(target_from_source);
+        let network_target_from_source = network_pose
+            .map(|p| uncentre(&p))
+            .unwrap_or(target_from_source);
         Ok(Registration {
             target_from_source,
             network_target_from_source,
@@ -547,21 +614,21 @@ fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {
 }
 
 fn validate_options(opts: &RegisterOptions) -> Result<()> {
-    if let Some(v) = opts.voxel {
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(PcamError::InvalidOption {
-                name: "voxel",
-                reason: format!("must be a positive finite size, got {v}"),
-            });
-        }
+    if let Some(v) = opts.voxel
+        && !(v > 0.0 && v.is_finite())
+    {
+        return Err(PcamError::InvalidOption {
+            name: "voxel",
+            reason: format!("must be a positive finite size, got {v}"),
+        });
     }
-    if let Some(t) = opts.threshold {
-        if !t.is_finite() {
-            return Err(PcamError::InvalidOption {
-                name: "threshold",
-                reason: format!("must be finite, got {t}"),
-            });
-        }
+    if let Some(t) = opts.threshold
+        && !t.is_finite()
+    {
+        return Err(PcamError::InvalidOption {
+            name: "threshold",
+            reason: format!("must be finite, got {t}"),
+        });
     }
     if opts.top_n == Some(0) {
         return Err(PcamError::InvalidOption {
@@ -569,21 +636,21 @@ fn validate_options(opts: &RegisterOptions) -> Result<()> {
             reason: "must be at least 1".into(),
         });
     }
-    if let Refinement::Icp { max_distance, .. } = opts.refinement {
-        if !(max_distance > 0.0 && max_distance.is_finite()) {
-            return Err(PcamError::InvalidOption {
-                name: "icp_distance",
-                reason: format!("must be a positive finite distance, got {max_distance}"),
-            });
-        }
+    if let Refinement::Icp { max_distance, .. } = opts.refinement
+        && !(max_distance > 0.0 && max_distance.is_finite())
+    {
+        return Err(PcamError::InvalidOption {
+            name: "icp_distance",
+            reason: format!("must be a positive finite distance, got {max_distance}"),
+        });
     }
-    if let Some(d) = opts.fitness_distance {
-        if !(d > 0.0 && d.is_finite()) {
-            return Err(PcamError::InvalidOption {
-                name: "fitness_distance",
-                reason: format!("must be a positive finite distance, got {d}"),
-            });
-        }
+    if let Some(d) = opts.fitness_distance
+        && !(d > 0.0 && d.is_finite())
+    {
+        return Err(PcamError::InvalidOption {
+            name: "fitness_distance",
+            reason: format!("must be a positive finite distance, got {d}"),
+        });
     }
     Ok(())
 }
@@ -672,7 +739,10 @@ fn precision_offset(source: &[Point3], target: &[Point3]) -> [f64; 3] {
 const MAX_NETWORK_COORDINATE: f64 = 1e15;
 
 fn check_float32_range(points: &[Point3], which: &'static str) -> Result<()> {
-    if let Some(p) = points.iter().find(|p| p.iter().any(|v| v.abs() > MAX_NETWORK_COORDINATE)) {
+    if let Some(p) = points
+        .iter()
+        .find(|p| p.iter().any(|v| v.abs() > MAX_NETWORK_COORDINATE))
+    {
         return Err(PcamError::DegenerateGeometry {
             reason: format!(
                 "the {which} cloud spans coordinates up to {:e} (after centring), beyond the {MAX_NETWORK_COORDINATE:e} the float32 network accepts; rescale it",
@@ -715,7 +785,13 @@ fn check_cloud(points: &[[f32; 3]], which: &'static str) -> Result<()> {
 }
 
 /// Convenience: an isometry from a rotation matrix and translation.
-pub fn isometry_from_parts(rotation: &nalgebra::Matrix3<f64>, translation: &Vector3<f64>) -> Isometry3<f64> {
+pub fn isometry_from_parts(
+    rotation: &nalgebra::Matrix3<f64>,
+    translation: &Vector3<f64>,
+) -> Isometry3<f64> {
     let r = nalgebra::Rotation3::from_matrix_unchecked(*rotation);
-    Isometry3::from_parts(Translation3::from(*translation), UnitQuaternion::from_rotation_matrix(&r))
+    Isometry3::from_parts(
+        Translation3::from(*translation),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
 }

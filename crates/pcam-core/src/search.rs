@@ -96,7 +96,14 @@ impl FromStr for RotationSearch {
 /// The 24 proper rotations that map the coordinate axes onto themselves (signed permutation
 /// matrices of determinant +1), identity first. Every rotation lies within 62.8° of one of them.
 pub fn cube_rotations() -> Vec<Rotation3<f64>> {
-    let perms = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    let perms = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
     let mut out = Vec::with_capacity(24);
     for p in perms {
         for signs in 0..8u32 {
@@ -188,7 +195,10 @@ fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
 }
 
 fn isometry(r: &Rotation3<f64>, t: Vector3<f64>) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(r))
+    Isometry3::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_rotation_matrix(r),
+    )
 }
 
 fn distinct(a: &Isometry3<f64>, b: &Isometry3<f64>, spacing: f64) -> bool {
@@ -308,7 +318,9 @@ impl Model {
                 .fold(0.0f64, f64::max)
         };
         let scale = match opts.units {
-            Units::ScaleFree => 1.0 / max_radius(&sample_s, &mu_s).max(max_radius(&sample_t, &mu_t)),
+            Units::ScaleFree => {
+                1.0 / max_radius(&sample_s, &mu_s).max(max_radius(&sample_t, &mu_t))
+            }
             Units::Metric => 1.0,
         };
         if !(scale.is_finite() && scale > 0.0) {
@@ -403,7 +415,8 @@ impl Model {
                     out.push((h, estimator, to_input(&net, &rotations[h])));
                 };
                 if pass.filtered.num_kept > 0
-                    && let Ok(fit) = weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
+                    && let Ok(fit) =
+                        weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
                 {
                     let net = fit.isometry();
                     push("network", net);
@@ -424,7 +437,9 @@ impl Model {
                     )
                 {
                     push("ransac", r.target_from_source);
-                    if let Some(v) = voted_translation(&xs, &ys, &r.target_from_source, ransac_distance) {
+                    if let Some(v) =
+                        voted_translation(&xs, &ys, &r.target_from_source, ransac_distance)
+                    {
                         push("ransac+vote", v);
                     }
                 }
@@ -447,9 +462,10 @@ impl Model {
         let candidates: Vec<Candidate> = estimates
             .into_par_iter()
             .map(|(hypothesis, estimator, pose)| {
-                let refined = refine::icp_with_index(&score_s, &full_t, &index_t, None, &pose, &short_icp)
-                    .map(|r| r.target_from_source)
-                    .unwrap_or(pose);
+                let refined =
+                    refine::icp_with_index(&score_s, &full_t, &index_t, None, &pose, &short_icp)
+                        .map(|r| r.target_from_source)
+                        .unwrap_or(pose);
                 let q = quality_with_index(&score_s, &index_t, &refined, score_distance);
                 Candidate {
                     hypothesis,
@@ -483,11 +499,16 @@ impl Model {
             Refinement::Opt => {
                 let rotated: Vec<Point3> =
                     pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
-                let matched: Vec<Point3> =
-                    pass.output.matched.iter().map(|p| p.map(|v| v as f64)).collect();
+                let matched: Vec<Point3> = pass
+                    .output
+                    .matched
+                    .iter()
+                    .map(|p| p.map(|v| v as f64))
+                    .collect();
                 // The DGR step works in the network coordinates of the chosen pass.
                 let start = {
-                    let r = pose.rotation.to_rotation_matrix() * rotations[chosen.hypothesis].inverse();
+                    let r =
+                        pose.rotation.to_rotation_matrix() * rotations[chosen.hypothesis].inverse();
                     let t = (pose.translation.vector - mu_t + pose.rotation * mu_s) * scale;
                     isometry(&r, t)
                 };
@@ -522,9 +543,7 @@ impl Model {
         }
 
         // 6. Fitness at the data's own scale, and the verdict.
-        let fitness_distance = opts
-            .fitness_distance
-            .unwrap_or(FITNESS_SPACINGS * spacing);
+        let fitness_distance = opts.fitness_distance.unwrap_or(FITNESS_SPACINGS * spacing);
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
         let mut reasons = Vec::new();
         if quality.fitness < MIN_RELIABLE_FITNESS {
@@ -553,17 +572,18 @@ impl Model {
             .find(|c| c.hypothesis == chosen.hypothesis && c.estimator == "network")
             .map(|c| c.pose)
             .unwrap_or(chosen.pose);
-        let unnormalise = |pts: &[[f32; 3]], mu: &Vector3<f64>, rot: Option<&Rotation3<f64>>| -> Vec<Point3> {
-            pts.iter()
-                .map(|p| {
-                    let mut v = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                    if let Some(r) = rot {
-                        v = r.inverse() * v;
-                    }
-                    (v / scale + mu).into()
-                })
-                .collect()
-        };
+        let unnormalise =
+            |pts: &[[f32; 3]], mu: &Vector3<f64>, rot: Option<&Rotation3<f64>>| -> Vec<Point3> {
+                pts.iter()
+                    .map(|p| {
+                        let mut v = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                        if let Some(r) = rot {
+                            v = r.inverse() * v;
+                        }
+                        (v / scale + mu).into()
+                    })
+                    .collect()
+            };
         let counts = |input: usize, voxelized: usize, sampled: usize| PointCounts {
             input,
             voxelized,
@@ -641,9 +661,19 @@ mod tests {
         // covering radius: random rotations are within 62.8° of the group
         let mut worst = 0.0f64;
         for k in 0..2000 {
-            let axis = Vector3::new((k as f64 * 0.37).sin(), (k as f64 * 0.71).cos(), (k as f64 * 1.3).sin());
-            let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), (k as f64 * 0.113) % std::f64::consts::PI);
-            let d = g.iter().map(|h| h.angle_to(&r)).fold(f64::INFINITY, f64::min);
+            let axis = Vector3::new(
+                (k as f64 * 0.37).sin(),
+                (k as f64 * 0.71).cos(),
+                (k as f64 * 1.3).sin(),
+            );
+            let r = Rotation3::from_axis_angle(
+                &nalgebra::Unit::new_normalize(axis),
+                (k as f64 * 0.113) % std::f64::consts::PI,
+            );
+            let d = g
+                .iter()
+                .map(|h| h.angle_to(&r))
+                .fold(f64::INFINITY, f64::min);
             worst = worst.max(d);
         }
         assert!(worst.to_degrees() < 62.9, "{}", worst.to_degrees());
@@ -651,12 +681,23 @@ mod tests {
 
     #[test]
     fn modes_parse_and_resolve() {
-        for m in [RotationSearch::None, RotationSearch::Yaw, RotationSearch::Full, RotationSearch::Auto] {
+        for m in [
+            RotationSearch::None,
+            RotationSearch::Yaw,
+            RotationSearch::Full,
+            RotationSearch::Auto,
+        ] {
             assert_eq!(m.name().parse::<RotationSearch>().unwrap(), m);
         }
         assert!(" x ".parse::<RotationSearch>().is_err());
-        assert_eq!(RotationSearch::Auto.resolve(Some(45.0)), RotationSearch::Full);
-        assert_eq!(RotationSearch::Auto.resolve(Some(180.0)), RotationSearch::None);
+        assert_eq!(
+            RotationSearch::Auto.resolve(Some(45.0)),
+            RotationSearch::Full
+        );
+        assert_eq!(
+            RotationSearch::Auto.resolve(Some(180.0)),
+            RotationSearch::None
+        );
         assert_eq!(RotationSearch::Auto.resolve(None), RotationSearch::None);
         assert_eq!(RotationSearch::Yaw.rotations().len(), YAW_HYPOTHESES);
         assert_eq!(RotationSearch::None.rotations().len(), 1);

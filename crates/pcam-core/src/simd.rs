@@ -24,7 +24,9 @@ pub(crate) fn level() -> Level {
             if std::arch::is_x86_feature_detected!("avx512f") {
                 return Level::Avx512;
             }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
                 return Level::Avx2;
             }
         }
@@ -138,7 +140,10 @@ mod tests {
             let b = x.exp();
             assert!(a > 0.0 && a < f32::MIN_POSITIVE);
             // Denormals have absolute resolution 2^-149.
-            assert!(((a - b).abs() as f64) <= 2.0 * 1.4e-45 + 1e-6 * b as f64, "{x}: {a:e} vs {b:e}");
+            assert!(
+                ((a - b).abs() as f64) <= 2.0 * 1.4e-45 + 1e-6 * b as f64,
+                "{x}: {a:e} vs {b:e}"
+            );
         }
         assert_eq!(exp(-110.0), 0.0);
         assert_eq!(exp(0.0), 1.0);
@@ -162,7 +167,12 @@ mod tests {
                 _mm512_storeu_ps(out.as_mut_ptr(), v);
             }
             for l in 0..16 {
-                assert_eq!(out[l].to_bits(), exp(lanes[l]).to_bits(), "x = {}", lanes[l]);
+                assert_eq!(
+                    out[l].to_bits(),
+                    exp(lanes[l]).to_bits(),
+                    "x = {}",
+                    lanes[l]
+                );
             }
             x += 0.117;
         }

@@ -38,8 +38,8 @@ impl Weights {
             source_name: source_name.to_string(),
             reason,
         };
-        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-            .map_err(|e| parse_err(e.to_string()))?;
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| parse_err(e.to_string()))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
         let st =
             safetensors::SafeTensors::deserialize(bytes).map_err(|e| parse_err(e.to_string()))?;
@@ -121,7 +121,14 @@ impl Weights {
             .filter(|k| !known.contains(k))
             .collect();
         if !missing.is_empty() {
-            problems.insert(0, format!("{} missing tensor(s): {}", missing.len(), abbreviate(&missing)));
+            problems.insert(
+                0,
+                format!(
+                    "{} missing tensor(s): {}",
+                    missing.len(),
+                    abbreviate(&missing)
+                ),
+            );
         }
         if !unexpected.is_empty() {
             problems.push(format!(
@@ -166,7 +173,8 @@ impl Weights {
                 .wrapping_add((k as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
             let data = (0..count as u64)
                 .map(|e| {
-                    let u = (splitmix64(base.wrapping_add(e)) >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+                    let u = (splitmix64(base.wrapping_add(e)) >> 11) as f64
+                        * (1.0 / (1u64 << 53) as f64);
                     (lo + (hi - lo) * u) as f32
                 })
                 .collect();
@@ -223,7 +231,11 @@ fn abbreviate(items: &[&str]) -> String {
     if items.len() <= SHOW {
         items.join(", ")
     } else {
-        format!("{}, … ({} more)", items[..SHOW].join(", "), items.len() - SHOW)
+        format!(
+            "{}, … ({} more)",
+            items[..SHOW].join(", "),
+            items.len() - SHOW
+        )
     }
 }
 
@@ -268,7 +280,10 @@ fn synthetic_range(key: &str, shape: &[usize], spec: &[(String, Vec<usize>)]) ->
         (0.05, 0.25)
     } else if key.ends_with(".alpha") || key.ends_with(".beta") {
         (0.5, 1.5)
-    } else if key.ends_with("bn1.weight") || key.ends_with("bn2.weight") || key.ends_with("norm.weight") {
+    } else if key.ends_with("bn1.weight")
+        || key.ends_with("bn2.weight")
+        || key.ends_with("norm.weight")
+    {
         (0.75, 1.25)
     } else if key.ends_with("bn1.bias") || key.ends_with("bn2.bias") || key.ends_with("norm.bias") {
         (-0.15, 0.15)
@@ -302,11 +317,24 @@ mod tests {
         let w = Weights::synthetic(5);
         let mut t = w.tensors().clone();
         t.remove("confid.cv4.network.alpha");
-        t.get_mut("matcher.encoders.0.layers.0.conv.weight").unwrap().shape = vec![32, 4, 1];
-        t.insert("extra.thing".into(), Tensor { shape: vec![1], data: vec![0.0] });
-        let err = Weights::from_tensors(t, HashMap::new(), "test").unwrap_err().to_string();
+        t.get_mut("matcher.encoders.0.layers.0.conv.weight")
+            .unwrap()
+            .shape = vec![32, 4, 1];
+        t.insert(
+            "extra.thing".into(),
+            Tensor {
+                shape: vec![1],
+                data: vec![0.0],
+            },
+        );
+        let err = Weights::from_tensors(t, HashMap::new(), "test")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("confid.cv4.network.alpha"), "{err}");
-        assert!(err.contains("matcher.encoders.0.layers.0.conv.weight has shape [32, 4, 1]"), "{err}");
+        assert!(
+            err.contains("matcher.encoders.0.layers.0.conv.weight has shape [32, 4, 1]"),
+            "{err}"
+        );
         assert!(err.contains("extra.thing"), "{err}");
     }
 

@@ -314,7 +314,8 @@ impl BackendChoice {
                 if onnx_model.is_some() || onnx_library.is_some() || onnx_provider != "cpu" {
                     return Err(PcamError::InvalidOption {
                         name: "backend",
-                        reason: "onnx_model, onnx_provider and onnx_library need backend='onnx'".into(),
+                        reason: "onnx_model, onnx_provider and onnx_library need backend='onnx'"
+                            .into(),
                     });
                 }
                 Ok(BackendChoice::Native)
@@ -348,7 +349,9 @@ impl BackendChoice {
 
     fn apply(self, py: Python<'_>, inner: Arc<ModelInner>) -> PyResult<PyModel> {
         match self {
-            BackendChoice::Native if inner.model.backend().name() == "native" => Ok(PyModel { inner }),
+            BackendChoice::Native if inner.model.backend().name() == "native" => {
+                Ok(PyModel { inner })
+            }
             BackendChoice::Native => Ok(PyModel {
                 inner: Arc::new(ModelInner {
                     model: inner.model.clone().with_backend(pcam_core::Backend::Native),
@@ -366,12 +369,13 @@ impl BackendChoice {
                 let built = py
                     .detach(|| {
                         guarded(|| {
-                            let provider: OnnxProvider = provider.parse().map_err(|reason| {
-                                PcamError::InvalidOption {
-                                    name: "onnx_provider",
-                                    reason,
-                                }
-                            })?;
+                            let provider: OnnxProvider =
+                                provider
+                                    .parse()
+                                    .map_err(|reason| PcamError::InvalidOption {
+                                        name: "onnx_provider",
+                                        reason,
+                                    })?;
                             let options = OnnxOptions {
                                 library,
                                 provider,

@@ -185,7 +185,11 @@ mod tests {
             refine: Some("none"),
             ..raw()
         };
-        assert!(settings_from_raw(&raw_unused).unwrap().unused_icp_distance());
+        assert!(
+            settings_from_raw(&raw_unused)
+                .unwrap()
+                .unused_icp_distance()
+        );
         assert_eq!(resolve(&raw_unused).icp, None);
     }
 
