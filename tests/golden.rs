@@ -103,3 +103,140 @@ fn swapping_source_and_target_gives_the_inverse() {
         "round trip {angle:.3}°, {shift:.5} m"
     );
 }
+
+/// The options a user gets with no flag at all: the model file's convention resolved by the core.
+fn default_pipeline(model: &Model, s: &[Point3], t: &[Point3]) -> RegisterOptions {
+    let conv = model.convention().unwrap();
+    assert!(
+        conv.is_some(),
+        "the bundled model carries its input convention"
+    );
+    pcam_core::PipelineSettings::default()
+        .resolve(conv.as_ref(), s, t, "--icp-distance")
+        .options
+}
+
+fn turned(
+    points: &[Point3],
+    axis: [f64; 3],
+    degrees: f64,
+) -> (Vec<Point3>, nalgebra::Isometry3<f64>) {
+    let r = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis)),
+        degrees.to_radians(),
+    );
+    let iso = nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::identity(),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+    );
+    (pcam_core::metrics::transform_points(&iso, points), iso)
+}
+
+#[test]
+fn the_default_pipeline_registers_the_demo_pair_reliably_even_turned_far() {
+    let model = bundled();
+    let (s, t, gt) = demo();
+    let opts = default_pipeline(&model, &s, &t);
+    assert_eq!(opts.rotation_search, pcam_core::RotationSearch::Full);
+    let r = model.register(&s, &t, &opts).unwrap();
+    let (re, te) = errors(&r, &gt);
+    eprintln!(
+        "defaults: RE {re:.2}°, TE {te:.4} m, fitness {:.3} at {:.4}",
+        r.fitness, r.fitness_distance
+    );
+    assert!(
+        re < 2.0 && te < 0.005,
+        "defaults: RE {re:.2}°, TE {te:.4} m"
+    );
+    assert_eq!(
+        r.reliability.as_ref().map(|x| x.reliable),
+        Some(true),
+        "{:?}",
+        r.reliability
+    );
+    // fitness at the data's own scale: a few millimetres on the bunny, not 1 % of a diagonal
+    assert!(r.fitness_distance < 0.01 && r.fitness > 0.6);
+
+    // the source turned by 150° about an oblique axis: far outside the trained ±45°
+    let (s2, turn) = turned(&s, [1.0, 2.0, -0.5], 150.0);
+    let r2 = model.register(&s2, &t, &opts).unwrap();
+    let gt2 = gt * turn.inverse().to_homogeneous();
+    let (re, te) = errors(&r2, &gt2);
+    eprintln!("turned 150°: RE {re:.2}°, TE {te:.4} m");
+    assert!(
+        re < 2.0 && te < 0.005,
+        "turned 150°: RE {re:.2}°, TE {te:.4} m"
+    );
+    // without the search the network alone cannot undo 150°
+    let alone = model
+        .register(
+            &s2,
+            &t,
+            &RegisterOptions {
+                rotation_search: pcam_core::RotationSearch::None,
+                refinement: Refinement::None,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+    assert!(errors(&alone, &gt2).0 > 30.0);
+}
+
+#[test]
+fn unrelated_clouds_are_flagged_unreliable() {
+    let model = bundled();
+    let (s, _, _) = demo();
+    // a helix: nothing of the bunny in it
+    let helix: Vec<Point3> = (0..6000)
+        .map(|i| {
+            let a = i as f64 * 0.01;
+            [0.05 * a.cos(), 0.05 * a.sin(), 0.002 * a]
+        })
+        .collect();
+    let opts = default_pipeline(&model, &s, &helix);
+    let r = model.register(&s, &helix, &opts).unwrap();
+    let rel = r.reliability.unwrap();
+    eprintln!("unrelated: fitness {:.3}, {:?}", r.fitness, rel.reasons);
+    assert!(!rel.reliable && !rel.reasons.is_empty());
+}
+
+#[test]
+fn the_search_is_bitwise_the_same_at_any_thread_count() {
+    let model = bundled();
+    let (s, t, _) = demo();
+    let opts = default_pipeline(&model, &s, &t);
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| model.register(&s, &t, &opts).unwrap())
+    };
+    let (a, b) = (run(1), run(2));
+    assert_eq!(a.target_from_source, b.target_from_source);
+    assert_eq!(a.fitness, b.fitness);
+    assert_eq!(
+        a.search.as_ref().unwrap().best,
+        b.search.as_ref().unwrap().best
+    );
+}
+
+#[test]
+fn explicit_flags_give_the_exact_path_bit_for_bit() {
+    // `--units metric --rotation-search none --refine none` on a model with a convention runs
+    // exactly what RegisterOptions::default() runs (the parity tests' path).
+    let model = bundled();
+    let (s, t, _) = demo();
+    let settings = pcam_core::PipelineSettings {
+        units: Some(pcam_core::Units::Metric),
+        rotation_search: Some(pcam_core::RotationSearch::None),
+        refine: Some(pcam_core::RefineMethod::None),
+        ..Default::default()
+    };
+    let conv = model.convention().unwrap();
+    let opts = settings.resolve(conv.as_ref(), &s, &t, "x").options;
+    let a = model.register(&s, &t, &opts).unwrap();
+    let b = model.register(&s, &t, &RegisterOptions::default()).unwrap();
+    assert_eq!(a.target_from_source, b.target_from_source);
+    assert!(a.search.is_none() && a.reliability.is_none());
+}

@@ -443,7 +443,7 @@ impl PipelineSettings {
         let (center, o) = pick(
             self.center,
             p.center.then_some(true),
-            conv.map(|c| c.center || c.units == Units::ScaleFree),
+            conv_sizes.map(|c| c.center || c.units == Units::ScaleFree),
             false,
         );
         note("center", center.into(), o);
