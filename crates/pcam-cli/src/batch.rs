@@ -42,6 +42,9 @@ pub struct Entry {
     /// The pair's ground truth from the pair list (row-major target_from_source), if any.
     #[serde(default)]
     pub gt: Option<[[f64; 4]; 4]>,
+    /// The registration's reliability verdict (ok pairs; `null`: not assessed).
+    #[serde(default)]
+    pub reliable: Option<bool>,
 }
 
 #[derive(Serialize, Debug)]
@@ -56,6 +59,8 @@ struct Summary<'a> {
     num_failed: usize,
     num_pending: usize,
     num_skipped: usize,
+    /// Ok pairs whose registration was flagged unreliable.
+    num_unreliable: usize,
     jobs: usize,
     threads_per_job: usize,
     elapsed_s: f64,
@@ -163,6 +168,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             time_s: None,
             json: None,
             gt: p.gt,
+            reliable: None,
         })
         .collect();
     let mut todo = Vec::new();
@@ -197,6 +203,11 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             num_failed: count("failed"),
             num_pending: count("pending"),
             num_skipped: st.entries.iter().filter(|e| e.skipped).count(),
+            num_unreliable: st
+                .entries
+                .iter()
+                .filter(|e| e.status == "ok" && e.reliable == Some(false))
+                .count(),
             jobs,
             threads_per_job: per_job,
             elapsed_s: started.elapsed().as_secs_f64(),
@@ -258,9 +269,10 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             let e = &mut st.entries[idx];
             e.time_s = Some(elapsed);
             match outcome {
-                Ok(json) => {
+                Ok((json, reliable)) => {
                     e.status = "ok".into();
                     e.json = Some(json);
+                    e.reliable = reliable;
                     e.error = None;
                 }
                 Err(err) => {
@@ -268,6 +280,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
                     e.status = "failed".into();
                     e.error = Some(msg.clone());
                     e.json = None;
+                    e.reliable = None;
                     failures.fetch_add(1, Ordering::Relaxed);
                     // A leftover file from an earlier run does not belong to this result.
                     let _ = std::fs::remove_file(out_dir.join(format!("{}.json", pair.name)));
@@ -347,7 +360,7 @@ fn run_one(
     pair: &PairSpec,
     out_dir: &Path,
     threads: usize,
-) -> Result<String> {
+) -> Result<(String, Option<bool>)> {
     let started = Instant::now();
     let input = PairInput {
         name: Some(&pair.name),
@@ -361,5 +374,5 @@ fn run_one(
     let json = format!("{}.json", pair.name);
     let path: PathBuf = out_dir.join(&json);
     write_text(&path, &out.record.to_json())?;
-    Ok(json)
+    Ok((json, out.record.reliable))
 }

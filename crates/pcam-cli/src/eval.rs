@@ -274,6 +274,8 @@ struct PairEval {
     re_deg: Option<f64>,
     te: Option<f64>,
     time_s: Option<f64>,
+    /// The record's reliability verdict (`null`: not assessed).
+    reliable: Option<bool>,
     #[serde(skip_serializing_if = "Option::is_none")]
     error: Option<String>,
 }
@@ -298,6 +300,12 @@ struct EvalReport {
     num_without_gt: usize,
     /// num_success / num_pairs.
     recall: f64,
+    /// Estimated pairs whose record says `reliable: false`.
+    num_unreliable: usize,
+    /// Wrong poses the flag let through (unsuccessful, yet `reliable: true`).
+    num_wrong_reliable: usize,
+    /// Right poses the flag doubted (successful, yet `reliable: false`).
+    num_right_unreliable: usize,
     /// Mean RE / TE over every pair with an estimate.
     re_all: Option<f64>,
     te_all: Option<f64>,
@@ -368,6 +376,7 @@ fn load_entries(dir: &Path) -> Result<Vec<Entry>> {
                 .and_then(|t| t.as_f64()),
             json: p.file_name().map(|n| n.to_string_lossy().into_owned()),
             gt: matrix_field(&v, "gt").ok().flatten(),
+            reliable: v.get("reliable").and_then(|r| r.as_bool()),
         });
     }
     if out.is_empty() {
@@ -417,6 +426,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     for e in &entries {
         let mut estimate = None;
         let mut record_gt = None;
+        let mut reliable = None;
         let mut error = e.error.clone();
         if e.status == "ok" {
             let file = args
@@ -434,12 +444,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
                         .with_context(|| format!("malformed {}", file.display()))?;
                     let gt = matrix_field(&v, "gt")
                         .with_context(|| format!("malformed {}", file.display()))?;
-                    Ok((est, gt))
+                    Ok((est, gt, v.get("reliable").and_then(|r| r.as_bool())))
                 });
             match parsed {
-                Ok((est, gt)) => {
+                Ok((est, gt, rel)) => {
                     estimate = Some(est);
                     record_gt = gt;
+                    reliable = rel;
                 }
                 Err(err) => error = Some(crate::error_line(&err)),
             }
@@ -472,6 +483,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             re_deg: re,
             te,
             time_s: e.time_s,
+            reliable,
             error: if estimate.is_some() {
                 None
             } else {
@@ -513,6 +525,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         num_estimated: est.len(),
         num_without_gt: without_gt.len(),
         recall: succ.len() as f64 / pairs.len() as f64,
+        num_unreliable: est.iter().filter(|p| p.reliable == Some(false)).count(),
+        num_wrong_reliable: est
+            .iter()
+            .filter(|p| !p.success && p.reliable == Some(true))
+            .count(),
+        num_right_unreliable: succ.iter().filter(|p| p.reliable == Some(false)).count(),
         re_all: mean(&re_all),
         te_all: mean(&te_all),
         re: mean(&re_s),
@@ -566,6 +584,10 @@ fn table(r: &EvalReport) -> String {
         r.num_success,
         r.num_pairs,
         r.num_failed
+    ));
+    s.push_str(&format!(
+        "reliability flag: {} flagged unreliable; {} wrong poses passed as reliable, {} right ones flagged\n",
+        r.num_unreliable, r.num_wrong_reliable, r.num_right_unreliable
     ));
     s.push_str(&format!(
         "all estimated pairs ({}):  RE {} deg  TE {}\n",

@@ -164,9 +164,9 @@ pub struct Reliability {
 }
 
 /// Fitness (at the data-derived distance) below which a pose is flagged.
-pub const MIN_RELIABLE_FITNESS: f64 = 0.25;
+pub const MIN_RELIABLE_FITNESS: f64 = 0.35;
 /// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
-pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.9;
+pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.85;
 /// Two candidates are "different poses" beyond this rotation (degrees) ...
 const DISTINCT_ROTATION_DEG: f64 = 10.0;
 /// ... or this translation, in multiples of the spacing.
@@ -179,6 +179,8 @@ pub const FITNESS_SPACINGS: f64 = 1.5;
 /// At most this many source points score a candidate.
 const SCORE_POINTS: usize = 1500;
 const SCORE_ICP_ITERATIONS: usize = 10;
+/// Distinct candidates refined by the full ICP.
+const FINALISTS: usize = 4;
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
 fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
@@ -490,7 +492,74 @@ impl Model {
             .expect("at least one candidate");
         lap("score", &mut timings);
 
-        // 5. Refinement from the best candidate.
+        // 5. Refinement. With ICP, the best-scoring distinct candidates are all refined and the
+        // one with the highest fitness at the data's scale wins: the short ICP of the score can
+        // stop short of a basin that the full one reaches.
+        let fitness_distance = opts
+            .fitness_distance
+            .unwrap_or(FITNESS_SPACINGS * spacing);
+        let mut best = best;
+        let mut finals: Vec<(usize, Isometry3<f64>, f64, f64)> = Vec::new();
+        if let Refinement::Icp {
+            method,
+            max_distance,
+        } = opts.refinement
+        {
+            let mut order: Vec<usize> = (0..candidates.len()).collect();
+            order.sort_by(|&a, &b| {
+                candidates[b]
+                    .score
+                    .total_cmp(&candidates[a].score)
+                    .then(a.cmp(&b))
+            });
+            let mut finalists: Vec<usize> = Vec::new();
+            for i in order {
+                if finalists
+                    .iter()
+                    .all(|&f| distinct(&candidates[f].refined, &candidates[i].refined, spacing))
+                {
+                    finalists.push(i);
+                    if finalists.len() == FINALISTS {
+                        break;
+                    }
+                }
+            }
+            let normals = (method == IcpMethod::PointToPlane)
+                .then(|| sampling::estimate_normals(&full_t, refine::ICP_NORMAL_NEIGHBORS));
+            let icp_opts = IcpOptions {
+                max_distance,
+                method,
+                ..IcpOptions::default()
+            };
+            finals = finalists
+                .par_iter()
+                .map(|&i| -> Result<(usize, Isometry3<f64>, f64, f64)> {
+                    let r = refine::icp_with_index(
+                        &full_s,
+                        &full_t,
+                        &index_t,
+                        normals.as_deref(),
+                        &candidates[i].refined,
+                        &icp_opts,
+                    )?;
+                    let q = quality_with_index(&full_s, &index_t, &r.target_from_source, fitness_distance);
+                    Ok((i, r.target_from_source, q.fitness, q.inlier_rmse))
+                })
+                .collect::<Result<_>>()?;
+            let top = (0..finals.len())
+                .reduce(|a, b| {
+                    let (fa, fb) = (&finals[a], &finals[b]);
+                    if fb.2 > fa.2 || (fb.2 == fa.2 && fb.3 < fa.3) {
+                        b
+                    } else {
+                        a
+                    }
+                })
+                .expect("at least one finalist");
+            finals.swap(0, top);
+            best = finals[0].0;
+            lap("icp", &mut timings);
+        }
         let chosen = &candidates[best];
         let pass = &passes[chosen.hypothesis];
         let mut pose = chosen.pose;
@@ -507,8 +576,8 @@ impl Model {
                     .collect();
                 // The DGR step works in the network coordinates of the chosen pass.
                 let start = {
-                    let r =
-                        pose.rotation.to_rotation_matrix() * rotations[chosen.hypothesis].inverse();
+                    let r = pose.rotation.to_rotation_matrix()
+                        * rotations[chosen.hypothesis].inverse();
                     let t = (pose.translation.vector - mu_t + pose.rotation * mu_s) * scale;
                     isometry(&r, t)
                 };
@@ -523,27 +592,10 @@ impl Model {
                 pose = to_input(&opt, &rotations[chosen.hypothesis]);
                 lap("opt", &mut timings);
             }
-            Refinement::Icp {
-                method,
-                max_distance,
-            } => {
-                let r = refine::icp(
-                    &full_s,
-                    &full_t,
-                    &chosen.refined,
-                    &IcpOptions {
-                        max_distance,
-                        method,
-                        ..IcpOptions::default()
-                    },
-                )?;
-                pose = r.target_from_source;
-                lap("icp", &mut timings);
-            }
+            Refinement::Icp { .. } => pose = finals[0].1,
         }
 
         // 6. Fitness at the data's own scale, and the verdict.
-        let fitness_distance = opts.fitness_distance.unwrap_or(FITNESS_SPACINGS * spacing);
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
         let mut reasons = Vec::new();
         if quality.fitness < MIN_RELIABLE_FITNESS {
@@ -552,16 +604,29 @@ impl Model {
                 quality.fitness, fitness_distance
             ));
         }
-        if let Some(rival) = candidates
-            .iter()
-            .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
-            .max_by(|a, b| a.score.total_cmp(&b.score))
-            && chosen.score > 0.0
-            && rival.score >= AMBIGUOUS_SCORE_RATIO * chosen.score
+        // A different pose that fits almost as well: after the full refinement when it ran,
+        // else among the scored candidates.
+        let rival = if finals.is_empty() {
+            candidates
+                .iter()
+                .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
+                .map(|c| (c.hypothesis, c.score))
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(h, sc)| (h, sc, chosen.score))
+        } else {
+            finals[1..]
+                .iter()
+                .filter(|f| distinct(&f.1, &pose, spacing))
+                .map(|f| (candidates[f.0].hypothesis, f.2))
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(h, fit)| (h, fit, quality.fitness))
+        };
+        if let Some((h, rival_score, own)) = rival
+            && own > 0.0
+            && rival_score >= AMBIGUOUS_SCORE_RATIO * own
         {
             reasons.push(format!(
-                "ambiguous: hypothesis {} scores {:.2} against the best's {:.2} at a different pose",
-                rival.hypothesis, rival.score, chosen.score
+                "ambiguous: hypothesis {h} fits {rival_score:.2} against the best's {own:.2} at a different pose"
             ));
         }
         lap("evaluate", &mut timings);

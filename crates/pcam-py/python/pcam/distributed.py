@@ -212,9 +212,11 @@ def register_chunk(
             json_name = pair.name + ".json"
             write_json_atomic(os.path.join(out_dir, json_name), record,
                               before_rename=_kill_hook(out_dir, pair.name))
-            outcome.update(status="ok", error=None, json=json_name, model_sha256=model.sha256)
+            outcome.update(status="ok", error=None, json=json_name, model_sha256=model.sha256,
+                           reliable=reg.reliable)
         except Exception as e:  # every failure of one pair is reported, the others go on
-            outcome.update(status="failed", error=_error_text(e), json=None, model_sha256=None)
+            outcome.update(status="failed", error=_error_text(e), json=None, model_sha256=None,
+                           reliable=None)
         outcome["time_s"] = time.perf_counter() - started
         outcomes.append(outcome)
     return outcomes
@@ -414,7 +416,7 @@ def run_batch(
     entries: List[Dict[str, Any]] = [
         {"name": p.name, "source": p.source, "target": p.target, "status": "pending",
          "skipped": False, "error": None, "time_s": None, "json": None, "gt": p.gt,
-         "attempts": 0, "node": None}
+         "reliable": None, "attempts": 0, "node": None}
         for p in pairs
     ]
     todo: List[int] = []
@@ -439,6 +441,7 @@ def run_batch(
             "num_failed": count("failed"),
             "num_pending": count("pending"),
             "num_skipped": sum(1 for e in entries if e["skipped"]),
+            "num_unreliable": sum(1 for e in entries if e["status"] == "ok" and e.get("reliable") is False),
             "jobs": summary_state["jobs"],
             "threads_per_job": threads,
             "elapsed_s": time.perf_counter() - started,
@@ -505,10 +508,10 @@ def run_batch(
                 done += 1
                 e.update(time_s=o["time_s"], node=o["node"])
                 if error is None:
-                    e.update(status="ok", error=None, json=o["json"])
+                    e.update(status="ok", error=None, json=o["json"], reliable=o.get("reliable"))
                     say(f"[{done}/{len(todo)}] {p.name}: ok in {o['time_s']:.2f} s on {o['node']}")
                 else:
-                    e.update(status="failed", error=error, json=None)
+                    e.update(status="failed", error=error, json=None, reliable=None)
                     # A leftover file from an earlier run does not belong to this result.
                     try:
                         os.unlink(os.path.join(out_abs, p.name + ".json"))
