@@ -820,3 +820,82 @@ fn eval_with_kitti_poses_on_a_hand_made_batch() {
     assert_eq!(ev["num_pairs"], 1);
     assert_eq!(ev["num_without_gt"], 1);
 }
+
+/// The command with no option at all, on the embedded model: its input convention, the rotation
+/// search and ICP apply, and the record says what was applied, from where, and whether to trust it.
+#[test]
+fn no_options_run_the_real_scan_pipeline_and_record_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "-o",
+        s(&out),
+        "--quiet",
+    ]);
+    assert_ok(&o);
+    assert!(stderr(&o).is_empty(), "{}", stderr(&o));
+    let v = read_json(&out);
+    let gt: Vec<f64> = fs::read_to_string(demo("bun000_to_bun045_gt.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let t = &v["target_from_source"];
+    let te = ((0..3)
+        .map(|i| (t[i][3].as_f64().unwrap() - gt[4 * i + 3]).powi(2))
+        .sum::<f64>())
+    .sqrt();
+    assert!(te < 0.005, "TE {te}");
+    assert_eq!(v["reliable"], true);
+    assert_eq!(v["refinement"]["method"], "icp-plane");
+    assert_eq!(v["search"]["mode"], "full");
+    assert_eq!(v["search"]["hypotheses"], 24);
+    assert_eq!(v["points"]["source"]["sampled"], 768);
+    let applied = v["applied"].as_array().unwrap();
+    let origin = |name: &str| {
+        applied
+            .iter()
+            .find(|a| a["name"] == name)
+            .map(|a| a["origin"].as_str().unwrap().to_string())
+    };
+    assert_eq!(origin("units").as_deref(), Some("model"));
+    assert_eq!(origin("num_points").as_deref(), Some("model"));
+    assert_eq!(origin("icp_distance").as_deref(), Some("data"));
+    // the fitness distance follows the sampling density (millimetres on the bunny)
+    assert!(v["fitness_distance"].as_f64().unwrap() < 0.01);
+
+    // the exact PCAM path is one flag set away, and says it was not assessed
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--units",
+        "metric",
+        "--rotation-search",
+        "none",
+        "--refine",
+        "none",
+        "--num-points",
+        "64",
+        "-o",
+        s(&out),
+        "--quiet",
+    ]);
+    assert_ok(&o);
+    let v = read_json(&out);
+    assert!(v["search"].is_null() && v["reliable"].is_null());
+    assert_eq!(origin_of(&v, "num_points"), "explicit");
+}
+
+fn origin_of(v: &Value, name: &str) -> String {
+    v["applied"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["name"] == name)
+        .map(|a| a["origin"].as_str().unwrap().to_string())
+        .unwrap_or_default()
+}

@@ -495,9 +495,7 @@ impl Model {
         // 5. Refinement. With ICP, the best-scoring distinct candidates are all refined and the
         // one with the highest fitness at the data's scale wins: the short ICP of the score can
         // stop short of a basin that the full one reaches.
-        let fitness_distance = opts
-            .fitness_distance
-            .unwrap_or(FITNESS_SPACINGS * spacing);
+        let fitness_distance = opts.fitness_distance.unwrap_or(FITNESS_SPACINGS * spacing);
         let mut best = best;
         let mut finals: Vec<(usize, Isometry3<f64>, f64, f64)> = Vec::new();
         if let Refinement::Icp {
@@ -542,7 +540,12 @@ impl Model {
                         &candidates[i].refined,
                         &icp_opts,
                     )?;
-                    let q = quality_with_index(&full_s, &index_t, &r.target_from_source, fitness_distance);
+                    let q = quality_with_index(
+                        &full_s,
+                        &index_t,
+                        &r.target_from_source,
+                        fitness_distance,
+                    );
                     Ok((i, r.target_from_source, q.fitness, q.inlier_rmse))
                 })
                 .collect::<Result<_>>()?;
@@ -576,8 +579,8 @@ impl Model {
                     .collect();
                 // The DGR step works in the network coordinates of the chosen pass.
                 let start = {
-                    let r = pose.rotation.to_rotation_matrix()
-                        * rotations[chosen.hypothesis].inverse();
+                    let r =
+                        pose.rotation.to_rotation_matrix() * rotations[chosen.hypothesis].inverse();
                     let t = (pose.translation.vector - mu_t + pose.rotation * mu_s) * scale;
                     isometry(&r, t)
                 };

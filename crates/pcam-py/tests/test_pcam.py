@@ -732,3 +732,33 @@ def test_presets_are_the_core_table(model_file, tmp_path):
     record = json.loads(out.read_text())
     assert record["map"] == "sparse" and record["options"]["num_points"] == 64
     assert record["options"]["config"] == "modelnet-sparse"
+
+
+def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
+    """No option at all: the bundled model's input convention, the rotation search, ICP; the
+    demo pair lands on its scanner ground truth and is called reliable; the record says why."""
+    from conftest import GT, SOURCE, TARGET
+
+    src = pcam.read_point_cloud(SOURCE)
+    # turned 120° about z: far beyond the model's trained ±45°
+    c, s_ = np.cos(np.radians(120)), np.sin(np.radians(120))
+    turn = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    reg = pcam.register(src @ turn.T, TARGET)
+    gt = np.loadtxt(GT).reshape(4, 4)
+    gt_turned = gt.copy()
+    gt_turned[:3, :3] = gt[:3, :3] @ turn.T
+    est = reg.target_from_source
+    cos = (np.trace(est[:3, :3].T @ gt_turned[:3, :3]) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
+    assert np.linalg.norm(est[:3, 3] - gt_turned[:3, 3]) < 0.005
+    assert reg.reliable is True and reg.reliability_reasons == []
+    d = reg.to_dict()
+    assert d["search"]["mode"] == "full" and d["search"]["hypotheses"] == 24
+    origins = {a["name"]: a["origin"] for a in d["applied"]}
+    assert origins["units"] == "model" and origins["rotation_search"] == "model"
+    # the exact path, one set of keywords away
+    exact = pcam.register(SOURCE, TARGET, units="metric", rotation_search="none", refine="none",
+                          num_points=64)
+    assert exact.reliable is None and exact.to_dict()["search"] is None
+    with pytest.raises(pcam.InvalidOptionError, match="rotation_search"):
+        pcam.register(SOURCE, TARGET, rotation_search="sideways")
