@@ -134,6 +134,39 @@ def test_scan_crop_pair_gt():
     assert np.isfinite(back).all()
 
 
+def test_scan_convention_and_real_pairs_ground_truth():
+    rng = np.random.default_rng(3)
+    # one robust radius for both clouds, far outliers dropped, unit-sphere result
+    P = rng.normal(size=(4000, 3))
+    P[:10] *= 1000.0                            # a few far returns
+    Q = rng.normal(size=(3000, 3)) * 0.5 + 7.0
+    Pn, Qn, (mp, mq, s) = D.scan_convention(P, Q, 500, 0.025, rng)
+    assert len(Pn) == 500 and len(Qn) == 500
+    r = max(np.linalg.norm(Pn, axis=1).max(), np.linalg.norm(Qn, axis=1).max())
+    assert abs(r - 1.0) < 1e-9
+    assert np.abs(Pn.mean(0)).max() < 1e-9
+    assert 1.0 / s < 10.0                       # the far returns did not set the scale
+    # a real training pair keeps its ground truth through the convention and the random turn
+    src = D.RealPairSource(num_points=512)
+    for _ in range(3):
+        pr = D.prepare(src.sample(rng))
+        d = np.linalg.norm(pr["P"][pr["gt_i"]] @ pr["R"].T + pr["t"] - pr["Q"][pr["gt_j"]], axis=1)
+        assert len(d) > 50 and np.median(d) < 0.03, (pr["name"], len(d), np.median(d))
+
+
+def test_converted_released_models_carry_their_convention(tmp_path):
+    from pcam_train.convert import released_convention, save_weights
+    c = released_convention("/x/trained_models/3dmatch/soft_nbEnc_6_DistConf_4096/check_point_last.pth", "soft")
+    assert (c["units"], c["voxel"], c["num_points"], c["center"]) == ("metric", 0.05, 4096, True)
+    assert released_convention("kitti/sparse", "sparse")["voxel"] == 0.3
+    assert released_convention("elsewhere", "soft") is None
+    sd = M.PoseEstimator().state_dict()
+    out = tmp_path / "m.safetensors"
+    save_weights(sd, str(out), input_convention=c)
+    with safe_open(str(out), "pt") as f:
+        assert json.loads(f.metadata()["pcam_convention"]) == c
+
+
 def test_bunny_val_pairs():
     if not os.path.exists(os.path.join(D.DATA_ROOT, "stanford_bunny", "pairs.tsv")):
         pytest.skip("shared data not present")
@@ -402,3 +435,7 @@ def test_export_strict_and_f16(tmp_path):
         assert md["pcam_map"] == "soft" and md["pcam_name"] == "tiny"
         prov = json.loads(md["pcam_provenance"].split(" ", 1)[1])
         assert prov["step"] == 1 and prov["seed"] == 3
+        # the trainer's input convention, as the engine reads it
+        conv = json.loads(md["pcam_convention"])
+        assert conv["format_version"] == 1 and conv["units"] == "scale-free"
+        assert conv["voxel"] == 0.025 and conv["center"] is True and conv["max_rotation_deg"] == 45.0
