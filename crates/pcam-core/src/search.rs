@@ -177,10 +177,15 @@ pub const SCORE_SPACINGS: f64 = 1.5;
 pub const ICP_SPACINGS: f64 = 2.0;
 pub const FITNESS_SPACINGS: f64 = 1.5;
 /// At most this many source points score a candidate.
-const SCORE_POINTS: usize = 1500;
+const SCORE_POINTS: usize = 1000;
 const SCORE_ICP_ITERATIONS: usize = 10;
 /// Distinct candidates refined by the full ICP.
 const FINALISTS: usize = 4;
+/// With more hypotheses than this, a first stage on half the points picks this many for the
+/// second stage on all of them.
+pub const SECOND_STAGE_HYPOTHESES: usize = 4;
+/// The first stage needs at least this many points per cloud.
+const MIN_FIRST_STAGE_POINTS: usize = 128;
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
 fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
@@ -244,6 +249,8 @@ fn voted_translation(
 
 struct Candidate {
     hypothesis: usize,
+    /// Index of its pass.
+    pass: usize,
     estimator: &'static str,
     /// Input-frame pose before the short ICP.
     pose: Isometry3<f64>,
@@ -254,6 +261,7 @@ struct Candidate {
 }
 
 struct Pass {
+    hypothesis: usize,
     output: NetworkOutput,
     filtered: FilteredWeights,
     rotated: Vec<[f32; 3]>,
@@ -353,38 +361,63 @@ impl Model {
         lap("preprocess", &mut timings);
 
         // 2. One kNN table per cloud: distances, hence the tables, do not change under rotation.
+        // With many hypotheses a first stage runs every one of them on half of each sample (a
+        // prefix of the seeded permutation, so itself a seeded sample), and only the best few
+        // run again on the whole sample.
+        let rotations = mode.rotations();
+        let two_stage = rotations.len() > SECOND_STAGE_HYPOTHESES
+            && src32.len() / 2 >= MIN_FIRST_STAGE_POINTS
+            && tgt32.len() / 2 >= MIN_FIRST_STAGE_POINTS;
+        let (n_s1, n_t1) = if two_stage {
+            (src32.len() / 2, tgt32.len() / 2)
+        } else {
+            (src32.len(), tgt32.len())
+        };
         let table_s = neighbor_table(&src32, NUM_NEIGHBORS)?;
         let table_t = neighbor_table(&tgt32, NUM_NEIGHBORS)?;
+        let coarse_tables = if two_stage {
+            Some((
+                neighbor_table(&src32[..n_s1], NUM_NEIGHBORS)?,
+                neighbor_table(&tgt32[..n_t1], NUM_NEIGHBORS)?,
+            ))
+        } else {
+            None
+        };
         lap("knn", &mut timings);
 
         // 3. One pass per hypothesis: the normalised source turned about its centre.
-        let rotations = mode.rotations();
         let map = opts.map.unwrap_or(self.default_map);
         let filter = WeightFilter {
             top_n: opts.top_n,
             threshold: opts.threshold,
         };
-        let passes: Vec<Pass> = rotations
-            .par_iter()
-            .map(|r| -> Result<Pass> {
-                let rotated: Vec<[f32; 3]> = net_s
-                    .iter()
-                    .map(|p| {
-                        let q = r * Vector3::from(*p);
-                        [q.x as f32, q.y as f32, q.z as f32]
+        let run_passes = |hyps: &[usize],
+                          n_s: usize,
+                          n_t: usize,
+                          tables: (&crate::knn::NeighborTable, &crate::knn::NeighborTable)|
+         -> Result<Vec<Pass>> {
+            hyps.par_iter()
+                .map(|&h| -> Result<Pass> {
+                    let r = &rotations[h];
+                    let rotated: Vec<[f32; 3]> = net_s[..n_s]
+                        .iter()
+                        .map(|p| {
+                            let q = r * Vector3::from(*p);
+                            [q.x as f32, q.y as f32, q.z as f32]
+                        })
+                        .collect();
+                    let output = self.run_network_plain(&rotated, &tgt32[..n_t], tables, map)?;
+                    let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
+                    let filtered = filter_weights(&raw, &filter);
+                    Ok(Pass {
+                        hypothesis: h,
+                        output,
+                        filtered,
+                        rotated,
                     })
-                    .collect();
-                let output = self.run_network_plain(&rotated, &tgt32, (&table_s, &table_t), map)?;
-                let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
-                let filtered = filter_weights(&raw, &filter);
-                Ok(Pass {
-                    output,
-                    filtered,
-                    rotated,
                 })
-            })
-            .collect::<Result<_>>()?;
-        lap("network", &mut timings);
+                .collect()
+        };
 
         // 4. Candidate poses (network and RANSAC), in input frames, scored without ground truth.
         let score_distance = SCORE_SPACINGS * spacing;
@@ -395,90 +428,128 @@ impl Model {
             let t = net.translation.vector / scale + mu_t - r * mu_s;
             isometry(&r, t)
         };
-        let estimates: Vec<(usize, &'static str, Isometry3<f64>)> = passes
-            .par_iter()
-            .enumerate()
-            .map(|(h, pass)| {
-                let rotated: Vec<Point3> =
-                    pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
-                let matched: Vec<Point3> = pass
-                    .output
-                    .matched
-                    .iter()
-                    .map(|p| p.map(|v| v as f64))
-                    .collect();
-                let mut out = Vec::new();
-                let kept: Vec<usize> = (0..rotated.len())
-                    .filter(|&i| pass.filtered.thresholded[i] > 0.0)
-                    .collect();
-                let xs: Vec<Point3> = kept.iter().map(|&i| rotated[i]).collect();
-                let ys: Vec<Point3> = kept.iter().map(|&i| matched[i]).collect();
-                let mut push = |estimator: &'static str, net: Isometry3<f64>| {
-                    out.push((h, estimator, to_input(&net, &rotations[h])));
-                };
-                if pass.filtered.num_kept > 0
-                    && let Ok(fit) =
-                        weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
-                {
-                    let net = fit.isometry();
-                    push("network", net);
-                    if let Some(v) = voted_translation(&xs, &ys, &net, ransac_distance) {
-                        push("network+vote", v);
-                    }
-                }
-                if kept.len() >= 8
-                    && let Ok(r) = refine::ransac_correspondences(
-                        &xs,
-                        &ys,
-                        &RansacOptions {
-                            max_distance: ransac_distance,
-                            max_iterations: 2000,
-                            seed: opts.seed.wrapping_add(h as u64),
-                            ..RansacOptions::default()
-                        },
-                    )
-                {
-                    push("ransac", r.target_from_source);
-                    if let Some(v) =
-                        voted_translation(&xs, &ys, &r.target_from_source, ransac_distance)
-                    {
-                        push("ransac+vote", v);
-                    }
-                }
-                out
-            })
-            .flatten()
-            .collect();
-        if estimates.is_empty() {
-            return Err(PcamError::NoConfidentMatches {
-                threshold: opts.threshold.map(|v| v as f32),
-                top_n: opts.top_n,
-            });
-        }
         let short_icp = IcpOptions {
             max_distance: 2.0 * score_distance,
             max_iterations: SCORE_ICP_ITERATIONS,
             method: IcpMethod::PointToPoint,
             ..IcpOptions::default()
         };
-        let candidates: Vec<Candidate> = estimates
-            .into_par_iter()
-            .map(|(hypothesis, estimator, pose)| {
-                let refined =
-                    refine::icp_with_index(&score_s, &full_t, &index_t, None, &pose, &short_icp)
-                        .map(|r| r.target_from_source)
-                        .unwrap_or(pose);
-                let q = quality_with_index(&score_s, &index_t, &refined, score_distance);
-                Candidate {
-                    hypothesis,
-                    estimator,
-                    pose,
-                    refined,
-                    score: q.fitness,
-                    rmse: q.inlier_rmse,
-                }
-            })
-            .collect();
+        let make_candidates = |passes: &[Pass], first_pass: usize| -> Vec<Candidate> {
+            let estimates: Vec<(usize, &'static str, Isometry3<f64>)> = passes
+                .par_iter()
+                .enumerate()
+                .map(|(k, pass)| {
+                    let h = pass.hypothesis;
+                    let rotated: Vec<Point3> =
+                        pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
+                    let matched: Vec<Point3> = pass
+                        .output
+                        .matched
+                        .iter()
+                        .map(|p| p.map(|v| v as f64))
+                        .collect();
+                    let mut out = Vec::new();
+                    let kept: Vec<usize> = (0..rotated.len())
+                        .filter(|&i| pass.filtered.thresholded[i] > 0.0)
+                        .collect();
+                    let xs: Vec<Point3> = kept.iter().map(|&i| rotated[i]).collect();
+                    let ys: Vec<Point3> = kept.iter().map(|&i| matched[i]).collect();
+                    let mut push = |estimator: &'static str, net: Isometry3<f64>| {
+                        out.push((first_pass + k, estimator, to_input(&net, &rotations[h])));
+                    };
+                    if pass.filtered.num_kept > 0
+                        && let Ok(fit) =
+                            weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
+                    {
+                        let net = fit.isometry();
+                        push("network", net);
+                        if let Some(v) = voted_translation(&xs, &ys, &net, ransac_distance) {
+                            push("network+vote", v);
+                        }
+                    }
+                    if kept.len() >= 8
+                        && let Ok(r) = refine::ransac_correspondences(
+                            &xs,
+                            &ys,
+                            &RansacOptions {
+                                max_distance: ransac_distance,
+                                max_iterations: 2000,
+                                seed: opts.seed.wrapping_add(h as u64),
+                                ..RansacOptions::default()
+                            },
+                        )
+                    {
+                        push("ransac", r.target_from_source);
+                        if let Some(v) =
+                            voted_translation(&xs, &ys, &r.target_from_source, ransac_distance)
+                        {
+                            push("ransac+vote", v);
+                        }
+                    }
+                    out
+                })
+                .flatten()
+                .collect();
+            estimates
+                .into_par_iter()
+                .map(|(pass, estimator, pose)| {
+                    let refined = refine::icp_with_index(
+                        &score_s, &full_t, &index_t, None, &pose, &short_icp,
+                    )
+                    .map(|r| r.target_from_source)
+                    .unwrap_or(pose);
+                    let q = quality_with_index(&score_s, &index_t, &refined, score_distance);
+                    Candidate {
+                        hypothesis: passes[pass - first_pass].hypothesis,
+                        pass,
+                        estimator,
+                        pose,
+                        refined,
+                        score: q.fitness,
+                        rmse: q.inlier_rmse,
+                    }
+                })
+                .collect()
+        };
+        let all: Vec<usize> = (0..rotations.len()).collect();
+        let (mut passes, mut candidates) = match &coarse_tables {
+            None => {
+                let passes = run_passes(&all, n_s1, n_t1, (&table_s, &table_t))?;
+                lap("network", &mut timings);
+                let candidates = make_candidates(&passes, 0);
+                (passes, candidates)
+            }
+            Some((cs, ct)) => {
+                let passes = run_passes(&all, n_s1, n_t1, (cs, ct))?;
+                lap("network (first stage)", &mut timings);
+                let candidates = make_candidates(&passes, 0);
+                lap("score (first stage)", &mut timings);
+                (passes, candidates)
+            }
+        };
+        if coarse_tables.is_some() {
+            // The hypotheses whose best candidate scored highest, on the whole samples.
+            let mut best_of = vec![f64::NEG_INFINITY; rotations.len()];
+            for c in &candidates {
+                best_of[c.hypothesis] = best_of[c.hypothesis].max(c.score);
+            }
+            let mut order: Vec<usize> = (0..rotations.len()).collect();
+            order.sort_by(|&a, &b| best_of[b].total_cmp(&best_of[a]).then(a.cmp(&b)));
+            order.truncate(SECOND_STAGE_HYPOTHESES);
+            let second = run_passes(&order, src32.len(), tgt32.len(), (&table_s, &table_t))?;
+            lap("network", &mut timings);
+            let offset = passes.len();
+            candidates.extend(make_candidates(&second, offset));
+            passes.extend(second);
+        }
+        if candidates.is_empty() {
+            return Err(PcamError::NoConfidentMatches {
+                threshold: opts.threshold.map(|v| v as f32),
+                top_n: opts.top_n,
+            });
+        }
+        let passes = passes;
+        let candidates = candidates;
         // Highest score, then lowest rmse, then the first: the same at any thread count.
         let best = (0..candidates.len())
             .reduce(|a, b| {
@@ -564,7 +635,7 @@ impl Model {
             lap("icp", &mut timings);
         }
         let chosen = &candidates[best];
-        let pass = &passes[chosen.hypothesis];
+        let pass = &passes[chosen.pass];
         let mut pose = chosen.pose;
         match opts.refinement {
             Refinement::None => {}
@@ -637,7 +708,7 @@ impl Model {
         let fit_mass = pass.filtered.mass;
         let network_pose = candidates
             .iter()
-            .find(|c| c.hypothesis == chosen.hypothesis && c.estimator == "network")
+            .find(|c| c.pass == chosen.pass && c.estimator == "network")
             .map(|c| c.pose)
             .unwrap_or(chosen.pose);
         let unnormalise =
@@ -668,7 +739,7 @@ impl Model {
                     estimator: c.estimator,
                     score: c.score,
                     rmse: c.rmse,
-                    confidence_mass: passes[c.hypothesis].filtered.mass,
+                    confidence_mass: passes[c.pass].filtered.mass,
                     target_from_source: crate::metrics::matrix_from_isometry(&c.refined),
                 })
                 .collect(),
