@@ -72,8 +72,8 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
             let ours = native.network().forward(
                 &source,
                 &target,
-                &pcam_core::fkaconv::Neighborhood::new(&source, table_s.clone()),
-                &pcam_core::fkaconv::Neighborhood::new(&target, table_t.clone()),
+                &pcam_core::fkaconv::Neighborhood::new(&source, table_s.clone()).unwrap(),
+                &pcam_core::fkaconv::Neighborhood::new(&target, table_t.clone()).unwrap(),
                 map,
                 None,
             );

@@ -35,8 +35,8 @@ fn runs() -> Vec<Run> {
             let table = |name: &str, n: usize| {
                 NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap()
             };
-            let nb_source = Neighborhood::new(&source, table("nbr_P", source.len()));
-            let nb_target = Neighborhood::new(&target, table("nbr_Q", target.len()));
+            let nb_source = Neighborhood::new(&source, table("nbr_P", source.len())).unwrap();
+            let nb_target = Neighborhood::new(&target, table("nbr_Q", target.len())).unwrap();
             Run {
                 case,
                 network,

@@ -5,6 +5,7 @@
 //! neighbour features are projected onto them (`Z[i, c, j]`) and one GEMM per block of points
 //! applies the `(C_out × 16·C_in)` kernel.
 
+use crate::error::{PcamError, Result};
 use crate::gemm::matmul_a_bt;
 use crate::knn::NeighborTable;
 use crate::weights::Weights;
@@ -20,7 +21,8 @@ const POINT_BLOCK: usize = 256;
 
 /// Per-cloud geometry shared by every layer: local offsets and their lengths.
 pub struct Neighborhood {
-    pub table: NeighborTable,
+    /// Private: its indices are in range for the points it was built with (checked in `new`).
+    table: NeighborTable,
     /// `Y − S` for every (point, neighbour), `num_points × num_neighbors`.
     offsets: Vec<[f32; 3]>,
     /// Euclidean length of each offset.
@@ -32,8 +34,20 @@ pub struct Neighborhood {
 }
 
 impl Neighborhood {
-    pub fn new(points: &[[f32; 3]], table: NeighborTable) -> Self {
-        let k = table.num_neighbors;
+    /// The offsets of `points` along `table`, which must have one row per point (its indices
+    /// are in range by construction).
+    pub fn new(points: &[[f32; 3]], table: NeighborTable) -> Result<Self> {
+        if table.num_points() != points.len() {
+            return Err(PcamError::InvalidOption {
+                name: "neighbor table",
+                reason: format!(
+                    "a table of {} points for a cloud of {}",
+                    table.num_points(),
+                    points.len()
+                ),
+            });
+        }
+        let k = table.num_neighbors();
         let mut offsets = vec![[0.0f32; 3]; points.len() * k];
         let mut dist = vec![0.0f32; points.len() * k];
         offsets
@@ -79,21 +93,25 @@ impl Neighborhood {
                 (a, b)
             });
         let count = offsets.len().max(1) as f64;
-        Neighborhood {
+        Ok(Neighborhood {
             table,
             offsets,
             dist,
             offset_mean: sum.map(|v| v / count),
             offset_second_moment: second.map(|row| row.map(|v| v / count)),
-        }
+        })
+    }
+
+    pub fn table(&self) -> &NeighborTable {
+        &self.table
     }
 
     pub fn num_points(&self) -> usize {
-        self.table.num_points
+        self.table.num_points()
     }
 
     pub fn num_neighbors(&self) -> usize {
-        self.table.num_neighbors
+        self.table.num_neighbors()
     }
 }
 
@@ -199,7 +217,7 @@ impl FkaConv {
                         z,
                         x,
                         c_in,
-                        &nb.table.indices[i0 * k..(i0 + count) * k],
+                        &nb.table.indices()[i0 * k..(i0 + count) * k],
                         &wk[i0 * k * J..(i0 + count) * k * J],
                         k,
                     );
@@ -340,7 +358,7 @@ fn project_neighborhoods(
     #[cfg(target_arch = "x86_64")]
     if c_in.is_multiple_of(8) {
         match crate::simd::level() {
-            // SAFETY: features checked at run time; indices are in range (table validated).
+            // SAFETY: features checked at run time; the kernels assert every index they read.
             crate::simd::Level::Avx512 => {
                 return unsafe { project_avx512(z, x, c_in, nbrs, wk, k) };
             }
@@ -353,6 +371,9 @@ fn project_neighborhoods(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+/// # Safety
+/// The CPU must support AVX-512F. Every other requirement (slice sizes, `c_in` a multiple of 8,
+/// each neighbour row inside `x`) is asserted on entry, in release builds too.
 unsafe fn project_avx512(
     z: &mut [f32],
     x: &[f32],
@@ -368,6 +389,14 @@ unsafe fn project_avx512(
         let width = c_in * J;
         let points = z.len() / width;
         assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
+        assert!(c_in.is_multiple_of(8) && z.len() == points * width);
+        // The gathers read x[i * c_in .. (i + 1) * c_in] for every neighbour i: check them all
+        // (one comparison per neighbour against c_in·J multiply-adds).
+        assert!(
+            nbrs[..points * k]
+                .iter()
+                .all(|&i| (i as usize + 1) * c_in <= x.len())
+        );
         for p in 0..points {
             let zrow = z.as_mut_ptr().add(p * width);
             let nrow = nbrs.as_ptr().add(p * k);
@@ -391,6 +420,9 @@ unsafe fn project_avx512(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+/// # Safety
+/// The CPU must support AVX2 and FMA. Every other requirement (slice sizes, `c_in` a multiple of
+/// 8, each neighbour row inside `x`) is asserted on entry, in release builds too.
 unsafe fn project_avx2(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
     // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
     // (sizes asserted below, neighbour indices validated by NeighborTable).
@@ -399,6 +431,14 @@ unsafe fn project_avx2(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: 
         let width = c_in * J;
         let points = z.len() / width;
         assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
+        assert!(c_in.is_multiple_of(8) && z.len() == points * width);
+        // The gathers read x[i * c_in .. (i + 1) * c_in] for every neighbour i: check them all
+        // (one comparison per neighbour against c_in·J multiply-adds).
+        assert!(
+            nbrs[..points * k]
+                .iter()
+                .all(|&i| (i as usize + 1) * c_in <= x.len())
+        );
         for p in 0..points {
             let zrow = z.as_mut_ptr().add(p * width);
             let nrow = nbrs.as_ptr().add(p * k);
@@ -581,6 +621,9 @@ fn mix_features(
 /// held in sixteen registers.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+/// # Safety
+/// The CPU must support AVX-512F. The pointer offsets stay inside the slices by the sizes
+/// asserted on entry, in release builds too.
 unsafe fn mix_features_avx512(
     orows: &mut [f32],
     hrows: &[f32],
@@ -757,4 +800,25 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
                 }
             }
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::knn::neighbor_table;
+
+    #[test]
+    fn a_table_of_another_cloud_is_refused() {
+        let small: Vec<[f32; 3]> = (0..40).map(|i| [i as f32, (i * i) as f32, 0.5]).collect();
+        let large: Vec<[f32; 3]> = (0..80).map(|i| [i as f32, 1.0, (i % 7) as f32]).collect();
+        let table = neighbor_table(&large, 32).unwrap();
+        let e = match Neighborhood::new(&small, table.clone()) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("a table of 80 points was accepted for 40"),
+        };
+        assert!(e.contains("80 points for a cloud of 40"), "{e}");
+        assert!(Neighborhood::new(&large, table).is_ok());
+        // an out-of-range index cannot be smuggled in through the public constructor
+        assert!(NeighborTable::from_indices(2, 1, vec![0, 2]).is_err());
+    }
 }

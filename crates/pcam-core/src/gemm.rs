@@ -65,6 +65,8 @@ fn clear_upper_simd_state() {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
+/// # Safety
+/// The CPU must support AVX.
 unsafe fn zeroupper() {
     std::arch::x86_64::_mm256_zeroupper();
 }

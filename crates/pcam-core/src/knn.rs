@@ -10,12 +10,14 @@ use std::num::NonZeroUsize;
 /// The neighbourhood size of every released PCAM model.
 pub const NUM_NEIGHBORS: usize = 32;
 
-/// A row-major `(num_points, num_neighbors)` table of point indices.
+/// A row-major `(num_points, num_neighbors)` table of point indices, every one `< num_points`.
+/// The fields are private: the unchecked SIMD gathers of [`crate::fkaconv`] rely on that range,
+/// which only [`NeighborTable::from_indices`] and [`neighbor_table`] establish.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NeighborTable {
-    pub num_points: usize,
-    pub num_neighbors: usize,
-    pub indices: Vec<u32>,
+    num_points: usize,
+    num_neighbors: usize,
+    indices: Vec<u32>,
 }
 
 impl NeighborTable {
@@ -46,6 +48,19 @@ impl NeighborTable {
             num_neighbors,
             indices,
         })
+    }
+
+    pub fn num_points(&self) -> usize {
+        self.num_points
+    }
+
+    pub fn num_neighbors(&self) -> usize {
+        self.num_neighbors
+    }
+
+    /// Every row, concatenated; each index is `< num_points`.
+    pub fn indices(&self) -> &[u32] {
+        &self.indices
     }
 
     /// The neighbours of point `i`.

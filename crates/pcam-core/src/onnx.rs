@@ -260,19 +260,20 @@ impl OnnxNetwork {
     ) -> Result<NetworkOutput> {
         let (n, m) = (source.len(), target.len());
         for (table, count, which) in [(table_source, n, "source"), (table_target, m, "target")] {
-            if table.num_points != count || table.num_neighbors != NUM_NEIGHBORS {
+            if table.num_points() != count || table.num_neighbors() != NUM_NEIGHBORS {
                 return Err(PcamError::InvalidOption {
                     name: "neighbor table",
                     reason: format!(
                         "the {which} table is {} × {}, expected {count} × {NUM_NEIGHBORS}",
-                        table.num_points, table.num_neighbors
+                        table.num_points(),
+                        table.num_neighbors()
                     ),
                 });
             }
         }
         let flat = |pts: &[[f32; 3]]| -> Vec<f32> { pts.iter().flatten().copied().collect() };
         let wide =
-            |t: &NeighborTable| -> Vec<i64> { t.indices.iter().map(|&i| i as i64).collect() };
+            |t: &NeighborTable| -> Vec<i64> { t.indices().iter().map(|&i| i as i64).collect() };
         let (p, q) = (flat(source), flat(target));
         let (nbr_p, nbr_q) = (wide(table_source), wide(table_target));
         let sparse = [i64::from(map == MatchMap::Sparse)];

@@ -282,8 +282,8 @@ impl Model {
     ) -> Result<NetworkOutput> {
         match &self.backend {
             Backend::Native => {
-                let nb_s = Neighborhood::new(source, tables.0);
-                let nb_t = Neighborhood::new(target, tables.1);
+                let nb_s = Neighborhood::new(source, tables.0)?;
+                let nb_t = Neighborhood::new(target, tables.1)?;
                 let mut clock = Instant::now();
                 let combined = self.network.match_features_timed(
                     source,

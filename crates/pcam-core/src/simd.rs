@@ -40,8 +40,12 @@ macro_rules! dispatch {
         pub(crate) fn $name($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
+                /// # Safety
+                /// The CPU must support AVX-512F/VL, AVX2 and FMA.
                 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
                 unsafe fn v512($($arg: $ty),*) $(-> $ret)? { $body($($arg),*) }
+                /// # Safety
+                /// The CPU must support AVX2 and FMA.
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn v256($($arg: $ty),*) $(-> $ret)? { $body($($arg),*) }
                 match $crate::simd::level() {

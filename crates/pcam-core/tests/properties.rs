@@ -126,7 +126,7 @@ fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
 /// Checks one table against a brute-force search (see the module docs for the rule).
 fn check_against_brute_force(points: &[[f32; 3]], k: usize) -> Result<(), TestCaseError> {
     let table = neighbor_table(points, k).unwrap();
-    prop_assert_eq!(table.num_points, points.len());
+    prop_assert_eq!(table.num_points(), points.len());
     for (i, p) in points.iter().enumerate() {
         let row = table.row(i);
         let mut brute: Vec<f32> = points.iter().map(|q| squared_distance(p, q)).collect();
