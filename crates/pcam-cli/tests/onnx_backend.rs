@@ -97,15 +97,27 @@ fn record(o: &Output) -> serde_json::Value {
 #[test]
 fn onnx_backend_gives_the_native_pose_on_the_demo_pair() {
     let Some(graph) = default_graph() else { return };
-    let native = record(&run(&[]));
-    let onnx = record(&run(&[
+    // The exact PCAM path (its stage names say which backend ran), then the default pipeline.
+    let exact = [
+        "--units",
+        "metric",
+        "--rotation-search",
+        "none",
+        "--refine",
+        "none",
+    ];
+    let onnx_args = [
         "--backend",
         "onnx",
         "--onnx-model",
         graph.to_str().unwrap(),
         "--onnx-provider",
         "cpu",
-    ]));
+    ];
+    let native = record(&run(&exact));
+    let onnx = record(&run(&[&exact[..], &onnx_args[..]].concat()));
+    let native_default = record(&run(&[]));
+    let onnx_default = record(&run(&onnx_args));
     let m = |v: &serde_json::Value| -> Vec<f64> {
         v["target_from_source"]
             .as_array()
@@ -123,6 +135,13 @@ fn onnx_backend_gives_the_native_pose_on_the_demo_pair() {
         "demo pair, 1024 points: ONNX vs native pose, largest matrix entry difference {worst:.2e}"
     );
     assert!(worst < 1e-4, "{worst:.3e}");
+    let worst_default = m(&native_default)
+        .iter()
+        .zip(m(&onnx_default))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    eprintln!("default pipeline: largest matrix entry difference {worst_default:.2e}");
+    assert!(worst_default < 1e-3, "{worst_default:.3e}");
     assert_eq!(native["model"]["sha256"], onnx["model"]["sha256"]);
     let origin = onnx["model"]["origin"].as_str().unwrap();
     assert!(origin.contains("ONNX Runtime (cpu, "), "{origin}");

@@ -66,14 +66,19 @@ def test_onnx_backend_gives_the_native_registration():
     assert onnx.sha256 == native.sha256
     src = pcam.read_point_cloud(DEMO / "bun000.ply")
     tgt = pcam.read_point_cloud(DEMO / "bun045.ply")
-    a = native.register(src, tgt, num_points=1024)
-    b = onnx.register(src, tgt, num_points=1024)
+    exact = dict(num_points=1024, units="metric", rotation_search="none", refine="none")
+    a = native.register(src, tgt, **exact)
+    b = onnx.register(src, tgt, **exact)
     np.testing.assert_allclose(b.target_from_source, a.target_from_source, atol=1e-4)
     np.testing.assert_allclose(b.weights_raw, a.weights_raw, atol=1e-3)
     assert "onnx" in b.timings and "matcher" not in b.timings
     # pcam.register takes such a model too, and with_backend goes back to the native engine.
-    c = pcam.register(src, tgt, model=onnx, num_points=1024, map="sparse")
+    c = pcam.register(src, tgt, model=onnx, map="sparse", **exact)
     assert c.matched_indices is not None
+    # the default pipeline (rotation search, ICP) runs on ONNX Runtime too, to the same pose
+    d = native.register(src, tgt)
+    e = onnx.register(src, tgt)
+    np.testing.assert_allclose(e.target_from_source, d.target_from_source, atol=1e-3)
     assert onnx.with_backend("native").backend == "native"
 
 
