@@ -86,10 +86,7 @@ pub fn icp(
     init: &Isometry3<f64>,
     opts: &IcpOptions,
 ) -> Result<IcpResult> {
-    check_max_distance(opts.max_distance)?;
-    if source.is_empty() {
-        return Err(PcamError::EmptyCloud { which: "source" });
-    }
+    check_icp_inputs(source, opts)?;
     if target.is_empty() {
         return Err(PcamError::EmptyCloud { which: "target" });
     }
@@ -98,7 +95,15 @@ pub fn icp(
         IcpMethod::PointToPlane => Some(estimate_normals(target, ICP_NORMAL_NEIGHBORS)),
         IcpMethod::PointToPoint => None,
     };
-    icp_with_index(source, target, &index, normals.as_deref(), init, opts)
+    icp_loop(source, target, &index, normals.as_deref(), init, opts)
+}
+
+fn check_icp_inputs(source: &[Point3], opts: &IcpOptions) -> Result<()> {
+    check_max_distance(opts.max_distance)?;
+    if source.is_empty() {
+        return Err(PcamError::EmptyCloud { which: "source" });
+    }
+    Ok(())
 }
 
 /// [`icp`] against a prebuilt target index (and target normals for point-to-plane; without
@@ -111,10 +116,19 @@ pub(crate) fn icp_with_index(
     init: &Isometry3<f64>,
     opts: &IcpOptions,
 ) -> Result<IcpResult> {
-    check_max_distance(opts.max_distance)?;
-    if source.is_empty() {
-        return Err(PcamError::EmptyCloud { which: "source" });
-    }
+    check_icp_inputs(source, opts)?;
+    icp_loop(source, target, index, normals, init, opts)
+}
+
+/// The ICP iterations on checked inputs.
+fn icp_loop(
+    source: &[Point3],
+    target: &[Point3],
+    index: &PointIndex,
+    normals: Option<&[[f64; 3]]>,
+    init: &Isometry3<f64>,
+    opts: &IcpOptions,
+) -> Result<IcpResult> {
     let normals = if opts.method == IcpMethod::PointToPlane {
         normals
     } else {

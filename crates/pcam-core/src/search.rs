@@ -201,6 +201,10 @@ fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
     *d.select_nth_unstable_by(mid, f64::total_cmp).1
 }
 
+fn to_f64(points: &[[f32; 3]]) -> Vec<Point3> {
+    points.iter().map(|p| p.map(|v| v as f64)).collect()
+}
+
 fn isometry(r: &Rotation3<f64>, t: Vector3<f64>) -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::from(t),
@@ -262,6 +266,9 @@ struct Candidate {
 
 struct Pass {
     hypothesis: usize,
+    /// `rotated` and the matched points in float64, for Procrustes, RANSAC and DGR.
+    rotated64: Vec<Point3>,
+    matched64: Vec<Point3>,
     output: NetworkOutput,
     filtered: FilteredWeights,
     rotated: Vec<[f32; 3]>,
@@ -411,6 +418,8 @@ impl Model {
                     let filtered = filter_weights(&raw, &filter);
                     Ok(Pass {
                         hypothesis: h,
+                        rotated64: to_f64(&rotated),
+                        matched64: to_f64(&output.matched),
                         output,
                         filtered,
                         rotated,
@@ -440,14 +449,7 @@ impl Model {
                 .enumerate()
                 .map(|(k, pass)| {
                     let h = pass.hypothesis;
-                    let rotated: Vec<Point3> =
-                        pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
-                    let matched: Vec<Point3> = pass
-                        .output
-                        .matched
-                        .iter()
-                        .map(|p| p.map(|v| v as f64))
-                        .collect();
+                    let (rotated, matched) = (&pass.rotated64, &pass.matched64);
                     let mut out = Vec::new();
                     let kept: Vec<usize> = (0..rotated.len())
                         .filter(|&i| pass.filtered.thresholded[i] > 0.0)
@@ -459,7 +461,7 @@ impl Model {
                     };
                     if pass.filtered.num_kept > 0
                         && let Ok(fit) =
-                            weighted_procrustes(&rotated, &matched, &pass.filtered.normalized)
+                            weighted_procrustes(rotated, matched, &pass.filtered.normalized)
                     {
                         let net = fit.isometry();
                         push("network", net);
@@ -548,8 +550,6 @@ impl Model {
                 top_n: opts.top_n,
             });
         }
-        let passes = passes;
-        let candidates = candidates;
         // Highest score, then lowest rmse, then the first: the same at any thread count.
         let best = (0..candidates.len())
             .reduce(|a, b| {
@@ -640,14 +640,6 @@ impl Model {
         match opts.refinement {
             Refinement::None => {}
             Refinement::Opt => {
-                let rotated: Vec<Point3> =
-                    pass.rotated.iter().map(|p| p.map(|v| v as f64)).collect();
-                let matched: Vec<Point3> = pass
-                    .output
-                    .matched
-                    .iter()
-                    .map(|p| p.map(|v| v as f64))
-                    .collect();
                 // The DGR step works in the network coordinates of the chosen pass.
                 let start = {
                     let r =
@@ -656,8 +648,8 @@ impl Model {
                     isometry(&r, t)
                 };
                 let opt = refine::dgr_optimize(
-                    &rotated,
-                    &matched,
+                    &pass.rotated64,
+                    &pass.matched64,
                     &pass.filtered.normalized,
                     &start,
                     voxel.map(|v| v * scale).unwrap_or(spacing * scale),
