@@ -90,27 +90,36 @@ CONVENTION_VERSION = 1
 
 def convention(units: str, voxel: Optional[float], num_points: int, center: bool, map_kind: str,
                max_rotation_deg: float, threshold: Optional[float] = None,
-               top_n: Optional[int] = None) -> Dict[str, object]:
+               top_n: Optional[int] = None, refine: Optional[str] = None,
+               icp_distance: Optional[float] = None,
+               safeguard: Optional[float] = None) -> Dict[str, object]:
     """The input convention recorded as ``pcam_convention`` (read by the engine,
     crates/pcam-core/src/convention.rs): units 'scale-free' (sizes in units of the clouds' robust
-    radius) or 'metric' (input units)."""
+    radius) or 'metric' (input units). ``refine`` / ``icp_distance`` / ``safeguard``: the
+    post-processing of the model's best configuration (absent: the engine's default pipeline)."""
     if units not in ("scale-free", "metric"):
         raise ValueError("units must be 'scale-free' or 'metric'")
-    return {"format_version": CONVENTION_VERSION, "units": units, "voxel": voxel,
-            "num_points": int(num_points), "center": bool(center), "map": map_kind,
-            "threshold": threshold, "top_n": top_n, "max_rotation_deg": float(max_rotation_deg)}
+    c = {"format_version": CONVENTION_VERSION, "units": units, "voxel": voxel,
+         "num_points": int(num_points), "center": bool(center), "map": map_kind,
+         "threshold": threshold, "top_n": top_n, "max_rotation_deg": float(max_rotation_deg)}
+    for key, value in (("refine", refine), ("icp_distance", icp_distance), ("safeguard", safeguard)):
+        if value is not None:
+            c[key] = value
+    return c
 
 
 def released_convention(name: str, map_kind: str) -> Optional[Dict[str, object]]:
     """The released configuration of a model by its dataset ('3dmatch', 'kitti', 'modelnet*'), as
-    the engine's ``convention::released`` has it; ``None`` for anything else."""
+    the engine's ``convention::released`` has it (the paper's best row for each); ``None`` for
+    anything else."""
     n = name.lower()
     if "3dmatch" in n:
-        return convention("metric", 0.05, 4096, True, map_kind, 180.0)
+        return convention("metric", 0.05, 4096, True, map_kind, 180.0,
+                          threshold=0.6 if map_kind == "soft" else 0.5, refine="opt", safeguard=930.0)
     if "kitti" in n:
-        return convention("metric", 0.3, 2048, False, map_kind, 10.0)
+        return convention("metric", 0.3, 2048, False, map_kind, 10.0, refine="icp", icp_distance=0.6)
     if "modelnet" in n:
-        return convention("scale-free", None, 0, False, map_kind, 45.0)
+        return convention("scale-free", None, 0, False, map_kind, 45.0, refine="none")
     return None
 
 

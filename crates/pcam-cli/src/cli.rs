@@ -24,8 +24,9 @@ const LONG_VERSION: &str = concat!(
         Every transform is target_from_source: p_target = R p_source + t, written as a row-major \
         4x4 matrix [R t; 0 0 0 1].\n\n\
         Point clouds: .ply, .xyz/.txt/.pts/.csv, .npy, .pcd, KITTI .bin, .off, .obj.\n\n\
-        The model: --model PATH, else the environment variable PCAM_MODEL, else the model \
-        embedded at build time (models/pcam-default.safetensors, when it existed)."
+        The model: --model PATH or NAME (a released model fetched by `pcam models fetch`), else \
+        the environment variable PCAM_MODEL, else the model embedded at build time \
+        (models/pcam-default.safetensors, when it existed)."
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -46,6 +47,49 @@ pub enum Command {
     Batch(BatchArgs),
     /// Score a batch directory against ground truth: RE / TE and registration recall.
     Eval(EvalArgs),
+    /// The authors' released models: list, fetch (download and convert), convert a checkpoint.
+    #[command(subcommand)]
+    Models(ModelsCommand),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ModelsCommand {
+    /// The released models, the bundled one, and which are in the local cache.
+    List,
+    /// Download the release archive, convert the named models and keep them in the cache
+    /// (PCAM_HOME, else the platform's cache folder). NAME: a released model, or `all`.
+    Fetch(FetchArgs),
+    /// Convert a torch checkpoint (.pth: torch's zip or legacy format, a training checkpoint
+    /// or a bare state dict) to safetensors, without torch. The pickle is parsed, never run.
+    Convert(ConvertArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct FetchArgs {
+    /// Released model names (see `pcam models list`), or `all`.
+    #[arg(required = true, value_name = "NAME")]
+    pub names: Vec<String>,
+    /// Where the archive is: an http(s) URL, a file:// URL or a local path.
+    /// Default: env PCAM_RELEASE_URL, else the authors' GitHub release.
+    #[arg(long, value_name = "URL")]
+    pub url: Option<String>,
+    /// Convert again models that are already in the cache.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ConvertArgs {
+    /// The checkpoint (check_point_last.pth of the release, or any PCAM state dict).
+    pub checkpoint: PathBuf,
+    /// The safetensors file to write (atomically).
+    #[arg(short = 'o', long = "output", value_name = "OUT.safetensors")]
+    pub output: PathBuf,
+    /// The released configuration to record as the model's input convention: a released
+    /// model's name (e.g. 3dmatch-soft), auto (from the released folder names in the path) or
+    /// none.
+    #[arg(long, value_name = "NAME", default_value = "auto")]
+    pub config: String,
 }
 
 #[derive(Args, Debug)]
@@ -86,8 +130,10 @@ pub enum Format {
 /// Options of the registration pipeline, shared by `register` and `batch`.
 #[derive(Args, Debug, Clone)]
 pub struct PipelineArgs {
-    /// Model weights (safetensors). Default: env PCAM_MODEL, else the embedded model.
-    #[arg(long, value_name = "PATH")]
+    /// Model weights: a safetensors file, or a released model's name (3dmatch-soft, kitti-sparse,
+    /// …: see `pcam models list`; fetched into the cache by `pcam models fetch NAME`).
+    /// Default: env PCAM_MODEL, else the embedded model.
+    #[arg(long, value_name = "PATH|NAME")]
     pub model: Option<PathBuf>,
     /// Start from a released configuration (spec §13); explicit options override it.
     #[arg(long, value_parser = preset_parser(), value_name = "NAME")]

@@ -7,6 +7,7 @@ mod batch;
 mod cli;
 mod eval;
 mod model;
+mod models;
 mod output;
 mod pipeline;
 mod plot;
@@ -88,6 +89,7 @@ fn main() -> ExitCode {
         cli::Command::Register(a) => register::run(a, cli.threads),
         cli::Command::Batch(a) => batch::run(a, cli.threads),
         cli::Command::Eval(a) => eval::run(a),
+        cli::Command::Models(c) => models::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -14,6 +14,11 @@ static BUNDLED_MODEL: Option<&[u8]> = Some(include_bytes!(env!("PCAM_BUNDLED_MOD
 #[cfg(not(bundled_model))]
 static BUNDLED_MODEL: Option<&[u8]> = None;
 
+/// Whether this binary embeds a default model.
+pub fn has_bundled_model() -> bool {
+    BUNDLED_MODEL.is_some()
+}
+
 /// Name under which the embedded model is reported.
 pub const BUNDLED_NAME: &str = "pcam-default.safetensors (embedded)";
 
@@ -102,6 +107,15 @@ pub fn load_weights(explicit: Option<&Path>) -> Result<LoadedModel> {
         .filter(|v| !v.is_empty())
         .map(PathBuf::from);
     if let Some(path) = explicit.map(Path::to_path_buf).or(env) {
+        // A released model's name (no separator, no extension) reads from the cache.
+        if let Some(name) = path
+            .to_str()
+            .filter(|s| pcam_models::cache::looks_like_name(s))
+            && !path.exists()
+        {
+            let file = pcam_models::cache::Cache::from_env()?.resolve(name)?;
+            return load_file(&file);
+        }
         return load_file(&path);
     }
     match BUNDLED_MODEL {

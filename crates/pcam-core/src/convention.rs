@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
+use crate::options::RefineMethod;
 use crate::sampling;
 
 /// Metadata key of the convention.
@@ -62,6 +63,16 @@ pub struct InputConvention {
     pub top_n: Option<usize>,
     /// The largest rotation per axis (degrees) of the training pairs; 180: any rotation.
     pub max_rotation_deg: f64,
+    /// Refinement of the model's best configuration (`none`, `icp`, `icp-plane`, `opt`);
+    /// absent: the default pipeline's point-to-plane ICP.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refine: Option<String>,
+    /// ICP distance of that configuration, in input units (metric conventions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub icp_distance: Option<f64>,
+    /// DGR safeguard threshold (sum of the confidence weights) of that configuration.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub safeguard: Option<f64>,
 }
 
 impl InputConvention {
@@ -101,6 +112,21 @@ impl InputConvention {
         if self.map.parse::<MatchMap>().is_err() {
             return bad(format!("unknown map '{}'", self.map));
         }
+        if let Some(r) = &self.refine
+            && r.parse::<RefineMethod>().is_err()
+        {
+            return bad(format!("unknown refine '{r}'"));
+        }
+        for (name, v) in [
+            ("icp_distance", self.icp_distance),
+            ("safeguard", self.safeguard),
+        ] {
+            if let Some(v) = v
+                && !(v > 0.0 && v.is_finite())
+            {
+                return bad(format!("{name} must be positive, got {v}"));
+            }
+        }
         if !(self.max_rotation_deg > 0.0 && self.max_rotation_deg <= 180.0) {
             return bad(format!(
                 "max_rotation_deg must lie in (0, 180], got {}",
@@ -112,6 +138,11 @@ impl InputConvention {
 
     pub fn match_map(&self) -> MatchMap {
         self.map.parse().unwrap_or_default()
+    }
+
+    /// The refinement the model asks for, if it names one (validated).
+    pub fn refine_method(&self) -> Option<RefineMethod> {
+        self.refine.as_deref().and_then(|r| r.parse().ok())
     }
 }
 
@@ -153,7 +184,11 @@ pub fn clip_outliers(points: &[Point3], radius: f64) -> Vec<Point3> {
         .collect()
 }
 
-/// The released configurations and the bundled model, as conventions.
+/// The released configurations, as conventions: the input protocol of each data set and the
+/// post-processing of the paper's best row for it (Tables 1 and 2; spec §13). 3DMatch: 5 cm voxel,
+/// 4096 points, centring, φ = 0.6 (soft) or 0.5 (sparse), DGR's optimisation and its safeguard
+/// (Σw < 930); KITTI: 0.3 m voxel, 2048 points, ICP at 0.6 m; ModelNet: unit sphere, every point,
+/// no post-processing.
 pub fn released(dataset: &str, map: MatchMap) -> Option<InputConvention> {
     let base = |units, voxel, num_points, center, max_rotation_deg| InputConvention {
         format_version: FORMAT_VERSION,
@@ -165,13 +200,28 @@ pub fn released(dataset: &str, map: MatchMap) -> Option<InputConvention> {
         threshold: None,
         top_n: None,
         max_rotation_deg,
+        refine: Some(RefineMethod::None.name().to_string()),
+        icp_distance: None,
+        safeguard: None,
     };
     match dataset {
-        // 3DMatch: 5 cm voxel, 4096 points, centring; trained on any rotation (spec §11.1).
-        "3dmatch" => Some(base(Units::Metric, Some(0.05), 4096, true, 180.0)),
-        // KITTI: 0.3 m voxel, 2048 points; small relative rotations between sweeps.
-        "kitti" => Some(base(Units::Metric, Some(0.3), 2048, false, 10.0)),
-        // ModelNet: unit sphere, all points, rotations up to 45° per axis.
+        // Trained on rotations of any size (spec §11.1).
+        "3dmatch" => Some(InputConvention {
+            threshold: Some(match map {
+                MatchMap::Soft => 0.6,
+                MatchMap::Sparse => 0.5,
+            }),
+            refine: Some(RefineMethod::Opt.name().to_string()),
+            safeguard: Some(930.0),
+            ..base(Units::Metric, Some(0.05), 4096, true, 180.0)
+        }),
+        // Small relative rotations between sweeps.
+        "kitti" => Some(InputConvention {
+            refine: Some(RefineMethod::Icp.name().to_string()),
+            icp_distance: Some(0.6),
+            ..base(Units::Metric, Some(0.3), 2048, false, 10.0)
+        }),
+        // Rotations up to 45° per axis.
         "modelnet" => Some(base(Units::ScaleFree, None, 0, false, 45.0)),
         _ => None,
     }

@@ -475,20 +475,25 @@ impl PipelineSettings {
         let (refine, o) = pick(
             self.refine,
             p.refine,
-            conv.map(|_| RefineMethod::IcpPlane),
+            conv.map(|c| c.refine_method().unwrap_or(RefineMethod::IcpPlane)),
             RefineMethod::None,
         );
         note("refine", refine.name().into(), o);
-        let icp = refine
-            .runs_icp()
-            .then(|| match (self.icp_distance, p.icp_distance) {
-                (Some(d), _) => (d, explicit_icp_rule.to_string(), Origin::Explicit),
-                (None, Some(d)) => (d, "preset".to_string(), Origin::Preset),
-                (None, None) => {
+        let icp = refine.runs_icp().then(|| {
+            match (
+                self.icp_distance,
+                p.icp_distance,
+                conv_sizes.and_then(|c| c.icp_distance),
+            ) {
+                (Some(d), _, _) => (d, explicit_icp_rule.to_string(), Origin::Explicit),
+                (None, Some(d), _) => (d, "preset".to_string(), Origin::Preset),
+                (None, None, Some(d)) => (d, "model".to_string(), Origin::Model),
+                (None, None, None) => {
                     let (d, rule) = data_icp_distance(units, voxel, source, target);
                     (d, rule, Origin::Data)
                 }
-            });
+            }
+        });
         if let Some((d, rule, o)) = &icp {
             note("icp_distance", (*d).into(), *o);
             let _ = rule;
@@ -499,7 +504,12 @@ impl PipelineSettings {
                 refine.name()
             ));
         }
-        let (safeguard, o) = pick(self.safeguard.map(Some), p.safeguard.map(Some), None, None);
+        let (safeguard, o) = pick(
+            self.safeguard.map(Some),
+            p.safeguard.map(Some),
+            conv.and_then(|c| c.safeguard).map(Some),
+            None,
+        );
         note("safeguard", serde_json::json!(safeguard), o);
         if let Some(d) = self.fitness_distance {
             note("fitness_distance", d.into(), Origin::Explicit);
@@ -627,7 +637,36 @@ mod tests {
             threshold: None,
             top_n: None,
             max_rotation_deg: 45.0,
+            refine: None,
+            icp_distance: None,
+            safeguard: None,
         }
+    }
+
+    #[test]
+    fn a_released_convention_runs_the_papers_best_row() {
+        let s = PipelineSettings::default();
+        let c = convention::released("3dmatch", MatchMap::Sparse).unwrap();
+        let r = resolve(&s, Some(&c));
+        assert_eq!(r.refine, RefineMethod::Opt);
+        assert_eq!(r.options.threshold, Some(0.5));
+        assert_eq!(r.options.safeguard, Some(930.0));
+        assert_eq!(r.options.voxel, Some(0.05));
+        assert_eq!(r.options.num_points, 4096);
+        assert!(r.options.center);
+        assert_eq!(r.options.rotation_search, RotationSearch::None);
+        assert_eq!(r.get("safeguard").unwrap().origin, Origin::Model);
+        let c = convention::released("kitti", MatchMap::Soft).unwrap();
+        let r = resolve(&s, Some(&c));
+        assert_eq!(r.refine, RefineMethod::Icp);
+        assert_eq!(r.icp.as_ref().unwrap().0, 0.6);
+        assert_eq!(r.get("icp_distance").unwrap().origin, Origin::Model);
+        // An explicit flag still wins over the model's row.
+        let s = PipelineSettings {
+            refine: Some(RefineMethod::None),
+            ..PipelineSettings::default()
+        };
+        assert_eq!(resolve(&s, Some(&c)).refine, RefineMethod::None);
     }
 
     #[test]
