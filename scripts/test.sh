@@ -45,7 +45,8 @@ if ! wait "$TRAIN_SETUP"; then
     exit 1
 fi
 rm -f "$TRAIN_LOG"
-(cd training && "$TRAIN_VENV/bin/python" -m pytest -q tests)
+# The release-archive test fetches through the pcam binary the Rust tests built.
+(cd training && PCAM_BIN="$ROOT/target/release/pcam" "$TRAIN_VENV/bin/python" -m pytest -q tests)
 
 echo "== ONNX Runtime backend (cargo test --features onnx) =="
 ONNX_DIR="$ROOT/target/onnx-test"

@@ -9,7 +9,7 @@ use std::any::Any;
 
 use pcam_core::PcamError;
 use pyo3::IntoPyObjectExt;
-use pyo3::exceptions::{PyException, PyOSError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyException, PyLookupError, PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
 use pyo3::types::{PyDict, PyTuple, PyType};
@@ -32,6 +32,7 @@ pub enum Kind {
     TooManyPoints,
     Onnx,
     Cancelled,
+    ModelNotFound,
     Internal,
 }
 
@@ -42,6 +43,7 @@ enum Mixin {
     OsError,
     ValueError,
     RuntimeError,
+    LookupError,
 }
 
 struct Spec {
@@ -51,7 +53,7 @@ struct Spec {
     doc: &'static str,
 }
 
-const SPECS: [Spec; 16] = [
+const SPECS: [Spec; 17] = [
     Spec {
         kind: Kind::Base,
         name: "PcamError",
@@ -150,6 +152,13 @@ const SPECS: [Spec; 16] = [
               an earlier pair failed).",
     },
     Spec {
+        kind: Kind::ModelNotFound,
+        name: "ModelNotFoundError",
+        mixin: Mixin::LookupError,
+        doc: "Model.load(NAME) names no released model, or one not yet fetched into the cache \
+              (run `pcam models fetch NAME`). Attributes: name, reason.",
+    },
+    Spec {
         kind: Kind::Internal,
         name: "InternalError",
         mixin: Mixin::RuntimeError,
@@ -173,6 +182,7 @@ fn build_types(py: Python<'_>) -> PyResult<Vec<Py<PyType>>> {
                 Mixin::OsError => PyTuple::new(py, [base, py.get_type::<PyOSError>()])?,
                 Mixin::ValueError => PyTuple::new(py, [base, py.get_type::<PyValueError>()])?,
                 Mixin::RuntimeError => PyTuple::new(py, [base, py.get_type::<PyRuntimeError>()])?,
+                Mixin::LookupError => PyTuple::new(py, [base, py.get_type::<PyLookupError>()])?,
             }
         };
         let ns = PyDict::new(py);
@@ -339,11 +349,50 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
     new_err(py, kind, &msg, attrs)
 }
 
-/// A failure of a computation run without the GIL: a core error or a caught panic.
+/// The Python exception of a model-cache error (`Model.load(NAME)`): one arm per variant.
+pub fn models_to_pyerr(py: Python<'_>, e: &pcam_models::ModelsError) -> PyErr {
+    use pcam_models::ModelsError as E;
+    let msg = e.to_string();
+    match e {
+        E::Core(core) => to_pyerr(py, core),
+        E::UnknownModel { name, .. } | E::NotFetched { name, .. } => {
+            let reason = if matches!(e, E::UnknownModel { .. }) {
+                "unknown"
+            } else {
+                "not fetched"
+            };
+            let attrs = vec![
+                ("name", name.as_str().into_bound_py_any(py)),
+                ("reason", reason.into_bound_py_any(py)),
+            ]
+            .into_iter()
+            .filter_map(|(k, v)| v.ok().map(|v| (k, v)))
+            .collect();
+            new_err(py, Kind::ModelNotFound, &msg, attrs)
+        }
+        E::Io { .. } => new_err(py, Kind::FileRead, &msg, Vec::new()),
+        E::Download { .. }
+        | E::Archive { .. }
+        | E::MissingCheckpoint { .. }
+        | E::Checkpoint { .. }
+        | E::DisallowedGlobal { .. }
+        | E::NoCacheDir => new_err(py, Kind::Base, &msg, Vec::new()),
+    }
+}
+
+/// A failure of a computation run without the GIL: a core error, a model-cache error or a
+/// caught panic.
 #[derive(Debug)]
 pub enum Failure {
     Pcam(PcamError),
+    Models(pcam_models::ModelsError),
     Panic(String),
+}
+
+impl From<pcam_models::ModelsError> for Failure {
+    fn from(e: pcam_models::ModelsError) -> Self {
+        Failure::Models(e)
+    }
 }
 
 impl From<PcamError> for Failure {
@@ -356,6 +405,7 @@ impl Failure {
     pub fn to_pyerr(&self, py: Python<'_>) -> PyErr {
         match self {
             Failure::Pcam(e) => to_pyerr(py, e),
+            Failure::Models(e) => models_to_pyerr(py, e),
             Failure::Panic(msg) => new_err(
                 py,
                 Kind::Internal,

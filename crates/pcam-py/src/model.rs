@@ -110,13 +110,16 @@ pub struct PyModel {
 
 #[pymethods]
 impl PyModel {
-    /// Load a safetensors weight file.
+    /// Load a safetensors weight file, or a released model by name (``'3dmatch-soft'``,
+    /// ``'kitti-sparse'``, …) from the cache that ``pcam models fetch NAME`` fills (``PCAM_HOME``,
+    /// else the platform's cache folder).
     ///
     /// ``backend``: 'native' (default) or 'onnx'; with 'onnx', the network runs in ONNX Runtime
     /// on the graph ``onnx_model`` exported from this file (see :meth:`Model.with_backend`).
     ///
     /// Raises FileReadError when the file cannot be read, SafetensorsError when it is not a
-    /// safetensors file and InvalidWeightsError when tensors are missing or mis-shaped.
+    /// safetensors file, InvalidWeightsError when tensors are missing or mis-shaped and
+    /// ModelNotFoundError when a name is unknown or not fetched yet.
     #[staticmethod]
     #[pyo3(signature = (path, *, backend="native", onnx_model=None, onnx_provider="cpu", onnx_library=None))]
     fn load(
@@ -130,7 +133,20 @@ impl PyModel {
         let choice = BackendChoice::parse(backend, onnx_model, onnx_provider, onnx_library)
             .map_err(|e| Failure::from(e).to_pyerr(py))?;
         let inner = py
-            .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
+            .detach(|| {
+                guarded(|| {
+                    // A released model's name (no separator, no extension) reads from the cache.
+                    if let Some(name) = path
+                        .to_str()
+                        .filter(|s| pcam_models::cache::looks_like_name(s))
+                        && !path.exists()
+                    {
+                        let file = pcam_models::cache::Cache::from_env()?.resolve(name)?;
+                        return Ok(ModelInner::load(&file)?);
+                    }
+                    Ok(ModelInner::load(&path)?)
+                })
+            })
             .map_err(|f| f.to_pyerr(py))?;
         choice.apply(py, Arc::new(inner))
     }

@@ -762,3 +762,28 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     assert exact.reliable is None and exact.to_dict()["search"] is None
     with pytest.raises(pcam.InvalidOptionError, match="rotation_search"):
         pcam.register(SOURCE, TARGET, rotation_search="sideways")
+
+
+def test_model_load_by_released_name_reads_the_cache(tmp_path, monkeypatch, source, target):
+    monkeypatch.setenv("PCAM_HOME", str(tmp_path))
+    with pytest.raises(pcam.ModelNotFoundError) as e:
+        pcam.Model.load("3dmatch-soft")
+    assert e.value.name == "3dmatch-soft" and e.value.reason == "not fetched"
+    assert "pcam models fetch 3dmatch-soft" in str(e.value)
+    assert isinstance(e.value, LookupError)
+    with pytest.raises(pcam.ModelNotFoundError) as e:
+        pcam.Model.load("3dmatch")
+    assert e.value.reason == "unknown" and "kitti-sparse" in str(e.value)
+    # A file in the cache's place (as `pcam models fetch` leaves it) loads by name.
+    (tmp_path / "models").mkdir()
+    data = pcam._pcam._synthetic_model_bytes(5)
+    (tmp_path / "models" / "kitti-sparse.safetensors").write_bytes(data)
+    by_name = pcam.Model.load("kitti-sparse")
+    by_bytes = pcam.Model.from_bytes(data)
+    kw = dict(num_points=256, voxel=None, refine="none")
+    a = pcam.register(source, target, model=by_name, **kw)
+    b = pcam.register(source, target, model=by_bytes, **kw)
+    assert (a.target_from_source == b.target_from_source).all()
+    # A path that does not exist is still a file error, not a name lookup.
+    with pytest.raises(pcam.FileReadError):
+        pcam.Model.load(str(tmp_path / "missing.safetensors"))

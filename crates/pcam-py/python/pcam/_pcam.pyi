@@ -27,6 +27,7 @@ __all__ = [
     "OnnxError",
     "CancelledError",
     "InternalError",
+    "ModelNotFoundError",
     "Model",
     "Registration",
     "register",
@@ -109,6 +110,9 @@ class TooManyPointsError(PcamError, ValueError):
 class OnnxError(PcamError, RuntimeError): ...
 class CancelledError(PcamError): ...
 class InternalError(PcamError, RuntimeError): ...
+class ModelNotFoundError(PcamError, LookupError):
+    name: str
+    reason: str
 
 class _PointCounts(TypedDict):
     input: int
