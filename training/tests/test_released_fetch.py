@@ -85,9 +85,11 @@ def release(tmp_path_factory):
     root = tmp_path_factory.mktemp("release")
     www = root / "www"
     archive = www / "trained_models.zip"
-    paths = rf.build_archive(str(root / "work"), str(archive), MODELS)
-    yield {"archive": archive, "www": www, "checkpoints": paths}
-    shutil.rmtree(root, ignore_errors=True)   # ~400 MB
+    try:
+        paths = rf.build_archive(str(root / "work"), str(archive), MODELS)
+        yield {"archive": archive, "www": www, "checkpoints": paths}
+    finally:
+        shutil.rmtree(root, ignore_errors=True)   # ~400 MB
 
 
 @pytest.fixture(scope="module")
@@ -114,10 +116,12 @@ def run(cmd, home, **env_extra):
 def fetched(pcam_bin, server, tmp_path_factory):
     """PCAM_HOME after `pcam models fetch` of every model of the archive."""
     home = tmp_path_factory.mktemp("pcam_home")
-    proc = run([pcam_bin, "models", "fetch", *rf.names(MODELS), "--url", server], home)
-    assert proc.returncode == 0, f"fetch failed (rc {proc.returncode}):\n{proc.stderr}"
-    yield home
-    shutil.rmtree(home / "downloads", ignore_errors=True)
+    try:
+        proc = run([pcam_bin, "models", "fetch", *rf.names(MODELS), "--url", server], home)
+        assert proc.returncode == 0, f"fetch failed (rc {proc.returncode}):\n{proc.stderr}"
+        yield home
+    finally:
+        shutil.rmtree(home, ignore_errors=True)   # the downloaded archive, ~190 MB
 
 
 def pose(record: dict):
@@ -237,10 +241,13 @@ def test_pose_equals_the_exported_weights(pcam_bin, fetched, tmp_path, name):
 
 def test_release_url_from_the_environment(pcam_bin, server, tmp_path):
     m = MODELS[0]
-    proc = run([pcam_bin, "models", "fetch", m.name], tmp_path, PCAM_RELEASE_URL=server)
-    assert proc.returncode == 0, proc.stderr
-    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == [f"{m.name}.safetensors"]
-    check_converted(tmp_path / "models" / f"{m.name}.safetensors", m)
+    try:
+        proc = run([pcam_bin, "models", "fetch", m.name], tmp_path, PCAM_RELEASE_URL=server)
+        assert proc.returncode == 0, proc.stderr
+        assert sorted(p.name for p in (tmp_path / "models").iterdir()) == [f"{m.name}.safetensors"]
+        check_converted(tmp_path / "models" / f"{m.name}.safetensors", m)
+    finally:
+        shutil.rmtree(tmp_path / "downloads", ignore_errors=True)   # the archive, ~190 MB
 
 
 def test_fetch_keeps_what_is_cached(pcam_bin, fetched):

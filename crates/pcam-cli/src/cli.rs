@@ -114,7 +114,8 @@ pub struct RegisterArgs {
     /// Draw the clouds before / after registration and the 256 most confident matches, in a top
     /// view (top row: the two main axes of the target) and a side view (bottom row: main and
     /// third axis). Columns: before, after, matches. Target blue, source orange; match lines go
-    /// from red (least confident) to green. The image has no text.
+    /// from red (least confident) to green. Each panel has a title; a footer holds the legend,
+    /// the fitness (and its distance) and the reliability verdict with its reasons.
     #[arg(long, value_name = "OUT.png")]
     pub plot: Option<PathBuf>,
     #[command(flatten)]

@@ -1,10 +1,13 @@
 //! `--plot`: the clouds before and after registration and the most confident matches, in a top
-//! and a side view, drawn with plotters' bitmap backend (no fonts: the image has no text).
+//! and a side view, drawn with plotters' bitmap backend; the text (panel titles, legend, fitness and
+//! the reliability verdict) with embedded-graphics' built-in bitmap fonts, so no system font is
+//! needed.
 //!
 //! Layout (3 columns × 2 rows): before, after, matches; top row projects on the two main axes
 //! of the target (largest spread), bottom row on the main and the third axis. Target blue, source
 //! orange; in the matches panel the source is shifted aside and each of the 256 most confident
-//! matches is a line from red (least confident of them) to green (most confident).
+//! matches is a line from red (least confident of them) to green (most confident). A footer holds
+//! the legend, the fitness and the verdict.
 
 use std::path::Path;
 
@@ -17,6 +20,10 @@ use plotters::prelude::*;
 use crate::output::temp_beside;
 
 const PANEL: u32 = 520;
+/// Room above each panel for its title.
+const TITLE: u32 = 22;
+/// The footer: legend, fitness, verdict.
+const FOOTER: u32 = 64;
 const MAX_DRAWN: usize = 12_000;
 const NUM_MATCHES: usize = 256;
 const TARGET_COLOR: RGBColor = RGBColor(40, 90, 200);
@@ -150,13 +157,29 @@ pub fn plot_registration(
     let shift = axes[0] * (1.15 * extent(&tgt).max(extent(&r.source_points)).max(1e-9));
     let shift_point = |p: &Point3| -> Point3 { (Vector3::from(*p) + shift).into() };
 
-    let tmp = temp_beside(path, ".tmp.png")?;
+    let (width, height) = (3 * PANEL, 2 * (PANEL + TITLE) + FOOTER);
+    let mut pixels = vec![255u8; (width * height * 3) as usize];
+    let err = |e: &dyn std::fmt::Display| anyhow!("cannot draw the plot {}: {e}", path.display());
     {
-        let root = BitMapBackend::new(tmp.path(), (3 * PANEL, 2 * PANEL)).into_drawing_area();
-        let err =
-            |e: &dyn std::fmt::Display| anyhow!("cannot draw the plot {}: {e}", path.display());
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(&e))?;
-        let panels = root.split_evenly((2, 3));
+        let (upper, footer) = root.split_vertically(2 * (PANEL + TITLE));
+        let panels = upper.split_evenly((2, 3));
+        // Legend swatches (their labels are drawn with the text below).
+        let y = 12;
+        for (x, color) in [(10, TARGET_COLOR), (130, SOURCE_COLOR)] {
+            footer
+                .draw(&Rectangle::new([(x, y), (x + 14, y + 10)], color.filled()))
+                .map_err(|e| err(&e))?;
+        }
+        for k in 0..40 {
+            footer
+                .draw(&Rectangle::new(
+                    [(250 + 2 * k, y), (252 + 2 * k, y + 10)],
+                    weight_color(k as f64 / 39.0).filled(),
+                ))
+                .map_err(|e| err(&e))?;
+        }
         for (row, view) in views.iter().enumerate() {
             let proj = |pts: &[Point3]| -> Vec<(f64, f64)> {
                 pts.iter().map(|p| view.project(p)).collect()
@@ -197,6 +220,7 @@ pub fn plot_registration(
                 let (xr, yr) = square_range(&all);
                 let mut chart = ChartBuilder::on(area)
                     .margin(6)
+                    .margin_top(TITLE as i32 + 4)
                     .build_cartesian_2d(xr.clone(), yr.clone())
                     .map_err(|e| err(&e))?;
                 chart
@@ -231,7 +255,132 @@ pub fn plot_registration(
         }
         root.present().map_err(|e| err(&e))?;
     }
+    draw_text(&mut pixels, width, height, r, order.len());
+    let tmp = temp_beside(path, ".tmp.png")?;
+    image::save_buffer_with_format(
+        tmp.path(),
+        &pixels,
+        width,
+        height,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| err(&e))?;
     tmp.persist(path)
         .map_err(|e| anyhow!("cannot write the plot {}: {}", path.display(), e.error))?;
     Ok(())
+}
+
+/// The image's text: panel titles, legend labels, fitness and the reliability verdict.
+fn draw_text(pixels: &mut [u8], width: u32, height: u32, r: &Registration, num_matches: usize) {
+    use embedded_graphics::mono_font::MonoTextStyle;
+    use embedded_graphics::mono_font::ascii::{FONT_7X13, FONT_9X15_BOLD};
+    use embedded_graphics::pixelcolor::Rgb888;
+    use embedded_graphics::prelude::*;
+    use embedded_graphics::text::{Baseline, Text};
+
+    let mut canvas = Canvas {
+        pixels,
+        width,
+        height,
+    };
+    let title = MonoTextStyle::new(&FONT_9X15_BOLD, Rgb888::BLACK);
+    let body = MonoTextStyle::new(&FONT_7X13, Rgb888::BLACK);
+    let mut put = |text: &str, x: u32, y: u32, style| {
+        let _ = Text::with_baseline(text, Point::new(x as i32, y as i32), style, Baseline::Top)
+            .draw(&mut canvas);
+    };
+    let columns = [
+        "before registration".to_string(),
+        "after registration".to_string(),
+        format!("{num_matches} most confident matches"),
+    ];
+    let rows = ["top view (main axes 1-2)", "side view (axes 1-3)"];
+    for (row, view) in rows.iter().enumerate() {
+        for (col, name) in columns.iter().enumerate() {
+            let x = col as u32 * PANEL + 8;
+            let y = row as u32 * (PANEL + TITLE) + 5;
+            put(&format!("{name}, {view}"), x, y, title);
+        }
+    }
+    let y0 = 2 * (PANEL + TITLE);
+    put("target", 30, y0 + 10, body);
+    put("source", 150, y0 + 10, body);
+    put(
+        "match confidence: lowest to highest of those drawn",
+        340,
+        y0 + 10,
+        body,
+    );
+    let mut line = format!(
+        "fitness {:.3} within {:.4} (inlier RMSE {:.4}); {} map, refinement: {}",
+        r.fitness,
+        r.fitness_distance,
+        r.inlier_rmse,
+        r.map,
+        refinement_name(r)
+    );
+    if r.safeguard_fired {
+        line.push_str("; safeguard fired");
+    }
+    put(&line, 10, y0 + 28, body);
+    let (verdict, color) = match &r.reliability {
+        Some(rel) if rel.reliable => ("reliable".to_string(), Rgb888::new(20, 130, 40)),
+        Some(rel) => (
+            format!("UNRELIABLE: {}", rel.reasons.join("; ")),
+            Rgb888::new(200, 20, 20),
+        ),
+        None => (
+            "no reliability verdict (exact PCAM path: no rotation search)".to_string(),
+            Rgb888::new(90, 90, 90),
+        ),
+    };
+    let max_chars = (width as usize - 20) / 9;
+    let verdict: String = verdict.chars().take(max_chars).collect();
+    put(
+        &verdict,
+        10,
+        y0 + 44,
+        MonoTextStyle::new(&FONT_9X15_BOLD, color),
+    );
+}
+
+fn refinement_name(r: &Registration) -> String {
+    match &r.refinement {
+        pcam_core::Refinement::None => "none".into(),
+        pcam_core::Refinement::Opt => "DGR optimisation".into(),
+        pcam_core::Refinement::Icp { method, .. } => format!("ICP ({method:?})"),
+    }
+}
+
+/// An RGB8 image as an embedded-graphics draw target.
+struct Canvas<'a> {
+    pixels: &'a mut [u8],
+    width: u32,
+    height: u32,
+}
+
+impl embedded_graphics::geometry::OriginDimensions for Canvas<'_> {
+    fn size(&self) -> embedded_graphics::geometry::Size {
+        embedded_graphics::geometry::Size::new(self.width, self.height)
+    }
+}
+
+impl embedded_graphics::draw_target::DrawTarget for Canvas<'_> {
+    type Color = embedded_graphics::pixelcolor::Rgb888;
+    type Error = std::convert::Infallible;
+
+    fn draw_iter<I>(&mut self, pixels: I) -> std::result::Result<(), Self::Error>
+    where
+        I: IntoIterator<Item = embedded_graphics::Pixel<Self::Color>>,
+    {
+        use embedded_graphics::pixelcolor::RgbColor;
+        for embedded_graphics::Pixel(p, c) in pixels {
+            if p.x >= 0 && p.y >= 0 && (p.x as u32) < self.width && (p.y as u32) < self.height {
+                let i = 3 * (p.y as usize * self.width as usize + p.x as usize);
+                self.pixels[i..i + 3].copy_from_slice(&[c.r(), c.g(), c.b()]);
+            }
+        }
+        Ok(())
+    }
 }

@@ -32,7 +32,7 @@ pub enum ModelsError {
     #[error(
         "{path}: the checkpoint refers to the Python global '{global}', which is not on pcam's \
          allow-list (pcam parses checkpoints without running them and accepts only torch's tensor \
-         rebuilders and storage types, OrderedDict, Counter, set and numpy scalars)"
+         rebuilders and storage types, OrderedDict, Counter, set, numpy scalars and their byte strings)"
     )]
     DisallowedGlobal { path: PathBuf, global: String },
     #[error("{path}: {source}")]

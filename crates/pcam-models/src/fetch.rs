@@ -83,26 +83,23 @@ pub fn fetch(
     let name_for_errors = if todo.len() == 1 { todo[0].name } else { "all" };
     let archive = obtain_archive(cache, url, name_for_errors, progress)?;
     progress.start("checking the archive", None);
-    let archive_bytes = std::fs::read(&archive).map_err(|e| ModelsError::io(&archive, e))?;
-    let archive_sha256 = convert::sha256_hex(&archive_bytes);
+    let archive_sha256 = sha256_of_file(&archive)?;
     progress.finish();
-    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(&archive_bytes)).map_err(|e| {
-        ModelsError::Archive {
-            path: archive.clone(),
-            reason: e.to_string(),
+    let file = File::open(&archive).map_err(|e| ModelsError::io(&archive, e))?;
+    let mut zip = match zip::ZipArchive::new(std::io::BufReader::new(file)) {
+        Ok(z) => z,
+        Err(e) => {
+            if is_download(url) {
+                // A corrupt download is useless for resuming: start afresh next time.
+                let _ = std::fs::remove_file(&archive);
+            }
+            return Err(ModelsError::Archive {
+                path: archive,
+                reason: e.to_string(),
+            });
         }
-    });
-    if zip.is_err() && is_download(url) {
-        // A corrupt download is useless for resuming: start afresh next time.
-        let _ = std::fs::remove_file(&archive);
-    }
-    let zip = zip.as_mut().map_err(|e| match e {
-        ModelsError::Archive { path, reason } => ModelsError::Archive {
-            path: path.clone(),
-            reason: reason.clone(),
-        },
-        _ => unreachable!(),
-    })?;
+    };
+    let zip = &mut zip;
     let scratch = cache.downloads_dir();
     std::fs::create_dir_all(&scratch).map_err(|e| ModelsError::io(&scratch, e))?;
     for m in todo {
@@ -152,7 +149,6 @@ pub fn fetch(
         let path = cache.path_of(m);
         cache::write_atomic(&path, &converted.bytes)?;
         progress.finish();
-        progress.note(&format!("{}: {}", m.name, path.display()));
         done.push(Fetched {
             name: m.name,
             path,
@@ -168,6 +164,18 @@ pub(crate) fn entry_names<R: Read + std::io::Seek>(zip: &zip::ZipArchive<R>) -> 
     zip.file_names()
         .filter_map(|n| n.ok().map(|c| c.into_owned()))
         .collect()
+}
+
+fn sha256_of_file(path: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut file = File::open(path).map_err(|e| ModelsError::io(path, e))?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).map_err(|e| ModelsError::io(path, e))?;
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 fn is_download(url: &str) -> bool {
@@ -215,8 +223,6 @@ pub fn download(url: &str, dest: &Path, name: &str, progress: &dyn Progress) -> 
         progress.note(&format!("using the downloaded archive {}", dest.display()));
         return Ok(());
     }
-    let dir = dest.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| ModelsError::io(dir, e))?;
     let part = dest.with_extension(format!(
         "{}.part",
         dest.extension().and_then(|e| e.to_str()).unwrap_or("")
@@ -241,7 +247,7 @@ pub fn download(url: &str, dest: &Path, name: &str, progress: &dyn Progress) -> 
     for attempt in 0..DOWNLOAD_ATTEMPTS {
         if attempt > 0 {
             progress.note(&format!(
-                "download interrupted ({last_error}); retrying ({attempt}/{})",
+                "download broken ({last_error}); retrying ({attempt}/{})",
                 DOWNLOAD_ATTEMPTS - 1
             ));
             std::thread::sleep(Duration::from_millis(250 << attempt));
@@ -287,7 +293,9 @@ fn attempt_download(
     }
     let response = match request.call() {
         Ok(r) => r,
-        // No route, refused, DNS: retrying helps only if the network comes back.
+        // No route, refused, unknown host before any byte arrived: offline, say so at once.
+        // After a broken transfer the same errors are worth a retry.
+        Err(e) if have == 0 => return Err(Attempt::Fatal(e.to_string())),
         Err(e) => return Err(Attempt::Retry(e.to_string())),
     };
     let status = response.status().as_u16();
@@ -328,6 +336,10 @@ fn attempt_download(
         500..=599 => return Err(Attempt::Retry(format!("HTTP {status}"))),
         _ => return Err(Attempt::Fatal(format!("HTTP {status}"))),
     };
+    if let Some(dir) = part.parent() {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Attempt::Fatal(format!("{}: {e}", dir.display())))?;
+    }
     let mut file = if start == 0 {
         File::create(part)
     } else {

@@ -36,6 +36,8 @@ pub const ALLOWED_GLOBALS: &[&str] = &[
     "numpy.core.multiarray.scalar",
     "numpy._core.multiarray.scalar",
     "numpy.dtype",
+    // Protocol 2 spells the bytes of a numpy scalar as `_codecs.encode(text, 'latin1')`.
+    "_codecs.encode",
 ];
 
 /// Reads the 741 PCAM tensors of a checkpoint: a released training checkpoint (a dict with the
