@@ -5,7 +5,7 @@
 #   bash scripts/test_python.sh [--reuse] [PYTEST ARGS...]
 #
 # * The venv is .venv-py at the repo root (gitignored). It is recreated on every run, with
-#   `pip install maturin numpy pytest` and `ray` (the pcam[ray] extra) from the package index;
+#   `pip install maturin numpy pytest mypy` and `ray` (the pcam[ray] extra) from the package index;
 #   --reuse keeps an existing one.
 # * The extension is built with `maturin build --release` (it reuses the workspace's target/, so
 #   only pcam-py and what changed are recompiled) and the abi3 wheel is installed with pip.
@@ -28,7 +28,7 @@ if [ "$REUSE" = 0 ] || [ ! -x "$VENV/bin/python" ]; then
     rm -rf "$VENV"
     "$BASE_PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install --quiet --upgrade pip
-    "$VENV/bin/python" -m pip install --quiet maturin numpy pytest
+    "$VENV/bin/python" -m pip install --quiet maturin numpy pytest mypy
     # pcam.distributed runs batches on Ray (tests/test_distributed.py start a local cluster).
     "$VENV/bin/python" -m pip install --quiet "ray>=2.9"
 fi
@@ -42,6 +42,13 @@ trap 'rm -rf "$WHEELS"' EXIT
 "$PY" -m pip install --quiet --force-reinstall --no-deps "$WHEELS"/pcam-*.whl
 "$PY" -c 'import pcam; print("installed pcam", pcam.__version__, "bundled model:", pcam.has_bundled_model())'
 t2=$(date +%s)
+
+echo "== stubs: mypy.stubtest pcam._pcam against the built extension =="
+if ! "$PY" -c 'import mypy' 2>/dev/null; then
+    "$PY" -m pip install --quiet mypy
+fi
+# From a folder without crates/pcam-py/python, so that the installed package is checked.
+(cd "$WHEELS" && "$PY" -m mypy.stubtest pcam._pcam)
 
 echo "== pytest crates/pcam-py/tests =="
 # This venv has ray (installed above): the Ray tests must run, not skip.
