@@ -632,24 +632,48 @@ mod tests {
 
     #[test]
     fn gt_table_lookup() {
-        let t = "name\tsource\ttarget\tgt\np\ta.ply\tb.ply\t1 0 0 1 0 1 0 0 0 0 1 0 0 0 0 1\n";
+        // Two rows with different, non-symmetric motions (a transposed or swapped matrix shows),
+        // and a row without a gt.
+        let rz90_t123: Mat4 = [
+            [0.0, -1.0, 0.0, 1.0],
+            [1.0, 0.0, 0.0, 2.0],
+            [0.0, 0.0, 1.0, 3.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let rx90_t: Mat4 = [
+            [1.0, 0.0, 0.0, -4.0],
+            [0.0, 0.0, -1.0, 5.0],
+            [0.0, 1.0, 0.0, 0.5],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let t = "name\tsource\ttarget\tgt\n\
+                 p\ta.ply\tb.ply\t0 -1 0 1 1 0 0 2 0 0 1 3 0 0 0 1\n\
+                 r\tsub/c.ply\t/abs/d.ply\t1 0 0 -4 0 0 -1 5 0 1 0 0.5 0 0 0 1\n\
+                 nogt\te.ply\tf.ply\t\n";
         let g = parse_gt_table(t, Path::new("/d")).unwrap();
-        assert!(g.lookup("p", "", "", None).unwrap().is_some());
-        assert!(
-            g.lookup("q", "/d/a.ply", "/d/b.ply", None)
-                .unwrap()
-                .is_some()
+        let look = |name: &str, s: &str, t: &str| g.lookup(name, s, t, None).unwrap();
+        // By name (first), whatever the paths.
+        assert_eq!(look("p", "", ""), Some(rz90_t123));
+        assert_eq!(look("r", "", ""), Some(rx90_t));
+        assert_eq!(look("r", "/d/a.ply", "/d/b.ply"), Some(rx90_t));
+        // By the paths, relative ones resolved against the table's folder.
+        assert_eq!(look("q", "/d/a.ply", "/d/b.ply"), Some(rz90_t123));
+        assert_eq!(look("q", "/d/sub/c.ply", "/abs/d.ply"), Some(rx90_t));
+        // By the file stems.
+        assert_eq!(look("q", "/x/a.ply", "/y/b.ply"), Some(rz90_t123));
+        assert_eq!(look("q", "/x/c.pcd", "d.npy"), Some(rx90_t));
+        // Misses: an unknown stem, the pair reversed, a pair across rows, a row without a gt.
+        assert_eq!(look("q", "/x/c.ply", "/y/b.ply"), None);
+        assert_eq!(look("q", "/d/b.ply", "/d/a.ply"), None);
+        assert_eq!(look("q", "/d/a.ply", "/abs/d.ply"), None);
+        assert_eq!(look("nogt", "/d/e.ply", "/d/f.ply"), None);
+        // Records: the gt of the record itself.
+        let records = GtSource::Records;
+        assert_eq!(
+            records.lookup("p", "", "", Some(rx90_t)).unwrap(),
+            Some(rx90_t)
         );
-        assert!(
-            g.lookup("q", "/x/a.ply", "/y/b.ply", None)
-                .unwrap()
-                .is_some()
-        );
-        assert!(
-            g.lookup("q", "/x/c.ply", "/y/b.ply", None)
-                .unwrap()
-                .is_none()
-        );
+        assert_eq!(records.lookup("p", "", "", None).unwrap(), None);
         assert!(parse_gt_table("name\tsource\n", Path::new("/")).is_err());
     }
 }

@@ -119,6 +119,20 @@ fn register_demo_pair_json_transformed_matches_plot() {
     ] {
         assert!(v.get(key).is_some(), "missing field {key}");
     }
+    // The core's record, the layout of the committed example (less the batch-only name and gt).
+    let example: Value = serde_json::from_str(
+        &fs::read_to_string(common::repo_root().join("tests/data/record-v1.json")).unwrap(),
+    )
+    .unwrap();
+    let keys = |v: &Value| -> Vec<String> {
+        v.as_object()
+            .unwrap()
+            .keys()
+            .filter(|k| *k != "name" && *k != "gt")
+            .cloned()
+            .collect()
+    };
+    assert_eq!(keys(&v), keys(&example));
     assert!(
         v["convention"]
             .as_str()

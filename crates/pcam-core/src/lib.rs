@@ -4,7 +4,8 @@
 //! builds one neighbour table per cloud, [`fkaconv`] and [`network`] compute the point features,
 //! [`attention`] forms the cross-attention exchanges and the combined matching, [`procrustes`]
 //! fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties it all together;
-//! [`options`] holds the user-facing settings every front end validates the same way.
+//! [`options`] holds the user-facing settings every front end validates the same way, and
+//! [`record`] the JSON record of a registration that every front end writes.
 
 pub mod error;
 pub mod io;
@@ -24,6 +25,7 @@ mod gemm;
 pub mod knn;
 pub mod network;
 pub mod options;
+pub mod record;
 pub mod register;
 pub mod search;
 mod simd;

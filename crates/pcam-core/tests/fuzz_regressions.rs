@@ -69,16 +69,25 @@ fn xyz_reader_inputs() {
 #[test]
 fn register_inputs() {
     let model = Model::from_weights(&Weights::synthetic(7));
-    for path in inputs("register") {
-        let data = std::fs::read(&path).unwrap();
+    let files = inputs("register");
+    let mut registered = 0;
+    for path in &files {
+        let data = std::fs::read(path).unwrap();
+        // Every committed case was kept because it decodes: one that no longer does means the
+        // decoder changed under the corpus, and the case would test nothing.
         let Some((s, t, opts)) = fuzz_case::decode(&data) else {
-            continue;
+            panic!(
+                "{}: fuzz_case::decode no longer decodes this committed case ({} bytes)",
+                path.display(),
+                data.len()
+            );
         };
         match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             model.register(&s, &t, &opts)
         })) {
             Err(_) => panic!("{}: register panicked", path.display()),
             Ok(Ok(r)) => {
+                registered += 1;
                 eprintln!(
                     "{}: registered (planar warning: {})",
                     path.display(),
@@ -94,4 +103,11 @@ fn register_inputs() {
             }
         }
     }
+    // Some cases get through to a registration (3 of the 12 committed ones): a decoder that
+    // made every case fail validation (an empty or tiny cloud) would check nothing either.
+    assert!(
+        registered > 0,
+        "none of the {} cases registered: only input validation was exercised",
+        files.len()
+    );
 }

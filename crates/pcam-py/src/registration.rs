@@ -5,19 +5,18 @@ use std::time::Instant;
 
 use nalgebra::Isometry3;
 use numpy::{IntoPyArray, PyArray1, PyArray2};
-use pcam_core::metrics::{euler_zyx_deg, matrix_from_isometry};
+use pcam_core::metrics::matrix_from_isometry;
 use pcam_core::register::PointCounts;
 use pcam_core::{PcamError, Point3, Registration};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList, PyTuple};
+use pyo3::types::{PyDict, PyTuple};
 
 use crate::convert::Cloud;
 use crate::model::ModelInner;
 use crate::settings::{ICP_DISTANCE_RULE, Settings};
 
-/// The convention string of the JSON record (the Rust command's).
-pub const CONVENTION: &str =
-    "p_target = R p_source + t; target_from_source is row-major 4x4 [R t; 0 0 0 1]";
+/// The convention string of the JSON record (the core's, as the Rust command writes it).
+pub use pcam_core::record::CONVENTION;
 
 /// What the JSON record needs besides the core result.
 pub struct RecordContext {
@@ -127,18 +126,33 @@ fn counts_dict<'py>(py: Python<'py>, c: &PointCounts) -> PyResult<Bound<'py, PyD
     Ok(d)
 }
 
-fn nested<'py>(py: Python<'py>, m: &[[f64; 4]; 4]) -> PyResult<Bound<'py, PyList>> {
-    PyList::new(py, m.iter().map(|row| row.to_vec()))
-}
-
 impl PyRegistration {
     /// The transform as a row-major 4×4 array.
     pub fn matrix(&self) -> [[f64; 4]; 4] {
         matrix_from_isometry(&self.r.target_from_source)
     }
 
-    fn refinement_applied(&self) -> bool {
-        self.ctx.resolved.refinement_applied(self.r.safeguard_fired)
+    /// The core's record of this registration (the `pcam register` JSON), as compact JSON.
+    fn record_json(&self) -> String {
+        let record = pcam_core::record::Record::new(
+            pcam_core::record::RecordContext {
+                name: None,
+                source: self.ctx.source.clone(),
+                target: self.ctx.target.clone(),
+                gt: None,
+                model: pcam_core::record::ModelRecord {
+                    name: self.ctx.model_name.clone(),
+                    sha256: self.ctx.model_sha256.clone(),
+                    origin: self.ctx.model_origin.clone(),
+                },
+                settings: &self.ctx.settings,
+                threads: self.ctx.threads,
+                timings: self.ctx.timings.clone(),
+            },
+            &self.ctx.resolved,
+            &self.r,
+        );
+        serde_json::to_string(&record).expect("records serialise")
     }
 }
 
@@ -322,104 +336,10 @@ impl PyRegistration {
     /// map, refinement, safeguard, safeguard_fired, planar_warning, model, seed, options,
     /// timings_s.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let r = &self.r;
-        let s = &self.ctx.settings;
-        let t = &r.target_from_source;
-        let d = PyDict::new(py);
-        d.set_item("version", env!("CARGO_PKG_VERSION"))?;
-        d.set_item("source", self.ctx.source.as_deref())?;
-        d.set_item("target", self.ctx.target.as_deref())?;
-        d.set_item("convention", CONVENTION)?;
-        d.set_item("target_from_source", nested(py, &matrix_from_isometry(t))?)?;
-        d.set_item("rotation_angle_deg", t.rotation.angle().to_degrees())?;
-        d.set_item("translation_norm", t.translation.vector.norm())?;
-        d.set_item(
-            "euler_zyx_deg",
-            euler_zyx_deg(t.rotation.to_rotation_matrix().matrix()).to_vec(),
-        )?;
-        d.set_item(
-            "network_target_from_source",
-            nested(py, &matrix_from_isometry(&r.network_target_from_source))?,
-        )?;
-
-        let n = r.weights_raw.len();
-        let points = PyDict::new(py);
-        points.set_item("source", counts_dict(py, &r.source_counts)?)?;
-        points.set_item("target", counts_dict(py, &r.target_counts)?)?;
-        points.set_item("matches", n)?;
-        d.set_item("points", points)?;
-        d.set_item("fitness", r.fitness)?;
-        d.set_item("inlier_rmse", r.inlier_rmse)?;
-        d.set_item("fitness_distance", r.fitness_distance)?;
-
-        let (mut lo, mut hi, mut sum) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
-        for &w in &r.weights_raw {
-            let w = w as f64;
-            lo = lo.min(w);
-            hi = hi.max(w);
-            sum += w;
-        }
-        if n == 0 {
-            lo = 0.0;
-            hi = 0.0;
-        }
-        let conf = PyDict::new(py);
-        conf.set_item("mass", r.confidence_mass)?;
-        conf.set_item("num_above_threshold", r.num_confident)?;
-        conf.set_item("num_matches", n)?;
-        let o = &self.ctx.resolved.options;
-        conf.set_item("threshold", o.threshold)?;
-        conf.set_item("top_n", o.top_n)?;
-        conf.set_item("mean_raw", if n > 0 { sum / n as f64 } else { 0.0 })?;
-        conf.set_item("min_raw", lo)?;
-        conf.set_item("max_raw", hi)?;
-        d.set_item("confidence", conf)?;
-        d.set_item("map", r.map.to_string())?;
-
-        let refinement = PyDict::new(py);
-        refinement.set_item("method", self.ctx.resolved.refine.name())?;
-        let icp = self.ctx.resolved.icp.as_ref();
-        refinement.set_item("icp_distance", icp.map(|x| x.0))?;
-        refinement.set_item("icp_distance_rule", icp.map(|x| x.1.clone()))?;
-        refinement.set_item("applied", self.refinement_applied())?;
-        d.set_item("refinement", refinement)?;
-        d.set_item("safeguard", o.safeguard)?;
-        d.set_item("safeguard_fired", r.safeguard_fired)?;
-        d.set_item("planar_warning", r.planar_warning)?;
-
-        let model = PyDict::new(py);
-        model.set_item("name", &self.ctx.model_name)?;
-        model.set_item("sha256", &self.ctx.model_sha256)?;
-        model.set_item("origin", &self.ctx.model_origin)?;
-        d.set_item("model", model)?;
-        d.set_item("seed", s.seed)?;
-
-        let options = PyDict::new(py);
-        options.set_item("config", py.None())?;
-        options.set_item("voxel", o.voxel)?;
-        options.set_item("num_points", o.num_points)?;
-        options.set_item("center", o.center)?;
-        options.set_item("max_points", s.max_points)?;
-        options.set_item("threads", self.ctx.threads)?;
-        d.set_item("options", options)?;
-        let rel = r.reliability.as_ref();
-        d.set_item("reliable", rel.map(|x| x.reliable))?;
-        d.set_item(
-            "reliability_reasons",
-            rel.map(|x| x.reasons.clone()).unwrap_or_default(),
-        )?;
         let json = py.import("json")?;
-        let loads = |v: String| json.call_method1("loads", (v,));
-        d.set_item(
-            "applied",
-            loads(serde_json::to_string(&self.ctx.resolved.applied).expect("serialises"))?,
-        )?;
-        d.set_item(
-            "search",
-            loads(serde_json::to_string(&r.search).expect("serialises"))?,
-        )?;
-        d.set_item("timings_s", self.timings(py)?)?;
-        Ok(d)
+        json.call_method1("loads", (self.record_json(),))?
+            .cast_into::<PyDict>()
+            .map_err(Into::into)
     }
 
     /// :meth:`to_dict` as JSON text (``indent`` as in :func:`json.dumps`).

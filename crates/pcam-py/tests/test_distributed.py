@@ -12,6 +12,7 @@ import logging
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,11 +118,27 @@ def test_batch_errors_are_one_line(tmp_path, model_file):
     assert not (tmp_path / "out" / "summary.json").exists()
 
 
+def rust_command():
+    """The Rust command for a parity test. A configured one ($PCAM_BIN, as scripts/test.sh sets
+    for the training tests, or $PCAM_CLI, see conftest.cli_binary) must exist: the test fails
+    otherwise. With neither set, the default build (target/release/pcam, under
+    $CARGO_TARGET_DIR if set) is used, and the test is skipped when it was not built."""
+    for var in ("PCAM_BIN", "PCAM_CLI"):
+        value = os.environ.get(var)
+        if value:
+            if not Path(value).is_file():
+                pytest.fail(f"{var}={value} is set but there is no such file")
+            return Path(value)
+    default = cli_binary()
+    if not default.is_file():
+        pytest.skip(f"the Rust command is not built ({default}; cargo build --release, or set PCAM_BIN)")
+    return default
+
+
 def test_in_process_batch_matches_the_rust_batch_and_reruns(tmp_path, model_file):
-    binary = cli_binary()
-    if not binary.is_file():
-        pytest.skip(f"the Rust command is not built ({binary})")
+    binary = rust_command()
     rows = scans()[:2] + [("missing", tmp_path / "does-not-exist.ply", DEMO / "bun045.ply")]
+    names = [name for name, _, _ in rows]
     tsv = write_tsv(tmp_path / "pairs.tsv", rows)
     common = ["--model", model_file, "--num-points", NUM_POINTS]
     ok(pcam_py("batch", tsv, "--out-dir", tmp_path / "py", *common))
@@ -129,6 +146,13 @@ def test_in_process_batch_matches_the_rust_batch_and_reruns(tmp_path, model_file
                       capture_output=True, text=True, timeout=300))
     py, rs = read_json(tmp_path / "py" / "summary.json"), read_json(tmp_path / "rs" / "summary.json")
     assert py["executor"]["kind"] == "local" and py["complete"]
+    # Both batches report every pair of the list, in its order (zip below would stop at the
+    # shorter list and hide a dropped or extra pair).
+    assert len(py["pairs"]) == len(rs["pairs"]) == len(rows), (len(py["pairs"]), len(rs["pairs"]))
+    assert [p["name"] for p in py["pairs"]] == names
+    assert [p["name"] for p in rs["pairs"]] == names
+    assert py["num_pairs"] == rs["num_pairs"] == len(rows)
+    assert [p["status"] for p in py["pairs"]] == ["ok", "ok", "failed"]
     for a, b in zip(py["pairs"], rs["pairs"]):
         assert (a["name"], a["status"], a["json"], a["gt"]) == (b["name"], b["status"], b["json"], b["gt"])
         if a["status"] == "ok":

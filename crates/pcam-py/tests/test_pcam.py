@@ -378,18 +378,17 @@ def test_registration_attributes(base):
     assert np.isin(src.view([("", src.dtype)] * 3), pcam.read_point_cloud(SOURCE).view([("", src.dtype)] * 3)).all()
 
 
-RECORD_KEYS = [
-    "version", "source", "target", "convention", "target_from_source", "rotation_angle_deg",
-    "translation_norm", "euler_zyx_deg", "network_target_from_source", "points", "fitness",
-    "inlier_rmse", "fitness_distance", "confidence", "map", "refinement", "safeguard",
-    "safeguard_fired", "planar_warning", "model", "seed", "options", "reliable",
-    "reliability_reasons", "applied", "search", "timings_s",
-]
+# The record is the core's (pcam_core::record), the same object `pcam register` writes: its keys
+# are those of the committed example, less the batch-only ones (name, gt).
+RECORD_EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "record-v1.json")
+with open(RECORD_EXAMPLE) as _f:
+    RECORD_KEYS = [k for k in json.load(_f) if k not in ("name", "gt")]
 
 
 def test_to_dict_schema(base, model):
     d = base.to_dict()
     assert list(d) == RECORD_KEYS
+    assert d["record_version"] == 1
     json.loads(json.dumps(d))  # plain JSON types only
     assert json.loads(base.to_json()) == json.loads(json.dumps(d))
     assert d["version"] == pcam.__version__
@@ -458,21 +457,70 @@ def test_two_threads_register_at_once(model, source, target):
         same_result(a, b)
 
 
-def test_the_gil_is_released_while_computing(model, source, target):
-    done = threading.Event()
-    result = []
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes (POSIX)")
+def test_the_gil_is_released_while_computing(tmp_path, model, source, target):
+    """Other Python threads run while a registration computes, whatever the machine's speed.
+
+    The source is a named pipe that a separate process (independent of this interpreter's GIL)
+    fills: that process can only exit once the registration's own read has opened the pipe and
+    taken the data, so its exit proves the call is under way. The main thread then has to
+    complete round trips with a helper thread (each one needs the GIL twice) and takes the time.
+    With the GIL held, no Python thread runs between the call's start and its return, so that
+    time is at least t0 + timings["total"] (t0: just before the call; "total" is measured
+    inside it): the test fails deterministically. With the GIL released, the round trips take
+    microseconds to milliseconds of a registration that lasts about a second.
+    """
+    npy = tmp_path / "source-data.npy"
+    np.save(npy, source)
+    fifo = tmp_path / "source.npy"
+    os.mkfifo(fifo)
+    writer = subprocess.Popen(["sh", "-c", 'exec cat "$1" > "$2"', "sh", str(npy), str(fifo)])
+    watchdog = threading.Timer(120.0, writer.kill)  # only if the registration never reads
+    watchdog.start()
+    result, errors, started = [], [], []
 
     def work():
-        result.append(pcam.register(source, target, num_points=NUM_POINTS, model=model))
-        done.set()
+        try:
+            started.append(time.perf_counter())
+            result.append(pcam.register(fifo, target, num_points=4 * NUM_POINTS, model=model))
+        except BaseException as e:  # reported by the main thread
+            errors.append(e)
+            writer.kill()
 
-    t = threading.Thread(target=work)
-    ticks = 0
-    t.start()
-    while not done.is_set():
-        ticks += 1
-    t.join()
-    assert result and ticks > 100_000, ticks
+    ping, pong, stop = threading.Event(), threading.Event(), threading.Event()
+
+    def helper():
+        while ping.wait(120.0) and not stop.is_set():
+            ping.clear()
+            pong.set()
+
+    echo = threading.Thread(target=helper, daemon=True)
+    echo.start()
+    worker = threading.Thread(target=work)
+    worker.start()
+    try:
+        rc = writer.wait()
+        assert rc == 0, ("the writer of the named pipe failed or was killed", rc, errors)
+        rounds = 0
+        for _ in range(20):
+            ping.set()
+            if not pong.wait(120.0):
+                break
+            pong.clear()
+            rounds += 1
+        observed = time.perf_counter()
+    finally:
+        watchdog.cancel()
+        stop.set()
+        ping.set()
+        worker.join(300.0)
+    assert not worker.is_alive() and not errors, errors
+    (r,) = result
+    assert rounds == 20
+    assert r.source_counts["input"] == len(source)
+    # Before the registration's end: it cannot have been holding the GIL.
+    ends_no_earlier_than = started[0] + r.timings["total"]
+    assert observed < ends_no_earlier_than, (observed - started[0], r.timings["total"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -565,43 +613,82 @@ def rot_z(deg):
     return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
 
 
+def rot_axis(axis, deg):
+    """Rodrigues: the rotation of ``deg`` degrees about ``axis``."""
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = np.radians(deg)
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
 def rigid(R, t):
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
 
 
+def hand_re_te(est, gt):
+    """RE = arccos((trace(R_estᵀ R_gt) − 1) / 2) in degrees, TE = ‖t_est − t_gt‖."""
+    cos = (np.trace(est[:3, :3].T @ gt[:3, :3]) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), np.linalg.norm(est[:3, 3] - gt[:3, 3])
+
+
 def test_evaluate_against_hand_computed_errors():
-    gt = [rigid(rot_z(10), [1.0, 2.0, 3.0]), rigid(rot_z(-30), [0.0, 0.0, 0.0]), rigid(np.eye(3), [0.5, 0.5, 0.5])]
-    est = [
-        rigid(rot_z(12), [1.1, 2.0, 3.0]),    # RE 2°, TE 0.1: success
-        rigid(rot_z(-10), [0.0, 0.0, 0.0]),   # RE 20°: failure
-        rigid(np.eye(3), [0.5, 0.5, 0.8]),    # TE 0.3: failure (strict <)
+    # Each estimate is its GT moved by a known rotation (RE is its angle, whatever the GT's own
+    # rotation) and a known offset of the translation (TE); the default thresholds are RE < 15°
+    # and TE < 0.3, both strict.
+    R_a = rot_axis([1, 2, 2], 25)
+    cases = [  # (gt, estimate, known RE, known TE)
+        (rigid(R_a, [0.5, -1.0, 2.0]), rigid(R_a @ rot_axis([0, 1, 0], 12), [0.5, -0.9, 2.0]), 12.0, 0.1),
+        (rigid(rot_z(-20), [1.0, 2.0, 3.0]), rigid(rot_z(10), [1.0, 2.25, 3.0]), 30.0, 0.25),
+        (rigid(np.eye(3), [0.0, 0.0, 0.0]), rigid(rot_axis([1, 0, 0], 5), [0.0, 0.3, 0.0]), 5.0, 0.3),
+        (rigid(np.eye(3), [4.0, 5.0, 6.0]), rigid(np.eye(3), [4.0, 5.0, 6.0]), 0.0, 0.0),
+        (rigid(rot_z(70), [0.0, 0.0, 1.0]), rigid(rot_axis([3, 0, 4], 14.9) @ rot_z(70), [0.0, 0.0, 1.29]), 14.9, 0.29),
     ]
+    gt = [c[0] for c in cases]
+    est = [c[1] for c in cases]
+    hand = [hand_re_te(e, g) for e, g in zip(est, gt)]
+    # arccos is ill-conditioned at 0°: RE there is right to ~1e-6° only (see the clip below).
+    re_tol = [1e-5 if re == 0.0 else 1e-9 for _, _, re, _ in cases]
+    for (_, _, re, te), (h_re, h_te), tol in zip(cases, hand, re_tol):  # the constructions are right
+        assert h_re == pytest.approx(re, abs=tol) and h_te == pytest.approx(te, abs=1e-12)
+    expected_success = [True, False, False, True, True]  # RE too large: 2nd; TE not < 0.3: 3rd
+    assert [re < 15.0 and te < 0.3 for re, te in hand] == expected_success
+
     out = pcam.evaluate(est, gt)
-    res = [(p["re"], p["te"], p["success"]) for p in out["pairs"]]
-    assert res[0][0] == pytest.approx(2.0, abs=1e-9) and res[0][1] == pytest.approx(0.1, abs=1e-12) and res[0][2]
-    assert res[1][0] == pytest.approx(20.0, abs=1e-9) and res[1][1] == 0.0 and not res[1][2]
-    assert res[2][0] < 1e-5 and res[2][1] == pytest.approx(0.3, abs=1e-12)
-    # The released clip bounds: identical rotations give arccos(1 - 2**-53) ≈ 8.5e-7°, not 0.
-    assert res[2][0] == pytest.approx(np.degrees(np.arccos(np.clip(1.0, -1 + 1e-16, 1 - 1e-16))), rel=1e-12)
-    assert res[2][2] is (res[2][1] < 0.3)
-    n_ok = sum(r[2] for r in res)
-    assert out["num_pairs"] == 3 and out["num_success"] == n_ok
-    assert out["recall"] == pytest.approx(n_ok / 3)
-    assert out["re_all"] == pytest.approx(np.mean([r[0] for r in res]))
-    assert out["te_all"] == pytest.approx(np.mean([r[1] for r in res]))
-    ok = [r for r in res if r[2]]
-    assert out["re"] == pytest.approx(np.mean([r[0] for r in ok]))
-    assert out["te"] == pytest.approx(np.mean([r[1] for r in ok]))
+    assert len(out["pairs"]) == 5
+    for k, (p, (_, _, re, te), (h_re, h_te)) in enumerate(zip(out["pairs"], cases, hand)):
+        assert p["re"] == pytest.approx(h_re, abs=re_tol[k]), k
+        assert p["te"] == pytest.approx(h_te, abs=1e-12), k
+        assert p["re"] == pytest.approx(re, abs=re_tol[k]) and p["te"] == pytest.approx(te, abs=1e-12), k
+        assert p["success"] is expected_success[k], k
+    # Identical rotations: the released clip of the cosine to 1 − 1e-16 gives
+    # arccos(1 − 2⁻⁵³) ≈ 8.5e-7°, not exactly 0.
+    assert out["pairs"][3]["re"] == pytest.approx(np.degrees(np.arccos(1 - 2.0**-53)), rel=1e-12)
+    assert out["pairs"][3]["te"] == 0.0
+    # The aggregates, from the hand-computed errors: 3 of the 5 succeed.
+    ok = [h for h, good in zip(hand, expected_success) if good]
+    assert out["num_pairs"] == 5 and out["num_success"] == 3
+    assert out["recall"] == pytest.approx(3 / 5)
+    assert out["re_all"] == pytest.approx(np.mean([h[0] for h in hand]), abs=1e-5)
+    assert out["te_all"] == pytest.approx(np.mean([h[1] for h in hand]), abs=1e-12)
+    assert out["re"] == pytest.approx(np.mean([h[0] for h in ok]), abs=1e-5)
+    assert out["re"] == pytest.approx((12.0 + 0.0 + 14.9) / 3, abs=1e-5)
+    assert out["te"] == pytest.approx((0.1 + 0.0 + 0.29) / 3, abs=1e-12)
     assert out["rot_threshold"] == 15.0 and out["trans_threshold"] == 0.3
-    # Other thresholds, a (K, 4, 4) stack, nested lists and a single matrix.
-    loose = pcam.evaluate(np.stack(est), [g.tolist() for g in gt], rot_threshold=25.0, trans_threshold=0.5)
-    assert loose["recall"] == 1.0 and loose["re"] == pytest.approx(loose["re_all"])
+    # Other thresholds (every pair passes 35° / 0.5, only the 5° one fails 10° / 0.31), a
+    # (K, 4, 4) stack, nested lists and a single matrix.
+    loose = pcam.evaluate(np.stack(est), [g.tolist() for g in gt], rot_threshold=35.0, trans_threshold=0.5)
+    assert loose["recall"] == 1.0 and loose["num_success"] == 5
+    assert loose["re"] == pytest.approx(loose["re_all"]) and loose["te"] == pytest.approx(loose["te_all"])
+    tight = pcam.evaluate(est, gt, rot_threshold=10.0, trans_threshold=0.31)
+    assert [p["success"] for p in tight["pairs"]] == [False, False, True, True, False]
     single = pcam.evaluate(est[0], gt[0])
     assert single["num_pairs"] == 1 and single["recall"] == 1.0
+    assert single["re"] == pytest.approx(12.0, abs=1e-9) and single["te"] == pytest.approx(0.1, abs=1e-12)
     none_ok = pcam.evaluate(est[1], gt[1])
     assert none_ok["recall"] == 0.0 and none_ok["re"] is None and none_ok["te"] is None
+    assert none_ok["re_all"] == pytest.approx(30.0, abs=1e-9) and none_ok["te_all"] == pytest.approx(0.25)
 
 
 def test_evaluate_accepts_registrations(base):

@@ -1,0 +1,305 @@
+//! The JSON record of one registration, defined once: `pcam register` writes it, each pair of
+//! `pcam batch` is one, and Python's `Registration.to_dict()` is the same object. Its layout is
+//! versioned by [`RECORD_VERSION`] and checked against a committed example
+//! (`crates/pcam-core/tests/data/record-v1.json`).
+
+use serde::Serialize;
+use serde::ser::SerializeMap;
+
+use crate::metrics::{euler_zyx_deg, matrix_from_isometry};
+use crate::options::{Applied, PipelineSettings, Preset, Resolved};
+use crate::register::{PointCounts, Registration};
+use crate::search::SearchReport;
+
+/// The record layout's version: raised when a field changes meaning or goes away.
+pub const RECORD_VERSION: u32 = 1;
+
+/// The transform convention, written into every record.
+pub const CONVENTION: &str =
+    "p_target = R p_source + t; target_from_source is row-major 4x4 [R t; 0 0 0 1]";
+
+/// Per-stage timings, serialised as an ordered JSON object.
+#[derive(Clone, Debug, Default)]
+pub struct Timings(pub Vec<(String, f64)>);
+
+impl Serialize for Timings {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            m.serialize_entry(k, v)?;
+        }
+        m.end()
+    }
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct PointsRecord {
+    pub source: PointCounts,
+    pub target: PointCounts,
+    /// Matches through the network (= sampled source points).
+    pub matches: usize,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct ConfidenceRecord {
+    /// Σ of the thresholded (top-N, φ) raw weights, before L1 normalisation: what the
+    /// safeguard compares with W.
+    pub mass: f64,
+    /// Matches kept by top-N and φ (all positive weights without them).
+    pub num_above_threshold: usize,
+    pub num_matches: usize,
+    pub threshold: Option<f64>,
+    pub top_n: Option<usize>,
+    pub mean_raw: f64,
+    pub min_raw: f64,
+    pub max_raw: f64,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct RefinementRecord {
+    /// none, icp, icp-plane or opt.
+    pub method: &'static str,
+    pub icp_distance: Option<f64>,
+    /// How the ICP distance was chosen.
+    pub icp_distance_rule: Option<String>,
+    /// opt is skipped when the safeguard fires.
+    pub applied: bool,
+}
+
+#[derive(Serialize, Clone, Debug, PartialEq, Eq)]
+pub struct ModelRecord {
+    pub name: String,
+    pub sha256: String,
+    /// A path, `embedded` or `bytes`.
+    pub origin: String,
+}
+
+#[derive(Serialize, Clone, Debug)]
+pub struct OptionsRecord {
+    pub config: Option<&'static str>,
+    pub voxel: Option<f64>,
+    pub num_points: usize,
+    pub center: bool,
+    pub max_points: usize,
+    pub threads: usize,
+}
+
+/// The record of one registration.
+#[derive(Serialize, Clone, Debug)]
+pub struct Record {
+    pub record_version: u32,
+    pub version: &'static str,
+    /// The pair's name in a batch.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// The clouds' files (`null` for arrays given in memory).
+    pub source: Option<String>,
+    pub target: Option<String>,
+    pub convention: &'static str,
+    pub target_from_source: [[f64; 4]; 4],
+    /// Angle of the rotation, degrees.
+    pub rotation_angle_deg: f64,
+    pub translation_norm: f64,
+    /// scipy `as_euler('zyx', degrees=True)` of R.
+    pub euler_zyx_deg: [f64; 3],
+    /// The pose of the weighted Procrustes alone, before safeguard and refinement.
+    pub network_target_from_source: [[f64; 4]; 4],
+    /// The ground truth of a batch pair, when the pair list has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gt: Option<[[f64; 4]; 4]>,
+    pub points: PointsRecord,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    pub fitness_distance: f64,
+    pub confidence: ConfidenceRecord,
+    pub map: String,
+    pub refinement: RefinementRecord,
+    pub safeguard: Option<f64>,
+    pub safeguard_fired: bool,
+    pub planar_warning: bool,
+    pub model: ModelRecord,
+    pub seed: u64,
+    pub options: OptionsRecord,
+    /// Whether the pose can be trusted; `null`: not assessed (the exact PCAM path).
+    pub reliable: Option<bool>,
+    /// Why not, when `reliable` is false.
+    pub reliability_reasons: Vec<String>,
+    /// Every setting applied, with its value and origin (explicit, preset, model, data, default).
+    pub applied: Vec<Applied>,
+    /// The rotation search and the convention's scale (`null` on the exact PCAM path).
+    pub search: Option<SearchReport>,
+    /// Seconds per stage; `total` is the wall time up to writing this record.
+    pub timings_s: Timings,
+}
+
+/// What the record needs besides the registration and the resolved options.
+pub struct RecordContext<'a> {
+    pub name: Option<&'a str>,
+    pub source: Option<String>,
+    pub target: Option<String>,
+    pub gt: Option<[[f64; 4]; 4]>,
+    pub model: ModelRecord,
+    pub settings: &'a PipelineSettings,
+    pub threads: usize,
+    pub timings: Vec<(String, f64)>,
+}
+
+impl Record {
+    pub fn new(ctx: RecordContext<'_>, resolved: &Resolved, r: &Registration) -> Self {
+        let raw = &r.weights_raw;
+        let n = raw.len();
+        let (mut lo, mut hi, mut sum) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
+        for &w in raw {
+            let w = w as f64;
+            lo = lo.min(w);
+            hi = hi.max(w);
+            sum += w;
+        }
+        if n == 0 {
+            lo = 0.0;
+            hi = 0.0;
+        }
+        let t = &r.target_from_source;
+        let s = ctx.settings;
+        Record {
+            record_version: RECORD_VERSION,
+            version: env!("CARGO_PKG_VERSION"),
+            name: ctx.name.map(str::to_string),
+            source: ctx.source,
+            target: ctx.target,
+            convention: CONVENTION,
+            target_from_source: matrix_from_isometry(t),
+            rotation_angle_deg: t.rotation.angle().to_degrees(),
+            translation_norm: t.translation.vector.norm(),
+            euler_zyx_deg: euler_zyx_deg(t.rotation.to_rotation_matrix().matrix()),
+            network_target_from_source: matrix_from_isometry(&r.network_target_from_source),
+            gt: ctx.gt,
+            points: PointsRecord {
+                source: r.source_counts,
+                target: r.target_counts,
+                matches: n,
+            },
+            fitness: r.fitness,
+            inlier_rmse: r.inlier_rmse,
+            fitness_distance: r.fitness_distance,
+            confidence: ConfidenceRecord {
+                mass: r.confidence_mass,
+                num_above_threshold: r.num_confident,
+                num_matches: n,
+                threshold: resolved.options.threshold,
+                top_n: resolved.options.top_n,
+                mean_raw: if n > 0 { sum / n as f64 } else { 0.0 },
+                min_raw: lo,
+                max_raw: hi,
+            },
+            map: r.map.to_string(),
+            refinement: RefinementRecord {
+                method: resolved.refine.name(),
+                icp_distance: resolved.icp.as_ref().map(|x| x.0),
+                icp_distance_rule: resolved.icp.as_ref().map(|x| x.1.clone()),
+                applied: resolved.refinement_applied(r.safeguard_fired),
+            },
+            safeguard: resolved.options.safeguard,
+            safeguard_fired: r.safeguard_fired,
+            planar_warning: r.planar_warning,
+            model: ctx.model,
+            seed: s.seed,
+            options: OptionsRecord {
+                config: s.preset.map(Preset::name),
+                voxel: resolved.options.voxel,
+                num_points: resolved.options.num_points,
+                center: resolved.options.center,
+                max_points: s.max_points,
+                threads: ctx.threads,
+            },
+            reliable: r.reliability.as_ref().map(|x| x.reliable),
+            reliability_reasons: r
+                .reliability
+                .as_ref()
+                .map(|x| x.reasons.clone())
+                .unwrap_or_default(),
+            applied: resolved.applied.clone(),
+            search: r.search.clone(),
+            timings_s: Timings(ctx.timings),
+        }
+    }
+
+    pub fn push_timing(&mut self, stage: &str, seconds: f64) {
+        self.timings_s.0.push((stage.to_string(), seconds));
+    }
+
+    /// Pretty JSON with arrays of numbers on one line (a 4×4 matrix reads as 4 rows).
+    pub fn to_json(&self) -> String {
+        to_json_text(self)
+    }
+}
+
+/// Pretty JSON with arrays of numbers (and nulls) kept on one line, and a final newline.
+pub fn to_json_text<T: Serialize>(value: &T) -> String {
+    let pretty = serde_json::to_string_pretty(value).expect("records serialise");
+    let mut out = compact_number_arrays(&pretty);
+    out.push('\n');
+    out
+}
+
+/// Rewrites every `[ … ]` of numbers (and nulls) of a pretty-printed JSON text onto one line.
+fn compact_number_arrays(text: &str) -> String {
+    let b = text.as_bytes();
+    let mut out = String::with_capacity(text.len());
+    let mut i = 0;
+    let mut in_string = false;
+    let mut last = 0;
+    while i < b.len() {
+        let c = b[i];
+        if in_string {
+            if c == b'\\' {
+                i += 2;
+                continue;
+            }
+            if c == b'"' {
+                in_string = false;
+            }
+        } else if c == b'"' {
+            in_string = true;
+        } else if c == b'['
+            && let Some(len) = b[i + 1..].iter().position(|&x| x == b']')
+        {
+            let inner = &text[i + 1..i + 1 + len];
+            let scalar = inner
+                .bytes()
+                .all(|x| x.is_ascii_digit() || b".-+eE,nul \n\r\t".contains(&x));
+            if scalar && inner.contains('\n') {
+                out.push_str(&text[last..i]);
+                let items: Vec<&str> = inner
+                    .split(',')
+                    .map(str::trim)
+                    .filter(|t| !t.is_empty())
+                    .collect();
+                out.push('[');
+                out.push_str(&items.join(", "));
+                out.push(']');
+                i += len + 2;
+                last = i;
+                continue;
+            }
+        }
+        i += 1;
+    }
+    out.push_str(&text[last..]);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn number_arrays_are_compacted() {
+        let v = serde_json::json!({"m": [[1.0, 2.5], [3, -4e-20]], "s": "a[1,\n2]", "e": [], "o": [{"x": [1, 2]}]});
+        let t = to_json_text(&v);
+        assert!(t.contains("[1.0, 2.5]"), "{t}");
+        assert!(t.contains("\"x\": [1, 2]"), "{t}");
+        let back: serde_json::Value = serde_json::from_str(&t).unwrap();
+        assert_eq!(back, v);
+    }
+}

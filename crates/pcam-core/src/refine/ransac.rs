@@ -1,0 +1,251 @@
+//! RANSAC over given correspondences (Open3D `registration_ransac_based_on_correspondence`, the
+//! DGR safeguard): seeded minimal samples drawn in fixed-size batches, a Kabsch fit per sample
+//! scored by its inlier count, and a final refit on the best sample's inliers.
+
+use nalgebra::Isometry3;
+use rand::SeedableRng;
+use rayon::prelude::*;
+
+use crate::Point3;
+use crate::error::{PcamError, Result};
+use crate::metrics::{RegistrationQuality, check_max_distance, quality_from_sums, transform_point};
+use crate::procrustes::weighted_procrustes;
+
+/// RANSAC settings (Open3D `registration_ransac_based_on_correspondence`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RansacOptions {
+    /// A pair is an inlier when `‖T p − m‖ < max_distance` (strict). Default 0.1 (2 × the 3DMatch
+    /// voxel).
+    pub max_distance: f64,
+    /// Pairs per minimal sample (Open3D `ransac_n`), ≥ 3. Default 4.
+    pub sample_size: usize,
+    /// Maximum number of samples. Default 100 000.
+    pub max_iterations: usize,
+    /// Early exit once `iterations ≥ log(1 − confidence) / log(1 − fitness^sample_size)`.
+    /// Default 0.999.
+    pub confidence: f64,
+    /// Seed of the sample generator.
+    pub seed: u64,
+}
+
+impl Default for RansacOptions {
+    fn default() -> Self {
+        RansacOptions {
+            max_distance: 0.1,
+            sample_size: 4,
+            max_iterations: 100_000,
+            confidence: 0.999,
+            seed: 0,
+        }
+    }
+}
+
+/// Outcome of [`ransac_correspondences`].
+#[derive(Clone, Copy, Debug)]
+pub struct RansacResult {
+    pub target_from_source: Isometry3<f64>,
+    pub num_inliers: usize,
+    /// Inliers divided by the number of pairs.
+    pub fitness: f64,
+    /// RMS residual over the inliers.
+    pub inlier_rmse: f64,
+    /// Samples drawn (degenerate ones included).
+    pub iterations: usize,
+}
+
+/// Samples drawn and scored together; the early-exit test runs between batches, so the result
+/// is the same whatever the thread count.
+const RANSAC_BATCH: usize = 256;
+
+/// RANSAC over the pairs `source[i] ↔ matched[i]`: seeded minimal samples, Kabsch fit, inlier
+/// count `‖T p − m‖ < max_distance`; the best sample (most inliers, then lowest rmse) wins,
+/// and a final Kabsch refit on its inliers replaces it unless that loses inliers. Collinear
+/// samples are skipped.
+pub fn ransac_correspondences(
+    source: &[Point3],
+    matched: &[Point3],
+    opts: &RansacOptions,
+) -> Result<RansacResult> {
+    check_max_distance(opts.max_distance)?;
+    if source.len() != matched.len() {
+        return Err(PcamError::InvalidOption {
+            name: "matched",
+            reason: format!(
+                "{} source points but {} matched points",
+                source.len(),
+                matched.len()
+            ),
+        });
+    }
+    if opts.sample_size < 3 {
+        return Err(PcamError::InvalidOption {
+            name: "sample_size",
+            reason: format!(
+                "a rigid fit needs at least 3 pairs per sample, got {}",
+                opts.sample_size
+            ),
+        });
+    }
+    if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
+        return Err(PcamError::InvalidOption {
+            name: "confidence",
+            reason: format!("must lie in (0, 1), got {}", opts.confidence),
+        });
+    }
+    let n = source.len();
+    if n < opts.sample_size {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "RANSAC needs at least {} correspondences, got {n}",
+                opts.sample_size
+            ),
+        });
+    }
+    let max_d2 = opts.max_distance * opts.max_distance;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(opts.seed);
+    let mut best: Option<(Isometry3<f64>, RegistrationQuality)> = None;
+    let mut est_k = f64::INFINITY;
+    let mut done = 0usize;
+    let ln_fail = (1.0 - opts.confidence).ln();
+    while done < opts.max_iterations && (done as f64) < est_k {
+        let batch = RANSAC_BATCH.min(opts.max_iterations - done);
+        let samples: Vec<Vec<usize>> = (0..batch)
+            .map(|_| rand::seq::index::sample(&mut rng, n, opts.sample_size).into_vec())
+            .collect();
+        let scored: Vec<Option<(Isometry3<f64>, RegistrationQuality)>> = samples
+            .par_iter()
+            .map(|s| {
+                let x: Vec<Point3> = s.iter().map(|&i| source[i]).collect();
+                let y: Vec<Point3> = s.iter().map(|&i| matched[i]).collect();
+                let fit = weighted_procrustes(&x, &y, &vec![1.0; s.len()]).ok()?;
+                let t = fit.isometry();
+                Some((t, score_pairs(source, matched, &t, max_d2)))
+            })
+            .collect();
+        done += batch;
+        for (t, q) in scored.into_iter().flatten() {
+            if is_better(&q, best.as_ref().map(|b| &b.1)) {
+                best = Some((t, q));
+                let w = q.fitness.powi(opts.sample_size as i32);
+                est_k = if w >= 1.0 {
+                    0.0
+                } else if w > 0.0 {
+                    ln_fail / (-w).ln_1p()
+                } else {
+                    f64::INFINITY
+                };
+            }
+        }
+    }
+    let Some((mut t, mut q)) = best else {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "every one of the {done} RANSAC samples was degenerate (collinear or coincident points)"
+            ),
+        });
+    };
+    // Refit on the inliers.
+    let inliers: Vec<usize> = (0..n)
+        .filter(|&i| residual2(&t, &source[i], &matched[i]) < max_d2)
+        .collect();
+    if inliers.len() >= 3 {
+        let x: Vec<Point3> = inliers.iter().map(|&i| source[i]).collect();
+        let y: Vec<Point3> = inliers.iter().map(|&i| matched[i]).collect();
+        if let Ok(fit) = weighted_procrustes(&x, &y, &vec![1.0; x.len()]) {
+            let t2 = fit.isometry();
+            let q2 = score_pairs(source, matched, &t2, max_d2);
+            if q2.num_inliers >= q.num_inliers {
+                t = t2;
+                q = q2;
+            }
+        }
+    }
+    Ok(RansacResult {
+        target_from_source: t,
+        num_inliers: q.num_inliers,
+        fitness: q.fitness,
+        inlier_rmse: q.inlier_rmse,
+        iterations: done,
+    })
+}
+
+fn is_better(q: &RegistrationQuality, best: Option<&RegistrationQuality>) -> bool {
+    match best {
+        None => true,
+        Some(b) => {
+            q.num_inliers > b.num_inliers
+                || (q.num_inliers == b.num_inliers && q.inlier_rmse < b.inlier_rmse)
+        }
+    }
+}
+
+fn residual2(t: &Isometry3<f64>, p: &Point3, m: &Point3) -> f64 {
+    let q = transform_point(t, p);
+    (q[0] - m[0]).powi(2) + (q[1] - m[1]).powi(2) + (q[2] - m[2]).powi(2)
+}
+
+fn score_pairs(
+    source: &[Point3],
+    matched: &[Point3],
+    t: &Isometry3<f64>,
+    max_d2: f64,
+) -> RegistrationQuality {
+    let mut count = 0usize;
+    let mut sum = 0.0;
+    for (p, m) in source.iter().zip(matched) {
+        let d2 = residual2(t, p, m);
+        if d2 < max_d2 {
+            count += 1;
+            sum += d2;
+        }
+    }
+    quality_from_sums(count, sum, source.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::refine::tests::{motion, noisy_pairs, pose_errors};
+
+    #[test]
+    fn ransac_recovers_motion_with_half_outliers() {
+        let gt = motion(30.0, [0.2, 1.0, -0.3], [0.5, -0.2, 0.3]);
+        let (src, matched) = noisy_pairs(1000, 0.5, 0.01, &gt, 11);
+        let opts = RansacOptions {
+            max_distance: 0.05,
+            seed: 3,
+            ..RansacOptions::default()
+        };
+        let res = ransac_correspondences(&src, &matched, &opts).unwrap();
+        let (re, te) = pose_errors(&res.target_from_source, &gt);
+        assert!(re < 0.5 && te < 0.01, "{re} deg, {te}");
+        assert!(res.fitness > 0.45 && res.fitness < 0.56, "{}", res.fitness);
+        assert!(res.iterations < 10_000, "early exit: {}", res.iterations);
+        // Deterministic for a seed.
+        let again = ransac_correspondences(&src, &matched, &opts).unwrap();
+        assert_eq!(again.target_from_source, res.target_from_source);
+        assert_eq!(again.iterations, res.iterations);
+    }
+
+    #[test]
+    fn ransac_errors() {
+        let opts = RansacOptions::default();
+        let pts = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        assert!(
+            ransac_correspondences(&pts, &pts, &opts).is_err(),
+            "fewer pairs than sample_size"
+        );
+        assert!(ransac_correspondences(&pts, &pts[..2], &opts).is_err());
+        // All collinear: every sample is degenerate.
+        let line: Vec<Point3> = (0..20).map(|i| [i as f64, 0.0, 0.0]).collect();
+        let res = ransac_correspondences(
+            &line,
+            &line,
+            &RansacOptions {
+                max_iterations: 50,
+                ..opts
+            },
+        );
+        assert!(matches!(res, Err(PcamError::DegenerateGeometry { .. })));
+    }
+}
