@@ -7,7 +7,7 @@ use anyhow::{Result, bail};
 use pcam_core::{MatchMap, Point3, Registration};
 use pcam_core::{PcamError, PipelineSettings, Preset};
 
-use crate::cli::{MapArg, Maybe, PipelineArgs, RefineArg};
+use crate::cli::{MapArg, PipelineArgs, RefineArg};
 use crate::model::LoadedModel;
 
 /// The ICP-distance rule recorded when the user gave the distance.
@@ -21,7 +21,6 @@ pub use pcam_core::record::{ModelRecord, Record, to_json_text};
 pub struct Settings {
     pub preset: Option<Preset>,
     pub pipeline: PipelineSettings,
-    pub explicit_none: ExplicitNone,
 }
 
 impl std::ops::Deref for Settings {
@@ -40,9 +39,9 @@ impl Settings {
                 MapArg::Sparse => MatchMap::Sparse,
             }),
             // "none" given explicitly is a value of its own: it overrides the preset.
-            threshold: a.threshold.map(|m| m.0).unwrap_or(None),
+            threshold: a.threshold.map(|m| m.0),
             top_n: a.top.map(|m| m.0).unwrap_or(None),
-            voxel: a.voxel.map(|m| m.0).unwrap_or(None),
+            voxel: a.voxel.map(|m| m.0),
             num_points: a.num_points,
             center: if a.center {
                 Some(true)
@@ -54,16 +53,11 @@ impl Settings {
             refine: a.refine.map(RefineArg::method),
             icp_distance: a.icp_distance,
             fitness_distance: a.fitness_distance,
-            safeguard: a.safeguard.map(|m| m.0).unwrap_or(None),
+            safeguard: a.safeguard.map(|m| m.0),
             seed: a.seed,
             max_points: a.max_points,
             rotation_search: a.rotation_search.map(|m| m.mode()),
             units: a.units.map(|u| u.units()),
-        };
-        let explicit_none = ExplicitNone {
-            threshold: matches!(a.threshold, Some(Maybe(None))),
-            voxel: matches!(a.voxel, Some(Maybe(None))),
-            safeguard: matches!(a.safeguard, Some(Maybe(None))),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {
@@ -87,40 +81,19 @@ impl Settings {
         Ok(Settings {
             preset: a.config,
             pipeline,
-            explicit_none,
         })
     }
 
-    /// The one resolution step (core), with "none" given on the command line honoured.
+    /// The one resolution step (core).
     pub fn resolve(
         &self,
         convention: Option<&pcam_core::InputConvention>,
         source: &[Point3],
         target: &[Point3],
     ) -> pcam_core::Resolved {
-        let mut r = self
-            .pipeline
-            .resolve(convention, source, target, ICP_DISTANCE_RULE);
-        let o = &mut r.options;
-        if self.explicit_none.threshold {
-            o.threshold = None;
-        }
-        if self.explicit_none.voxel {
-            o.voxel = None;
-        }
-        if self.explicit_none.safeguard {
-            o.safeguard = None;
-        }
-        r
+        self.pipeline
+            .resolve(convention, source, target, ICP_DISTANCE_RULE)
     }
-}
-
-/// Options given as "none" on the command line (they clear a preset's value).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct ExplicitNone {
-    pub threshold: bool,
-    pub voxel: bool,
-    pub safeguard: bool,
 }
 
 /// Reads a cloud, with a clearer message for an empty file; a file that declares more than

@@ -85,7 +85,7 @@ pub fn run(args: RegisterArgs, threads: Option<usize>) -> Result<()> {
             crate::warn(&format!(
                 "safeguard fired: confidence mass {:.4} < {}; the pose comes from RANSAC on the matches",
                 reg.confidence_mass,
-                settings.safeguard.unwrap_or(0.0)
+                out.record.safeguard.unwrap_or(0.0)
             ));
         }
         if !(crate::quiet() && args.output.is_some()) {

@@ -10,9 +10,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 use crate::options::RefineMethod;
 use crate::sampling;
 

@@ -11,8 +11,8 @@ use crate::knn::NeighborTable;
 use crate::weights::Weights;
 use rayon::prelude::*;
 
-/// Kernel elements of every FKAConv in PCAM.
-pub const KERNEL_SIZE: usize = 16;
+/// Kernel elements of every FKAConv in PCAM (defined with the state-dict layout).
+pub use crate::state_dict::KERNEL_SIZE;
 const J: usize = KERNEL_SIZE;
 /// Instance-norm epsilon of torch.
 pub(crate) const NORM_EPS: f64 = 1e-5;

@@ -1,13 +1,16 @@
 //! pcam-core: the PCAM registration engine (Cao, Puy, Boulch, Marlet, ICCV 2021).
 //!
-//! The pipeline, in file order: [`io`] reads clouds, [`sampling`] voxelises and samples, [`knn`]
-//! builds one neighbour table per cloud, [`fkaconv`] and [`network`] compute the point features,
-//! [`attention`] forms the cross-attention exchanges and the combined matching, [`procrustes`]
-//! fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties it all together;
-//! [`options`] holds the user-facing settings every front end validates the same way, and
-//! [`record`] the JSON record of a registration that every front end writes.
+//! The pipeline, in file order: [`geometry`] defines the [`Point3`] every layer shares, [`io`]
+//! reads clouds, [`sampling`] voxelises and samples, [`knn`] builds one neighbour table per cloud,
+//! [`state_dict`] lays out the 741 tensors of the released network (names, shapes, channel
+//! lists), [`weights`] loads and checks them, [`fkaconv`] and [`network`] compute the point
+//! features, [`attention`] forms the cross-attention exchanges and the combined matching,
+//! [`procrustes`] fits the rigid motion, [`refine`] optionally polishes it, and [`register`] ties
+//! it all together; [`options`] holds the user-facing settings every front end validates the same
+//! way, and [`record`] the JSON record of a registration that every front end writes.
 
 pub mod error;
+pub mod geometry;
 pub mod io;
 pub mod metrics;
 pub mod procrustes;
@@ -15,9 +18,7 @@ pub mod refine;
 pub mod sampling;
 
 pub use error::{PcamError, Result};
-
-/// A 3-D point.
-pub type Point3 = [f64; 3];
+pub use geometry::Point3;
 pub mod attention;
 pub mod convention;
 pub mod fkaconv;
@@ -29,6 +30,7 @@ pub mod record;
 pub mod register;
 pub mod search;
 mod simd;
+pub mod state_dict;
 pub mod weights;
 pub use convention::{InputConvention, Units};
 pub use options::{

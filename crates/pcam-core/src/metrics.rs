@@ -8,8 +8,8 @@ use nalgebra::{
 };
 use rayon::prelude::*;
 
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 use crate::sampling::PointIndex;
 
 /// What Open3D's `evaluate_registration` reports.

@@ -251,10 +251,12 @@ pub struct PipelineSettings {
     pub preset: Option<Preset>,
     /// Soft or sparse map; `None`: the model's own.
     pub map: Option<MatchMap>,
-    pub threshold: Option<f64>,
+    /// The confidence threshold φ. Here and for `voxel` and `safeguard`: `None` not given,
+    /// `Some(None)` given as "none" (it clears a preset's or the model's value).
+    pub threshold: Option<Option<f64>>,
     pub top_n: Option<usize>,
     /// Voxel size: input units, or a fraction of the robust radius with `units = scale-free`.
-    pub voxel: Option<f64>,
+    pub voxel: Option<Option<f64>>,
     /// Random sample size after voxelisation; 0 keeps every point.
     pub num_points: Option<usize>,
     pub center: Option<bool>,
@@ -262,7 +264,7 @@ pub struct PipelineSettings {
     /// ICP's maximum correspondence distance; `None`: from the data.
     pub icp_distance: Option<f64>,
     pub fitness_distance: Option<f64>,
-    pub safeguard: Option<f64>,
+    pub safeguard: Option<Option<f64>>,
     pub seed: u64,
     /// Memory guard: the largest cloud accepted.
     pub max_points: usize,
@@ -350,7 +352,7 @@ impl PipelineSettings {
     /// Checks every option's domain; the error names the first bad option.
     pub fn validate(&self) -> Result<()> {
         for (name, value) in [
-            ("voxel", self.voxel),
+            ("voxel", self.voxel.flatten()),
             ("icp_distance", self.icp_distance),
             ("fitness_distance", self.fitness_distance),
         ] {
@@ -363,7 +365,10 @@ impl PipelineSettings {
                 ));
             }
         }
-        for (name, value) in [("threshold", self.threshold), ("safeguard", self.safeguard)] {
+        for (name, value) in [
+            ("threshold", self.threshold.flatten()),
+            ("safeguard", self.safeguard.flatten()),
+        ] {
             if let Some(v) = value
                 && !v.is_finite()
             {
@@ -427,7 +432,7 @@ impl PipelineSettings {
         // The convention's sizes only mean something in its own units.
         let conv_sizes = conv.filter(|c| c.units == units);
         let (voxel, o) = pick(
-            self.voxel.map(Some),
+            self.voxel,
             p.voxel.map(Some),
             conv_sizes.map(|c| c.voxel),
             None,
@@ -455,7 +460,7 @@ impl PipelineSettings {
         );
         note("map", serde_json::json!(map.map(|m| m.to_string())), o);
         let (threshold, o) = pick(
-            self.threshold.map(Some),
+            self.threshold,
             p.threshold.map(Some),
             conv.map(|c| c.threshold),
             None,
@@ -505,7 +510,7 @@ impl PipelineSettings {
             ));
         }
         let (safeguard, o) = pick(
-            self.safeguard.map(Some),
+            self.safeguard,
             p.safeguard.map(Some),
             conv.and_then(|c| c.safeguard).map(Some),
             None,
@@ -644,6 +649,41 @@ mod tests {
     }
 
     #[test]
+    fn none_given_explicitly_clears_the_preset_and_the_model() {
+        let s = PipelineSettings {
+            preset: Some(Preset::ThreeDMatchSoftSafeguard),
+            voxel: Some(None),
+            threshold: Some(None),
+            safeguard: Some(None),
+            ..PipelineSettings::default()
+        };
+        let r = resolve(&s, None);
+        assert_eq!(
+            (r.options.voxel, r.options.threshold, r.options.safeguard),
+            (None, None, None)
+        );
+        for name in ["voxel", "threshold", "safeguard"] {
+            let a = r.get(name).unwrap();
+            assert_eq!(
+                (a.origin, &a.value),
+                (Origin::Explicit, &serde_json::Value::Null)
+            );
+        }
+        let c = convention::released("3dmatch", MatchMap::Soft).unwrap();
+        let s = PipelineSettings {
+            threshold: Some(None),
+            ..PipelineSettings::default()
+        };
+        assert_eq!(resolve(&s, Some(&c)).options.threshold, None);
+        assert_eq!(
+            resolve(&PipelineSettings::default(), Some(&c))
+                .options
+                .threshold,
+            Some(0.6)
+        );
+    }
+
+    #[test]
     fn a_released_convention_runs_the_papers_best_row() {
         let s = PipelineSettings::default();
         let c = convention::released("3dmatch", MatchMap::Sparse).unwrap();
@@ -765,7 +805,7 @@ mod tests {
             }
         ));
         let s = PipelineSettings {
-            voxel: Some(0.1),
+            voxel: Some(Some(0.1)),
             refine: Some(RefineMethod::Icp),
             ..Default::default()
         };
@@ -793,7 +833,7 @@ mod tests {
         let d = PipelineSettings::default;
         assert_eq!(
             option_name(&PipelineSettings {
-                voxel: Some(0.0),
+                voxel: Some(Some(0.0)),
                 ..d()
             }),
             "voxel"
@@ -814,14 +854,14 @@ mod tests {
         );
         assert_eq!(
             option_name(&PipelineSettings {
-                threshold: Some(f64::INFINITY),
+                threshold: Some(Some(f64::INFINITY)),
                 ..d()
             }),
             "threshold"
         );
         assert_eq!(
             option_name(&PipelineSettings {
-                safeguard: Some(f64::NAN),
+                safeguard: Some(Some(f64::NAN)),
                 ..d()
             }),
             "safeguard"

@@ -1,5 +1,5 @@
 //! The registration pipeline: preprocessing, network, weighted Procrustes, safeguard and
-//! refinement. [`Model::register`] is the one public entry point.
+//! refinement, as named stages. [`Model::register`] is the one public entry point.
 
 use crate::Point3;
 use crate::attention::MatchMap;
@@ -357,7 +357,11 @@ impl Model {
         )
     }
 
-    /// Register `source` onto `target`.
+    /// Register `source` onto `target`. With a rotation search or scale-free units this is the
+    /// search pipeline of [`crate::search`]; otherwise the exact PCAM path, in five stages:
+    /// `prepare` (centring, voxels, samples), infer (kNN tables and the network), `estimate`
+    /// (φ / top-N, weighted Procrustes, safeguard), `refine_estimate` (DGR or ICP) and
+    /// `evaluate` (fitness), then `finish` maps the result back to the input frames.
     pub fn register(
         &self,
         source: &[Point3],
@@ -372,229 +376,380 @@ impl Model {
         if search != RotationSearch::None || opts.units == Units::ScaleFree {
             return self.register_search(source, target, opts, search);
         }
-        let mut timings = Vec::new();
-        let mut matcher_timings = Vec::new();
-        let mut clock = Instant::now();
-        let mut lap = |name: &'static str, timings: &mut Vec<(&'static str, f64)>| {
-            timings.push((name, clock.elapsed().as_secs_f64()));
-            clock = Instant::now();
-        };
-
-        // Preprocessing in float64: centring (or the precision offset), voxels, sampling.
-        let zero = [0.0; 3];
-        let (mu_s, mu_t) = if opts.center {
-            (sampling::centroid(source), sampling::centroid(target))
-        } else {
-            let offset = precision_offset(source, target);
-            (offset, offset)
-        };
-        let shifted = mu_s != zero || mu_t != zero;
-        let prep = |pts: &[Point3],
-                    mu: [f64; 3],
-                    seed: u64|
-         -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
-            let centred: Vec<Point3> = if mu != zero {
-                pts.iter()
-                    .map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]])
-                    .collect()
-            } else {
-                pts.to_vec()
-            };
-            let voxelized = match opts.voxel {
-                Some(v) => sampling::voxel_downsample(&centred, v)?,
-                None => centred,
-            };
-            let sampled = sampling::random_sample(&voxelized, opts.num_points, seed);
-            let counts = PointCounts {
-                input: pts.len(),
-                voxelized: voxelized.len(),
-                sampled: sampled.len(),
-            };
-            Ok((voxelized, sampled, counts))
-        };
-        let (full_s, sample_s, source_counts) = prep(source, mu_s, opts.seed)?;
-        let (full_t, sample_t, target_counts) = prep(target, mu_t, opts.seed.wrapping_add(1))?;
-        for (pts, which) in [(&sample_s, "source"), (&sample_t, "target")] {
-            if pts.len() < NUM_NEIGHBORS {
-                return Err(PcamError::TooFewPoints {
-                    which,
-                    num_points: pts.len(),
-                    num_neighbors: NUM_NEIGHBORS,
-                });
-            }
-        }
-        check_float32_range(&full_s, "source")?;
-        check_float32_range(&full_t, "target")?;
-        let src32: Vec<[f32; 3]> = sample_s.iter().map(|p| p.map(|v| v as f32)).collect();
-        let tgt32: Vec<[f32; 3]> = sample_t.iter().map(|p| p.map(|v| v as f32)).collect();
-        check_distinct_f32(&src32, "source")?;
-        check_distinct_f32(&tgt32, "target")?;
-        lap("preprocess", &mut timings);
-
-        let table_s = neighbor_table(&src32, NUM_NEIGHBORS).map_err(rename("source"))?;
-        let table_t = neighbor_table(&tgt32, NUM_NEIGHBORS).map_err(rename("target"))?;
-        lap("knn", &mut timings);
-
+        let mut laps = Laps::new();
+        let prepared = prepare(source, target, opts)?;
+        laps.lap("preprocess");
         let map = opts.map.unwrap_or(self.default_map);
-        let NetworkOutput {
-            matched: matched32,
-            weights: weights_raw,
-            argmax: matched_indices,
-        } = self.run_network(
-            &src32,
-            &tgt32,
+        let mut matcher_timings = Vec::new();
+        let network = self.infer_prepared(&prepared, map, &mut laps, &mut matcher_timings)?;
+        let estimate = estimate(&prepared, network, opts, &mut laps)?;
+        let pose = refine_estimate(&prepared, &estimate, opts, &mut laps)?;
+        let (quality, fitness_distance) = evaluate(&prepared, &pose, opts)?;
+        laps.lap("evaluate");
+        Ok(finish(
+            prepared,
+            estimate,
+            pose,
+            quality,
+            fitness_distance,
+            map,
+            opts,
+            laps.timings,
+            matcher_timings,
+        ))
+    }
+
+    /// Stage 2, infer: one kNN table per cloud, then the network (matcher, map, confidences).
+    fn infer_prepared(
+        &self,
+        p: &Prepared,
+        map: MatchMap,
+        laps: &mut Laps,
+        matcher_timings: &mut Vec<(&'static str, f64)>,
+    ) -> Result<NetworkOutput> {
+        let table_s = neighbor_table(&p.src32, NUM_NEIGHBORS).map_err(rename("source"))?;
+        let table_t = neighbor_table(&p.tgt32, NUM_NEIGHBORS).map_err(rename("target"))?;
+        laps.lap("knn");
+        self.run_network(
+            &p.src32,
+            &p.tgt32,
             (table_s, table_t),
             map,
-            &mut |stage| lap(stage, &mut timings),
-            &mut matcher_timings,
-        )?;
+            &mut |stage| laps.lap(stage),
+            matcher_timings,
+        )
+    }
+}
 
-        let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
-        let src_net: Vec<Point3> = src32.iter().map(|p| p.map(|v| v as f64)).collect();
-        let raw64: Vec<f64> = weights_raw.iter().map(|&w| w as f64).collect();
-        let FilteredWeights {
-            normalized,
-            mass,
-            num_kept,
-            ..
-        } = filter_weights(
-            &raw64,
-            &WeightFilter {
-                top_n: opts.top_n,
-                threshold: opts.threshold,
+/// Wall time per stage.
+struct Laps {
+    clock: Instant,
+    timings: Vec<(&'static str, f64)>,
+}
+
+impl Laps {
+    fn new() -> Self {
+        Laps {
+            clock: Instant::now(),
+            timings: Vec::new(),
+        }
+    }
+
+    fn lap(&mut self, name: &'static str) {
+        self.timings
+            .push((name, self.clock.elapsed().as_secs_f64()));
+        self.clock = Instant::now();
+    }
+}
+
+/// The clouds as the network takes them, and what it takes to map the result back.
+struct Prepared {
+    /// Offsets subtracted from each cloud (its centroid, or the float32 precision offset).
+    mu_s: [f64; 3],
+    mu_t: [f64; 3],
+    shifted: bool,
+    /// The voxelised clouds (ICP and fitness run on them).
+    full_s: Vec<Point3>,
+    full_t: Vec<Point3>,
+    /// The target's sample, in float64.
+    sample_t: Vec<Point3>,
+    /// The network's samples.
+    src32: Vec<[f32; 3]>,
+    tgt32: Vec<[f32; 3]>,
+    source_counts: PointCounts,
+    target_counts: PointCounts,
+}
+
+/// Stage 1, prepare: in float64, centring (or the precision offset), voxels, sampling; then the
+/// checks the network needs (enough points, float32 range, distinct points).
+fn prepare(source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Result<Prepared> {
+    let zero = [0.0; 3];
+    let (mu_s, mu_t) = if opts.center {
+        (sampling::centroid(source), sampling::centroid(target))
+    } else {
+        let offset = precision_offset(source, target);
+        (offset, offset)
+    };
+    let shifted = mu_s != zero || mu_t != zero;
+    let prep = |pts: &[Point3],
+                mu: [f64; 3],
+                seed: u64|
+     -> Result<(Vec<Point3>, Vec<Point3>, PointCounts)> {
+        let centred: Vec<Point3> = if mu != zero {
+            pts.iter()
+                .map(|p| [p[0] - mu[0], p[1] - mu[1], p[2] - mu[2]])
+                .collect()
+        } else {
+            pts.to_vec()
+        };
+        let voxelized = match opts.voxel {
+            Some(v) => sampling::voxel_downsample(&centred, v)?,
+            None => centred,
+        };
+        let sampled = sampling::random_sample(&voxelized, opts.num_points, seed);
+        let counts = PointCounts {
+            input: pts.len(),
+            voxelized: voxelized.len(),
+            sampled: sampled.len(),
+        };
+        Ok((voxelized, sampled, counts))
+    };
+    let (full_s, sample_s, source_counts) = prep(source, mu_s, opts.seed)?;
+    let (full_t, sample_t, target_counts) = prep(target, mu_t, opts.seed.wrapping_add(1))?;
+    for (pts, which) in [(&sample_s, "source"), (&sample_t, "target")] {
+        if pts.len() < NUM_NEIGHBORS {
+            return Err(PcamError::TooFewPoints {
+                which,
+                num_points: pts.len(),
+                num_neighbors: NUM_NEIGHBORS,
+            });
+        }
+    }
+    check_float32_range(&full_s, "source")?;
+    check_float32_range(&full_t, "target")?;
+    let src32: Vec<[f32; 3]> = sample_s.iter().map(|p| p.map(|v| v as f32)).collect();
+    let tgt32: Vec<[f32; 3]> = sample_t.iter().map(|p| p.map(|v| v as f32)).collect();
+    check_distinct_f32(&src32, "source")?;
+    check_distinct_f32(&tgt32, "target")?;
+    Ok(Prepared {
+        mu_s,
+        mu_t,
+        shifted,
+        full_s,
+        full_t,
+        sample_t,
+        src32,
+        tgt32,
+        source_counts,
+        target_counts,
+    })
+}
+
+/// The pose from the matches, and what the record reports of them.
+struct Estimate {
+    /// The source sample and its matches, in float64.
+    src_net: Vec<Point3>,
+    matched: Vec<Point3>,
+    matched_indices: Option<Vec<u32>>,
+    weights_raw: Vec<f32>,
+    /// The weights after top-N and φ, L1-normalised.
+    normalized: Vec<f64>,
+    mass: f64,
+    num_kept: usize,
+    /// The weighted Procrustes pose (none when no weight survived).
+    network_pose: Option<Isometry3<f64>>,
+    /// That pose, or the safeguard's.
+    pose: Isometry3<f64>,
+    safeguard_fired: bool,
+    planar_warning: bool,
+    ransac_distance: f64,
+}
+
+/// Stage 3, estimate: top-N and φ, the weighted Procrustes, and the safeguard's RANSAC when the
+/// confidence mass is below its threshold.
+fn estimate(
+    p: &Prepared,
+    network: NetworkOutput,
+    opts: &RegisterOptions,
+    laps: &mut Laps,
+) -> Result<Estimate> {
+    let NetworkOutput {
+        matched: matched32,
+        weights: weights_raw,
+        argmax: matched_indices,
+    } = network;
+    let matched: Vec<Point3> = matched32.iter().map(|p| p.map(|v| v as f64)).collect();
+    let src_net: Vec<Point3> = p.src32.iter().map(|p| p.map(|v| v as f64)).collect();
+    let raw64: Vec<f64> = weights_raw.iter().map(|&w| w as f64).collect();
+    let FilteredWeights {
+        normalized,
+        mass,
+        num_kept,
+        ..
+    } = filter_weights(
+        &raw64,
+        &WeightFilter {
+            top_n: opts.top_n,
+            threshold: opts.threshold,
+        },
+    );
+    let fit = if num_kept == 0 {
+        None
+    } else {
+        Some(weighted_procrustes(&src_net, &matched, &normalized)?)
+    };
+    laps.lap("procrustes");
+
+    let ransac_distance = 2.0
+        * opts
+            .voxel
+            .unwrap_or_else(|| 0.025 * sampling::bounding_extent(&p.sample_t));
+    let safeguard_fired = match (opts.safeguard, &fit) {
+        (_, None) => {
+            if opts.safeguard.is_none() {
+                return Err(PcamError::NoConfidentMatches {
+                    threshold: opts.threshold.map(|v| v as f32),
+                    top_n: opts.top_n,
+                });
+            }
+            true
+        }
+        (Some(w), Some(_)) => mass < w,
+        (None, Some(_)) => false,
+    };
+    let planar_warning = fit.as_ref().is_some_and(|f| f.planar);
+    let network_pose = fit.as_ref().map(|f| f.isometry());
+    let pose = if safeguard_fired {
+        let r = refine::ransac_correspondences(
+            &src_net,
+            &matched,
+            &RansacOptions {
+                max_distance: ransac_distance,
+                seed: opts.seed,
+                ..RansacOptions::default()
             },
-        );
-        let fit = if num_kept == 0 {
-            None
-        } else {
-            Some(weighted_procrustes(&src_net, &matched, &normalized)?)
-        };
-        lap("procrustes", &mut timings);
+        )?;
+        laps.lap("safeguard");
+        r.target_from_source
+    } else {
+        network_pose.expect("fit exists when the safeguard did not fire")
+    };
+    Ok(Estimate {
+        src_net,
+        matched,
+        matched_indices,
+        weights_raw,
+        normalized,
+        mass,
+        num_kept,
+        network_pose,
+        pose,
+        safeguard_fired,
+        planar_warning,
+        ransac_distance,
+    })
+}
 
-        let ransac_distance = 2.0
-            * opts
-                .voxel
-                .unwrap_or_else(|| 0.025 * sampling::bounding_extent(&sample_t));
-        let safeguard_fired = match (opts.safeguard, &fit) {
-            (_, None) => {
-                if opts.safeguard.is_none() {
-                    return Err(PcamError::NoConfidentMatches {
-                        threshold: opts.threshold.map(|v| v as f32),
-                        top_n: opts.top_n,
-                    });
-                }
-                true
-            }
-            (Some(w), Some(_)) => mass < w,
-            (None, Some(_)) => false,
-        };
-        let planar_warning = fit.as_ref().is_some_and(|f| f.planar);
-        let network_pose = fit.as_ref().map(|f| f.isometry());
-        let mut pose = if safeguard_fired {
-            let r = refine::ransac_correspondences(
-                &src_net,
-                &matched,
-                &RansacOptions {
-                    max_distance: ransac_distance,
-                    seed: opts.seed,
-                    ..RansacOptions::default()
-                },
-            )?;
-            lap("safeguard", &mut timings);
-            r.target_from_source
-        } else {
-            network_pose.expect("fit exists when the safeguard did not fire")
-        };
-
-        match opts.refinement {
-            Refinement::None => {}
-            Refinement::Opt => {
-                if !safeguard_fired {
-                    let voxel = opts.voxel.unwrap_or(ransac_distance / 2.0);
-                    pose = refine::dgr_optimize(
-                        &src_net,
-                        &matched,
-                        &normalized,
-                        &pose,
-                        voxel,
-                        &DgrOptions::default(),
-                    )?;
-                    lap("opt", &mut timings);
-                }
-            }
-            Refinement::Icp {
-                method,
-                max_distance,
-            } => {
-                let r = refine::icp(
-                    &full_s,
-                    &full_t,
+/// Stage 4, refine: DGR's optimisation on the weighted pairs (skipped when the safeguard fired)
+/// or ICP between the voxelised clouds.
+fn refine_estimate(
+    p: &Prepared,
+    e: &Estimate,
+    opts: &RegisterOptions,
+    laps: &mut Laps,
+) -> Result<Isometry3<f64>> {
+    let mut pose = e.pose;
+    match opts.refinement {
+        Refinement::None => {}
+        Refinement::Opt => {
+            if !e.safeguard_fired {
+                let voxel = opts.voxel.unwrap_or(e.ransac_distance / 2.0);
+                pose = refine::dgr_optimize(
+                    &e.src_net,
+                    &e.matched,
+                    &e.normalized,
                     &pose,
-                    &IcpOptions {
-                        max_distance,
-                        method,
-                        ..IcpOptions::default()
-                    },
+                    voxel,
+                    &DgrOptions::default(),
                 )?;
-                pose = r.target_from_source;
-                lap("icp", &mut timings);
+                laps.lap("opt");
             }
         }
+        Refinement::Icp {
+            method,
+            max_distance,
+        } => {
+            let r = refine::icp(
+                &p.full_s,
+                &p.full_t,
+                &pose,
+                &IcpOptions {
+                    max_distance,
+                    method,
+                    ..IcpOptions::default()
+                },
+            )?;
+            pose = r.target_from_source;
+            laps.lap("icp");
+        }
+    }
+    Ok(pose)
+}
 
-        let fitness_distance = opts
-            .fitness_distance
-            .or(match opts.refinement {
-                Refinement::Icp { max_distance, .. } => Some(max_distance),
-                _ => None,
-            })
-            .or(opts.voxel.map(|v| 2.0 * v))
-            .unwrap_or_else(|| 0.01 * sampling::bounding_extent(&full_t));
-        let quality = evaluate_registration(&full_s, &full_t, &pose, fitness_distance)?;
-        lap("evaluate", &mut timings);
-
-        // Back to the input frames: p_t = R (p_s − μ_s) + t + μ_t.
-        let uncentre = |iso: &Isometry3<f64>| -> Isometry3<f64> {
-            if !shifted {
-                return *iso;
-            }
-            let t =
-                iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
-            Isometry3::from_parts(Translation3::from(t), iso.rotation)
-        };
-        let shift = |pts: &[Point3], mu: [f64; 3]| -> Vec<Point3> {
-            pts.iter()
-                .map(|p| [p[0] + mu[0], p[1] + mu[1], p[2] + mu[2]])
-                .collect()
-        };
-        let target_from_source = uncentre(&pose);
-        let network_target_from_source = network_pose
-            .map(|p| uncentre(&p))
-            .unwrap_or(target_from_source);
-        Ok(Registration {
-            target_from_source,
-            network_target_from_source,
-            source_points: shift(&src_net, mu_s),
-            matched_points: shift(&matched, mu_t),
-            matched_indices,
-            target_points: shift(&sample_t, mu_t),
-            weights_raw,
-            weights: normalized,
-            confidence_mass: mass,
-            num_confident: num_kept,
-            map,
-            safeguard_fired,
-            refinement: opts.refinement,
-            planar_warning,
-            source_counts,
-            target_counts,
-            fitness: quality.fitness,
-            inlier_rmse: quality.inlier_rmse,
-            fitness_distance,
-            timings,
-            matcher_timings,
-            search: None,
-            reliability: None,
+/// Stage 5, evaluate: Open3D's fitness and inlier RMSE between the voxelised clouds, at the
+/// explicit distance, else the ICP distance, else 2·voxel, else 1 % of the target's extent.
+fn evaluate(
+    p: &Prepared,
+    pose: &Isometry3<f64>,
+    opts: &RegisterOptions,
+) -> Result<(crate::metrics::RegistrationQuality, f64)> {
+    let fitness_distance = opts
+        .fitness_distance
+        .or(match opts.refinement {
+            Refinement::Icp { max_distance, .. } => Some(max_distance),
+            _ => None,
         })
+        .or(opts.voxel.map(|v| 2.0 * v))
+        .unwrap_or_else(|| 0.01 * sampling::bounding_extent(&p.full_t));
+    let quality = evaluate_registration(&p.full_s, &p.full_t, pose, fitness_distance)?;
+    Ok((quality, fitness_distance))
+}
+
+/// The result in the input frames: p_t = R (p_s − μ_s) + t + μ_t.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    p: Prepared,
+    e: Estimate,
+    pose: Isometry3<f64>,
+    quality: crate::metrics::RegistrationQuality,
+    fitness_distance: f64,
+    map: MatchMap,
+    opts: &RegisterOptions,
+    timings: Vec<(&'static str, f64)>,
+    matcher_timings: Vec<(&'static str, f64)>,
+) -> Registration {
+    let (mu_s, mu_t) = (p.mu_s, p.mu_t);
+    let uncentre = |iso: &Isometry3<f64>| -> Isometry3<f64> {
+        if !p.shifted {
+            return *iso;
+        }
+        let t = iso.translation.vector + Vector3::from(mu_t) - iso.rotation * Vector3::from(mu_s);
+        Isometry3::from_parts(Translation3::from(t), iso.rotation)
+    };
+    let shift = |pts: &[Point3], mu: [f64; 3]| -> Vec<Point3> {
+        pts.iter()
+            .map(|p| [p[0] + mu[0], p[1] + mu[1], p[2] + mu[2]])
+            .collect()
+    };
+    let target_from_source = uncentre(&pose);
+    let network_target_from_source = e
+        .network_pose
+        .map(|p| uncentre(&p))
+        .unwrap_or(target_from_source);
+    Registration {
+        target_from_source,
+        network_target_from_source,
+        source_points: shift(&e.src_net, mu_s),
+        matched_points: shift(&e.matched, mu_t),
+        matched_indices: e.matched_indices,
+        target_points: shift(&p.sample_t, mu_t),
+        weights_raw: e.weights_raw,
+        weights: e.normalized,
+        confidence_mass: e.mass,
+        num_confident: e.num_kept,
+        map,
+        safeguard_fired: e.safeguard_fired,
+        refinement: opts.refinement,
+        planar_warning: e.planar_warning,
+        source_counts: p.source_counts,
+        target_counts: p.target_counts,
+        fitness: quality.fitness,
+        inlier_rmse: quality.inlier_rmse,
+        fitness_distance,
+        timings,
+        matcher_timings,
+        search: None,
+        reliability: None,
     }
 }
 

@@ -10,8 +10,8 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rayon::prelude::*;
 
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 
 /// Keeps one original point per occupied voxel `floor(p / voxel)` (an integer key in a hash set):
 /// the first one in input order.

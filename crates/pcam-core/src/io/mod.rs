@@ -16,8 +16,8 @@ use std::io::{self, BufWriter};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 
 mod kitti;
 mod npy;

@@ -9,8 +9,8 @@ use std::path::Path;
 use super::{
     Fail, Parsed, check_count, check_finite_output, clip, malformed, read_f, write_atomically,
 };
-use crate::Point3;
 use crate::error::Result;
+use crate::geometry::Point3;
 
 /// The value text after `'key':` in a numpy header dict.
 fn npy_value<'a>(header: &'a str, key: &str) -> std::result::Result<&'a str, Fail> {

@@ -219,8 +219,8 @@ pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
 
 #[cfg(test)]
 mod tests {
-    use crate::Point3;
     use crate::error::PcamError;
+    use crate::geometry::Point3;
     use crate::io::tests::{assert_close, malformed_reason, replace_bytes, sample_points, write};
     use crate::io::{PointCloudFormat, parse_point_cloud, read_point_cloud};
 

@@ -12,8 +12,8 @@ use ply_rs_bw::ply::{
 };
 
 use super::{Fail, Parsed, check_count, check_finite_output, clip, malformed, write_atomically};
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 
 /// A vertex that keeps x, y, z (any scalar type) and ignores every other property.
 struct PlyXyz([f64; 3]);

@@ -10,8 +10,8 @@ use super::{
     Parsed, as_text, check_count, check_finite_output, clip, malformed, parse_coord,
     too_many_lines, write_atomically,
 };
-use crate::Point3;
 use crate::error::Result;
+use crate::geometry::Point3;
 
 pub(super) fn parse_text(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;

@@ -7,8 +7,8 @@ use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::CHUNK;
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 use crate::metrics::isometry_from_parts;
 
 /// Settings of [`dgr_optimize`]; the defaults are DGR's as PCAM calls it (spec §12.6).

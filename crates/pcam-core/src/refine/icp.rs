@@ -7,8 +7,8 @@ use nalgebra::{Isometry3, Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 
 use super::CHUNK;
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 use crate::metrics::{
     RegistrationQuality, check_max_distance, isometry_from_parts, quality_from_sums,
     transform_points,

@@ -28,7 +28,7 @@ mod tests {
     use nalgebra::{Isometry3, Rotation3, Vector3};
     use rand::{Rng, SeedableRng};
 
-    use crate::Point3;
+    use crate::geometry::Point3;
     use crate::metrics::{
         isometry_from_parts, rotation_error_deg, transform_point, translation_error,
     };

@@ -6,8 +6,8 @@ use nalgebra::Isometry3;
 use rand::SeedableRng;
 use rayon::prelude::*;
 
-use crate::Point3;
 use crate::error::{PcamError, Result};
+use crate::geometry::Point3;
 use crate::metrics::{RegistrationQuality, check_max_distance, quality_from_sums, transform_point};
 use crate::procrustes::weighted_procrustes;
 
