@@ -15,6 +15,7 @@ fn clouds() -> (Vec<Point3>, Vec<Point3>) {
 }
 
 fn bench(c: &mut Criterion) {
+    println!("{}", pcam_suite::cpu_description());
     let (model, weights) = pcam_suite::bench_model();
     println!("weights: {weights}");
     let (source, target) = clouds();

@@ -5,6 +5,7 @@ use faer::{Accum, Mat, Par};
 use std::time::Instant;
 
 fn main() {
+    println!("{}", pcam_suite::cpu_description());
     let (m, n, k) = (4096usize, 4096usize, 224usize);
     let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.1);
     let b = Mat::<f32>::from_fn(n, k, |i, j| ((i * 5 + j * 11) % 17) as f32 * 0.1);

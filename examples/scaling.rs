@@ -12,6 +12,7 @@ fn main() {
     let dir = pcam_suite::repo_root().join("data/demo");
     let source = pcam_core::io::read_point_cloud(&dir.join("bun000.ply")).expect("demo source");
     let target = pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).expect("demo target");
+    println!("{}", pcam_suite::cpu_description());
     let (model, weights) = pcam_suite::bench_model();
     println!("weights: {weights}");
     let opts = RegisterOptions {

@@ -15,6 +15,46 @@ pub fn shared_data() -> Option<PathBuf> {
     p.is_dir().then_some(p)
 }
 
+/// The CPU a timing was taken on, for the first line of every benchmark: its model name, the
+/// vector and matrix extensions that matter here, and the threads available.
+pub fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let flags = field("flags").unwrap_or_default();
+    let flags: Vec<&str> = flags.split_whitespace().collect();
+    let wanted = [
+        "avx2",
+        "fma",
+        "avx512f",
+        "avx512bw",
+        "avx512vl",
+        "avx512_vnni",
+        "avx512_bf16",
+        "amx_bf16",
+        "amx_tile",
+    ];
+    let have: Vec<&str> = wanted
+        .iter()
+        .copied()
+        .filter(|f| flags.contains(f))
+        .collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!(
+        "cpu: {model}; {}; {threads} threads",
+        if have.is_empty() {
+            "no AVX2".to_string()
+        } else {
+            have.join(" ")
+        }
+    )
+}
+
 /// The model the benchmarks time: the bundled `models/pcam-default.safetensors`, or synthetic
 /// weights (seed 1234) with `PCAM_BENCH_SYNTHETIC=1`. The network's cost does not depend on the
 /// weights, but the fitness evaluation's does: with a poor pose its nearest-neighbour queries

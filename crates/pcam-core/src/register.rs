@@ -80,7 +80,7 @@ impl Default for RegisterOptions {
             threshold: None,
             top_n: None,
             voxel: None,
-            num_points: 4096,
+            num_points: crate::options::DEFAULT_NUM_POINTS,
             center: false,
             seed: 0,
             refinement: Refinement::None,
