@@ -283,7 +283,7 @@ crate::simd::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [
 /// (a single running maximum is a loop-carried dependency that stays scalar); the maximum does
 /// not depend on the order, so the result is the plain one.
 #[inline(always)]
-fn max_16_lanes(values: &[f32]) -> f32 {
+pub(crate) fn max_16_lanes(values: &[f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 16];
     let mut chunks = values.chunks_exact(16);
     for ch in &mut chunks {
@@ -359,7 +359,7 @@ fn soft_match_body(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32])
 
 /// The tail (`full..`) in float64 and the lane sums of the 16-lane blocks, in a fixed order.
 #[inline(always)]
-fn soft_match_finish(
+pub(crate) fn soft_match_finish(
     sums: &[[f32; 16]; 4],
     full: usize,
     scores: &[f32],
@@ -390,64 +390,24 @@ fn soft_match_finish(
     ]
 }
 
-/// [`soft_match_body`] with AVX-512 intrinsics (the compiler does not vectorise the body's
-/// masked exp and four accumulators well): the same operations per lane, so the same result.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn soft_match_avx512(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
-    use std::arch::x86_64::*;
-    let max = max_16_lanes(scores) / TEMPERATURE - lse;
-    if max < -50.0 {
-        return soft_match_exact(scores, lse, tx, ty, tz);
-    }
-    let m = scores.len();
-    assert!(tx.len() >= m && ty.len() >= m && tz.len() >= m);
-    let full = m - m % 16;
-    let temperature = _mm512_set1_ps(TEMPERATURE);
-    let lse_v = _mm512_set1_ps(lse);
-    let floor = _mm512_set1_ps(-87.0);
-    let mut acc = [_mm512_setzero_ps(); 4];
-    for b in (0..full).step_by(16) {
-        // SAFETY: b + 16 ≤ full ≤ m ≤ every slice's length (asserted above).
-        let (sv, xv, yv, zv) = unsafe {
-            (
-                _mm512_loadu_ps(scores.as_ptr().add(b)),
-                _mm512_loadu_ps(tx.as_ptr().add(b)),
-                _mm512_loadu_ps(ty.as_ptr().add(b)),
-                _mm512_loadu_ps(tz.as_ptr().add(b)),
-            )
-        };
-        let x = _mm512_sub_ps(_mm512_div_ps(sv, temperature), lse_v);
-        let keep = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, floor);
-        let e = _mm512_maskz_mov_ps(
-            keep,
-            crate::simd::exp_avx512(_mm512_mask_blend_ps(keep, floor, x)),
-        );
-        acc[0] = _mm512_add_ps(acc[0], e);
-        acc[1] = _mm512_add_ps(acc[1], _mm512_mul_ps(e, xv));
-        acc[2] = _mm512_add_ps(acc[2], _mm512_mul_ps(e, yv));
-        acc[3] = _mm512_add_ps(acc[3], _mm512_mul_ps(e, zv));
-    }
-    let mut sums = [[0.0f32; 16]; 4];
-    for (out, v) in sums.iter_mut().zip(acc) {
-        // SAFETY: 16 floats.
-        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
-    }
-    soft_match_finish(&sums, full, scores, lse, tx, ty, tz)
-}
-
 /// One soft match (see [`soft_match_body`]), AVX-512 where the CPU has it.
 fn soft_match(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
     #[cfg(target_arch = "x86_64")]
     if crate::simd::level() == crate::simd::Level::Avx512 {
         // SAFETY: avx512f checked at run time by `level`.
-        return unsafe { soft_match_avx512(scores, lse, tx, ty, tz) };
+        return unsafe { crate::simd::avx512::soft_match_avx512(scores, lse, tx, ty, tz) };
     }
     soft_match_vectorised(scores, lse, tx, ty, tz)
 }
 
 #[cold]
-fn soft_match_exact(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
+pub(crate) fn soft_match_exact(
+    scores: &[f32],
+    lse: f32,
+    tx: &[f32],
+    ty: &[f32],
+    tz: &[f32],
+) -> [f32; 3] {
     let mut acc = [0.0f64; 4];
     for (j, &v) in scores.iter().enumerate() {
         let e = ((v / TEMPERATURE - lse) as f64).exp() as f32 as f64;

@@ -360,109 +360,15 @@ fn project_neighborhoods(
         match crate::simd::level() {
             // SAFETY: features checked at run time; the kernels assert every index they read.
             crate::simd::Level::Avx512 => {
-                return unsafe { project_avx512(z, x, c_in, nbrs, wk, k) };
+                return unsafe { crate::simd::avx512::project_avx512(z, x, c_in, nbrs, wk, k) };
             }
-            crate::simd::Level::Avx2 => return unsafe { project_avx2(z, x, c_in, nbrs, wk, k) },
+            crate::simd::Level::Avx2 => {
+                return unsafe { crate::simd::avx2::project_avx2(z, x, c_in, nbrs, wk, k) };
+            }
             crate::simd::Level::Generic => {}
         }
     }
     project_neighborhoods_body(z, x, c_in, nbrs, wk, k)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-/// # Safety
-/// The CPU must support AVX-512F. Every other requirement (slice sizes, `c_in` a multiple of 8,
-/// each neighbour row inside `x`) is asserted on entry, in release builds too.
-unsafe fn project_avx512(
-    z: &mut [f32],
-    x: &[f32],
-    c_in: usize,
-    nbrs: &[u32],
-    wk: &[f32],
-    k: usize,
-) {
-    // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
-    // (sizes asserted below, neighbour indices validated by NeighborTable).
-    unsafe {
-        use std::arch::x86_64::*;
-        let width = c_in * J;
-        let points = z.len() / width;
-        assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
-        assert!(c_in.is_multiple_of(8) && z.len() == points * width);
-        // The gathers read x[i * c_in .. (i + 1) * c_in] for every neighbour i: check them all
-        // (one comparison per neighbour against c_in·J multiply-adds).
-        assert!(
-            nbrs[..points * k]
-                .iter()
-                .all(|&i| (i as usize + 1) * c_in <= x.len())
-        );
-        for p in 0..points {
-            let zrow = z.as_mut_ptr().add(p * width);
-            let nrow = nbrs.as_ptr().add(p * k);
-            let wrow = wk.as_ptr().add(p * k * J);
-            for c0 in (0..c_in).step_by(8) {
-                let mut acc = [_mm512_setzero_ps(); 8];
-                for kk in 0..k {
-                    let w = _mm512_loadu_ps(wrow.add(kk * J));
-                    let xr = x.as_ptr().add(*nrow.add(kk) as usize * c_in + c0);
-                    for (c, a) in acc.iter_mut().enumerate() {
-                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*xr.add(c)), w, *a);
-                    }
-                }
-                for (c, a) in acc.iter().enumerate() {
-                    _mm512_storeu_ps(zrow.add((c0 + c) * J), *a);
-                }
-            }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-/// # Safety
-/// The CPU must support AVX2 and FMA. Every other requirement (slice sizes, `c_in` a multiple of
-/// 8, each neighbour row inside `x`) is asserted on entry, in release builds too.
-unsafe fn project_avx2(z: &mut [f32], x: &[f32], c_in: usize, nbrs: &[u32], wk: &[f32], k: usize) {
-    // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
-    // (sizes asserted below, neighbour indices validated by NeighborTable).
-    unsafe {
-        use std::arch::x86_64::*;
-        let width = c_in * J;
-        let points = z.len() / width;
-        assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
-        assert!(c_in.is_multiple_of(8) && z.len() == points * width);
-        // The gathers read x[i * c_in .. (i + 1) * c_in] for every neighbour i: check them all
-        // (one comparison per neighbour against c_in·J multiply-adds).
-        assert!(
-            nbrs[..points * k]
-                .iter()
-                .all(|&i| (i as usize + 1) * c_in <= x.len())
-        );
-        for p in 0..points {
-            let zrow = z.as_mut_ptr().add(p * width);
-            let nrow = nbrs.as_ptr().add(p * k);
-            let wrow = wk.as_ptr().add(p * k * J);
-            for c0 in (0..c_in).step_by(4) {
-                let mut lo = [_mm256_setzero_ps(); 4];
-                let mut hi = [_mm256_setzero_ps(); 4];
-                for kk in 0..k {
-                    let wl = _mm256_loadu_ps(wrow.add(kk * J));
-                    let wh = _mm256_loadu_ps(wrow.add(kk * J + 8));
-                    let xr = x.as_ptr().add(*nrow.add(kk) as usize * c_in + c0);
-                    for c in 0..4 {
-                        let xv = _mm256_set1_ps(*xr.add(c));
-                        lo[c] = _mm256_fmadd_ps(xv, wl, lo[c]);
-                        hi[c] = _mm256_fmadd_ps(xv, wh, hi[c]);
-                    }
-                }
-                for c in 0..4 {
-                    _mm256_storeu_ps(zrow.add((c0 + c) * J), lo[c]);
-                    _mm256_storeu_ps(zrow.add((c0 + c) * J + 8), hi[c]);
-                }
-            }
-        }
-    }
 }
 
 /// For a chunk of points: `H1 = relu((fc1 · L/r − μ) · σ⁻¹ · γ + β)` into `hrows` and
@@ -612,87 +518,9 @@ fn mix_features(
     #[cfg(target_arch = "x86_64")]
     if crate::simd::level() == crate::simd::Level::Avx512 {
         // SAFETY: AVX-512F checked at run time.
-        return unsafe { mix_features_avx512(orows, hrows, ms, fc, dw, k) };
+        return unsafe { crate::simd::avx512::mix_features_avx512(orows, hrows, ms, fc, dw, k) };
     }
     mix_features_body(orows, hrows, ms, fc, dw, k)
-}
-
-/// [`mix_features_body`] with the 16 output channels in one register and the 16×16 half of `fc`
-/// held in sixteen registers.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-/// # Safety
-/// The CPU must support AVX-512F. The pointer offsets stay inside the slices by the sizes
-/// asserted on entry, in release builds too.
-unsafe fn mix_features_avx512(
-    orows: &mut [f32],
-    hrows: &[f32],
-    ms: &[[f32; J]],
-    fc: &[[f32; 2 * J]; J],
-    dw: Option<&[f32]>,
-    k: usize,
-) {
-    use std::arch::x86_64::*;
-    let mut wt = [[0.0f32; J]; J];
-    for c in 0..J {
-        for cc in 0..J {
-            wt[cc][c] = fc[c][cc];
-        }
-    }
-    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
-    if let Some(d) = dw {
-        assert!(d.len() >= ms.len() * k);
-    }
-    // SAFETY: AVX-512F enabled by the caller's check; all offsets are within the asserted sizes.
-    unsafe {
-        let w: [__m512; J] = std::array::from_fn(|cc| _mm512_loadu_ps(wt[cc].as_ptr()));
-        let zero = _mm512_setzero_ps();
-        let out_ptr = orows.as_mut_ptr();
-        for (p, m) in ms.iter().enumerate() {
-            let shared = _mm512_loadu_ps(mix_half(fc, m).as_ptr());
-            let base = p * k;
-            let finish = |acc: __m512, kk: usize| {
-                let at = (base + kk) * J;
-                let acc = match dw {
-                    Some(d) => _mm512_mul_ps(
-                        _mm512_max_ps(acc, zero),
-                        _mm512_set1_ps(*d.get_unchecked(base + kk)),
-                    ),
-                    None => acc,
-                };
-                _mm512_storeu_ps(out_ptr.add(at), acc);
-            };
-            // Four neighbours at a time: four independent FMA chains hide the FMA latency.
-            let mut kk = 0;
-            while kk + 4 <= k {
-                let h0 = hrows.as_ptr().add((base + kk) * J);
-                let h1 = h0.add(J);
-                let h2 = h0.add(2 * J);
-                let h3 = h0.add(3 * J);
-                let (mut a0, mut a1, mut a2, mut a3) = (shared, shared, shared, shared);
-                for cc in 0..J {
-                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h0.add(cc)), w[cc], a0);
-                    a1 = _mm512_fmadd_ps(_mm512_set1_ps(*h1.add(cc)), w[cc], a1);
-                    a2 = _mm512_fmadd_ps(_mm512_set1_ps(*h2.add(cc)), w[cc], a2);
-                    a3 = _mm512_fmadd_ps(_mm512_set1_ps(*h3.add(cc)), w[cc], a3);
-                }
-                finish(a0, kk);
-                finish(a1, kk + 1);
-                finish(a2, kk + 2);
-                finish(a3, kk + 3);
-                kk += 4;
-            }
-            while kk < k {
-                let h0 = hrows.as_ptr().add((base + kk) * J);
-                let mut a0 = shared;
-                for cc in 0..J {
-                    a0 = _mm512_fmadd_ps(_mm512_set1_ps(*h0.add(cc)), w[cc], a0);
-                }
-                finish(a0, kk);
-                kk += 1;
-            }
-        }
-    }
 }
 
 #[inline]
@@ -701,7 +529,7 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// The contribution of the per-point max-pooled half of `[H, m]` to a 32→16 channel mix.
-fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
+pub(crate) fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
     let mut out = [0.0f32; J];
     for c in 0..J {
         let mut acc = 0.0f32;

@@ -3,8 +3,20 @@
 //! The default x86-64 target only guarantees SSE2. The hot loops are written once as
 //! `#[inline(always)]` bodies and instantiated under `avx512f` and `avx2,fma` target features;
 //! [`level`] picks the best the CPU has, once.
+//!
+//! This file holds the dispatch: [`Level`] and [`level`] (AVX-512 if the CPU has `avx512f`, else
+//! AVX2 if it has `avx2` and `fma`, else the generic code; `PCAM_NO_SIMD` set in the environment
+//! forces the generic code), the `dispatch!` macro that instantiates a portable body under each
+//! level, and the portable [`exp`]. The hand-written `#[target_feature]` kernels live in a file per
+//! instruction set, [`avx512`] and [`avx2`] (x86-64 only); their callers, next to the portable
+//! fallbacks in `fkaconv.rs` and `attention.rs`, call one when [`level`] returns its level.
 
 use std::sync::OnceLock;
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Level {
@@ -88,38 +100,6 @@ pub(crate) fn exp(x: f32) -> f32 {
     p * s1 * s2
 }
 
-/// [`exp`] on 16 lanes with AVX-512: the same operations in the same order (no fused
-/// multiply-adds), so every lane is bitwise equal to the scalar function.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-pub(crate) fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
-    use std::arch::x86_64::*;
-    let c = |v: f32| _mm512_set1_ps(v);
-    let x = _mm512_min_ps(_mm512_max_ps(x, c(-104.0)), c(88.72));
-    let round = c(12_582_912.0);
-    let t = _mm512_add_ps(_mm512_mul_ps(x, c(std::f32::consts::LOG2_E)), round);
-    let n = _mm512_sub_ps(t, round);
-    let r = _mm512_sub_ps(
-        _mm512_sub_ps(x, _mm512_mul_ps(n, c(0.693_145_75))),
-        _mm512_mul_ps(n, c(1.428_606_8e-6)),
-    );
-    let horner = |acc: __m512, coef: f32| _mm512_add_ps(c(coef), _mm512_mul_ps(r, acc));
-    let mut p = c(0.001_388_89);
-    p = horner(p, 0.008_333_36);
-    p = horner(p, 0.041_666_88);
-    p = horner(p, 0.166_666_67);
-    p = horner(p, 0.5);
-    p = horner(p, 1.0);
-    p = horner(p, 1.0);
-    let ni = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(0x4B40_0000));
-    let n1 = _mm512_srai_epi32::<1>(ni);
-    let n2 = _mm512_sub_epi32(ni, n1);
-    let bias = _mm512_set1_epi32(127);
-    let s1 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n1, bias)));
-    let s2 = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(n2, bias)));
-    _mm512_mul_ps(_mm512_mul_ps(p, s1), s2)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,34 +131,5 @@ mod tests {
         }
         assert_eq!(exp(-110.0), 0.0);
         assert_eq!(exp(0.0), 1.0);
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[test]
-    fn exp_avx512_is_bitwise_the_scalar_exp() {
-        if !std::arch::is_x86_feature_detected!("avx512f") {
-            eprintln!("note: no AVX-512 on this CPU; exp_avx512 not exercised");
-            return;
-        }
-        let mut x = -120.0f32;
-        while x < 95.0 {
-            let lanes: [f32; 16] = std::array::from_fn(|l| x + l as f32 * 0.00731);
-            let mut out = [0.0f32; 16];
-            // SAFETY: avx512f checked above; the arrays hold 16 floats.
-            unsafe {
-                use std::arch::x86_64::*;
-                let v = exp_avx512(_mm512_loadu_ps(lanes.as_ptr()));
-                _mm512_storeu_ps(out.as_mut_ptr(), v);
-            }
-            for l in 0..16 {
-                assert_eq!(
-                    out[l].to_bits(),
-                    exp(lanes[l]).to_bits(),
-                    "x = {}",
-                    lanes[l]
-                );
-            }
-            x += 0.117;
-        }
     }
 }

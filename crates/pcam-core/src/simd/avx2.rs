@@ -1,0 +1,66 @@
+//! The AVX2 kernels (x86-64 only): the hot loops that are hand-written with `avx2` and `fma`
+//! intrinsics rather than instantiated from a portable body by `dispatch!`.
+//!
+//! - [`project_avx2`]: the neighbourhood projection `Z = Σ_k X[nbr] · Wk` of FKAConv, the 16
+//!   kernel elements in two registers (its caller is `fkaconv::project_neighborhoods`, for `c_in`
+//!   a multiple of 8).
+//!
+//! The caller calls it only when [`level`](super::level) returns
+//! [`Level::Avx2`](super::Level::Avx2): the CPU has `avx2` and `fma` but not `avx512f` (which
+//! takes the kernel of [`avx512`](super::avx512) instead), and `PCAM_NO_SIMD` is unset; otherwise
+//! it runs its portable code, which stays next to it.
+
+use crate::fkaconv::KERNEL_SIZE as J;
+
+#[target_feature(enable = "avx2,fma")]
+/// # Safety
+/// The CPU must support AVX2 and FMA. Every other requirement (slice sizes, `c_in` a multiple of
+/// 8, each neighbour row inside `x`) is asserted on entry, in release builds too.
+pub(crate) unsafe fn project_avx2(
+    z: &mut [f32],
+    x: &[f32],
+    c_in: usize,
+    nbrs: &[u32],
+    wk: &[f32],
+    k: usize,
+) {
+    // SAFETY: the caller guarantees the CPU features; pointer offsets stay in the slices
+    // (sizes asserted below, neighbour indices validated by NeighborTable).
+    unsafe {
+        use std::arch::x86_64::*;
+        let width = c_in * J;
+        let points = z.len() / width;
+        assert!(nbrs.len() >= points * k && wk.len() >= points * k * J);
+        assert!(c_in.is_multiple_of(8) && z.len() == points * width);
+        // The gathers read x[i * c_in .. (i + 1) * c_in] for every neighbour i: check them all
+        // (one comparison per neighbour against c_in·J multiply-adds).
+        assert!(
+            nbrs[..points * k]
+                .iter()
+                .all(|&i| (i as usize + 1) * c_in <= x.len())
+        );
+        for p in 0..points {
+            let zrow = z.as_mut_ptr().add(p * width);
+            let nrow = nbrs.as_ptr().add(p * k);
+            let wrow = wk.as_ptr().add(p * k * J);
+            for c0 in (0..c_in).step_by(4) {
+                let mut lo = [_mm256_setzero_ps(); 4];
+                let mut hi = [_mm256_setzero_ps(); 4];
+                for kk in 0..k {
+                    let wl = _mm256_loadu_ps(wrow.add(kk * J));
+                    let wh = _mm256_loadu_ps(wrow.add(kk * J + 8));
+                    let xr = x.as_ptr().add(*nrow.add(kk) as usize * c_in + c0);
+                    for c in 0..4 {
+                        let xv = _mm256_set1_ps(*xr.add(c));
+                        lo[c] = _mm256_fmadd_ps(xv, wl, lo[c]);
+                        hi[c] = _mm256_fmadd_ps(xv, wh, hi[c]);
+                    }
+                }
+                for c in 0..4 {
+                    _mm256_storeu_ps(zrow.add((c0 + c) * J), lo[c]);
+                    _mm256_storeu_ps(zrow.add((c0 + c) * J + 8), hi[c]);
+                }
+            }
+        }
+    }
+}
