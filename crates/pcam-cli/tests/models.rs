@@ -10,7 +10,7 @@ use std::process::{Command, Output};
 
 use common::{BIN, demo, s, stderr};
 use pcam_core::weights::Weights;
-use torch_support::{Layout, Serve, release_archive, serve, torch_checkpoint};
+use torch_support::{Layout, Serve, release_archive, serve, tensors_of, torch_checkpoint};
 
 fn pcam(home: &Path, args: &[&str]) -> Output {
     Command::new(BIN)
@@ -20,16 +20,6 @@ fn pcam(home: &Path, args: &[&str]) -> Output {
         .env_remove("PCAM_RELEASE_URL")
         .output()
         .unwrap()
-}
-
-fn tensors(w: &Weights) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-    pcam_core::network::state_dict_spec()
-        .into_iter()
-        .map(|(k, shape)| {
-            let d = w.tensor(&k).data.clone();
-            (k, shape, d)
-        })
-        .collect()
 }
 
 /// The transform of `pcam register` on the demo pair with `model`, at a size that runs quickly.
@@ -72,7 +62,7 @@ fn fetched_and_converted_models_register_like_their_weights() {
     let weights = Weights::synthetic(31);
     let model = pcam_models::catalog::find("3dmatch-soft").unwrap();
     let ckpt = torch_checkpoint(
-        &tensors(&weights),
+        &tensors_of(&weights),
         &Layout {
             released_dict: true,
             ..Layout::default()

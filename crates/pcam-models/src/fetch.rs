@@ -171,11 +171,7 @@ fn sha256_of_file(path: &Path) -> Result<String> {
     let mut file = File::open(path).map_err(|e| ModelsError::io(path, e))?;
     let mut hasher = Sha256::new();
     std::io::copy(&mut file, &mut hasher).map_err(|e| ModelsError::io(path, e))?;
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    Ok(convert::hex(&hasher.finalize()))
 }
 
 fn is_download(url: &str) -> bool {

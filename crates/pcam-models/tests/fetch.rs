@@ -11,17 +11,7 @@ use pcam_models::cache::Cache;
 use pcam_models::convert::{self, Config};
 use pcam_models::fetch::{self, Silent};
 use pcam_models::{ModelsError, catalog};
-use support::{Layout, Serve, release_archive, serve, torch_checkpoint};
-
-fn tensors_of(w: &Weights) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-    pcam_core::network::state_dict_spec()
-        .into_iter()
-        .map(|(k, shape)| {
-            let t = w.tensor(&k);
-            (k, shape, t.data.clone())
-        })
-        .collect()
-}
+use support::{Layout, Serve, release_archive, serve, tensors_of, torch_checkpoint};
 
 fn released_layout() -> Layout {
     Layout {

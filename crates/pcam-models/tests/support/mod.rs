@@ -8,6 +8,17 @@ use std::net::TcpListener;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// The 741 tensors of `w` in state-dict order, as `torch_checkpoint` takes them.
+pub fn tensors_of(w: &pcam_core::weights::Weights) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    pcam_core::network::state_dict_spec()
+        .into_iter()
+        .map(|(k, shape)| {
+            let data = w.tensor(&k).data.clone();
+            (k, shape, data)
+        })
+        .collect()
+}
+
 /// How a checkpoint is written.
 #[derive(Clone, Debug, Default)]
 pub struct Layout {
