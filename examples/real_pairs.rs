@@ -1,0 +1,205 @@
+//! The command's defaults (`PipelineSettings::default()` resolved against the model's input
+//! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
+//! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
+//! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors]`
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use pcam_core::{Model, PipelineSettings, Point3};
+use std::path::Path;
+use std::time::Instant;
+
+struct Pair {
+    set: &'static str,
+    name: String,
+    source: Vec<Point3>,
+    target: Vec<Point3>,
+    gt: Matrix4<f64>,
+}
+
+fn matrix(text: &str) -> Matrix4<f64> {
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|s| s.parse().expect("number"))
+        .collect();
+    assert_eq!(v.len(), 16, "a 4x4 row-major matrix");
+    Matrix4::from_row_slice(&v)
+}
+
+fn read(path: &Path) -> Vec<Point3> {
+    pcam_core::io::read_point_cloud(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn tsv(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).expect("pairs.tsv");
+    let mut lines = text.lines();
+    let head: Vec<String> = lines
+        .next()
+        .expect("header")
+        .split('\t')
+        .map(String::from)
+        .collect();
+    lines
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split('\t').map(String::from))
+                .collect()
+        })
+        .collect()
+}
+
+fn pairs(data: &Path, which: &str) -> Vec<Pair> {
+    let mut out = Vec::new();
+    if which == "3dmatch" || which == "3dlomatch" || which == "all" {
+        let root = data.join("3dmatch");
+        for r in tsv(&root.join("pairs.tsv")) {
+            let set = match r["benchmark"].as_str() {
+                "3DMatch" => "3dmatch",
+                _ => "3dlomatch",
+            };
+            if which != "all" && which != set {
+                continue;
+            }
+            let frag = root.join("fragments").join(&r["scene"]);
+            out.push(Pair {
+                set,
+                name: format!("{}->{}", r["src"], r["tgt"]),
+                source: read(&frag.join(format!("{}.ply", r["src"]))),
+                target: read(&frag.join(format!("{}.ply", r["tgt"]))),
+                gt: matrix(&r["T_src_to_tgt_rowmajor_16"]),
+            });
+        }
+    }
+    if which == "bunny" || which == "all" {
+        let root = data.join("stanford_bunny");
+        for r in tsv(&root.join("pairs.tsv")) {
+            let overlap: f64 = r["frac_src_within_2mm"].parse().unwrap_or(0.0);
+            if overlap < 0.3 {
+                continue;
+            }
+            let scan = |n: &str| read(&root.join("range_scans").join(format!("{n}.ply")));
+            out.push(Pair {
+                set: "bunny",
+                name: format!("{}->{}", r["src"], r["tgt"]),
+                source: scan(&r["src"]),
+                target: scan(&r["tgt"]),
+                gt: matrix(&r["T_src_to_tgt_rowmajor_16"]),
+            });
+        }
+    }
+    if which == "lidar" || which == "all" {
+        let root = data.join("lidar_pair_koide");
+        let text = std::fs::read_to_string(root.join("T_target_source.txt")).expect("gt");
+        let gt = matrix(&text);
+        let source = read(&root.join("source.ply"));
+        let target = read(&root.join("target.ply"));
+        for yaw in [0.0f64, 90.0, 180.0] {
+            // Target turned about z: the ground truth follows.
+            let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw.to_radians());
+            let turned: Vec<Point3> = target
+                .iter()
+                .map(|p| (r * Vector3::from(*p)).into())
+                .collect();
+            let mut m = Matrix4::identity();
+            m.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+            out.push(Pair {
+                set: "lidar",
+                name: format!("yaw {yaw}"),
+                source: source.clone(),
+                target: turned,
+                gt: m * gt,
+            });
+        }
+    }
+    out
+}
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let which = args.next().unwrap_or_else(|| "all".into());
+    let model_path = args
+        .next()
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| pcam_suite::repo_root().join("models/pcam-default.safetensors"));
+    let data = pcam_suite::shared_data().expect("../shared/data");
+    let model = Model::load(&model_path).expect("model");
+    let convention = model.convention().expect("convention");
+    println!("{}", pcam_suite::cpu_description());
+    let settings = PipelineSettings::default();
+    let mut by_set: std::collections::BTreeMap<&str, (usize, usize, Vec<f64>, [usize; 2])> =
+        Default::default();
+    for p in pairs(&data, &which) {
+        let resolved = settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
+        let clock = Instant::now();
+        let r = model.register(&p.source, &p.target, &resolved.options);
+        let secs = clock.elapsed().as_secs_f64();
+        let entry = by_set.entry(p.set).or_default();
+        entry.1 += 1;
+        entry.2.push(secs);
+        let Ok(r) = r else {
+            println!("{:9} {:28} error {:?}", p.set, p.name, r.err());
+            continue;
+        };
+        let est = r.target_from_source.to_homogeneous();
+        let re: Matrix3<f64> =
+            est.fixed_view::<3, 3>(0, 0).transpose() * p.gt.fixed_view::<3, 3>(0, 0);
+        let re_deg = ((re.trace() - 1.0) / 2.0)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        let te = (est.fixed_view::<3, 1>(0, 3) - p.gt.fixed_view::<3, 1>(0, 3)).norm();
+        let (max_re, max_te) = if p.set == "bunny" {
+            (5.0, 0.01)
+        } else {
+            (15.0, 0.3)
+        };
+        let ok = re_deg < max_re && te < max_te;
+        let gt_iso = pcam_core::metrics::isometry_from_parts(
+            &p.gt.fixed_view::<3, 3>(0, 0).into_owned(),
+            &p.gt.fixed_view::<3, 1>(0, 3).into_owned(),
+        );
+        let fit = |t| {
+            pcam_core::metrics::evaluate_registration(&p.source, &p.target, t, r.fitness_distance)
+                .map(|q| q.fitness)
+                .unwrap_or(f64::NAN)
+        };
+        let (gt_fit, est_fit) = (fit(&gt_iso), fit(&r.target_from_source));
+        let reliable = r.reliability.as_ref().is_none_or(|v| v.reliable);
+        entry.0 += ok as usize;
+        // Flag errors: a wrong pose passed as reliable, a right one flagged.
+        if !ok && reliable {
+            entry.3[0] += 1;
+        }
+        if ok && !reliable {
+            entry.3[1] += 1;
+        }
+        println!(
+            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) reliable {:5} {:.2} s | {}",
+            p.set,
+            p.name,
+            if ok { "ok  " } else { "FAIL" },
+            re_deg,
+            te,
+            r.fitness,
+            est_fit,
+            gt_fit,
+            reliable,
+            secs,
+            r.timings
+                .iter()
+                .map(|(n, t)| format!("{n} {:.0}", t * 1e3))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    for (set, (ok, n, mut secs, flag)) in by_set {
+        secs.sort_by(f64::total_cmp);
+        println!(
+            "{set}: {ok}/{n} ok, median {:.2} s/pair; wrong passed {} / right flagged {}",
+            secs[secs.len() / 2],
+            flag[0],
+            flag[1]
+        );
+    }
+}
