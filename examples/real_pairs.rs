@@ -2,11 +2,14 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors]`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16]`
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use pcam_core::{Model, PipelineSettings, Point3};
 use std::path::Path;
 use std::time::Instant;
+
+/// Per set: successes, pairs, seconds per pair, [wrong poses passed, right poses flagged].
+type SetTally = (usize, usize, Vec<f64>, [usize; 2]);
 
 struct Pair {
     set: &'static str,
@@ -122,15 +125,20 @@ fn main() {
         .next()
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| pcam_suite::repo_root().join("models/pcam-default.safetensors"));
+    let precision: pcam_core::Precision = args
+        .next()
+        .map(|s| s.parse().expect("f32 or bf16"))
+        .unwrap_or_default();
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
     println!("{}", pcam_suite::cpu_description());
     let settings = PipelineSettings::default();
-    let mut by_set: std::collections::BTreeMap<&str, (usize, usize, Vec<f64>, [usize; 2])> =
-        Default::default();
+    let mut by_set: std::collections::BTreeMap<&str, SetTally> = Default::default();
     for p in pairs(&data, &which) {
-        let resolved = settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
+        let mut resolved =
+            settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
+        resolved.options.precision = precision;
         let clock = Instant::now();
         let r = model.register(&p.source, &p.target, &resolved.options);
         let secs = clock.elapsed().as_secs_f64();

@@ -6,7 +6,7 @@
 //! applies the `(C_out × 16·C_in)` kernel.
 
 use crate::error::{PcamError, Result};
-use crate::gemm::matmul_a_bt;
+use crate::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
 use crate::knn::NeighborTable;
 use crate::weights::Weights;
 use rayon::prelude::*;
@@ -132,6 +132,8 @@ pub struct FkaConv {
     beta: f32,
     /// `(C_out, 16·C_in)` row-major, column index `c·16 + j`.
     kernel: Vec<f32>,
+    /// `kernel` packed for the bf16 product, on first use.
+    kernel_bf16: std::sync::OnceLock<PackedBf16>,
     fc1: [[f32; 3]; J],
     fc2: [[f32; 2 * J]; J],
     fc3: [[f32; 2 * J]; J],
@@ -175,6 +177,7 @@ impl FkaConv {
             alpha: t("alpha").data[0],
             beta: t("beta").data[0],
             kernel: cv.data.clone(),
+            kernel_bf16: std::sync::OnceLock::new(),
             fc1,
             fc2,
             fc3,
@@ -204,12 +207,16 @@ impl FkaConv {
         let c_in = self.c_in;
         let c_out = self.c_out;
         let width = c_in * J;
+        let packed = (scratch.precision == Precision::Bf16).then(|| {
+            self.kernel_bf16
+                .get_or_init(|| PackedBf16::new(&self.kernel, c_out, width))
+        });
         let mut out = vec![0.0f32; n * c_out];
         out.par_chunks_mut(POINT_BLOCK * c_out)
             .enumerate()
             .for_each_init(
-                || vec![0.0f32; POINT_BLOCK * width],
-                |z, (blk, out_blk)| {
+                || (vec![0.0f32; POINT_BLOCK * width], Vec::new()),
+                |(z, pairs), (blk, out_blk)| {
                     let i0 = blk * POINT_BLOCK;
                     let count = out_blk.len() / c_out;
                     let z = &mut z[..count * width];
@@ -221,7 +228,10 @@ impl FkaConv {
                         &wk[i0 * k * J..(i0 + count) * k * J],
                         k,
                     );
-                    matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width);
+                    match packed {
+                        Some(b) => matmul_a_bt_bf16(out_blk, z, b, count, pairs),
+                        None => matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width),
+                    }
                 },
             );
         out
@@ -233,7 +243,7 @@ impl FkaConv {
         let n = nb.num_points();
         let k = nb.num_neighbors();
         let row = k * J;
-        let Scratch { h, h2, dw } = scratch;
+        let Scratch { h, h2, dw, .. } = scratch;
         h.resize(n * row, 0.0);
         h2.resize(n * row, 0.0);
         dw.resize(n * k, 0.0);
@@ -305,12 +315,22 @@ impl FkaConv {
     }
 }
 
-/// Reusable per-cloud buffers of the alignment MLP.
+/// Reusable per-cloud buffers of the alignment MLP, and the precision of the large products.
 #[derive(Default)]
 pub struct Scratch {
     h: Vec<f32>,
     h2: Vec<f32>,
     dw: Vec<f32>,
+    pub(crate) precision: Precision,
+}
+
+impl Scratch {
+    pub fn with_precision(precision: Precision) -> Self {
+        Scratch {
+            precision,
+            ..Scratch::default()
+        }
+    }
 }
 
 /// Points per rayon task in the alignment MLP.

@@ -1,10 +1,246 @@
-//! Thin wrappers over faer's f32 matmul for row-major buffers.
+//! Thin wrappers over faer's f32 matmul for row-major buffers, and the bf16 product
+//! ([`Precision::Bf16`]: AVX512-BF16, f32 accumulation) with its portable rounding model.
+
+use std::str::FromStr;
 
 use faer::{Accum, MatMut, MatRef, Par};
+use serde::Serialize;
+
+use crate::error::{PcamError, Result};
+
+/// Arithmetic of the network's large products (the FKAConv kernels and the 1×1 projections).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// float32 throughout (the reference).
+    #[default]
+    F32,
+    /// Both factors rounded to bfloat16, products accumulated in float32 (AVX512-BF16 CPUs
+    /// only); instance norms, softmaxes, attention and Procrustes stay float32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// An error naming what the CPU lacks when this precision cannot run here.
+    pub fn check_supported(self) -> Result<()> {
+        if self == Precision::Bf16 && !bf16_available() {
+            return Err(PcamError::InvalidOption {
+                name: "precision",
+                reason: "bf16 needs a CPU with AVX512-BF16 (this one has none); use f32".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = PcamError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            other => Err(PcamError::InvalidOption {
+                name: "precision",
+                reason: format!("expected f32 or bf16, got {other:?}"),
+            }),
+        }
+    }
+}
+
+/// Whether this CPU runs the bf16 product: AMX-BF16 (tiles) or AVX512-BF16 (dot products);
+/// `PCAM_NO_SIMD` unset.
+pub fn bf16_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        crate::simd::level() == crate::simd::Level::Avx512
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Which bf16 kernel runs here: `"amx"`, `"avx512-bf16"`, or `None`.
+pub fn bf16_kernel() -> Option<&'static str> {
+    if !bf16_available() {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::simd::amx::available() {
+        return Some("amx");
+    }
+    Some("avx512-bf16")
+}
+
+/// The bfloat16 bits of `x`, rounded to nearest even (NaN kept quiet), as `vcvtne2ps2bf16` does.
+pub(crate) fn bf16_bits(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) | 0x40) as u16;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// `x` rounded to the nearest bfloat16, as an f32.
+#[cfg(test)]
+pub(crate) fn round_bf16(x: f32) -> f32 {
+    f32::from_bits((bf16_bits(x) as u32) << 16)
+}
+
+/// A weight matrix `b` (n×k, row-major: `dst = a · bᵀ`) rounded to bf16 and packed in panels of
+/// 32 columns for the AVX512-BF16 kernel.
+#[derive(Clone, Debug)]
+pub struct PackedBf16 {
+    n: usize,
+    k: usize,
+    /// k-pairs per panel row count (padded).
+    kp: usize,
+    panels: Vec<u32>,
+}
+
+impl PackedBf16 {
+    pub fn new(b: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(b.len(), n * k);
+        #[cfg(target_arch = "x86_64")]
+        let panel = crate::simd::avx512bf16::PANEL;
+        #[cfg(not(target_arch = "x86_64"))]
+        let panel = 32;
+        // k-pairs padded to whole AMX tile steps (zero pairs add nothing).
+        let kp = k.div_ceil(2).next_multiple_of(16);
+        let mut panels = vec![0u32; n.div_ceil(panel) * kp * panel];
+        for j in 0..n {
+            let (p0, col) = (j / panel, j % panel);
+            let row = &b[j * k..(j + 1) * k];
+            for p in 0..k.div_ceil(2) {
+                let lo = bf16_bits(row[2 * p]) as u32;
+                let hi = row.get(2 * p + 1).map_or(0, |&v| bf16_bits(v) as u32);
+                panels[(p0 * kp + p) * panel + col] = lo | (hi << 16);
+            }
+        }
+        PackedBf16 { n, k, kp, panels }
+    }
+}
+
+/// `dst (m×n) = round(a) · round(b)ᵀ` in bf16 with f32 accumulation. `a_pairs` is a reusable
+/// buffer. Single-threaded, like [`matmul_a_bt`]. Panics where [`bf16_available`] is false.
+pub fn matmul_a_bt_bf16(
+    dst: &mut [f32],
+    a: &[f32],
+    b: &PackedBf16,
+    m: usize,
+    a_pairs: &mut Vec<u32>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    let amx = crate::simd::amx::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    let amx = false;
+    bf16_product(dst, a, b, m, a_pairs, amx)
+}
+
+/// [`matmul_a_bt_bf16`] with the kernel chosen: AMX tiles or AVX512-BF16 dot products.
+fn bf16_product(
+    dst: &mut [f32],
+    a: &[f32],
+    b: &PackedBf16,
+    m: usize,
+    a_pairs: &mut Vec<u32>,
+    use_amx: bool,
+) {
+    let (n, k) = (b.n, b.k);
+    assert_eq!(dst.len(), m * n);
+    assert_eq!(a.len(), m * k);
+    assert!(bf16_available(), "the bf16 kernel needs AVX512-BF16");
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::simd::{amx, avx512bf16};
+        let kp = b.kp;
+        let pairs = k.div_ceil(2);
+        // Rows of `a` as bf16 pairs, zero-padded to kp pairs (and to whole blocks of rows).
+        let convert = |a_pairs: &mut [u32], rows: std::ops::Range<usize>| {
+            for (r, dst) in rows.clone().zip(a_pairs.chunks_exact_mut(kp)) {
+                // SAFETY: the CPU has AVX512-BF16 (asserted above); the slices match.
+                unsafe { avx512bf16::to_bf16_pairs(&mut dst[..pairs], &a[r * k..(r + 1) * k]) };
+                dst[pairs..].fill(0);
+            }
+            a_pairs[rows.len() * kp..].fill(0);
+        };
+        if use_amx {
+            assert!(amx::available(), "AMX was not granted");
+            let mut out = [0.0f32; amx::BLOCK * amx::BLOCK];
+            a_pairs.resize(amx::BLOCK * kp, 0);
+            for r0 in (0..m).step_by(amx::BLOCK) {
+                let rows = amx::BLOCK.min(m - r0);
+                convert(a_pairs, r0..r0 + rows);
+                for (panel, bp) in b.panels.chunks_exact(kp * amx::BLOCK).enumerate() {
+                    // SAFETY: AMX is available; kp is a multiple of 16; the buffers hold a
+                    // block of rows and one panel.
+                    unsafe { amx::block(&mut out, a_pairs, bp, kp) };
+                    let j0 = panel * amx::BLOCK;
+                    let cols = amx::BLOCK.min(n - j0);
+                    for r in 0..rows {
+                        dst[(r0 + r) * n + j0..(r0 + r) * n + j0 + cols]
+                            .copy_from_slice(&out[r * amx::BLOCK..r * amx::BLOCK + cols]);
+                    }
+                }
+            }
+        } else {
+            let block = avx512bf16::ROWS;
+            a_pairs.resize(block * kp, 0);
+            for (r0, out) in (0..m).step_by(block).zip(dst.chunks_mut(block * n)) {
+                let rows = out.len() / n;
+                convert(a_pairs, r0..r0 + rows);
+                // SAFETY: as above; `a_pairs` holds rows·kp pairs, `b.panels` is packed for (n, kp).
+                unsafe { avx512bf16::gemm_rows(out, a_pairs, &b.panels, rows, n, kp) };
+            }
+        }
+        clear_upper_simd_state();
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (dst, a, a_pairs, n, k, use_amx);
+        unreachable!("bf16_available is false off x86-64");
+    }
+}
+
+/// The rounding model of [`matmul_a_bt_bf16`], portable: both factors rounded to bf16, every
+/// product exact in f32 (8-bit mantissas), summed in f32 pair by pair.
+#[cfg(test)]
+pub(crate) fn matmul_a_bt_bf16_model(
+    dst: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    for i in 0..m {
+        let ra: Vec<f32> = a[i * k..(i + 1) * k]
+            .iter()
+            .map(|&v| round_bf16(v))
+            .collect();
+        for j in 0..n {
+            let rb = &b[j * k..(j + 1) * k];
+            let mut acc = 0.0f32;
+            for (x, y) in ra.iter().zip(rb) {
+                acc += x * round_bf16(*y);
+            }
+            dst[i * n + j] = acc;
+        }
+    }
+}
 
 /// `dst (m×n) = a (m×k) · bᵀ` with `b` stored row-major as (n×k). Single-threaded: callers
 /// parallelise over blocks with rayon.
-pub(crate) fn matmul_a_bt(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, n: usize, k: usize) {
+pub fn matmul_a_bt(dst: &mut [f32], a: &[f32], b: &[f32], m: usize, n: usize, k: usize) {
     debug_assert_eq!(dst.len(), m * n);
     debug_assert_eq!(a.len(), m * k);
     debug_assert_eq!(b.len(), n * k);
@@ -196,5 +432,109 @@ mod tests {
         let mut acc = vec![1.5f32; 6];
         matmul_at_b_add(&mut acc, &[], &[], 2, 3, 0);
         assert_eq!(acc, [1.5; 6]);
+    }
+
+    #[test]
+    fn bf16_rounding_is_nearest_even() {
+        // 1 + 2⁻⁸ lies halfway between 1 and 1 + 2⁻⁷: ties go to the even mantissa (1).
+        assert_eq!(round_bf16(1.0 + 2f32.powi(-8)), 1.0);
+        // 1 + 3·2⁻⁸ lies halfway between 1 + 2⁻⁷ and 1 + 2⁻⁶: even is 1 + 2⁻⁶.
+        assert_eq!(round_bf16(1.0 + 3.0 * 2f32.powi(-8)), 1.0 + 2f32.powi(-6));
+        // Just above the tie rounds up; values with 8 significant bits are exact.
+        assert_eq!(
+            round_bf16(1.0 + 2f32.powi(-8) + 2f32.powi(-20)),
+            1.0 + 2f32.powi(-7)
+        );
+        for v in [
+            0.0f32,
+            -0.0,
+            1.0,
+            -3.5,
+            0.15625,
+            1e-30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ] {
+            assert_eq!(round_bf16(v).to_bits() >> 16, bf16_bits(v) as u32);
+            if v == 0.0 || v.is_infinite() || v.abs() == 1.0 || v == -3.5 || v == 0.15625 {
+                assert_eq!(round_bf16(v).to_bits(), v.to_bits(), "{v} is exact in bf16");
+            }
+        }
+        assert!(round_bf16(f32::NAN).is_nan());
+        // The relative error of a rounding is at most 2⁻⁸ (8 significant bits).
+        for x in values(10_000, 99) {
+            let x = x * 1e3;
+            assert!((round_bf16(x) - x).abs() <= x.abs() * 2f32.powi(-8), "{x}");
+        }
+    }
+
+    /// The rounding model against an f64 sum of the rounded factors: only the f32 summation
+    /// differs, within its worst-case bound; and the rounded product differs from the exact one
+    /// by about 2⁻⁸ relative (so the model is not the f32 product).
+    #[test]
+    fn bf16_model_rounds_the_factors_and_sums_in_f32() {
+        let (m, n, k) = (9, 13, 300);
+        let a = values(m * k, 5);
+        let b = values(n * k, 6);
+        let mut c = vec![f32::NAN; m * n];
+        matmul_a_bt_bf16_model(&mut c, &a, &b, m, n, k);
+        let mut exact = vec![0.0f32; m * n];
+        matmul_a_bt(&mut exact, &a, &b, m, n, k);
+        let mut far = 0;
+        for i in 0..m {
+            for j in 0..n {
+                check("bf16 model", (m, n, k), (i, j), c[i * n + j], 0.0, |l| {
+                    (round_bf16(a[i * k + l]), round_bf16(b[j * k + l]))
+                });
+                far += ((c[i * n + j] - exact[i * n + j]).abs() > 1e-4) as usize;
+            }
+        }
+        assert!(
+            far > m * n / 2,
+            "the bf16 products should differ from the f32 ones"
+        );
+    }
+
+    /// The AVX512-BF16 and AMX kernels against the rounding model (where the CPU has them):
+    /// panels of 32 columns with remainders, 8- and 32-row blocks with remainders, odd k, k
+    /// beyond one tile step.
+    #[test]
+    fn bf16_kernel_matches_the_rounding_model() {
+        if !bf16_available() {
+            eprintln!("skipped: this CPU has no AVX512-BF16");
+            return;
+        }
+        for (m, n, k) in [
+            (1, 1, 2),
+            (8, 32, 64),
+            (13, 33, 48),
+            (256, 64, 1024),
+            (17, 1, 7),
+            (9, 100, 515),
+            (70, 48, 96),
+        ] {
+            let a = values(m * k, (m * 31 + n * 7 + k) as u64);
+            let b = values(n * k, (m + n * 131 + k * 3) as u64);
+            let packed = PackedBf16::new(&b, n, k);
+            #[cfg(target_arch = "x86_64")]
+            let kernels = [(false, "avx512-bf16"), (true, "amx")]
+                .into_iter()
+                .filter(|&(amx, _)| !amx || crate::simd::amx::available());
+            #[cfg(not(target_arch = "x86_64"))]
+            let kernels = std::iter::empty::<(bool, &str)>();
+            for (amx, name) in kernels {
+                let mut got = vec![f32::NAN; m * n];
+                // A used buffer: its old contents must not leak into the padding.
+                let mut pairs = vec![u32::MAX; 7];
+                bf16_product(&mut got, &a, &packed, m, &mut pairs, amx);
+                for i in 0..m {
+                    for j in 0..n {
+                        check(name, (m, n, k), (i, j), got[i * n + j], 0.0, |l| {
+                            (round_bf16(a[i * k + l]), round_bf16(b[j * k + l]))
+                        });
+                    }
+                }
+            }
+        }
     }
 }

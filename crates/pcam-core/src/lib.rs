@@ -22,7 +22,7 @@ pub use geometry::Point3;
 pub mod attention;
 pub mod convention;
 pub mod fkaconv;
-mod gemm;
+pub mod gemm;
 pub mod knn;
 pub mod network;
 pub mod options;
@@ -36,6 +36,7 @@ pub use convention::{InputConvention, Units};
 pub use options::{
     Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved,
 };
+pub use gemm::Precision;
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
 pub use search::{Reliability, RotationSearch, SearchReport};
 #[cfg(feature = "onnx")]

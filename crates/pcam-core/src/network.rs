@@ -3,7 +3,7 @@
 
 use crate::attention::{self, CombinedAttention, MatchMap};
 use crate::fkaconv::{FkaConv, Neighborhood, Scratch, instance_norm};
-use crate::gemm::matmul_a_bt;
+use crate::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
 use crate::weights::Weights;
 
 /// The state-dict layout lives in [`crate::state_dict`]; re-exported here for existing callers.
@@ -51,6 +51,8 @@ struct Projection {
     c_in: usize,
     c_out: usize,
     weight: Vec<f32>,
+    /// `weight` packed for the bf16 product, on first use.
+    weight_bf16: std::sync::OnceLock<PackedBf16>,
     bias: Vec<f32>,
     norm: Norm,
 }
@@ -73,6 +75,7 @@ impl Block {
             c_in,
             c_out: c,
             weight: w.tensor(&format!("{p}.conv.weight")).data.clone(),
+            weight_bf16: std::sync::OnceLock::new(),
             bias: w.tensor(&format!("{p}.conv.bias")).data.clone(),
             norm: Norm::from_weights(w, &format!("{p}.norm")),
         });
@@ -88,7 +91,11 @@ impl Block {
             Some(p) => {
                 let n = x.len() / p.c_in;
                 let mut y = vec![0.0f32; n * p.c_out];
-                project(&mut y, x, &p.weight, n, p.c_out, p.c_in);
+                let packed = (scratch.precision == Precision::Bf16).then(|| {
+                    p.weight_bf16
+                        .get_or_init(|| PackedBf16::new(&p.weight, p.c_out, p.c_in))
+                });
+                project(&mut y, x, &p.weight, packed, n, p.c_out, p.c_in);
                 for row in y.chunks_exact_mut(p.c_out) {
                     for (v, b) in row.iter_mut().zip(&p.bias) {
                         *v += b;
@@ -109,15 +116,26 @@ impl Block {
 }
 
 /// `y (N×C_out) = x (N×C_in) · Wᵀ`, in parallel blocks of points.
-fn project(y: &mut [f32], x: &[f32], w: &[f32], n: usize, c_out: usize, c_in: usize) {
+fn project(
+    y: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    w_bf16: Option<&PackedBf16>,
+    n: usize,
+    c_out: usize,
+    c_in: usize,
+) {
     use rayon::prelude::*;
     const ROWS: usize = 256;
     let _ = n;
     y.par_chunks_mut(ROWS * c_out)
         .zip(x.par_chunks(ROWS * c_in))
-        .for_each(|(yb, xb)| {
+        .for_each_init(Vec::new, |pairs, (yb, xb)| {
             let m = xb.len() / c_in;
-            matmul_a_bt(yb, xb, w, m, c_out, c_in);
+            match w_bf16 {
+                Some(b) => matmul_a_bt_bf16(yb, xb, b, m, pairs),
+                None => matmul_a_bt(yb, xb, w, m, c_out, c_in),
+            }
         });
 }
 
@@ -225,6 +243,7 @@ impl Network {
             nb_source,
             nb_target,
             intermediates,
+            Precision::F32,
             &mut |_| {},
         )
     }
@@ -238,6 +257,7 @@ impl Network {
         nb_source: &Neighborhood,
         nb_target: &Neighborhood,
         mut intermediates: Option<&mut Intermediates>,
+        precision: Precision,
         lap: &mut dyn FnMut(&'static str),
     ) -> CombinedAttention {
         const ENCODER: [&str; MATCHER_CHANNELS.len()] = [
@@ -260,7 +280,7 @@ impl Network {
         let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
         let mut combined = CombinedAttention::new(source.len(), target.len());
         let last = self.encoders.len() - 1;
-        let mut scratch = Scratch::default();
+        let mut scratch = Scratch::with_precision(precision);
         for (l, enc) in self.encoders.iter().enumerate() {
             let e_p = enc.forward(&f_p, nb_source, &mut scratch);
             let e_q = enc.forward(&f_q, nb_target, &mut scratch);
@@ -294,12 +314,23 @@ impl Network {
         matched: &[[f32; 3]],
         nb_source: &Neighborhood,
     ) -> Vec<f32> {
+        self.confidence_with(source, matched, nb_source, Precision::F32)
+    }
+
+    /// [`Network::confidence`] at the given precision.
+    pub fn confidence_with(
+        &self,
+        source: &[[f32; 3]],
+        matched: &[[f32; 3]],
+        nb_source: &Neighborhood,
+        precision: Precision,
+    ) -> Vec<f32> {
         let input: Vec<f32> = source
             .iter()
             .zip(matched)
             .flat_map(|(p, m)| [p[0], p[1], p[2], m[0], m[1], m[2]])
             .collect();
-        let mut scratch = Scratch::default();
+        let mut scratch = Scratch::with_precision(precision);
         let h = self.confidence.forward(&input, nb_source, &mut scratch);
         let logits = self
             .confidence_head

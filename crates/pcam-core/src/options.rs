@@ -545,6 +545,7 @@ impl PipelineSettings {
             max_input_points: self.max_points,
             units,
             rotation_search: search,
+            precision: crate::gemm::Precision::F32,
         };
         Resolved {
             options,

@@ -6,6 +6,7 @@ use crate::attention::MatchMap;
 use crate::convention::{InputConvention, Units};
 use crate::error::{PcamError, Result};
 use crate::fkaconv::Neighborhood;
+use crate::gemm::Precision;
 use crate::knn::{NUM_NEIGHBORS, NeighborTable, neighbor_table};
 use crate::metrics::evaluate_registration;
 use crate::network::{Network, NetworkOutput};
@@ -64,6 +65,9 @@ pub struct RegisterOptions {
     pub units: Units,
     /// Rotation hypotheses; `Auto` resolves against the model's trained range.
     pub rotation_search: RotationSearch,
+    /// Arithmetic of the network's large products ([`Precision::Bf16`] needs AMX or
+    /// AVX512-BF16).
+    pub precision: Precision,
 }
 
 impl RegisterOptions {
@@ -89,6 +93,7 @@ impl Default for RegisterOptions {
             max_input_points: 50_000_000,
             units: Units::Metric,
             rotation_search: RotationSearch::None,
+            precision: Precision::F32,
         }
     }
 }
@@ -271,12 +276,14 @@ impl Model {
 
     /// Matched points, raw confidences and (sparse) matched indices, timed per stage (`lap`) and,
     /// natively, per encoder and attention (`matcher_timings`).
+    #[allow(clippy::too_many_arguments)]
     fn run_network(
         &self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         tables: (NeighborTable, NeighborTable),
         map: MatchMap,
+        precision: Precision,
         lap: &mut dyn FnMut(&'static str),
         matcher_timings: &mut Vec<(&'static str, f64)>,
     ) -> Result<NetworkOutput> {
@@ -291,6 +298,7 @@ impl Model {
                     &nb_s,
                     &nb_t,
                     None,
+                    precision,
                     &mut |stage| {
                         matcher_timings.push((stage, clock.elapsed().as_secs_f64()));
                         clock = Instant::now();
@@ -300,7 +308,9 @@ impl Model {
                 let (matched, argmax) = combined.matches(target, map);
                 drop(combined);
                 lap("map");
-                let weights = self.network.confidence(source, &matched, &nb_s);
+                let weights = self
+                    .network
+                    .confidence_with(source, &matched, &nb_s, precision);
                 lap("confidence");
                 Ok(NetworkOutput {
                     matched,
@@ -324,12 +334,14 @@ impl Model {
         target: &[[f32; 3]],
         tables: (&NeighborTable, &NeighborTable),
         map: MatchMap,
+        precision: Precision,
     ) -> Result<NetworkOutput> {
         self.run_network(
             source,
             target,
             (tables.0.clone(), tables.1.clone()),
             map,
+            precision,
             &mut |_| {},
             &mut Vec::new(),
         )
@@ -352,6 +364,7 @@ impl Model {
             target,
             (table_s, table_t),
             map,
+            Precision::F32,
             &mut |_| {},
             &mut Vec::new(),
         )
@@ -381,7 +394,13 @@ impl Model {
         laps.lap("preprocess");
         let map = opts.map.unwrap_or(self.default_map);
         let mut matcher_timings = Vec::new();
-        let network = self.infer_prepared(&prepared, map, &mut laps, &mut matcher_timings)?;
+        let network = self.infer_prepared(
+            &prepared,
+            map,
+            opts.precision,
+            &mut laps,
+            &mut matcher_timings,
+        )?;
         let estimate = estimate(&prepared, network, opts, &mut laps)?;
         let pose = refine_estimate(&prepared, &estimate, opts, &mut laps)?;
         let (quality, fitness_distance) = evaluate(&prepared, &pose, opts)?;
@@ -404,6 +423,7 @@ impl Model {
         &self,
         p: &Prepared,
         map: MatchMap,
+        precision: Precision,
         laps: &mut Laps,
         matcher_timings: &mut Vec<(&'static str, f64)>,
     ) -> Result<NetworkOutput> {
@@ -415,6 +435,7 @@ impl Model {
             &p.tgt32,
             (table_s, table_t),
             map,
+            precision,
             &mut |stage| laps.lap(stage),
             matcher_timings,
         )
@@ -769,6 +790,7 @@ fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {
 }
 
 fn validate_options(opts: &RegisterOptions) -> Result<()> {
+    opts.precision.check_supported()?;
     if let Some(v) = opts.voxel
         && !(v > 0.0 && v.is_finite())
     {

@@ -413,7 +413,13 @@ impl Model {
                             [q.x as f32, q.y as f32, q.z as f32]
                         })
                         .collect();
-                    let output = self.run_network_plain(&rotated, &tgt32[..n_t], tables, map)?;
+                    let output = self.run_network_plain(
+                        &rotated,
+                        &tgt32[..n_t],
+                        tables,
+                        map,
+                        opts.precision,
+                    )?;
                     let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
                     let filtered = filter_weights(&raw, &filter);
                     Ok(Pass {

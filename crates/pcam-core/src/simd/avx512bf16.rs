@@ -1,0 +1,124 @@
+//! AVX512-BF16 kernel: `dst (m×n) = a (m×k) · bᵀ` with both factors rounded to bfloat16 and
+//! f32 accumulation (`vdpbf16ps`: each f32 lane adds the products of one pair of bf16 values).
+//!
+//! `b` is packed once by [`crate::gemm::PackedBf16`] into panels of 32 columns: for every pair of
+//! the k dimension, the 32 columns' `(b[j][2p], b[j][2p+1])` as one u32 each (low half first), so
+//! one panel step is two 64-byte loads. `a`'s rows are converted to bf16 per block of
+//! [`ROWS`] rows (round to nearest even, as the packing does); each row's pair `p` is then
+//! broadcast as one u32.
+
+use std::arch::x86_64::*;
+
+/// Rows of the micro-kernel: 8 rows × 32 columns hold 16 accumulators.
+pub(crate) const ROWS: usize = 8;
+/// Columns of a packed panel.
+pub(crate) const PANEL: usize = 32;
+
+/// Converts `src` (f32) to bf16 pairs in `dst`, `dst.len() == src.len().div_ceil(2)`, the odd
+/// tail padded with zero.
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX512-BF16.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(crate) unsafe fn to_bf16_pairs(dst: &mut [u32], src: &[f32]) {
+    debug_assert_eq!(dst.len(), src.len().div_ceil(2));
+    let full = src.len() / 32;
+    for c in 0..full {
+        // SAFETY: 32 floats from c·32 are inside `src`; 16 u32 from c·16 inside `dst`.
+        unsafe {
+            let lo = _mm512_loadu_ps(src.as_ptr().add(c * 32));
+            let hi = _mm512_loadu_ps(src.as_ptr().add(c * 32 + 16));
+            let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            _mm512_storeu_si512(dst.as_mut_ptr().add(c * 16).cast(), packed);
+        }
+    }
+    for (p, d) in dst.iter_mut().enumerate().skip(full * 16) {
+        let a = src[2 * p];
+        let b = src.get(2 * p + 1).copied().unwrap_or(0.0);
+        *d = crate::gemm::bf16_bits(a) as u32 | ((crate::gemm::bf16_bits(b) as u32) << 16);
+    }
+}
+
+/// `dst (rows×n) = a · bᵀ` for up to [`ROWS`] rows of `a` in bf16 pairs (`a_pairs`, row stride
+/// `kp` pairs), against the packed panels of `b`.
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX512-BF16. `a_pairs.len() >= rows·kp`,
+/// `panels.len() == n.div_ceil(PANEL)·kp·PANEL`, `dst.len() >= rows·n`, `rows <= ROWS`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(crate) unsafe fn gemm_rows(
+    dst: &mut [f32],
+    a_pairs: &[u32],
+    panels: &[u32],
+    rows: usize,
+    n: usize,
+    kp: usize,
+) {
+    assert!(rows <= ROWS && a_pairs.len() >= rows * kp && dst.len() >= rows * n);
+    assert_eq!(panels.len(), n.div_ceil(PANEL) * kp * PANEL);
+    // SAFETY: the bounds were checked above; the CPU features are the caller's promise.
+    unsafe {
+        match rows {
+            8 => block::<8>(dst, a_pairs, panels, n, kp),
+            7 => block::<7>(dst, a_pairs, panels, n, kp),
+            6 => block::<6>(dst, a_pairs, panels, n, kp),
+            5 => block::<5>(dst, a_pairs, panels, n, kp),
+            4 => block::<4>(dst, a_pairs, panels, n, kp),
+            3 => block::<3>(dst, a_pairs, panels, n, kp),
+            2 => block::<2>(dst, a_pairs, panels, n, kp),
+            1 => block::<1>(dst, a_pairs, panels, n, kp),
+            _ => {}
+        }
+    }
+}
+
+/// # Safety
+/// As [`gemm_rows`] with `rows == R`.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn block<const R: usize>(
+    dst: &mut [f32],
+    a_pairs: &[u32],
+    panels: &[u32],
+    n: usize,
+    kp: usize,
+) {
+    for (panel, b) in panels.chunks_exact(kp * PANEL).enumerate() {
+        let j0 = panel * PANEL;
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        let a = a_pairs.as_ptr();
+        let bp = b.as_ptr();
+        for p in 0..kp {
+            // SAFETY: the panel holds kp·32 u32; each of the R rows of `a_pairs` holds kp.
+            unsafe {
+                let b0: __m512bh =
+                    std::mem::transmute(_mm512_loadu_si512(bp.add(p * PANEL).cast()));
+                let b1: __m512bh =
+                    std::mem::transmute(_mm512_loadu_si512(bp.add(p * PANEL + 16).cast()));
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let v: __m512bh =
+                        std::mem::transmute(_mm512_set1_epi32(*a.add(r * kp + p) as i32));
+                    acc[0] = _mm512_dpbf16_ps(acc[0], v, b0);
+                    acc[1] = _mm512_dpbf16_ps(acc[1], v, b1);
+                }
+            }
+        }
+        let valid = (n - j0).min(PANEL);
+        for (r, acc) in acc.iter().enumerate() {
+            for (half, v) in acc.iter().enumerate() {
+                let cols = valid.saturating_sub(half * 16).min(16);
+                if cols == 0 {
+                    continue;
+                }
+                let m: __mmask16 = if cols == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << cols) - 1) as __mmask16
+                };
+                // SAFETY: the masked lanes are columns j0 + half·16 + l < n of row r < R.
+                unsafe {
+                    _mm512_mask_storeu_ps(dst.as_mut_ptr().add(r * n + j0 + half * 16), m, *v)
+                };
+            }
+        }
+    }
+}
