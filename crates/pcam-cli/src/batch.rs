@@ -10,7 +10,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use serde::{Deserialize, Serialize};
+use pcam_core::batch::{
+    BatchInfo, FAILED, OK, SettingsRecord, Summary, existing_result, result_file_name,
+};
 
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
@@ -18,108 +20,12 @@ use crate::output::write_text;
 use crate::pipeline::{ModelRecord, PairInput, Settings, run_pair};
 use pcam_pairs::{PairSpec, read_pairs};
 
-pub const SUMMARY: &str = "summary.json";
-
-/// One pair in summary.json.
-#[derive(Serialize, Deserialize, Clone, Debug)]
-pub struct Entry {
-    pub name: String,
-    pub source: String,
-    pub target: String,
-    /// `ok`, `failed`, or `pending` (not run yet: the batch was interrupted).
-    pub status: String,
-    /// The result was already in DIR/<name>.json from an earlier run and was kept.
-    #[serde(default)]
-    pub skipped: bool,
-    #[serde(default)]
-    pub error: Option<String>,
-    /// Seconds of this pair's registration (the earlier run's, when skipped).
-    #[serde(default)]
-    pub time_s: Option<f64>,
-    /// The pair's JSON file, relative to DIR (ok pairs only).
-    #[serde(default)]
-    pub json: Option<String>,
-    /// The pair's ground truth from the pair list (row-major target_from_source), if any.
-    #[serde(default)]
-    pub gt: Option<[[f64; 4]; 4]>,
-    /// The registration's reliability verdict (ok pairs; `null`: not assessed).
-    #[serde(default)]
-    pub reliable: Option<bool>,
-}
-
-#[derive(Serialize, Debug)]
-struct Summary<'a> {
-    version: &'static str,
-    pairs_file: String,
-    out_dir: String,
-    /// Every pair has been attempted.
-    complete: bool,
-    num_pairs: usize,
-    num_ok: usize,
-    num_failed: usize,
-    num_pending: usize,
-    num_skipped: usize,
-    /// Ok pairs whose registration was flagged unreliable.
-    num_unreliable: usize,
-    jobs: usize,
-    threads_per_job: usize,
-    elapsed_s: f64,
-    model: &'a ModelRecord,
-    settings: &'a serde_json::Value,
-    pairs: &'a [Entry],
-}
+/// summary.json's entries and file name: the core's batch rules.
+pub use pcam_core::batch::{Entry, SUMMARY_FILE as SUMMARY};
 
 struct State {
     entries: Vec<Entry>,
     write_error: Option<anyhow::Error>,
-}
-
-fn settings_json(s: &Settings) -> serde_json::Value {
-    serde_json::json!({
-        "config": s.preset.map(pcam_core::Preset::name),
-        "map": s.map.map(|m| m.to_string()),
-        "threshold": s.threshold,
-        "top_n": s.top_n,
-        "voxel": s.voxel,
-        "num_points": s.num_points,
-        "center": s.center,
-        "refine": s.refine.map(|r| r.name()),
-        "rotation_search": s.rotation_search.map(|r| r.name()),
-        "units": s.units.map(|u| u.name()),
-        "icp_distance": s.icp_distance,
-        "fitness_distance": s.fitness_distance,
-        "safeguard": s.safeguard,
-        "seed": s.seed,
-        "max_points": s.max_points,
-    })
-}
-
-/// The earlier result of a pair, if its JSON exists, parses, holds a finite 4×4 transform and
-/// names the same clouds: its total time.
-fn existing_result(path: &Path, pair: &PairSpec) -> Option<f64> {
-    let text = std::fs::read_to_string(path).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    let m = v.get("target_from_source")?.as_array()?;
-    if m.len() != 4
-        || !m.iter().all(|r| {
-            r.as_array().is_some_and(|r| {
-                r.len() == 4 && r.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))
-            })
-        })
-    {
-        return None;
-    }
-    if v.get("source")?.as_str()? != pair.source.display().to_string()
-        || v.get("target")?.as_str()? != pair.target.display().to_string()
-    {
-        return None;
-    }
-    Some(
-        v.get("timings_s")
-            .and_then(|t| t.get("total"))
-            .and_then(|t| t.as_f64())
-            .unwrap_or(0.0),
-    )
 }
 
 pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
@@ -142,13 +48,6 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     });
     let model = load_model(&args.pipeline, Some(total_threads))?;
     remove_stale_temporaries(&out_dir, &pairs);
-    let model_record = ModelRecord {
-        name: model.name.clone(),
-        sha256: model.sha256.clone(),
-        origin: model.origin.clone(),
-    };
-    let settings_value = settings_json(&settings);
-
     let jobs = args.jobs.min(pairs.len()).max(1);
     let per_job = if jobs == 1 {
         total_threads
@@ -158,27 +57,19 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
 
     let mut entries: Vec<Entry> = pairs
         .iter()
-        .map(|p| Entry {
-            name: p.name.clone(),
-            source: p.source.display().to_string(),
-            target: p.target.display().to_string(),
-            status: "pending".into(),
-            skipped: false,
-            error: None,
-            time_s: None,
-            json: None,
-            gt: p.gt,
-            reliable: None,
+        .map(|p| {
+            let source = p.source.display().to_string();
+            Entry::pending(&p.name, &source, &p.target.display().to_string(), p.gt)
         })
         .collect();
     let mut todo = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
-        let json = format!("{}.json", p.name);
+        let json = result_file_name(&p.name);
+        let e = &mut entries[k];
         if !args.force
-            && let Some(t) = existing_result(&out_dir.join(&json), p)
+            && let Some(t) = existing_result(&out_dir.join(&json), &e.source, &e.target)
         {
-            let e = &mut entries[k];
-            e.status = "ok".into();
+            e.status = OK.into();
             e.skipped = true;
             e.time_s = Some(t);
             e.json = Some(json);
@@ -186,35 +77,27 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         }
         todo.push(k);
     }
+    let info = BatchInfo {
+        pairs_file: args.pairs.display().to_string(),
+        out_dir: out_dir.display().to_string(),
+        jobs,
+        threads_per_job: per_job,
+        model: ModelRecord {
+            name: model.name.clone(),
+            sha256: model.sha256.clone(),
+            origin: model.origin.clone(),
+        },
+        settings: SettingsRecord::new(&settings),
+        executor: None,
+    };
 
     let state = Mutex::new(State {
         entries,
         write_error: None,
     });
     let write_summary = |st: &mut State, complete: bool| {
-        let count = |s: &str| st.entries.iter().filter(|e| e.status == s).count();
-        let summary = Summary {
-            version: env!("CARGO_PKG_VERSION"),
-            pairs_file: args.pairs.display().to_string(),
-            out_dir: out_dir.display().to_string(),
-            complete,
-            num_pairs: st.entries.len(),
-            num_ok: count("ok"),
-            num_failed: count("failed"),
-            num_pending: count("pending"),
-            num_skipped: st.entries.iter().filter(|e| e.skipped).count(),
-            num_unreliable: st
-                .entries
-                .iter()
-                .filter(|e| e.status == "ok" && e.reliable == Some(false))
-                .count(),
-            jobs,
-            threads_per_job: per_job,
-            elapsed_s: started.elapsed().as_secs_f64(),
-            model: &model_record,
-            settings: &settings_value,
-            pairs: &st.entries,
-        };
+        let elapsed = started.elapsed().as_secs_f64();
+        let summary = Summary::new(&info, &st.entries, complete, elapsed);
         let text = crate::pipeline::to_json_text(&summary);
         if let Err(e) = write_text(&out_dir.join(SUMMARY), &text)
             && st.write_error.is_none()
@@ -270,20 +153,20 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             e.time_s = Some(elapsed);
             match outcome {
                 Ok((json, reliable)) => {
-                    e.status = "ok".into();
+                    e.status = OK.into();
                     e.json = Some(json);
                     e.reliable = reliable;
                     e.error = None;
                 }
                 Err(err) => {
                     let msg = crate::error_line(&err);
-                    e.status = "failed".into();
+                    e.status = FAILED.into();
                     e.error = Some(msg.clone());
                     e.json = None;
                     e.reliable = None;
                     failures.fetch_add(1, Ordering::Relaxed);
                     // A leftover file from an earlier run does not belong to this result.
-                    let _ = std::fs::remove_file(out_dir.join(format!("{}.json", pair.name)));
+                    let _ = std::fs::remove_file(out_dir.join(result_file_name(&pair.name)));
                     if !crate::quiet() {
                         bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
                     }
@@ -315,7 +198,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         return Err(e.context("cannot write the batch summary"));
     }
     if !crate::quiet() {
-        let ok = st.entries.iter().filter(|e| e.status == "ok").count();
+        let ok = st.entries.iter().filter(|e| e.status == OK).count();
         let skipped = st.entries.iter().filter(|e| e.skipped).count();
         eprintln!(
             "{} pairs: {} ok ({} kept from an earlier run), {} failed; summary in {}",
@@ -371,7 +254,7 @@ fn run_one(
     let mut out = run_pair(model, settings, &input, threads)?;
     out.record
         .push_timing("total", started.elapsed().as_secs_f64());
-    let json = format!("{}.json", pair.name);
+    let json = result_file_name(&pair.name);
     let path: PathBuf = out_dir.join(&json);
     write_text(&path, &out.record.to_json())?;
     Ok((json, out.record.reliable))

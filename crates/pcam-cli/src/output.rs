@@ -128,7 +128,7 @@ pub fn write_matches(path: &Path, r: &Registration) -> Result<()> {
     };
     if extension(path) == "npy" {
         write_atomic(path, |w| {
-            write_npy_header(w, rows, 8)?;
+            pcam_core::io::write_npy_header(w, rows, 8)?;
             for i in 0..rows {
                 for v in row(i) {
                     w.write_all(&v.to_le_bytes())?;
@@ -150,19 +150,6 @@ pub fn write_matches(path: &Path, r: &Registration) -> Result<()> {
             Ok(())
         })
     }
-}
-
-/// NPY 1.0 header of a C-order `<f8` array of `rows × cols`, padded to 64 bytes.
-pub fn write_npy_header(w: &mut dyn Write, rows: usize, cols: usize) -> std::io::Result<()> {
-    let dict = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
-    let unpadded = 10 + dict.len() + 1;
-    let pad = (64 - unpadded % 64) % 64;
-    let len = (dict.len() + pad + 1) as u16;
-    w.write_all(b"\x93NUMPY\x01\x00")?;
-    w.write_all(&len.to_le_bytes())?;
-    w.write_all(dict.as_bytes())?;
-    w.write_all(&vec![b' '; pad])?;
-    w.write_all(b"\n")
 }
 
 /// Files written so far by one command, removed again if the command fails later.
@@ -201,13 +188,5 @@ mod tests {
         assert_eq!(names.len(), 1, "{names:?}");
         assert!(write_text(dir.path(), "x").is_err());
         assert!(check_output_path(&dir.path().join("no/such/x.json"), "result").is_err());
-    }
-
-    #[test]
-    fn npy_header_is_aligned() {
-        let mut b = Vec::new();
-        write_npy_header(&mut b, 1234, 8).unwrap();
-        assert_eq!(b.len() % 64, 0);
-        assert!(String::from_utf8_lossy(&b).contains("(1234, 8)"));
     }
 }

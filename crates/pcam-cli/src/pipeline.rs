@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use pcam_core::{MatchMap, Point3, Registration};
-use pcam_core::{PcamError, PipelineSettings, Preset};
+use pcam_core::{PcamError, PipelineSettings};
 
 use crate::cli::{MapArg, PipelineArgs, RefineArg};
 use crate::model::LoadedModel;
@@ -16,10 +16,9 @@ const ICP_DISTANCE_RULE: &str = "--icp-distance";
 pub use pcam_core::record::{ModelRecord, Record, to_json_text};
 
 /// The resolved pipeline settings (explicit options over the --config preset over defaults):
-/// the core's [`PipelineSettings`] plus the preset they came from.
+/// the core's [`PipelineSettings`], whose `preset` is the one they came from.
 #[derive(Clone, Debug)]
 pub struct Settings {
-    pub preset: Option<Preset>,
     pub pipeline: PipelineSettings,
 }
 
@@ -78,10 +77,7 @@ impl Settings {
                 pipeline.refine.map(|r| r.name()).unwrap_or("none")
             ));
         }
-        Ok(Settings {
-            preset: a.config,
-            pipeline,
-        })
+        Ok(Settings { pipeline })
     }
 
     /// The one resolution step (core).

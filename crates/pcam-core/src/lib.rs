@@ -20,6 +20,7 @@ pub mod sampling;
 pub use error::{PcamError, Result};
 pub use geometry::Point3;
 pub mod attention;
+pub mod batch;
 pub mod convention;
 pub mod fkaconv;
 pub mod gemm;
@@ -33,10 +34,10 @@ mod simd;
 pub mod state_dict;
 pub mod weights;
 pub use convention::{InputConvention, Units};
+pub use gemm::Precision;
 pub use options::{
     Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved,
 };
-pub use gemm::Precision;
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
 pub use search::{Reliability, RotationSearch, SearchReport};
 #[cfg(feature = "onnx")]

@@ -5,6 +5,7 @@
 //! (`Python::detach`), so other Python threads keep running. Every computation runs under
 //! `catch_unwind`: a Rust panic becomes `pcam.InternalError`, never an unwinding into Python.
 
+mod batch;
 mod convert;
 mod errors;
 mod eval;
@@ -23,7 +24,7 @@ use numpy::{IntoPyArray, PyArray2};
 use pcam_core::PcamError;
 use pyo3::exceptions::{PyTypeError, PyUserWarning};
 use pyo3::prelude::*;
-use pyo3::types::PyList;
+use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 
 use crate::convert::{Cloud, cloud_arg, pair_items, type_name};
@@ -33,7 +34,7 @@ use crate::registration::{Outcome, PyRegistration, run_pair};
 use crate::settings::{RawOptions, Settings, settings_from_raw};
 
 /// Validates the options (InvalidOptionError) and warns about an unused icp_distance.
-fn settings_from(py: Python<'_>, raw: &RawOptions<'_>) -> PyResult<Settings> {
+fn settings_from(py: Python<'_>, raw: &RawOptions) -> PyResult<Settings> {
     let s = settings_from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
     if s.unused_icp_distance() {
         let msg = CString::new(format!(
@@ -51,7 +52,7 @@ pub(crate) fn register_with(
     py: Python<'_>,
     source: &Bound<'_, PyAny>,
     target: &Bound<'_, PyAny>,
-    raw: &RawOptions<'_>,
+    raw: &RawOptions,
     model: Arc<ModelInner>,
 ) -> PyResult<PyRegistration> {
     let settings = settings_from(py, raw)?;
@@ -98,46 +99,15 @@ pub(crate) fn register_with(
 /// :class:`PcamError` subclasses; TypeError for a wrong dtype or argument type, ValueError for a
 /// wrong shape.
 #[pyfunction]
-#[pyo3(signature = (source, target, *, voxel=None, num_points=None, map=None, threshold=None,
-                    top_n=None, refine=None, icp_distance=None, fitness_distance=None,
-                    safeguard=None, center=None, rotation_search=None, units=None, seed=0, max_points=50_000_000, model=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (source, target, *, model=None, **options))]
 fn register(
     py: Python<'_>,
     source: &Bound<'_, PyAny>,
     target: &Bound<'_, PyAny>,
-    voxel: Option<f64>,
-    num_points: Option<i64>,
-    map: Option<String>,
-    threshold: Option<f64>,
-    top_n: Option<i64>,
-    refine: Option<String>,
-    icp_distance: Option<f64>,
-    fitness_distance: Option<f64>,
-    safeguard: Option<f64>,
-    center: Option<bool>,
-    rotation_search: Option<String>,
-    units: Option<String>,
-    seed: i128,
-    max_points: i64,
     model: Option<&Bound<'_, PyAny>>,
+    options: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<PyRegistration> {
-    let raw = RawOptions {
-        voxel,
-        num_points,
-        map: map.as_deref(),
-        threshold,
-        top_n,
-        refine: refine.as_deref(),
-        icp_distance,
-        fitness_distance,
-        safeguard,
-        center,
-        rotation_search: rotation_search.as_deref(),
-        units: units.as_deref(),
-        seed,
-        max_points,
-    };
+    let raw = RawOptions::from_kwargs(options, "register", &["model"])?;
     // Options first: a bad option fails before any model is loaded.
     settings_from(py, &raw)?;
     let model = resolve_model(py, model)?;
@@ -239,48 +209,20 @@ fn tag_pair(py: Python<'_>, err: &PyErr, index: usize, note: bool) {
 /// pairs not yet started are skipped, the ones in flight finish, then KeyboardInterrupt is raised.
 /// The GIL is released meanwhile.
 #[pyfunction]
-#[pyo3(signature = (pairs, *, threads=None, return_exceptions=false, voxel=None, num_points=None,
-                    map=None, threshold=None, top_n=None, refine=None, icp_distance=None,
-                    fitness_distance=None, safeguard=None, center=None, rotation_search=None, units=None, seed=0,
-                    max_points=50_000_000, model=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (pairs, *, threads=None, return_exceptions=false, model=None, **options))]
 fn register_many<'py>(
     py: Python<'py>,
     pairs: &Bound<'py, PyAny>,
     threads: Option<i64>,
     return_exceptions: bool,
-    voxel: Option<f64>,
-    num_points: Option<i64>,
-    map: Option<String>,
-    threshold: Option<f64>,
-    top_n: Option<i64>,
-    refine: Option<String>,
-    icp_distance: Option<f64>,
-    fitness_distance: Option<f64>,
-    safeguard: Option<f64>,
-    center: Option<bool>,
-    rotation_search: Option<String>,
-    units: Option<String>,
-    seed: i128,
-    max_points: i64,
     model: Option<&Bound<'py, PyAny>>,
+    options: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyList>> {
-    let raw = RawOptions {
-        voxel,
-        num_points,
-        map: map.as_deref(),
-        threshold,
-        top_n,
-        refine: refine.as_deref(),
-        icp_distance,
-        fitness_distance,
-        safeguard,
-        center,
-        rotation_search: rotation_search.as_deref(),
-        units: units.as_deref(),
-        seed,
-        max_points,
-    };
+    let raw = RawOptions::from_kwargs(
+        options,
+        "register_many",
+        &["threads", "return_exceptions", "model"],
+    )?;
     let settings = settings_from(py, &raw)?;
     let pool = match threads {
         None => None,
@@ -440,8 +382,7 @@ fn _core_error_for_test(py: Python<'_>, variant: &str) -> PyResult<(Py<PyAny>, S
 /// The released configurations of the core's preset table (`pcam --config`), as the keyword
 /// options of `register`: {name: {option: value}}, only the options each preset sets.
 #[pyfunction]
-fn _presets(py: Python<'_>) -> PyResult<Py<pyo3::types::PyDict>> {
-    use pyo3::types::PyDict;
+fn _presets(py: Python<'_>) -> PyResult<Py<PyDict>> {
     let all = PyDict::new(py);
     for preset in pcam_core::Preset::ALL {
         let v = preset.values();
@@ -488,9 +429,14 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(model::_synthetic_model_bytes, m)?)?;
     m.add_function(wrap_pyfunction!(_read_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(_presets, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::_batch_settings_record, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::_existing_result, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::_batch_summary, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
     m.add("_EXCEPTION_NAMES", errors::names())?;
     m.add("_CORE_VARIANTS", errors::CORE_VARIANTS.to_vec())?;
+    // The keyword options of register, register_many and Model.register: {name: default}.
+    m.add("_OPTION_DEFAULTS", RawOptions::defaults_dict(m.py())?)?;
     Ok(())
 }

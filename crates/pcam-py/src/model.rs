@@ -253,46 +253,15 @@ impl PyModel {
     }
 
     /// Register ``source`` onto ``target`` with this model; see :func:`pcam.register`.
-    #[pyo3(signature = (source, target, *, voxel=None, num_points=None, map=None, threshold=None,
-                        top_n=None, refine=None, icp_distance=None, fitness_distance=None,
-                        safeguard=None, center=None, rotation_search=None, units=None, seed=0, max_points=50_000_000))]
-    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (source, target, **options))]
     fn register(
         &self,
         py: Python<'_>,
         source: &Bound<'_, PyAny>,
         target: &Bound<'_, PyAny>,
-        voxel: Option<f64>,
-        num_points: Option<i64>,
-        map: Option<String>,
-        threshold: Option<f64>,
-        top_n: Option<i64>,
-        refine: Option<String>,
-        icp_distance: Option<f64>,
-        fitness_distance: Option<f64>,
-        safeguard: Option<f64>,
-        center: Option<bool>,
-        rotation_search: Option<String>,
-        units: Option<String>,
-        seed: i128,
-        max_points: i64,
+        options: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<crate::registration::PyRegistration> {
-        let raw = crate::settings::RawOptions {
-            voxel,
-            num_points,
-            map: map.as_deref(),
-            threshold,
-            top_n,
-            refine: refine.as_deref(),
-            icp_distance,
-            fitness_distance,
-            safeguard,
-            center,
-            rotation_search: rotation_search.as_deref(),
-            units: units.as_deref(),
-            seed,
-            max_points,
-        };
+        let raw = crate::settings::RawOptions::from_kwargs(options, "Model.register", &[])?;
         crate::register_with(py, source, target, &raw, self.inner.clone())
     }
 

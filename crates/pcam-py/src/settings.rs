@@ -1,7 +1,13 @@
-//! The keyword options of `register` / `register_many`: converted from Python's integers and
-//! strings, then validated by the core's [`PipelineSettings`], exactly as the Rust command does.
+//! The keyword options of `register`, `register_many` and `Model.register`, defined once: their
+//! names, Python types and defaults ([`RawOptions`], taken from a call's `**options`), converted
+//! from Python's integers and strings, then validated by the core's [`PipelineSettings`], exactly
+//! as the Rust command does.
 
 use pcam_core::{MatchMap, PcamError, PipelineSettings, RefineMethod};
+use pyo3::conversion::FromPyObjectOwned;
+use pyo3::exceptions::PyTypeError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 /// The settings of one registration (the core's, shared with the command).
 pub type Settings = PipelineSettings;
@@ -9,22 +15,111 @@ pub type Settings = PipelineSettings;
 /// The ICP-distance rule recorded when the user gave the distance.
 pub const ICP_DISTANCE_RULE: &str = "icp_distance";
 
-/// The options as given to Python, before validation.
-pub struct RawOptions<'a> {
-    pub voxel: Option<f64>,
-    pub num_points: Option<i64>,
-    pub map: Option<&'a str>,
-    pub threshold: Option<f64>,
-    pub top_n: Option<i64>,
-    pub refine: Option<&'a str>,
-    pub icp_distance: Option<f64>,
-    pub fitness_distance: Option<f64>,
-    pub safeguard: Option<f64>,
-    pub center: Option<bool>,
-    pub rotation_search: Option<&'a str>,
-    pub units: Option<&'a str>,
-    pub seed: i128,
-    pub max_points: i64,
+/// The options struct, its defaults, its keyword names and the keyword → field conversion, from
+/// one list: `name: Rust type (as a pyo3 parameter of that type converts it) = default`.
+macro_rules! keyword_options {
+    ($($(#[$doc:meta])* $name:ident: $ty:ty = $default:expr,)*) => {
+        /// The options as given to Python, before validation.
+        #[derive(Clone, Debug, PartialEq)]
+        pub struct RawOptions {
+            $($(#[$doc])* pub $name: $ty,)*
+        }
+
+        impl Default for RawOptions {
+            fn default() -> Self {
+                RawOptions { $($name: $default,)* }
+            }
+        }
+
+        /// The option keywords, in the order of the stubs.
+        pub const OPTION_NAMES: &[&str] = &[$(stringify!($name)),*];
+
+        impl RawOptions {
+            /// Sets the option `key` from `value`; `None` when there is no such option.
+            fn set(&mut self, key: &str, value: &Bound<'_, PyAny>) -> Option<PyResult<()>> {
+                match key {
+                    $(stringify!($name) => Some(
+                        extract_option::<$ty>(value, stringify!($name)).map(|v| self.$name = v),
+                    ),)*
+                    _ => None,
+                }
+            }
+
+            /// The defaults, as Python values: `{name: default}` in [`OPTION_NAMES`] order.
+            pub fn defaults_dict<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                let d = RawOptions::default();
+                let out = PyDict::new(py);
+                $(out.set_item(stringify!($name), &d.$name)?;)*
+                Ok(out)
+            }
+        }
+    };
+}
+
+keyword_options! {
+    voxel: Option<f64> = None,
+    num_points: Option<i64> = None,
+    map: Option<String> = None,
+    threshold: Option<f64> = None,
+    top_n: Option<i64> = None,
+    refine: Option<String> = None,
+    icp_distance: Option<f64> = None,
+    fitness_distance: Option<f64> = None,
+    safeguard: Option<f64> = None,
+    center: Option<bool> = None,
+    rotation_search: Option<String> = None,
+    units: Option<String> = None,
+    seed: i128 = 0,
+    max_points: i64 = PipelineSettings::default().max_points as i64,
+}
+
+/// `value` as the option `name`: the conversion of a pyo3 parameter of type `T`, and its error
+/// (the same exception, with the note "while processing 'name'", as pyo3 adds to it).
+fn extract_option<'py, T: FromPyObjectOwned<'py>>(
+    value: &Bound<'py, PyAny>,
+    name: &str,
+) -> PyResult<T> {
+    value.extract::<T>().map_err(|e| {
+        let e: PyErr = e.into();
+        let py = value.py();
+        let _ = e
+            .value(py)
+            .call_method1("add_note", (format!("while processing '{name}'"),));
+        e
+    })
+}
+
+impl RawOptions {
+    /// The options of a call's `**options`: every keyword must be one of [`OPTION_NAMES`]; a
+    /// wrong type raises what the parameter's conversion raises (TypeError, OverflowError),
+    /// noted with the keyword, and an unknown keyword the TypeError of Python's own functions,
+    /// followed by the valid keywords (`own`, the function's other keyword parameters, then the
+    /// options).
+    pub fn from_kwargs(
+        kwargs: Option<&Bound<'_, PyDict>>,
+        function: &str,
+        own: &[&str],
+    ) -> PyResult<Self> {
+        let mut raw = RawOptions::default();
+        let Some(kwargs) = kwargs else {
+            return Ok(raw);
+        };
+        for (key, value) in kwargs.iter() {
+            let key: String = key.extract()?;
+            match raw.set(&key, &value) {
+                Some(r) => r?,
+                None => {
+                    let valid: Vec<&str> = own.iter().chain(OPTION_NAMES).copied().collect();
+                    return Err(PyTypeError::new_err(format!(
+                        "{function}() got an unexpected keyword argument '{key}' (the keywords \
+                         are {})",
+                        valid.join(", ")
+                    )));
+                }
+            }
+        }
+        Ok(raw)
+    }
 }
 
 fn invalid(name: &'static str, reason: impl Into<String>) -> PcamError {
@@ -36,8 +131,8 @@ fn invalid(name: &'static str, reason: impl Into<String>) -> PcamError {
 
 /// Python's values into the core's settings: integer ranges and names here, every other
 /// domain check in [`PipelineSettings::validate`].
-pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
-    let map = match r.map {
+pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
+    let map = match r.map.as_deref() {
         None => None,
         Some(m) => Some(
             m.trim()
@@ -45,7 +140,11 @@ pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
                 .map_err(|e| invalid("map", e))?,
         ),
     };
-    let refine = r.refine.map(str::parse::<RefineMethod>).transpose()?;
+    let refine = r
+        .refine
+        .as_deref()
+        .map(str::parse::<RefineMethod>)
+        .transpose()?;
     let num_points = r
         .num_points
         .map(|n| {
@@ -59,9 +158,10 @@ pub fn settings_from_raw(r: &RawOptions<'_>) -> Result<Settings, PcamError> {
         .transpose()?;
     let rotation_search = r
         .rotation_search
+        .as_deref()
         .map(str::parse::<pcam_core::RotationSearch>)
         .transpose()?;
-    let units = match r.units.map(|u| u.trim().to_ascii_lowercase()) {
+    let units = match r.units.as_deref().map(|u| u.trim().to_ascii_lowercase()) {
         None => None,
         Some(u) if u == "scale-free" || u == "scale_free" => Some(pcam_core::Units::ScaleFree),
         Some(u) if u == "metric" => Some(pcam_core::Units::Metric),
@@ -112,30 +212,24 @@ mod tests {
     use pcam_core::refine::IcpMethod;
     use pcam_core::{Refinement, RegisterOptions};
 
-    fn raw() -> RawOptions<'static> {
-        RawOptions {
-            voxel: None,
-            num_points: None,
-            map: None,
-            threshold: None,
-            top_n: None,
-            refine: None,
-            icp_distance: None,
-            fitness_distance: None,
-            safeguard: None,
-            center: None,
-            rotation_search: None,
-            units: None,
-            seed: 0,
-            max_points: 50_000_000,
-        }
+    fn raw() -> RawOptions {
+        RawOptions::default()
     }
 
-    fn option_name(r: &RawOptions<'_>) -> &'static str {
+    fn option_name(r: &RawOptions) -> &'static str {
         match settings_from_raw(r) {
             Err(PcamError::InvalidOption { name, .. }) => name,
             other => panic!("expected InvalidOption, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn defaults_are_the_stubs() {
+        let d = raw();
+        assert_eq!((d.seed, d.max_points), (0, 50_000_000));
+        assert_eq!(OPTION_NAMES.len(), 14);
+        assert_eq!(OPTION_NAMES[0], "voxel");
+        assert_eq!(OPTION_NAMES[13], "max_points");
     }
 
     #[test]
@@ -156,13 +250,13 @@ mod tests {
     #[test]
     fn icp_distance_rule_is_the_commands() {
         let target = [[0.0; 3], [3.0, 4.0, 0.0]];
-        let resolve = |r: &RawOptions<'_>| {
+        let resolve = |r: &RawOptions| {
             settings_from_raw(r)
                 .unwrap()
                 .resolve(None, &target, &target, ICP_DISTANCE_RULE)
         };
         let r = resolve(&RawOptions {
-            refine: Some("icp-plane"),
+            refine: Some("icp-plane".into()),
             ..raw()
         });
         let (d, rule) = r.icp.clone().unwrap();
@@ -176,13 +270,13 @@ mod tests {
         ));
         let r = resolve(&RawOptions {
             voxel: Some(0.1),
-            refine: Some("icp"),
+            refine: Some("icp".into()),
             ..raw()
         });
         assert_eq!(r.icp, Some((0.2, "2·voxel".to_string())));
         let raw_unused = RawOptions {
             icp_distance: Some(0.6),
-            refine: Some("none"),
+            refine: Some("none".into()),
             ..raw()
         };
         assert!(
@@ -196,8 +290,8 @@ mod tests {
     #[test]
     fn new_settings_parse() {
         let s = settings_from_raw(&RawOptions {
-            rotation_search: Some("yaw"),
-            units: Some("scale-free"),
+            rotation_search: Some("yaw".into()),
+            units: Some("scale-free".into()),
             ..raw()
         })
         .unwrap();
@@ -205,14 +299,14 @@ mod tests {
         assert_eq!(s.units, Some(pcam_core::Units::ScaleFree));
         assert_eq!(
             option_name(&RawOptions {
-                rotation_search: Some("spin"),
+                rotation_search: Some("spin".into()),
                 ..raw()
             }),
             "rotation_search"
         );
         assert_eq!(
             option_name(&RawOptions {
-                units: Some("feet"),
+                units: Some("feet".into()),
                 ..raw()
             }),
             "units"
@@ -230,14 +324,14 @@ mod tests {
         );
         assert_eq!(
             option_name(&RawOptions {
-                map: Some("dense"),
+                map: Some("dense".into()),
                 ..raw()
             }),
             "map"
         );
         assert_eq!(
             option_name(&RawOptions {
-                refine: Some("x"),
+                refine: Some("x".into()),
                 ..raw()
             }),
             "refine"
@@ -286,7 +380,7 @@ mod tests {
             "threshold"
         );
         let s = settings_from_raw(&RawOptions {
-            map: Some(" Sparse "),
+            map: Some(" Sparse ".into()),
             seed: (1 << 64) - 1,
             ..raw()
         })

@@ -27,7 +27,7 @@ mod pcd;
 mod ply;
 mod xyz;
 
-pub use npy::write_npy;
+pub use npy::{write_npy, write_npy_header};
 pub use ply::{write_ply, write_ply_with_colors};
 pub use xyz::write_xyz;
 

@@ -1,7 +1,8 @@
 //! NumPy `.npy` (format versions 1 to 3): the reader takes a 2-D float32/float64 array of either
 //! byte order and either memory order with at least 3 columns (extra columns ignored), checking the
 //! data size against the shape; the writer produces an N×3 little-endian float64 C-order array
-//! (format 1.0) with the header padded to a multiple of 64 bytes.
+//! (format 1.0) with the header padded to a multiple of 64 bytes, and [`write_npy_header`] that
+//! header for any `rows × cols` float64 array (the command's N×8 match tables).
 
 use std::io::Write;
 use std::path::Path;
@@ -170,23 +171,27 @@ pub(super) fn parse_npy(bytes: &[u8], limit: usize) -> Parsed {
         .collect())
 }
 
+/// Writes the NPY 1.0 header of a C-order little-endian float64 (`<f8`) array of
+/// `rows × cols`, padded so that the data starts at a multiple of 64 bytes; the `rows · cols`
+/// values follow it, row after row.
+pub fn write_npy_header(w: &mut dyn Write, rows: usize, cols: usize) -> std::io::Result<()> {
+    let dict = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
+    // magic (6) + version (2) + length (2) + dict + padding + '\n', a multiple of 64.
+    let unpadded = 10 + dict.len() + 1;
+    let pad = (64 - unpadded % 64) % 64;
+    let len = (dict.len() + pad + 1) as u16;
+    w.write_all(b"\x93NUMPY\x01\x00")?;
+    w.write_all(&len.to_le_bytes())?;
+    w.write_all(dict.as_bytes())?;
+    w.write_all(&vec![b' '; pad])?;
+    w.write_all(b"\n")
+}
+
 /// Writes an N×3 little-endian float64 C-order `.npy` (format 1.0).
 pub fn write_npy(path: &Path, points: &[Point3]) -> Result<()> {
     check_finite_output(points)?;
     write_atomically(path, |w| {
-        let dict = format!(
-            "{{'descr': '<f8', 'fortran_order': False, 'shape': ({}, 3), }}",
-            points.len()
-        );
-        // magic (6) + version (2) + length (2) + dict + padding + '\n', a multiple of 64.
-        let unpadded = 10 + dict.len() + 1;
-        let pad = (64 - unpadded % 64) % 64;
-        let len = (dict.len() + pad + 1) as u16;
-        w.write_all(b"\x93NUMPY\x01\x00")?;
-        w.write_all(&len.to_le_bytes())?;
-        w.write_all(dict.as_bytes())?;
-        w.write_all(&vec![b' '; pad])?;
-        w.write_all(b"\n")?;
+        write_npy_header(w, points.len(), 3)?;
         for p in points {
             for v in p {
                 w.write_all(&v.to_le_bytes())?;
@@ -285,6 +290,21 @@ mod tests {
         let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
         assert_eq!((10 + hlen) % 64, 0);
         assert_eq!(read_point_cloud(&p).unwrap(), pts);
+    }
+
+    #[test]
+    fn npy_header_is_aligned_and_readable() {
+        for (rows, cols) in [(0, 3), (1234, 8), (usize::MAX / 16, 3)] {
+            let mut b = Vec::new();
+            write_npy_header(&mut b, rows, cols).unwrap();
+            assert_eq!(b.len() % 64, 0);
+            let Ok(h) = parse_npy_header(&b) else {
+                panic!("unreadable header for ({rows}, {cols})")
+            };
+            assert_eq!((h.rows, h.cols, h.item), (rows, cols, 8));
+            assert!(h.little_endian && !h.fortran && h.data_start == b.len());
+            assert!(String::from_utf8_lossy(&b).contains(&format!("({rows}, {cols})")));
+        }
     }
 
     #[test]

@@ -41,8 +41,12 @@ __all__ = [
     "_read_pairs",
     "_presets",
     "_core_error_for_test",
+    "_batch_settings_record",
+    "_existing_result",
+    "_batch_summary",
     "_EXCEPTION_NAMES",
     "_CORE_VARIANTS",
+    "_OPTION_DEFAULTS",
 ]
 CONVENTION: str
 NUM_NEIGHBORS: int
@@ -251,8 +255,8 @@ class Model:
         fitness_distance: Optional[float] = None,
         safeguard: Optional[float] = None,
         center: Optional[bool] = None,
-    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
-    units: Optional[Literal["scale-free", "metric"]] = None,
+        rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+        units: Optional[Literal["scale-free", "metric"]] = None,
         seed: int = 0,
         max_points: int = 50_000_000,
     ) -> Registration: ...
@@ -342,3 +346,39 @@ _EXCEPTION_NAMES: List[str]
 _CORE_VARIANTS: List[str]
 
 def _core_error_for_test(variant: str) -> Tuple[PcamError, str]: ...
+
+#: The keyword options of register, register_many and Model.register: {name: default}.
+_OPTION_DEFAULTS: Dict[str, Any]
+
+def _batch_settings_record(
+    config: Optional[str] = None,
+    *,
+    voxel: Optional[float] = None,
+    num_points: Optional[int] = None,
+    map: Optional[_MapName] = None,
+    threshold: Optional[float] = None,
+    top_n: Optional[int] = None,
+    refine: Optional[_RefineName] = None,
+    icp_distance: Optional[float] = None,
+    fitness_distance: Optional[float] = None,
+    safeguard: Optional[float] = None,
+    center: Optional[bool] = None,
+    rotation_search: Optional[Literal["none", "yaw", "full", "auto"]] = None,
+    units: Optional[Literal["scale-free", "metric"]] = None,
+    seed: int = 0,
+    max_points: int = 50_000_000,
+) -> Dict[str, Any]: ...
+def _existing_result(path: _PathLike, source: str, target: str) -> Optional[float]: ...
+def _batch_summary(
+    entries: Sequence[Dict[str, Any]],
+    *,
+    pairs_file: str,
+    out_dir: str,
+    complete: bool,
+    jobs: int,
+    threads_per_job: int,
+    elapsed_s: float,
+    model: Model,
+    settings: Dict[str, Any],
+    executor: Optional[Dict[str, Any]] = None,
+) -> Dict[str, Any]: ...

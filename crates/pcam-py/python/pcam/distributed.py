@@ -11,7 +11,9 @@ result whole (a temporary file beside it, then a rename), so every node must see
 model file and DIR at the same paths (shared storage). A task asks for as many CPUs as it runs
 threads. A worker that dies is retried by Ray (``max_retries=1``); a pair whose registration
 fails is submitted once more, then reported with its error, and the other pairs go on. A rerun
-keeps the pairs whose JSON is already there and valid, like ``pcam batch``.
+keeps the pairs whose JSON is already there and valid, like ``pcam batch``: that rule, the
+summary's layout and counts and its settings record are the core's (``pcam_core::batch``, through
+the extension module), not this module's.
 
 ``address``: ``"local"`` starts a Ray instance on this machine (on 127.0.0.1, without dashboard)
 for the duration of the batch; anything else is passed to ``ray.init(address=...)`` (``"auto"``,
@@ -35,9 +37,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
-from . import Model, PcamError, __version__, register_many
+from . import Model, PcamError, register_many
 from ._files import write_text_atomic
-from ._pcam import _read_pairs
+from ._pcam import _batch_settings_record, _batch_summary, _existing_result, _read_pairs
 
 SUMMARY = "summary.json"
 #: Attempts per pair: the first, plus one resubmission of a pair whose registration failed.
@@ -63,53 +65,6 @@ def read_pairs(path: "os.PathLike[str] | str", fragments: "os.PathLike[str] | st
     """The pairs of a TSV or gt.log, exactly as ``pcam batch`` reads them (its parser)."""
     rows = _read_pairs(os.fspath(path), None if fragments is None else os.fspath(fragments))
     return [Pair(name, source, target, gt) for name, source, target, gt in rows]
-
-
-def settings_record(options: Dict[str, Any], config: Optional[str]) -> Dict[str, Any]:
-    """The ``settings`` of summary.json, as the Rust command writes them."""
-    return {
-        "config": config,
-        "map": options.get("map"),
-        "threshold": options.get("threshold"),
-        "top_n": options.get("top_n"),
-        "voxel": options.get("voxel"),
-        "num_points": options.get("num_points"),
-        "center": options.get("center"),
-        "refine": options.get("refine"),
-        "rotation_search": options.get("rotation_search"),
-        "units": options.get("units"),
-        "icp_distance": options.get("icp_distance"),
-        "fitness_distance": options.get("fitness_distance"),
-        "safeguard": options.get("safeguard"),
-        "seed": options.get("seed", 0),
-        "max_points": options.get("max_points", 50_000_000),
-    }
-
-
-def existing_result(path: str, pair: Pair) -> Optional[float]:
-    """The total time of an earlier result of ``pair`` at ``path``, if it is there and valid.
-
-    Valid, as for ``pcam batch``: the JSON parses, holds a finite 4x4 ``target_from_source`` and
-    names the same source and target.
-    """
-    try:
-        with open(path, encoding="utf-8") as f:
-            record = json.load(f)
-    except (OSError, ValueError):
-        return None
-    if not isinstance(record, dict):
-        return None
-    m = record.get("target_from_source")
-    if not (isinstance(m, list) and len(m) == 4 and all(
-        isinstance(r, list) and len(r) == 4
-        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in r)
-        for r in m
-    )):
-        return None
-    if record.get("source") != pair.source or record.get("target") != pair.target:
-        return None
-    total = (record.get("timings_s") or {}).get("total")
-    return float(total) if isinstance(total, (int, float)) else 0.0
 
 
 def _finite_or_none(value: Any) -> Any:
@@ -405,6 +360,7 @@ def run_batch(
     model_path = os.path.abspath(model) if model is not None else None
     loaded = _model(model_path)  # fails here, once, on a bad model file
     register_many([], model=loaded, **options)  # and here on a bad option, before any task
+    settings = _batch_settings_record(config, **options)
     out_abs = os.path.abspath(os.fspath(out_dir))
     try:
         os.makedirs(out_abs, exist_ok=True)
@@ -421,7 +377,8 @@ def run_batch(
     ]
     todo: List[int] = []
     for k, p in enumerate(pairs):
-        earlier = None if force else existing_result(os.path.join(out_abs, p.name + ".json"), p)
+        earlier = None if force else _existing_result(os.path.join(out_abs, p.name + ".json"),
+                                                      p.source, p.target)
         if earlier is None:
             todo.append(k)
         else:
@@ -430,27 +387,13 @@ def run_batch(
     summary_state = {"executor": {"kind": "ray" if address is not None else "local"}, "jobs": 1}
 
     def write_summary(complete: bool) -> Dict[str, Any]:
-        count = lambda s: sum(1 for e in entries if e["status"] == s)  # noqa: E731
-        summary = {
-            "version": __version__,
-            "pairs_file": os.fspath(pairs_file),
-            "out_dir": os.fspath(out_dir),
-            "complete": complete,
-            "num_pairs": len(entries),
-            "num_ok": count("ok"),
-            "num_failed": count("failed"),
-            "num_pending": count("pending"),
-            "num_skipped": sum(1 for e in entries if e["skipped"]),
-            "num_unreliable": sum(1 for e in entries if e["status"] == "ok" and e.get("reliable") is False),
-            "jobs": summary_state["jobs"],
-            "threads_per_job": threads,
-            "elapsed_s": time.perf_counter() - started,
-            "model": {"name": loaded.name, "sha256": loaded.sha256, "origin": loaded.origin},
-            "settings": settings_record(options, config),
-            "executor": dict(summary_state["executor"], chunk_size=chunk_size,
-                             max_attempts=MAX_ATTEMPTS),
-            "pairs": entries,
-        }
+        """summary.json as ``pcam batch`` writes it (the core's layout and counts)."""
+        summary = _batch_summary(
+            entries, pairs_file=os.fspath(pairs_file), out_dir=os.fspath(out_dir),
+            complete=complete, jobs=summary_state["jobs"], threads_per_job=threads,
+            elapsed_s=time.perf_counter() - started, model=loaded, settings=settings,
+            executor=dict(summary_state["executor"], chunk_size=chunk_size, max_attempts=MAX_ATTEMPTS),
+        )
         write_json_atomic(os.path.join(out_abs, SUMMARY), summary)
         return summary
 
@@ -498,7 +441,8 @@ def run_batch(
                     if o["model_sha256"] != loaded.sha256:
                         error = (f"the worker on {o['node']} ran model sha256 {o['model_sha256']}, "
                                  f"not {loaded.sha256}: every node needs the same pcam and model file")
-                    elif existing_result(os.path.join(out_abs, o["json"]), p) is None:
+                    elif _existing_result(os.path.join(out_abs, o["json"]), p.source,
+                                          p.target) is None:
                         error = (f"the result written on {o['node']} is not readable here: "
                                  "--out-dir must be on storage that every node shares")
                 if error is not None and e["attempts"] < MAX_ATTEMPTS:

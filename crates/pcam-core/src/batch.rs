@@ -1,0 +1,442 @@
+//! The rules of a batch folder, defined once for every runner that writes one: the layout of
+//! `summary.json` and of its per-pair entries, the settings record it carries, how its counts are
+//! made, and when an earlier `<name>.json` may be kept on a rerun.
+//!
+//! A runner keeps one [`Entry`] per pair (or an [`ExtendedEntry`], when it records more about
+//! each pair), and writes [`Summary::new`] of them whole after every finished pair. How the text is
+//! written (and where) is the runner's business.
+
+use std::path::Path;
+
+use serde::de::{MapAccess, Visitor};
+use serde::ser::SerializeMap;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde_json::Value;
+
+use crate::options::{PipelineSettings, Preset};
+use crate::record::ModelRecord;
+
+/// The summary's file name in the output folder.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+/// The `status` of an entry: registered (now, or by an earlier run and kept).
+pub const OK: &str = "ok";
+/// The `status` of an entry: the registration failed (see its `error`).
+pub const FAILED: &str = "failed";
+/// The `status` of an entry: not attempted yet (the batch is running, or was interrupted).
+pub const PENDING: &str = "pending";
+
+/// The file of a pair's result in the output folder.
+pub fn result_file_name(pair_name: &str) -> String {
+    format!("{pair_name}.json")
+}
+
+/// One pair in summary.json.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Entry {
+    pub name: String,
+    pub source: String,
+    pub target: String,
+    /// [`OK`], [`FAILED`] or [`PENDING`].
+    pub status: String,
+    /// The result was already in DIR/<name>.json from an earlier run and was kept.
+    #[serde(default)]
+    pub skipped: bool,
+    #[serde(default)]
+    pub error: Option<String>,
+    /// Seconds of this pair's registration (the earlier run's, when skipped).
+    #[serde(default)]
+    pub time_s: Option<f64>,
+    /// The pair's JSON file, relative to DIR (ok pairs only).
+    #[serde(default)]
+    pub json: Option<String>,
+    /// The pair's ground truth from the pair list (row-major target_from_source), if any.
+    #[serde(default)]
+    pub gt: Option<[[f64; 4]; 4]>,
+    /// The registration's reliability verdict (ok pairs; `null`: not assessed).
+    #[serde(default)]
+    pub reliable: Option<bool>,
+}
+
+impl Entry {
+    /// A pair not attempted yet.
+    pub fn pending(name: &str, source: &str, target: &str, gt: Option<[[f64; 4]; 4]>) -> Self {
+        Entry {
+            name: name.to_string(),
+            source: source.to_string(),
+            target: target.to_string(),
+            status: PENDING.into(),
+            skipped: false,
+            error: None,
+            time_s: None,
+            json: None,
+            gt,
+            reliable: None,
+        }
+    }
+}
+
+impl AsRef<Entry> for Entry {
+    fn as_ref(&self) -> &Entry {
+        self
+    }
+}
+
+/// A JSON object whose keys keep the order they were given in (serde_json's own map sorts them).
+/// The values are plain JSON values: an object among them is written in key order.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Fields(pub Vec<(String, Value)>);
+
+impl Serialize for Fields {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            m.serialize_entry(k, v)?;
+        }
+        m.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Fields {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Ordered;
+        impl<'de> Visitor<'de> for Ordered {
+            type Value = Fields;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Fields, A::Error> {
+                let mut out = Vec::with_capacity(map.size_hint().unwrap_or(0));
+                while let Some(entry) = map.next_entry::<String, Value>()? {
+                    out.push(entry);
+                }
+                Ok(Fields(out))
+            }
+        }
+        d.deserialize_map(Ordered)
+    }
+}
+
+/// An entry with the fields a runner records besides the common ones (how often the pair was
+/// attempted, where it ran, ...): written after them, in their order.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct ExtendedEntry {
+    #[serde(flatten)]
+    pub entry: Entry,
+    #[serde(flatten)]
+    pub extra: Fields,
+}
+
+impl AsRef<Entry> for ExtendedEntry {
+    fn as_ref(&self) -> &Entry {
+        &self.entry
+    }
+}
+
+/// The `settings` of summary.json: the options the batch ran with (`null`: not given, the
+/// model's or the data's value was used), in key order.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct SettingsRecord {
+    pub center: Option<bool>,
+    /// The released configuration the options started from.
+    pub config: Option<String>,
+    pub fitness_distance: Option<f64>,
+    pub icp_distance: Option<f64>,
+    pub map: Option<String>,
+    pub max_points: usize,
+    pub num_points: Option<usize>,
+    pub refine: Option<String>,
+    pub rotation_search: Option<String>,
+    pub safeguard: Option<f64>,
+    pub seed: u64,
+    pub threshold: Option<f64>,
+    pub top_n: Option<usize>,
+    pub units: Option<String>,
+    pub voxel: Option<f64>,
+}
+
+impl SettingsRecord {
+    /// The record of validated settings; `config` is the name of their preset.
+    pub fn new(s: &PipelineSettings) -> Self {
+        SettingsRecord {
+            center: s.center,
+            config: s.preset.map(|p| Preset::name(p).to_string()),
+            fitness_distance: s.fitness_distance,
+            icp_distance: s.icp_distance,
+            map: s.map.map(|m| m.to_string()),
+            max_points: s.max_points,
+            num_points: s.num_points,
+            refine: s.refine.map(|r| r.name().to_string()),
+            rotation_search: s.rotation_search.map(|r| r.name().to_string()),
+            safeguard: s.safeguard.flatten(),
+            seed: s.seed,
+            threshold: s.threshold.flatten(),
+            top_n: s.top_n,
+            units: s.units.map(|u| u.name().to_string()),
+            voxel: s.voxel.flatten(),
+        }
+    }
+}
+
+/// What summary.json says of a batch besides its entries and its progress.
+#[derive(Clone, Debug)]
+pub struct BatchInfo {
+    /// The pair list, as given.
+    pub pairs_file: String,
+    /// The output folder, as given.
+    pub out_dir: String,
+    /// Pairs registered at once.
+    pub jobs: usize,
+    pub threads_per_job: usize,
+    pub model: ModelRecord,
+    pub settings: SettingsRecord,
+    /// How the pairs are run, as the runner describes it (`None`: no `executor` key).
+    pub executor: Option<Fields>,
+}
+
+/// summary.json: the batch, its counts and every pair, in the order of the pair list.
+#[derive(Serialize, Debug)]
+pub struct Summary<'a, E> {
+    pub version: &'static str,
+    pub pairs_file: &'a str,
+    pub out_dir: &'a str,
+    /// Every pair has been attempted.
+    pub complete: bool,
+    pub num_pairs: usize,
+    pub num_ok: usize,
+    pub num_failed: usize,
+    pub num_pending: usize,
+    /// Ok pairs kept from an earlier run.
+    pub num_skipped: usize,
+    /// Ok pairs whose registration was flagged unreliable.
+    pub num_unreliable: usize,
+    pub jobs: usize,
+    pub threads_per_job: usize,
+    pub elapsed_s: f64,
+    pub model: &'a ModelRecord,
+    pub settings: &'a SettingsRecord,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub executor: Option<&'a Fields>,
+    pub pairs: &'a [E],
+}
+
+impl<'a, E: AsRef<Entry>> Summary<'a, E> {
+    /// The summary of `entries` (counted here), `elapsed_s` after the batch started.
+    pub fn new(info: &'a BatchInfo, entries: &'a [E], complete: bool, elapsed_s: f64) -> Self {
+        let count =
+            |keep: &dyn Fn(&Entry) -> bool| entries.iter().filter(|e| keep(e.as_ref())).count();
+        Summary {
+            version: env!("CARGO_PKG_VERSION"),
+            pairs_file: &info.pairs_file,
+            out_dir: &info.out_dir,
+            complete,
+            num_pairs: entries.len(),
+            num_ok: count(&|e| e.status == OK),
+            num_failed: count(&|e| e.status == FAILED),
+            num_pending: count(&|e| e.status == PENDING),
+            num_skipped: count(&|e| e.skipped),
+            num_unreliable: count(&|e| e.status == OK && e.reliable == Some(false)),
+            jobs: info.jobs,
+            threads_per_job: info.threads_per_job,
+            elapsed_s,
+            model: &info.model,
+            settings: &info.settings,
+            executor: info.executor.as_ref(),
+            pairs: entries,
+        }
+    }
+}
+
+/// The total time (`timings_s.total`, 0 when absent) of an earlier result of the pair `source`
+/// → `target`, when `record` is one a rerun may keep: it holds a finite 4×4
+/// `target_from_source` and names the same clouds.
+pub fn kept_result(record: &Value, source: &str, target: &str) -> Option<f64> {
+    let m = record.get("target_from_source")?.as_array()?;
+    let finite_row = |r: &Value| {
+        r.as_array().is_some_and(|r| {
+            r.len() == 4 && r.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))
+        })
+    };
+    if m.len() != 4 || !m.iter().all(finite_row) {
+        return None;
+    }
+    if record.get("source")?.as_str()? != source || record.get("target")?.as_str()? != target {
+        return None;
+    }
+    Some(
+        record
+            .get("timings_s")
+            .and_then(|t| t.get("total"))
+            .and_then(Value::as_f64)
+            .unwrap_or(0.0),
+    )
+}
+
+/// [`kept_result`] of the JSON file at `path`; `None` when it cannot be read or parsed.
+pub fn existing_result(path: &Path, source: &str, target: &str) -> Option<f64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    kept_result(&serde_json::from_str(&text).ok()?, source, target)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn info(executor: Option<Fields>) -> BatchInfo {
+        BatchInfo {
+            pairs_file: "pairs.tsv".into(),
+            out_dir: "out".into(),
+            jobs: 2,
+            threads_per_job: 3,
+            model: ModelRecord {
+                name: "m".into(),
+                sha256: "00".into(),
+                origin: "embedded".into(),
+            },
+            settings: SettingsRecord::new(&PipelineSettings::default()),
+            executor,
+        }
+    }
+
+    fn entries() -> Vec<Entry> {
+        let mut v: Vec<Entry> = ["a", "b", "c", "d"]
+            .iter()
+            .map(|n| Entry::pending(n, &format!("{n}.ply"), "t.ply", None))
+            .collect();
+        v[0].status = OK.into();
+        v[0].skipped = true;
+        v[1].status = OK.into();
+        v[1].reliable = Some(false);
+        v[2].status = FAILED.into();
+        v[2].error = Some("boom".into());
+        v
+    }
+
+    #[test]
+    fn summary_counts_and_layout() {
+        let info = info(None);
+        let e = entries();
+        let s = Summary::new(&info, &e, false, 1.5);
+        assert_eq!(
+            (s.num_pairs, s.num_ok, s.num_failed, s.num_pending),
+            (4, 2, 1, 1)
+        );
+        assert_eq!((s.num_skipped, s.num_unreliable), (1, 1));
+        let text = serde_json::to_string(&s).unwrap();
+        let keys = [
+            "version",
+            "pairs_file",
+            "out_dir",
+            "complete",
+            "num_pairs",
+            "num_ok",
+            "num_failed",
+            "num_pending",
+            "num_skipped",
+            "num_unreliable",
+            "jobs",
+            "threads_per_job",
+            "elapsed_s",
+            "model",
+            "settings",
+            "pairs",
+        ];
+        let at: Vec<usize> = keys
+            .iter()
+            .map(|k| text.find(&format!("\"{k}\":")).unwrap())
+            .collect();
+        assert!(at.windows(2).all(|w| w[0] < w[1]), "{text}");
+        assert!(!text.contains("executor"));
+        let back: Vec<Entry> =
+            serde_json::from_value(serde_json::from_str::<Value>(&text).unwrap()["pairs"].clone())
+                .unwrap();
+        assert_eq!(back, e);
+    }
+
+    #[test]
+    fn settings_record_is_in_key_order() {
+        let s = PipelineSettings {
+            preset: Some(Preset::ALL[0]),
+            threshold: Some(None),
+            voxel: Some(Some(0.05)),
+            ..PipelineSettings::default()
+        };
+        let text = serde_json::to_string(&SettingsRecord::new(&s)).unwrap();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        let keys: Vec<&String> = v.as_object().unwrap().keys().collect();
+        // serde_json's map is sorted: the text's order is the same.
+        let mut in_text: Vec<(usize, &String)> = keys
+            .iter()
+            .map(|k| (text.find(&format!("\"{k}\":")).unwrap(), *k))
+            .collect();
+        in_text.sort();
+        assert_eq!(in_text.into_iter().map(|x| x.1).collect::<Vec<_>>(), keys);
+        assert_eq!(v["config"], Preset::ALL[0].name());
+        assert_eq!(v["threshold"], Value::Null);
+        assert_eq!(v["voxel"], 0.05);
+        assert_eq!(v["seed"], 0);
+    }
+
+    #[test]
+    fn extended_entries_keep_their_fields_in_order() {
+        let executor = Fields(vec![
+            ("kind".into(), json!("ray")),
+            ("address".into(), json!("local")),
+        ]);
+        let info = info(Some(executor));
+        let text = r#"[{"name": "a", "source": "a.ply", "target": "t.ply", "status": "ok",
+            "skipped": false, "error": null, "time_s": 0.25, "json": "a.json", "gt": null,
+            "reliable": true, "node": "n1", "attempts": 1}]"#;
+        let e: Vec<ExtendedEntry> = serde_json::from_str(text).unwrap();
+        assert_eq!(e[0].entry.time_s, Some(0.25));
+        assert_eq!(
+            e[0].extra,
+            Fields(vec![
+                ("node".into(), json!("n1")),
+                ("attempts".into(), json!(1))
+            ])
+        );
+        let out = serde_json::to_string(&Summary::new(&info, &e, true, 0.0)).unwrap();
+        let pos = |k: &str| out.find(k).unwrap();
+        assert!(pos("\"reliable\"") < pos("\"node\"") && pos("\"node\"") < pos("\"attempts\""));
+        assert!(
+            pos("\"settings\"") < pos("\"executor\"") && pos("\"executor\"") < pos("\"pairs\"")
+        );
+        assert!(pos("\"kind\"") < pos("\"address\""));
+        assert_eq!(Summary::new(&info, &e, true, 0.0).num_ok, 1);
+    }
+
+    #[test]
+    fn which_earlier_results_are_kept() {
+        let eye = json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.5]]);
+        let good = json!({"target_from_source": eye, "source": "s", "target": "t",
+                          "timings_s": {"total": 2.5}});
+        assert_eq!(kept_result(&good, "s", "t"), Some(2.5));
+        assert_eq!(kept_result(&good, "s", "other"), None);
+        let mut no_time = good.clone();
+        no_time.as_object_mut().unwrap().remove("timings_s");
+        assert_eq!(kept_result(&no_time, "s", "t"), Some(0.0));
+        let mut short = good.clone();
+        short["target_from_source"] = json!([[1, 0, 0, 0]]);
+        assert_eq!(kept_result(&short, "s", "t"), None);
+        let mut nan = good.clone();
+        nan["target_from_source"][1][1] = Value::Null;
+        assert_eq!(kept_result(&nan, "s", "t"), None);
+        let mut text = good.clone();
+        text["target_from_source"][0][0] = json!("1");
+        assert_eq!(kept_result(&text, "s", "t"), None);
+        let mut unnamed = good.clone();
+        unnamed["source"] = Value::Null;
+        assert_eq!(kept_result(&unnamed, "s", "t"), None);
+        assert_eq!(kept_result(&json!([1, 2]), "s", "t"), None);
+
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join(result_file_name("a"));
+        assert_eq!(existing_result(&p, "s", "t"), None);
+        std::fs::write(&p, good.to_string()).unwrap();
+        assert_eq!(existing_result(&p, "s", "t"), Some(2.5));
+        std::fs::write(&p, "{\"target_from_source\": ").unwrap();
+        assert_eq!(existing_result(&p, "s", "t"), None);
+    }
+}

@@ -1,0 +1,128 @@
+"""The keyword options are defined once (crates/pcam-py/src/settings.rs): the stubs name the same
+keywords with the same defaults, and register, register_many and Model.register accept exactly
+them, convert them alike and refuse any other keyword."""
+
+import ast
+import sys
+
+import pytest
+
+import pcam
+from pcam import _pcam
+from conftest import NUM_POINTS, REPO, same_result
+
+STUB = REPO / "crates" / "pcam-py" / "python" / "pcam" / "_pcam.pyi"
+
+#: The three entry points, each called the same way: (pair, model, **options).
+CALLS = {
+    "register": lambda pair, model, **kw: pcam.register(*pair, model=model, **kw),
+    "register_many": lambda pair, model, **kw: pcam.register_many([pair], model=model, **kw)[0],
+    "Model.register": lambda pair, model, **kw: model.register(*pair, **kw),
+}
+#: Keyword-only parameters of the stubs that are not options.
+OWN = {"register": {"model"}, "register_many": {"threads", "return_exceptions", "model"},
+       "Model.register": set(), "_batch_settings_record": set()}
+
+
+def stub_functions():
+    """{name: [FunctionDef, ...]} of the stub (overloads give several), methods as Class.name."""
+    tree = ast.parse(STUB.read_text(encoding="utf-8"))
+    out = {}
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef):
+            out.setdefault(node.name, []).append(node)
+        elif isinstance(node, ast.ClassDef):
+            for item in node.body:
+                if isinstance(item, ast.FunctionDef):
+                    out.setdefault(f"{node.name}.{item.name}", []).append(item)
+    return out
+
+
+def stub_options(fn, own):
+    """The (keyword, default) pairs of a stub's keyword-only parameters, less its own."""
+    args = fn.args
+    pairs = []
+    for arg, default in zip(args.kwonlyargs, args.kw_defaults):
+        if arg.arg in own:
+            continue
+        assert default is not None, f"{fn.name}: option {arg.arg} has no default in the stub"
+        pairs.append((arg.arg, ast.literal_eval(default)))
+    return pairs
+
+
+def test_the_stubs_name_the_runtime_options_with_their_defaults():
+    runtime = list(_pcam._OPTION_DEFAULTS.items())
+    assert [k for k, _ in runtime][:3] == ["voxel", "num_points", "map"]
+    functions = stub_functions()
+    checked = 0
+    for name, own in OWN.items():
+        for fn in functions[name]:
+            assert stub_options(fn, own) == runtime, name
+            checked += 1
+    assert checked == 5  # register, register_many (two overloads), Model.register, the record
+
+
+def test_every_stub_keyword_is_accepted_by_all_three(model, source, target):
+    (register,) = stub_functions()["register"]
+    keywords = dict(stub_options(register, OWN["register"]))
+    assert keywords == _pcam._OPTION_DEFAULTS
+    pair = (source, target)
+    for name, call in CALLS.items():
+        # Every keyword at its default, with max_points=0: refused by validation, which only
+        # runs once every keyword was taken (an unknown one is a TypeError before it).
+        with pytest.raises(pcam.InvalidOptionError) as e:
+            call(pair, model, **dict(keywords, max_points=0))
+        assert e.value.name == "max_points", name
+        for keyword, default in keywords.items():
+            with pytest.raises(pcam.InvalidOptionError):
+                call(pair, model, **{keyword: default, "max_points": 0})
+
+
+def test_the_three_convert_the_options_alike(model, source, target):
+    options = dict(num_points=NUM_POINTS, seed=7, voxel=0.002, map="sparse", refine="icp",
+                   icp_distance=0.01, fitness_distance=0.02, center=True, top_n=200,
+                   rotation_search="none", units="metric", threshold=None, safeguard=None,
+                   max_points=1_000_000)
+    assert set(options) == set(_pcam._OPTION_DEFAULTS)
+    results = {name: call((source, target), model, **options) for name, call in CALLS.items()}
+    first = results["register"]
+    assert first.seed == 7 and first.map == "sparse" and first.refinement == "icp"
+    assert first.to_dict()["options"]["max_points"] == 1_000_000
+    for name, reg in results.items():
+        same_result(first, reg)
+        assert reg.to_dict()["applied"] == first.to_dict()["applied"], name
+
+
+def test_an_unknown_keyword_is_refused_by_all_three(model, source, target):
+    for name, call in CALLS.items():
+        with pytest.raises(TypeError, match=r"unexpected keyword argument 'bogus'") as e:
+            call((source, target), model, bogus=1)
+        message = str(e.value)
+        assert message.startswith(f"{name}() got an unexpected keyword argument"), message
+        for keyword in _pcam._OPTION_DEFAULTS:
+            assert keyword in message, (name, message)
+        assert not isinstance(e.value, pcam.PcamError)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'model'"):
+        model.register(source, target, model=model)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'threads'"):
+        pcam.register(source, target, threads=2, model=model)
+
+
+def test_a_wrong_type_is_the_conversion_error_noted_with_the_keyword(model, source, target):
+    cases = [("num_points", "many", TypeError), ("voxel", "x", TypeError),
+             ("center", 1, TypeError), ("map", 3, TypeError), ("seed", None, TypeError),
+             ("num_points", 2**70, OverflowError)]
+    for name, call in CALLS.items():
+        for keyword, value, exc in cases:
+            with pytest.raises(exc) as e:
+                call((source, target), model, **{keyword: value})
+            assert not isinstance(e.value, pcam.PcamError)
+            if sys.version_info >= (3, 11):
+                assert f"while processing '{keyword}'" in e.value.__notes__, (name, keyword)
+
+
+def test_options_stay_keyword_only(model, source, target):
+    with pytest.raises(TypeError, match="positional"):
+        pcam.register(source, target, None, model=model)
+    with pytest.raises(TypeError, match="positional"):
+        model.register(source, target, 0.05)
