@@ -167,6 +167,11 @@ pub struct PipelineArgs {
     /// trained on a limited rotation range, else none. Default: auto.
     #[arg(long, value_enum, value_name = "MODE")]
     pub rotation_search: Option<RotationSearchArg>,
+    /// Arithmetic of the network's large products (FKAConv kernels, 1×1 projections). f32: the
+    /// reference; bf16: bfloat16 factors with f32 accumulation on AMX tiles (or AVX512-BF16),
+    /// an error on CPUs without them. Default: f32.
+    #[arg(long, value_enum, value_name = "PRECISION")]
+    pub precision: Option<PrecisionArg>,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
     #[arg(long, overrides_with = "no_center")]
     pub center: bool,
@@ -249,6 +254,21 @@ impl RotationSearchArg {
             RotationSearchArg::Yaw => R::Yaw,
             RotationSearchArg::Full => R::Full,
             RotationSearchArg::Auto => R::Auto,
+        }
+    }
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    F32,
+    Bf16,
+}
+
+impl PrecisionArg {
+    pub fn precision(self) -> pcam_core::Precision {
+        match self {
+            PrecisionArg::F32 => pcam_core::Precision::F32,
+            PrecisionArg::Bf16 => pcam_core::Precision::Bf16,
         }
     }
 }

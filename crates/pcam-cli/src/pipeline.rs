@@ -57,6 +57,7 @@ impl Settings {
             max_points: a.max_points,
             rotation_search: a.rotation_search.map(|m| m.mode()),
             units: a.units.map(|u| u.units()),
+            precision: a.precision.map(|p| p.precision()),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {

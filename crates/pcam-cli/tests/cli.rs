@@ -913,3 +913,64 @@ fn origin_of(v: &Value, name: &str) -> String {
         .map(|a| a["origin"].as_str().unwrap().to_string())
         .unwrap_or_default()
 }
+
+/// `--precision bf16` (the embedded model): where the CPU has a bf16 kernel, the pose follows
+/// f32's within 0.05° and the record says bf16 was applied; elsewhere an error naming the option.
+#[test]
+fn precision_bf16_runs_or_is_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |precision: &str, out: &Path| {
+        pcam(&[
+            "register",
+            demo("bun000.ply").to_str().unwrap(),
+            demo("bun045.ply").to_str().unwrap(),
+            "--units",
+            "metric",
+            "--rotation-search",
+            "none",
+            "--num-points",
+            "512",
+            "--precision",
+            precision,
+            "-o",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
+    };
+    let (f32_out, bf16_out) = (dir.path().join("f32.json"), dir.path().join("bf16.json"));
+    assert_ok(&run("f32", &f32_out));
+    let o = run("bf16", &bf16_out);
+    if !pcam_core::gemm::bf16_available() {
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("precision") && err.contains("BF16"), "{err}");
+        assert!(!bf16_out.exists());
+        return;
+    }
+    assert_ok(&o);
+    let (a, b) = (read_json(&f32_out), read_json(&bf16_out));
+    assert_eq!(origin_of(&b, "precision"), "explicit");
+    let value = |v: &Value| {
+        v["applied"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["name"] == "precision")
+            .map(|x| x["value"].clone())
+    };
+    assert_eq!(value(&a), Some(Value::from("f32")));
+    assert_eq!(value(&b), Some(Value::from("bf16")));
+    let (ma, mb) = (
+        matrix(&a["target_from_source"]),
+        matrix(&b["target_from_source"]),
+    );
+    let ra = nalgebra::Matrix3::from_fn(|i, j| ma[i][j]);
+    let rb = nalgebra::Matrix3::from_fn(|i, j| mb[i][j]);
+    let cos = (((ra.transpose() * rb).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    assert!(
+        cos.acos().to_degrees() < 0.05,
+        "bf16 pose off f32 by {}°",
+        cos.acos().to_degrees()
+    );
+    assert_ne!(a["confidence"], b["confidence"], "bf16 did not run");
+}

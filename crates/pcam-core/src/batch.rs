@@ -145,6 +145,9 @@ pub struct SettingsRecord {
     pub map: Option<String>,
     pub max_points: usize,
     pub num_points: Option<usize>,
+    /// Absent when not given (summaries written before the option existed have none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
     pub refine: Option<String>,
     pub rotation_search: Option<String>,
     pub safeguard: Option<f64>,
@@ -166,6 +169,7 @@ impl SettingsRecord {
             map: s.map.map(|m| m.to_string()),
             max_points: s.max_points,
             num_points: s.num_points,
+            precision: s.precision.map(|p| p.name().to_string()),
             refine: s.refine.map(|r| r.name().to_string()),
             rotation_search: s.rotation_search.map(|r| r.name().to_string()),
             safeguard: s.safeguard.flatten(),

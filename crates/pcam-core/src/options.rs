@@ -8,6 +8,7 @@ use crate::Point3;
 use crate::attention::MatchMap;
 use crate::convention::{self, InputConvention, Units};
 use crate::error::{PcamError, Result};
+use crate::gemm::Precision;
 use crate::refine::IcpMethod;
 use crate::register::{Refinement, RegisterOptions, default_icp_distance};
 use crate::search::{ICP_SPACINGS, RotationSearch};
@@ -272,6 +273,8 @@ pub struct PipelineSettings {
     pub rotation_search: Option<RotationSearch>,
     /// `None`: the model's convention (input units without one).
     pub units: Option<Units>,
+    /// Arithmetic of the network's large products; `None`: f32.
+    pub precision: Option<Precision>,
 }
 
 /// The default sample size when neither a preset nor the model says.
@@ -295,6 +298,7 @@ impl Default for PipelineSettings {
             max_points: RegisterOptions::default().max_input_points,
             rotation_search: None,
             units: None,
+            precision: None,
         }
     }
 }
@@ -380,6 +384,9 @@ impl PipelineSettings {
         }
         if self.max_points == 0 {
             return Err(invalid("max_points", "must be at least 1, got 0".into()));
+        }
+        if let Some(p) = self.precision {
+            p.check_supported()?;
         }
         Ok(())
     }
@@ -476,6 +483,8 @@ impl PipelineSettings {
         );
         let search = search.resolve(conv.map(|c| c.max_rotation_deg));
         note("rotation_search", search.name().into(), o);
+        let (precision, o) = pick(self.precision, None, None, Precision::F32);
+        note("precision", precision.name().into(), o);
         // With a convention the default pipeline ends with point-to-plane ICP.
         let (refine, o) = pick(
             self.refine,
@@ -545,7 +554,7 @@ impl PipelineSettings {
             max_input_points: self.max_points,
             units,
             rotation_search: search,
-            precision: crate::gemm::Precision::F32,
+            precision,
         };
         Resolved {
             options,

@@ -69,6 +69,7 @@ keyword_options! {
     center: Option<bool> = None,
     rotation_search: Option<String> = None,
     units: Option<String> = None,
+    precision: Option<String> = None,
     seed: i128 = 0,
     max_points: i64 = PipelineSettings::default().max_points as i64,
 }
@@ -172,6 +173,15 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
             ));
         }
     };
+    let precision = r
+        .precision
+        .as_deref()
+        .map(|p| {
+            p.trim()
+                .to_ascii_lowercase()
+                .parse::<pcam_core::Precision>()
+        })
+        .transpose()?;
     let top_n = match r.top_n {
         None => None,
         Some(n) if n < 1 => return Err(invalid("top_n", format!("must be at least 1, got {n}"))),
@@ -189,6 +199,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         preset: None,
         rotation_search,
         units,
+        precision,
         map,
         threshold: r.threshold.map(Some),
         top_n,

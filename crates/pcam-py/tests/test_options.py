@@ -5,6 +5,7 @@ them, convert them alike and refuse any other keyword."""
 import ast
 import sys
 
+import numpy as np
 import pytest
 
 import pcam
@@ -82,7 +83,7 @@ def test_the_three_convert_the_options_alike(model, source, target):
     options = dict(num_points=NUM_POINTS, seed=7, voxel=0.002, map="sparse", refine="icp",
                    icp_distance=0.01, fitness_distance=0.02, center=True, top_n=200,
                    rotation_search="none", units="metric", threshold=None, safeguard=None,
-                   max_points=1_000_000)
+                   precision="f32", max_points=1_000_000)
     assert set(options) == set(_pcam._OPTION_DEFAULTS)
     results = {name: call((source, target), model, **options) for name, call in CALLS.items()}
     first = results["register"]
@@ -126,3 +127,24 @@ def test_options_stay_keyword_only(model, source, target):
         pcam.register(source, target, None, model=model)
     with pytest.raises(TypeError, match="positional"):
         model.register(source, target, 0.05)
+
+
+def test_precision_bf16_follows_f32_or_is_refused(source, target):
+    """The bundled model, exact path: bf16 (AMX or AVX512-BF16) within 0.05° of f32 where the
+    CPU has it; otherwise an InvalidOptionError naming ``precision``."""
+    kw = dict(units="metric", rotation_search="none", num_points=512)
+    a = pcam.register(source, target, precision="f32", **kw)
+    applied = {x["name"]: x for x in a.to_dict()["applied"]}
+    assert applied["precision"]["value"] == "f32" and applied["precision"]["origin"] == "explicit"
+    try:
+        b = pcam.register(source, target, precision="bf16", **kw)
+    except pcam.InvalidOptionError as e:
+        assert e.name == "precision" and "BF16" in str(e)
+        return
+    assert {x["name"]: x for x in b.to_dict()["applied"]}["precision"]["value"] == "bf16"
+    ra, rb = a.target_from_source[:3, :3], b.target_from_source[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(ra.T @ rb) - 1) / 2, -1, 1)))
+    assert angle < 0.05
+    assert not np.array_equal(a.weights_raw, b.weights_raw)
+    with pytest.raises(pcam.InvalidOptionError):
+        pcam.register(source, target, precision="f16", **kw)

@@ -73,6 +73,8 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                    metavar="MODE", help="rotation hypotheses: none, yaw, full or auto (default)")
     p.add_argument("--units", choices=["scale-free", "metric"], default=_UNSET,
                    help="units of the network's input sizes (default: the model's convention)")
+    p.add_argument("--precision", choices=["f32", "bf16"], default=_UNSET,
+                   help="arithmetic of the network's large products (bf16: AMX or AVX512-BF16; default f32)")
     p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
                    help="maximum ICP correspondence distance")
     p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
@@ -155,6 +157,7 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
         "refine": args.refine,
         "rotation_search": args.rotation_search,
         "units": args.units,
+        "precision": args.precision,
         "icp_distance": args.icp_distance,
         "fitness_distance": args.fitness_distance,
         "safeguard": args.safeguard,
