@@ -53,6 +53,8 @@ DEFAULTS: Dict[str, object] = {
     "random_crop_prob": 0.5,
     "max_angle_deg": 45.0,
     "real_prob": 0.0,              # share of pairs from shared/data/train_real (scan convention)
+    "sim_prob": 0.0,               # share of pairs from the simulated scans (pcam_train.simulate cache)
+    "sim_cache": "cache/sim",      # that cache, relative to the training/ folder unless absolute
     "voxel_fraction": 0.025,       # scan convention: voxel in units of the robust radius
     "scan_bunny": True,            # the bunny range scans among the scan crops (they are also a test set)
     # bookkeeping
@@ -217,6 +219,7 @@ class Trainer:
         self.synth = None
         self.scans = None
         self.real = None
+        self.sim = None
         self.val_sets = None
         self.losses_cfg = cfg["losses"]
 
@@ -234,6 +237,13 @@ class Trainer:
         if float(cfg["real_prob"]) > 0 and (self.real is None or self.real.num_points != crop):
             self.real = D.RealPairSource(num_points=crop, voxel_fraction=float(cfg["voxel_fraction"]),
                                          max_angle_deg=float(cfg["max_angle_deg"]))
+        if float(cfg.get("sim_prob", 0.0)) > 0 and (self.sim is None or self.sim.num_points != crop):
+            from .simulate import SimPairSource
+            cache = str(cfg.get("sim_cache", DEFAULTS["sim_cache"]))
+            if not os.path.isabs(cache):
+                cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), cache)
+            self.sim = SimPairSource(cache, num_points=crop, voxel_fraction=float(cfg["voxel_fraction"]),
+                                     max_angle_deg=float(cfg["max_angle_deg"]))
         return self.synth, self.scans
 
     def next_pair(self):
@@ -242,9 +252,12 @@ class Trainer:
         for _ in range(20):
             try:
                 u = self.rng.random()
-                if self.real is not None and u < float(self.cfg["real_prob"]):
+                sim_p = float(self.cfg.get("sim_prob", 0.0))
+                if self.sim is not None and u < sim_p:
+                    pair = self.sim.sample(self.rng)
+                elif self.real is not None and u < sim_p + float(self.cfg["real_prob"]):
                     pair = self.real.sample(self.rng)
-                elif scans is not None and u < float(self.cfg["real_prob"]) + float(self.cfg["scan_prob"]):
+                elif scans is not None and u < sim_p + float(self.cfg["real_prob"]) + float(self.cfg["scan_prob"]):
                     pair = scans.sample(self.rng)
                 else:
                     pair = synth.sample(self.rng)
