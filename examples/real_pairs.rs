@@ -2,7 +2,8 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16]`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE]`
+//! (REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement).
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use pcam_core::{Model, PipelineSettings, Point3};
 use std::path::Path;
@@ -129,11 +130,17 @@ fn main() {
         .next()
         .map(|s| s.parse().expect("f32 or bf16"))
         .unwrap_or_default();
+    let refine: Option<pcam_core::RefineMethod> = args
+        .next()
+        .map(|s| s.parse().expect("none, icp, icp-plane or opt"));
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
     println!("{}", pcam_suite::cpu_description());
-    let settings = PipelineSettings::default();
+    let settings = PipelineSettings {
+        refine,
+        ..PipelineSettings::default()
+    };
     let mut by_set: std::collections::BTreeMap<&str, SetTally> = Default::default();
     for p in pairs(&data, &which) {
         let mut resolved =

@@ -249,7 +249,9 @@ impl Network {
     }
 
     /// [`Network::match_features`], calling `lap` after each encoder (both clouds:
-    /// `"encoder N"`) and after each cross-attention with its exchange (`"attention N"`).
+    /// `"encoder N"`) and after each cross-attention with its exchange (`"attention N"`), with
+    /// the large products at `precision`. [`Precision::Bf16`] panics where
+    /// [`crate::gemm::bf16_available`] is false ([`crate::Model::register`] refuses it first).
     pub fn match_features_timed(
         &self,
         source: &[[f32; 3]],

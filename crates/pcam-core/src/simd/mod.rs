@@ -9,7 +9,9 @@
 //! forces the generic code), the `dispatch!` macro that instantiates a portable body under each
 //! level, and the portable [`exp`]. The hand-written `#[target_feature]` kernels live in a file per
 //! instruction set, [`avx512`] and [`avx2`] (x86-64 only); their callers, next to the portable
-//! fallbacks in `fkaconv.rs` and `attention.rs`, call one when [`level`] returns its level.
+//! fallbacks in `fkaconv.rs` and `attention.rs`, call one when [`level`] returns its level. The
+//! bf16 products of [`crate::gemm`] have theirs in [`amx`] (tiles, inline assembly) and
+//! [`avx512bf16`].
 
 use std::sync::OnceLock;
 
