@@ -2,13 +2,10 @@
 //! encoder features on the parity vectors, and the pose on the demo pair with the bundled model.
 //! On a CPU without bf16 the option must be refused with an error naming it.
 
-use pcam_core::fkaconv::Neighborhood;
 use pcam_core::gemm::bf16_available;
-use pcam_core::knn::NeighborTable;
-use pcam_core::network::{Intermediates, Network};
-use pcam_core::weights::Weights;
+use pcam_core::network::Intermediates;
 use pcam_core::{Model, PcamError, Precision, RegisterOptions};
-use pcam_suite::{ParityCase, max_scaled_error};
+use pcam_suite::{ParityRun, max_scaled_error};
 
 #[test]
 fn bf16_features_follow_f32_within_the_rounding() {
@@ -16,23 +13,22 @@ fn bf16_features_follow_f32_within_the_rounding() {
         eprintln!("skipped: this CPU has no bf16 kernel");
         return;
     }
-    for case in ParityCase::all() {
-        let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
-        let network = Network::from_weights(&Weights::synthetic(seed));
-        let source = case.get("P").points();
-        let target = case.get("Q").points();
-        let table = |name: &str, n: usize| {
-            NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap()
-        };
-        let nb_s = Neighborhood::new(&source, table("nbr_P", source.len())).unwrap();
-        let nb_t = Neighborhood::new(&target, table("nbr_Q", target.len())).unwrap();
+    for run in ParityRun::all() {
+        let ParityRun {
+            case,
+            network,
+            source,
+            target,
+            nb_source: nb_s,
+            nb_target: nb_t,
+        } = &run;
         let features = |precision| {
             let mut inter = Intermediates::default();
             network.match_features_timed(
-                &source,
-                &target,
-                &nb_s,
-                &nb_t,
+                source,
+                target,
+                nb_s,
+                nb_t,
                 Some(&mut inter),
                 precision,
                 &mut |_| {},

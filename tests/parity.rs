@@ -6,47 +6,15 @@
 //! extent, sparse argmax equal on ≥ 99.9 % of rows, kNN sets equal on generic data.
 
 use pcam_core::MatchMap;
-use pcam_core::fkaconv::Neighborhood;
-use pcam_core::knn::{NeighborTable, neighbor_table};
-use pcam_core::network::{Intermediates, Network};
+use pcam_core::knn::neighbor_table;
+use pcam_core::network::Intermediates;
 use pcam_core::procrustes::{WeightFilter, filter_weights, weighted_procrustes};
-use pcam_core::weights::Weights;
-use pcam_suite::{ParityCase, extent, max_scaled_error};
+use pcam_suite::{ParityCase, ParityRun, extent, max_scaled_error};
 
 const FEATURE_TOL: f64 = 1e-4;
 
-struct Run {
-    case: ParityCase,
-    network: Network,
-    source: Vec<[f32; 3]>,
-    target: Vec<[f32; 3]>,
-    nb_source: Neighborhood,
-    nb_target: Neighborhood,
-}
-
-fn runs() -> Vec<Run> {
-    ParityCase::all()
-        .into_iter()
-        .map(|case| {
-            let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
-            let network = Network::from_weights(&Weights::synthetic(seed));
-            let source = case.get("P").points();
-            let target = case.get("Q").points();
-            let table = |name: &str, n: usize| {
-                NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap()
-            };
-            let nb_source = Neighborhood::new(&source, table("nbr_P", source.len())).unwrap();
-            let nb_target = Neighborhood::new(&target, table("nbr_Q", target.len())).unwrap();
-            Run {
-                case,
-                network,
-                source,
-                target,
-                nb_source,
-                nb_target,
-            }
-        })
-        .collect()
+fn runs() -> Vec<ParityRun> {
+    ParityRun::all()
 }
 
 fn gather_rows(x: &[f32], c: usize, rows: &[u32]) -> Vec<f32> {

@@ -120,6 +120,48 @@ pub struct ParityCase {
     pub metadata: HashMap<String, String>,
 }
 
+/// A parity case ready to run: the synthetic network of its weight seed, both clouds, and their
+/// neighbourhoods built from the reference's own kNN tables.
+pub struct ParityRun {
+    pub case: ParityCase,
+    pub network: pcam_core::network::Network,
+    pub source: Vec<[f32; 3]>,
+    pub target: Vec<[f32; 3]>,
+    pub nb_source: pcam_core::fkaconv::Neighborhood,
+    pub nb_target: pcam_core::fkaconv::Neighborhood,
+}
+
+impl ParityRun {
+    /// Every committed parity case, prepared.
+    pub fn all() -> Vec<ParityRun> {
+        ParityCase::all().into_iter().map(ParityRun::new).collect()
+    }
+
+    pub fn new(case: ParityCase) -> Self {
+        use pcam_core::fkaconv::Neighborhood;
+        use pcam_core::knn::NeighborTable;
+        let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
+        let network = pcam_core::network::Network::from_weights(
+            &pcam_core::weights::Weights::synthetic(seed),
+        );
+        let source = case.get("P").points();
+        let target = case.get("Q").points();
+        let table = |name: &str, n: usize| {
+            NeighborTable::from_indices(n, 32, case.get(name).as_u32()).unwrap()
+        };
+        let nb_source = Neighborhood::new(&source, table("nbr_P", source.len())).unwrap();
+        let nb_target = Neighborhood::new(&target, table("nbr_Q", target.len())).unwrap();
+        ParityRun {
+            case,
+            network,
+            source,
+            target,
+            nb_source,
+            nb_target,
+        }
+    }
+}
+
 impl ParityCase {
     pub fn load(path: &Path) -> Self {
         let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
