@@ -3,7 +3,9 @@
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
 //! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE]`
-//! (REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement).
+//! (REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement). The set `tsv:FILE`
+//! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
+//! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use pcam_core::{Model, PipelineSettings, Point3};
 use std::path::Path;
@@ -55,6 +57,21 @@ fn tsv(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
 
 fn pairs(data: &Path, which: &str) -> Vec<Pair> {
     let mut out = Vec::new();
+    // `tsv:FILE`: lines of set, name, source path, target path, 16 row-major values.
+    if let Some(file) = which.strip_prefix("tsv:") {
+        let text = std::fs::read_to_string(file).expect("pairs file");
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            let f: Vec<&str> = line.split('\t').collect();
+            out.push(Pair {
+                set: Box::leak(f[0].to_string().into_boxed_str()),
+                name: f[1].to_string(),
+                source: read(Path::new(f[2])),
+                target: read(Path::new(f[3])),
+                gt: matrix(f[4]),
+            });
+        }
+        return out;
+    }
     if which == "3dmatch" || which == "3dlomatch" || which == "all" {
         let root = data.join("3dmatch");
         for r in tsv(&root.join("pairs.tsv")) {
@@ -190,7 +207,7 @@ fn main() {
             entry.3[1] += 1;
         }
         println!(
-            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) reliable {:5} {:.2} s | {}",
+            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -199,13 +216,18 @@ fn main() {
             r.fitness,
             est_fit,
             gt_fit,
+            r.inlier_rmse / r.fitness_distance,
             reliable,
             secs,
             r.timings
                 .iter()
                 .map(|(n, t)| format!("{n} {:.0}", t * 1e3))
                 .collect::<Vec<_>>()
-                .join(", ")
+                .join(", "),
+            r.reliability
+                .as_ref()
+                .map(|v| v.reasons.join("; "))
+                .unwrap_or_default()
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

@@ -165,8 +165,13 @@ pub struct Reliability {
 
 /// Fitness (at the data-derived distance) below which a pose is flagged.
 pub const MIN_RELIABLE_FITNESS: f64 = 0.35;
+/// Inlier RMSE above this share of the fitness distance: the points that fit lie spread through
+/// the distance band (surfaces near each other, not on each other) rather than on the surface.
+/// Residuals spread evenly over the band give 1/√3 ≈ 0.58; right poses measured 0.32–0.51 on the
+/// real sets of the accuracy report, wrong ones 0.43–0.61 (BENCHMARKS.md, "Reliability flag").
+pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 /// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
-pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.85;
+pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.92;
 /// Two candidates are "different poses" beyond this rotation (degrees) ...
 const DISTINCT_ROTATION_DEG: f64 = 10.0;
 /// ... or this translation, in multiples of the spacing.
@@ -186,6 +191,40 @@ const FINALISTS: usize = 4;
 pub const SECOND_STAGE_HYPOTHESES: usize = 4;
 /// The first stage needs at least this many points per cloud.
 const MIN_FIRST_STAGE_POINTS: usize = 128;
+
+/// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
+/// and the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own).
+pub fn verdict(
+    fitness: f64,
+    inlier_rmse: f64,
+    fitness_distance: f64,
+    rival: Option<(usize, f64, f64)>,
+) -> Reliability {
+    let mut reasons = Vec::new();
+    if fitness < MIN_RELIABLE_FITNESS {
+        reasons.push(format!(
+            "low fitness: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {MIN_RELIABLE_FITNESS})"
+        ));
+    }
+    if inlier_rmse > MAX_RELIABLE_RMSE_RATIO * fitness_distance {
+        reasons.push(format!(
+            "loose fit: the inlier RMSE {inlier_rmse:.3} is {:.2} of the fitness distance (above {MAX_RELIABLE_RMSE_RATIO}): the surfaces lie near each other, not on each other",
+            inlier_rmse / fitness_distance
+        ));
+    }
+    if let Some((h, rival_fitness, own)) = rival
+        && own > 0.0
+        && rival_fitness >= AMBIGUOUS_SCORE_RATIO * own
+    {
+        reasons.push(format!(
+            "ambiguous: hypothesis {h} fits {rival_fitness:.2} against the best's {own:.2} at a different pose"
+        ));
+    }
+    Reliability {
+        reliable: reasons.is_empty(),
+        reasons,
+    }
+}
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
 fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
@@ -669,13 +708,6 @@ impl Model {
 
         // 6. Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
-        let mut reasons = Vec::new();
-        if quality.fitness < MIN_RELIABLE_FITNESS {
-            reasons.push(format!(
-                "low fitness: {:.2} of the source points lie within {:.3} of the target (below {MIN_RELIABLE_FITNESS})",
-                quality.fitness, fitness_distance
-            ));
-        }
         // A different pose that fits almost as well: after the full refinement when it ran,
         // else among the scored candidates.
         let rival = if finals.is_empty() {
@@ -693,14 +725,12 @@ impl Model {
                 .max_by(|a, b| a.1.total_cmp(&b.1))
                 .map(|(h, fit)| (h, fit, quality.fitness))
         };
-        if let Some((h, rival_score, own)) = rival
-            && own > 0.0
-            && rival_score >= AMBIGUOUS_SCORE_RATIO * own
-        {
-            reasons.push(format!(
-                "ambiguous: hypothesis {h} fits {rival_score:.2} against the best's {own:.2} at a different pose"
-            ));
-        }
+        let reliability = verdict(
+            quality.fitness,
+            quality.inlier_rmse,
+            fitness_distance,
+            rival,
+        );
         lap("evaluate", &mut timings);
 
         let fit_mass = pass.filtered.mass;
@@ -772,10 +802,7 @@ impl Model {
             timings,
             matcher_timings: Vec::new(),
             search: Some(report),
-            reliability: Some(Reliability {
-                reliable: reasons.is_empty(),
-                reasons,
-            }),
+            reliability: Some(reliability),
         })
     }
 }
@@ -783,6 +810,23 @@ impl Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn verdict_flags_low_fitness_loose_fits_and_rivals() {
+        let d = 0.06;
+        assert!(verdict(0.6, 0.4 * d, d, None).reliable);
+        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.5, 0.6))).reliable);
+        let low = verdict(0.2, 0.4 * d, d, None);
+        assert!(!low.reliable && low.reasons[0].starts_with("low fitness"));
+        let loose = verdict(0.6, 0.55 * d, d, None);
+        assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
+        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.58, 0.6)));
+        assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
+        assert_eq!(
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1))).reasons.len(),
+            3
+        );
+    }
 
     #[test]
     fn cube_group_has_24_distinct_proper_rotations_covering_so3() {
