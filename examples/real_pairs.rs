@@ -2,8 +2,9 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE]`
-//! (REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement). The set `tsv:FILE`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH]`
+//! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
+//! `yaw`, `full` or `auto` the rotation search). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix3, Matrix4, Vector3};
@@ -149,13 +150,18 @@ fn main() {
         .unwrap_or_default();
     let refine: Option<pcam_core::RefineMethod> = args
         .next()
+        .filter(|s| s != "-")
         .map(|s| s.parse().expect("none, icp, icp-plane or opt"));
+    let rotation_search: Option<pcam_core::RotationSearch> = args
+        .next()
+        .map(|s| s.parse().expect("none, yaw, full or auto"));
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
     println!("{}", pcam_suite::cpu_description());
     let settings = PipelineSettings {
         refine,
+        rotation_search,
         ..PipelineSettings::default()
     };
     let mut by_set: std::collections::BTreeMap<&str, SetTally> = Default::default();
