@@ -16,7 +16,7 @@ use std::time::Instant;
 type SetTally = (usize, usize, Vec<f64>, [usize; 2]);
 
 struct Pair {
-    set: &'static str,
+    set: String,
     name: String,
     source: Vec<Point3>,
     target: Vec<Point3>,
@@ -64,7 +64,7 @@ fn pairs(data: &Path, which: &str) -> Vec<Pair> {
         for line in text.lines().filter(|l| !l.trim().is_empty()) {
             let f: Vec<&str> = line.split('\t').collect();
             out.push(Pair {
-                set: Box::leak(f[0].to_string().into_boxed_str()),
+                set: f[0].to_string(),
                 name: f[1].to_string(),
                 source: read(Path::new(f[2])),
                 target: read(Path::new(f[3])),
@@ -85,7 +85,7 @@ fn pairs(data: &Path, which: &str) -> Vec<Pair> {
             }
             let frag = root.join("fragments").join(&r["scene"]);
             out.push(Pair {
-                set,
+                set: set.into(),
                 name: format!("{}->{}", r["src"], r["tgt"]),
                 source: read(&frag.join(format!("{}.ply", r["src"]))),
                 target: read(&frag.join(format!("{}.ply", r["tgt"]))),
@@ -102,7 +102,7 @@ fn pairs(data: &Path, which: &str) -> Vec<Pair> {
             }
             let scan = |n: &str| read(&root.join("range_scans").join(format!("{n}.ply")));
             out.push(Pair {
-                set: "bunny",
+                set: "bunny".into(),
                 name: format!("{}->{}", r["src"], r["tgt"]),
                 source: scan(&r["src"]),
                 target: scan(&r["tgt"]),
@@ -126,7 +126,7 @@ fn pairs(data: &Path, which: &str) -> Vec<Pair> {
             let mut m = Matrix4::identity();
             m.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
             out.push(Pair {
-                set: "lidar",
+                set: "lidar".into(),
                 name: format!("yaw {yaw}"),
                 source: source.clone(),
                 target: turned,
@@ -154,6 +154,7 @@ fn main() {
         .map(|s| s.parse().expect("none, icp, icp-plane or opt"));
     let rotation_search: Option<pcam_core::RotationSearch> = args
         .next()
+        .filter(|s| s != "-")
         .map(|s| s.parse().expect("none, yaw, full or auto"));
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
@@ -164,7 +165,7 @@ fn main() {
         rotation_search,
         ..PipelineSettings::default()
     };
-    let mut by_set: std::collections::BTreeMap<&str, SetTally> = Default::default();
+    let mut by_set: std::collections::BTreeMap<String, SetTally> = Default::default();
     for p in pairs(&data, &which) {
         let mut resolved =
             settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
@@ -172,7 +173,7 @@ fn main() {
         let clock = Instant::now();
         let r = model.register(&p.source, &p.target, &resolved.options);
         let secs = clock.elapsed().as_secs_f64();
-        let entry = by_set.entry(p.set).or_default();
+        let entry = by_set.entry(p.set.clone()).or_default();
         entry.1 += 1;
         entry.2.push(secs);
         let Ok(r) = r else {
