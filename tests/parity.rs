@@ -256,3 +256,33 @@ fn features_log_attention_matches_weights_and_pose() {
         }
     }
 }
+
+/// A rotation search shares the target's neighbourhood between its passes: the alignment
+/// weights and first encoding computed by one pass and reused by the next give the same output,
+/// bit for bit, as a pass over a neighbourhood of its own.
+#[test]
+fn a_shared_target_neighbourhood_changes_nothing() {
+    use pcam_core::fkaconv::Neighborhood;
+    let run = runs().remove(0);
+    let plain = run.network.forward(
+        &run.source,
+        &run.target,
+        &run.nb_source,
+        &run.nb_target,
+        MatchMap::Soft,
+        None,
+    );
+    let shared = Neighborhood::new_shared(&run.target, run.nb_target.table().clone()).unwrap();
+    for pass in 0..2 {
+        let out = run.network.forward(
+            &run.source,
+            &run.target,
+            &run.nb_source,
+            &shared,
+            MatchMap::Soft,
+            None,
+        );
+        assert_eq!(out.matched, plain.matched, "pass {pass}");
+        assert_eq!(out.weights, plain.weights, "pass {pass}");
+    }
+}

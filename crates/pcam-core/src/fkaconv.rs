@@ -31,7 +31,20 @@ pub struct Neighborhood {
     offset_mean: [f64; 3],
     /// `E[L Lᵀ]` over all offsets.
     offset_second_moment: [[f64; 3]; 3],
+    /// What every pass over this cloud computes alike, when it is reused across passes.
+    shared: Option<SharedWork>,
 }
+
+/// What does not change between passes that see this cloud unchanged (a rotation search turns
+/// only the source): each layer's alignment weights, and the first encoder's output.
+#[derive(Default)]
+struct SharedWork {
+    alignment: std::sync::Mutex<std::collections::HashMap<u64, std::sync::Arc<Vec<f32>>>>,
+    first_encoding: std::sync::OnceLock<Vec<f32>>,
+}
+
+/// Distinct ids for the layers of every network in the process (the alignment cache's key).
+static NEXT_CONV_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 impl Neighborhood {
     /// The offsets of `points` along `table`, which must have one row per point (its indices
@@ -99,7 +112,29 @@ impl Neighborhood {
             dist,
             offset_mean: sum.map(|v| v / count),
             offset_second_moment: second.map(|row| row.map(|v| v / count)),
+            shared: None,
         })
+    }
+
+    /// [`Neighborhood::new`] for a cloud that several passes see unchanged: each layer's
+    /// alignment weights (and the first encoder's output, [`Neighborhood::first_encoding`]) are
+    /// computed by the first pass and reused by the others. Holds `N × K × 16` floats per layer.
+    pub fn new_shared(points: &[[f32; 3]], table: NeighborTable) -> Result<Self> {
+        let mut nb = Neighborhood::new(points, table)?;
+        nb.shared = Some(SharedWork::default());
+        Ok(nb)
+    }
+
+    /// The first encoder's output on this cloud's own points: `compute` runs once for a shared
+    /// neighbourhood, every time otherwise.
+    pub fn first_encoding(
+        &self,
+        compute: impl FnOnce() -> Vec<f32>,
+    ) -> std::borrow::Cow<'_, [f32]> {
+        match &self.shared {
+            Some(s) => std::borrow::Cow::Borrowed(s.first_encoding.get_or_init(compute)),
+            None => std::borrow::Cow::Owned(compute()),
+        }
     }
 
     pub fn table(&self) -> &NeighborTable {
@@ -139,6 +174,8 @@ pub struct FkaConv {
     fc3: [[f32; 2 * J]; J],
     bn1: Affine16,
     bn2: Affine16,
+    /// Key of this layer's alignment weights in a shared neighbourhood.
+    id: u64,
 }
 
 fn array16(v: &[f32]) -> [f32; J] {
@@ -189,6 +226,7 @@ impl FkaConv {
                 weight: array16(&t("bn2.weight").data),
                 bias: array16(&t("bn2.bias").data),
             },
+            id: NEXT_CONV_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         }
     }
 
@@ -201,9 +239,38 @@ impl FkaConv {
     pub fn forward_with(&self, x: &[f32], nb: &Neighborhood, scratch: &mut Scratch) -> Vec<f32> {
         let n = nb.num_points();
         assert_eq!(x.len(), n * self.c_in);
-        self.alignment_weights(nb, scratch);
-        let wk = &scratch.h[..];
         let k = nb.num_neighbors();
+        let cached = match &nb.shared {
+            Some(shared) => {
+                let hit = shared
+                    .alignment
+                    .lock()
+                    .expect("cache lock")
+                    .get(&self.id)
+                    .cloned();
+                Some(match hit {
+                    Some(w) => w,
+                    None => {
+                        self.alignment_weights(nb, scratch);
+                        let w = std::sync::Arc::new(scratch.h[..n * k * J].to_vec());
+                        shared
+                            .alignment
+                            .lock()
+                            .expect("cache lock")
+                            .insert(self.id, w.clone());
+                        w
+                    }
+                })
+            }
+            None => {
+                self.alignment_weights(nb, scratch);
+                None
+            }
+        };
+        let wk: &[f32] = match &cached {
+            Some(w) => w,
+            None => &scratch.h[..],
+        };
         let c_in = self.c_in;
         let c_out = self.c_out;
         let width = c_in * J;

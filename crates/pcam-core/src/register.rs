@@ -282,6 +282,7 @@ impl Model {
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         tables: (NeighborTable, NeighborTable),
+        nb_target: Option<&Neighborhood>,
         map: MatchMap,
         precision: Precision,
         lap: &mut dyn FnMut(&'static str),
@@ -290,13 +291,20 @@ impl Model {
         match &self.backend {
             Backend::Native => {
                 let nb_s = Neighborhood::new(source, tables.0)?;
-                let nb_t = Neighborhood::new(target, tables.1)?;
+                let own_nb_t;
+                let nb_t = match nb_target {
+                    Some(nb) => nb,
+                    None => {
+                        own_nb_t = Neighborhood::new(target, tables.1)?;
+                        &own_nb_t
+                    }
+                };
                 let mut clock = Instant::now();
                 let combined = self.network.match_features_timed(
                     source,
                     target,
                     &nb_s,
-                    &nb_t,
+                    nb_t,
                     None,
                     precision,
                     &mut |stage| {
@@ -327,12 +335,14 @@ impl Model {
         }
     }
 
-    /// The network on prepared float32 clouds with their tables (one rotation hypothesis).
+    /// The network on prepared float32 clouds with their tables (one rotation hypothesis);
+    /// `nb_target`: the target's neighbourhood when several passes share it (native backend).
     pub(crate) fn run_network_plain(
         &self,
         source: &[[f32; 3]],
         target: &[[f32; 3]],
         tables: (&NeighborTable, &NeighborTable),
+        nb_target: Option<&Neighborhood>,
         map: MatchMap,
         precision: Precision,
     ) -> Result<NetworkOutput> {
@@ -340,6 +350,7 @@ impl Model {
             source,
             target,
             (tables.0.clone(), tables.1.clone()),
+            nb_target,
             map,
             precision,
             &mut |_| {},
@@ -363,6 +374,7 @@ impl Model {
             source,
             target,
             (table_s, table_t),
+            None,
             map,
             Precision::F32,
             &mut |_| {},
@@ -434,6 +446,7 @@ impl Model {
             &p.src32,
             &p.tgt32,
             (table_s, table_t),
+            None,
             map,
             precision,
             &mut |stage| laps.lap(stage),

@@ -13,6 +13,7 @@ use serde::Serialize;
 use crate::Point3;
 use crate::convention::{self, Units};
 use crate::error::{PcamError, Result};
+use crate::fkaconv::Neighborhood;
 use crate::knn::{NUM_NEIGHBORS, neighbor_table};
 use crate::metrics::quality_with_index;
 use crate::network::NetworkOutput;
@@ -442,6 +443,16 @@ impl Model {
                           n_t: usize,
                           tables: (&crate::knn::NeighborTable, &crate::knn::NeighborTable)|
          -> Result<Vec<Pass>> {
+            // The target is the same in every pass: with many passes its neighbourhood,
+            // alignment weights and first encoding are computed once (the alignment weights
+            // hold N × 32 × 16 floats per layer, 28 MB at 384 points; not worth it for the four
+            // passes of the second stage).
+            let nb_t = match self.backend() {
+                crate::register::Backend::Native if hyps.len() > SECOND_STAGE_HYPOTHESES => {
+                    Some(Neighborhood::new_shared(&tgt32[..n_t], tables.1.clone())?)
+                }
+                _ => None,
+            };
             hyps.par_iter()
                 .map(|&h| -> Result<Pass> {
                     let r = &rotations[h];
@@ -456,6 +467,7 @@ impl Model {
                         &rotated,
                         &tgt32[..n_t],
                         tables,
+                        nb_t.as_ref(),
                         map,
                         opts.precision,
                     )?;
