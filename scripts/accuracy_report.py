@@ -25,7 +25,9 @@ Methods: ``PCAM defaults`` is ``pcam.register(P, Q)`` with no option at all (wha
 a.ply b.ply`` runs: the model file's input convention, the rotation search, RANSAC on the confident
 matches, point-to-plane ICP at a distance from the sampling density); its records carry the
 reliability verdict, so the report also says how well that flag separates right from wrong poses.
-The other PCAM rows apply the convention by hand, as before.
+``PCAM defaults without search or ICP`` is the same with ``rotation_search="none", refine="none"``:
+one network pass and its weighted Procrustes. The other PCAM rows apply the convention by hand, as
+before (``PCAM``: the rotation search without ICP).
 
 Metrics: PRNet's RMSE and MAE of the Euler angles (zyx, degrees) and of the translation vector
 components; relative rotation error RE (geodesic, degrees) and translation error TE; recall at
@@ -145,9 +147,9 @@ def o3d_icp(P, Q, init: np.ndarray, distance: float) -> np.ndarray:
     return np.asarray(result.transformation)
 
 
-def run_defaults(model: "pcam.Model", P, Q, seed):
-    """The command's defaults: nothing set but the seed."""
-    reg = model.register(np.ascontiguousarray(P), np.ascontiguousarray(Q), seed=seed)
+def run_defaults(model: "pcam.Model", P, Q, seed, **settings):
+    """The command's defaults: nothing set but the seed (and ``settings``)."""
+    reg = model.register(np.ascontiguousarray(P), np.ascontiguousarray(Q), seed=seed, **settings)
     return np.asarray(reg.target_from_source), {"reliable": reg.reliable, "fitness": reg.fitness,
                                                 "reasons": reg.reliability_reasons}
 
@@ -162,6 +164,8 @@ def make_methods(model: "pcam.Model", prm: Dict) -> Dict[str, Callable]:
 
     return {
         "PCAM defaults": lambda P, Q, s: run_defaults(model, P, Q, s),
+        "PCAM defaults without search or ICP": lambda P, Q, s: run_defaults(
+            model, P, Q, s, rotation_search="none", refine="none"),
         "PCAM": lambda P, Q, s: run_pcam(P, Q, s),
         "PCAM + ICP": lambda P, Q, s: run_pcam(P, Q, s, refine="icp"),
         "FPFH + RANSAC": lambda P, Q, s: fpfh_ransac(P, Q, prm, s),
