@@ -240,33 +240,7 @@ impl FkaConv {
         let n = nb.num_points();
         assert_eq!(x.len(), n * self.c_in);
         let k = nb.num_neighbors();
-        let cached = match &nb.shared {
-            Some(shared) => {
-                let hit = shared
-                    .alignment
-                    .lock()
-                    .expect("cache lock")
-                    .get(&self.id)
-                    .cloned();
-                Some(match hit {
-                    Some(w) => w,
-                    None => {
-                        self.alignment_weights(nb, scratch);
-                        let w = std::sync::Arc::new(scratch.h[..n * k * J].to_vec());
-                        shared
-                            .alignment
-                            .lock()
-                            .expect("cache lock")
-                            .insert(self.id, w.clone());
-                        w
-                    }
-                })
-            }
-            None => {
-                self.alignment_weights(nb, scratch);
-                None
-            }
-        };
+        let cached = self.shared_alignment_weights(nb, scratch);
         let wk: &[f32] = match &cached {
             Some(w) => w,
             None => &scratch.h[..],
@@ -302,6 +276,37 @@ impl FkaConv {
                 },
             );
         out
+    }
+
+    /// For a shared neighbourhood, this layer's alignment weights, computed by the first pass
+    /// that needs them; otherwise `None`, with the weights computed into `scratch.h`. The lock is
+    /// not held while computing, so two passes may both compute them once (same values).
+    fn shared_alignment_weights(
+        &self,
+        nb: &Neighborhood,
+        scratch: &mut Scratch,
+    ) -> Option<std::sync::Arc<Vec<f32>>> {
+        let Some(shared) = &nb.shared else {
+            self.alignment_weights(nb, scratch);
+            return None;
+        };
+        let hit = shared
+            .alignment
+            .lock()
+            .expect("cache lock")
+            .get(&self.id)
+            .cloned();
+        Some(hit.unwrap_or_else(|| {
+            self.alignment_weights(nb, scratch);
+            let len = nb.num_points() * nb.num_neighbors() * J;
+            let w = std::sync::Arc::new(scratch.h[..len].to_vec());
+            shared
+                .alignment
+                .lock()
+                .expect("cache lock")
+                .insert(self.id, w.clone());
+            w
+        }))
     }
 
     /// The kernel-alignment weights `Wk[i, k, j]` (`N × K × 16`, left in `scratch.h`), steps 1–5

@@ -169,30 +169,6 @@ pub struct Intermediates {
     pub exchanged_target: Vec<Vec<f32>>,
 }
 
-/// Which part of a matcher layer has just finished.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Stage {
-    Encoder,
-    Attention,
-}
-
-/// The matcher between layers: the next encoder's inputs and the attention of the layers so far.
-pub struct MatcherState {
-    /// Layers done.
-    pub layer: usize,
-    num_layers: usize,
-    f_p: Vec<f32>,
-    f_q: Vec<f32>,
-    /// The combined attention of the layers done.
-    pub combined: CombinedAttention,
-}
-
-impl MatcherState {
-    pub fn is_done(&self) -> bool {
-        self.layer == self.num_layers
-    }
-}
-
 /// Network output for the direction P→Q (the only one used at inference).
 #[derive(Clone, Debug)]
 pub struct NetworkOutput {
@@ -302,86 +278,43 @@ impl Network {
             "attention 5",
             "attention 6",
         ];
-        let mut state = self.matcher_start(source, target);
+        let mut f_p: Vec<f32> = source.iter().flatten().copied().collect();
+        let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
+        let mut combined = CombinedAttention::new(source.len(), target.len());
+        let last = self.encoders.len() - 1;
         let mut scratch = Scratch::with_precision(precision);
-        while !state.is_done() {
-            let l = state.layer;
-            self.matcher_step(
-                &mut state,
-                nb_source,
-                nb_target,
-                intermediates.as_deref_mut(),
-                &mut scratch,
-                &mut |stage| {
-                    lap(if stage == Stage::Encoder {
-                        ENCODER[l]
-                    } else {
-                        ATTENTION[l]
-                    })
-                },
-            );
-        }
-        state.combined
-    }
-
-    /// The matcher's state before its first encoder.
-    pub fn matcher_start(&self, source: &[[f32; 3]], target: &[[f32; 3]]) -> MatcherState {
-        MatcherState {
-            layer: 0,
-            num_layers: self.encoders.len(),
-            f_p: source.iter().flatten().copied().collect(),
-            f_q: target.iter().flatten().copied().collect(),
-            combined: CombinedAttention::new(source.len(), target.len()),
-        }
-    }
-
-    /// One encoder on both clouds and its cross-attention (with the exchange for the next one).
-    /// A shared target neighbourhood ([`Neighborhood::new_shared`]) gives the first encoding of
-    /// the target once for all passes.
-    #[allow(clippy::too_many_arguments)]
-    pub fn matcher_step(
-        &self,
-        state: &mut MatcherState,
-        nb_source: &Neighborhood,
-        nb_target: &Neighborhood,
-        intermediates: Option<&mut Intermediates>,
-        scratch: &mut Scratch,
-        lap: &mut dyn FnMut(Stage),
-    ) {
-        let l = state.layer;
-        assert!(l < state.num_layers, "the matcher has run all its layers");
-        let enc = &self.encoders[l];
-        let e_p = enc.forward(&state.f_p, nb_source, scratch);
-        let e_q = match l {
-            0 => nb_target
-                .first_encoding(|| enc.forward(&state.f_q, nb_target, scratch))
-                .into_owned(),
-            _ => enc.forward(&state.f_q, nb_target, scratch),
-        };
-        lap(Stage::Encoder);
-        let c = enc.out_channels;
-        let want_exchange = l + 1 < state.num_layers;
-        let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
-        state.combined.push_layer(&mut layer);
-        let mut intermediates = intermediates;
-        if let Some(out) = intermediates.as_deref_mut() {
-            out.encoded_source.push(e_p.clone());
-            out.encoded_target.push(e_q.clone());
-        }
-        if want_exchange {
-            let (x_p, x_q) = layer.exchanged.expect("requested exchange");
-            state.f_p = concat_channels(&e_p, &x_p, c);
-            state.f_q = concat_channels(&e_q, &x_q, c);
-            if let Some(out) = intermediates {
-                out.exchanged_source.push(x_p);
-                out.exchanged_target.push(x_q);
+        for (l, enc) in self.encoders.iter().enumerate() {
+            let e_p = enc.forward(&f_p, nb_source, &mut scratch);
+            // The first encoder sees only the target's coordinates: a neighbourhood shared by
+            // the passes of a rotation search computes it once.
+            let e_q = if l == 0 {
+                nb_target
+                    .first_encoding(|| enc.forward(&f_q, nb_target, &mut scratch))
+                    .into_owned()
+            } else {
+                enc.forward(&f_q, nb_target, &mut scratch)
+            };
+            lap(ENCODER[l]);
+            let c = enc.out_channels;
+            let want_exchange = l < last;
+            let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
+            combined.push_layer(&mut layer);
+            if let Some(out) = intermediates.as_deref_mut() {
+                out.encoded_source.push(e_p.clone());
+                out.encoded_target.push(e_q.clone());
             }
-        } else {
-            state.f_p = Vec::new();
-            state.f_q = Vec::new();
+            if want_exchange {
+                let (x_p, x_q) = layer.exchanged.expect("requested exchange");
+                f_p = concat_channels(&e_p, &x_p, c);
+                f_q = concat_channels(&e_q, &x_q, c);
+                if let Some(out) = intermediates.as_deref_mut() {
+                    out.exchanged_source.push(x_p);
+                    out.exchanged_target.push(x_q);
+                }
+            }
+            lap(ATTENTION[l]);
         }
-        state.layer += 1;
-        lap(Stage::Attention);
+        combined
     }
 
     /// The confidence `w_P` of every matched pair (spec §7).
