@@ -32,6 +32,19 @@ fn matrix(text: &str) -> Matrix4<f64> {
     Matrix4::from_row_slice(&v)
 }
 
+/// Rotation error in degrees and translation error of `est` against `gt`.
+fn errors(est: &Matrix4<f64>, gt: &Matrix4<f64>) -> (f64, f64) {
+    let re: Matrix3<f64> = est.fixed_view::<3, 3>(0, 0).transpose() * gt.fixed_view::<3, 3>(0, 0);
+    let re_deg = ((re.trace() - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    (
+        re_deg,
+        (est.fixed_view::<3, 1>(0, 3) - gt.fixed_view::<3, 1>(0, 3)).norm(),
+    )
+}
+
 fn read(path: &Path) -> Vec<Point3> {
     pcam_core::io::read_point_cloud(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
@@ -180,14 +193,7 @@ fn main() {
             println!("{:9} {:28} error {:?}", p.set, p.name, r.err());
             continue;
         };
-        let est = r.target_from_source.to_homogeneous();
-        let re: Matrix3<f64> =
-            est.fixed_view::<3, 3>(0, 0).transpose() * p.gt.fixed_view::<3, 3>(0, 0);
-        let re_deg = ((re.trace() - 1.0) / 2.0)
-            .clamp(-1.0, 1.0)
-            .acos()
-            .to_degrees();
-        let te = (est.fixed_view::<3, 1>(0, 3) - p.gt.fixed_view::<3, 1>(0, 3)).norm();
+        let (re_deg, te) = errors(&r.target_from_source.to_homogeneous(), &p.gt);
         let (max_re, max_te) = if p.set == "bunny" {
             (5.0, 0.01)
         } else {
@@ -204,6 +210,26 @@ fn main() {
                 .unwrap_or(f64::NAN)
         };
         let (gt_fit, est_fit) = (fit(&gt_iso), fit(&r.target_from_source));
+        // The best-scored candidate that lies within the success thresholds, if any: whether the
+        // search found the right pose at all, and how far its score was from the winner's.
+        let oracle = r.search.as_ref().map(|s| {
+            let mut order: Vec<usize> = (0..s.candidates.len()).collect();
+            order.sort_by(|&a, &b| s.candidates[b].score.total_cmp(&s.candidates[a].score));
+            let right = order.iter().position(|&i| {
+                let m = Matrix4::from_fn(|r, c| s.candidates[i].target_from_source[r][c]);
+                let (re, te) = errors(&m, &p.gt);
+                re < max_re && te < max_te
+            });
+            match right {
+                Some(k) => format!(
+                    "right candidate rank {k}/{} score {:.3} (best {:.3})",
+                    order.len(),
+                    s.candidates[order[k]].score,
+                    s.candidates[order[0]].score
+                ),
+                None => format!("no right candidate of {}", order.len()),
+            }
+        });
         let reliable = r.reliability.as_ref().is_none_or(|v| v.reliable);
         entry.0 += ok as usize;
         // Flag errors: a wrong pose passed as reliable, a right one flagged.
@@ -214,7 +240,7 @@ fn main() {
             entry.3[1] += 1;
         }
         println!(
-            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {}",
+            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -234,7 +260,8 @@ fn main() {
             r.reliability
                 .as_ref()
                 .map(|v| v.reasons.join("; "))
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            oracle.unwrap_or_default()
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

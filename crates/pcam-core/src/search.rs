@@ -187,6 +187,13 @@ const SCORE_POINTS: usize = 1000;
 const SCORE_ICP_ITERATIONS: usize = 10;
 /// Distinct candidates refined by the full ICP.
 const FINALISTS: usize = 4;
+/// RANSAC on each pass's confident matches: samples of three pairs (a sample of four is all
+/// inliers 10× less often at 10 % inliers), at most this many.
+const RANSAC_ITERATIONS: usize = 10_000;
+/// The edge-length check of those samples. Soft matches are weighted means of target points and
+/// shorten distances, so the check is looser than Open3D's customary 0.9 (which lost successes:
+/// BENCHMARKS.md, "The final choice and RANSAC").
+const RANSAC_EDGE_RATIO: f64 = 0.75;
 /// With more hypotheses than this, a first stage on half the points picks this many for the
 /// second stage on all of them.
 pub const SECOND_STAGE_HYPOTHESES: usize = 4;
@@ -225,6 +232,13 @@ pub fn verdict(
         reliable: reasons.is_empty(),
         reasons,
     }
+}
+
+/// `Σ max(0, 1 − r²/d²) / N` over the source points, from Open3D's fitness and inlier RMSE at
+/// the distance `d` (`fitness − fitness · rmse² / d²`): a truncated quadratic that counts an
+/// inlier by how close it lies.
+fn truncated_quadratic_score(fitness: f64, inlier_rmse: f64, max_distance: f64) -> f64 {
+    fitness * (1.0 - (inlier_rmse / max_distance).powi(2))
 }
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
@@ -532,7 +546,9 @@ impl Model {
                             &ys,
                             &RansacOptions {
                                 max_distance: ransac_distance,
-                                max_iterations: 2000,
+                                max_iterations: RANSAC_ITERATIONS,
+                                sample_size: 3,
+                                edge_length_ratio: Some(RANSAC_EDGE_RATIO),
                                 seed: opts.seed.wrapping_add(h as u64),
                                 ..RansacOptions::default()
                             },
@@ -677,10 +693,16 @@ impl Model {
                     Ok((i, r.target_from_source, q.fitness, q.inlier_rmse))
                 })
                 .collect::<Result<_>>()?;
+            // The finalist that fits closest wins, not the one with most points merely within
+            // the distance: a pose slid along a wall can gain a few inliers at twice the
+            // residual (BENCHMARKS.md, "The final choice and RANSAC").
+            let key = |f: &(usize, Isometry3<f64>, f64, f64)| {
+                truncated_quadratic_score(f.2, f.3, fitness_distance)
+            };
             let top = (0..finals.len())
                 .reduce(|a, b| {
                     let (fa, fb) = (&finals[a], &finals[b]);
-                    if fb.2 > fa.2 || (fb.2 == fa.2 && fb.3 < fa.3) {
+                    if key(fb) > key(fa) || (key(fb) == key(fa) && fb.3 < fa.3) {
                         b
                     } else {
                         a
@@ -822,6 +844,25 @@ impl Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn truncated_quadratic_score_is_the_sum_over_the_points() {
+        // Residuals of four points at d = 1: two inliers (0.3, 0.6), two outliers.
+        let (d, r) = (1.0, [0.3f64, 0.6, 1.5, 2.0]);
+        let direct: f64 = r
+            .iter()
+            .map(|x| (1.0 - x * x / (d * d)).max(0.0))
+            .sum::<f64>()
+            / 4.0;
+        let fitness = 0.5;
+        let rmse = ((0.3f64.powi(2) + 0.6f64.powi(2)) / 2.0).sqrt();
+        assert!((truncated_quadratic_score(fitness, rmse, d) - direct).abs() < 1e-12);
+        // A pose with more inliers at a larger residual scores below a closer one.
+        assert!(
+            truncated_quadratic_score(0.507, 0.52, 1.0)
+                < truncated_quadratic_score(0.483, 0.42, 1.0)
+        );
+    }
 
     #[test]
     fn verdict_flags_low_fitness_loose_fits_and_rivals() {

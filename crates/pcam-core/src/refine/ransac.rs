@@ -26,6 +26,10 @@ pub struct RansacOptions {
     pub confidence: f64,
     /// Seed of the sample generator.
     pub seed: u64,
+    /// Reject a sample before fitting unless, for every two of its pairs, the shorter of the
+    /// source and matched distances is at least this share of the longer one (Open3D's
+    /// edge-length checker; a rigid motion keeps distances). `None`: no check.
+    pub edge_length_ratio: Option<f64>,
 }
 
 impl Default for RansacOptions {
@@ -36,6 +40,7 @@ impl Default for RansacOptions {
             max_iterations: 100_000,
             confidence: 0.999,
             seed: 0,
+            edge_length_ratio: None,
         }
     }
 }
@@ -86,6 +91,14 @@ pub fn ransac_correspondences(
             ),
         });
     }
+    if let Some(r) = opts.edge_length_ratio
+        && !(r > 0.0 && r < 1.0)
+    {
+        return Err(PcamError::InvalidOption {
+            name: "edge_length_ratio",
+            reason: format!("must lie in (0, 1), got {r}"),
+        });
+    }
     if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
         return Err(PcamError::InvalidOption {
             name: "confidence",
@@ -117,6 +130,11 @@ pub fn ransac_correspondences(
             .map(|s| {
                 let x: Vec<Point3> = s.iter().map(|&i| source[i]).collect();
                 let y: Vec<Point3> = s.iter().map(|&i| matched[i]).collect();
+                if let Some(ratio) = opts.edge_length_ratio
+                    && !edges_agree(&x, &y, ratio)
+                {
+                    return None;
+                }
                 let fit = weighted_procrustes(&x, &y, &vec![1.0; s.len()]).ok()?;
                 let t = fit.isometry();
                 Some((t, score_pairs(source, matched, &t, max_d2)))
@@ -138,10 +156,14 @@ pub fn ransac_correspondences(
         }
     }
     let Some((mut t, mut q)) = best else {
+        let why = match opts.edge_length_ratio {
+            Some(_) => {
+                "degenerate (collinear or coincident points) or failed the edge-length check"
+            }
+            None => "degenerate (collinear or coincident points)",
+        };
         return Err(PcamError::DegenerateGeometry {
-            reason: format!(
-                "every one of the {done} RANSAC samples was degenerate (collinear or coincident points)"
-            ),
+            reason: format!("every one of the {done} RANSAC samples was {why}"),
         });
     };
     // Refit on the inliers.
@@ -166,6 +188,19 @@ pub fn ransac_correspondences(
         fitness: q.fitness,
         inlier_rmse: q.inlier_rmse,
         iterations: done,
+    })
+}
+
+/// Whether every pairwise distance of the sample is kept by the matches within `ratio`.
+fn edges_agree(x: &[Point3], y: &[Point3], ratio: f64) -> bool {
+    let dist = |a: &Point3, b: &Point3| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    (0..x.len()).all(|i| {
+        (i + 1..x.len()).all(|j| {
+            let (ds, dt) = (dist(&x[i], &x[j]), dist(&y[i], &y[j]));
+            ds.min(dt) >= ratio * ds.max(dt)
+        })
     })
 }
 
@@ -225,6 +260,70 @@ mod tests {
         let again = ransac_correspondences(&src, &matched, &opts).unwrap();
         assert_eq!(again.target_from_source, res.target_from_source);
         assert_eq!(again.iterations, res.iterations);
+    }
+
+    #[test]
+    fn the_edge_check_rejects_samples_before_fitting() {
+        let gt = motion(30.0, [0.2, 1.0, -0.3], [0.5, -0.2, 0.3]);
+        let (src, matched) = noisy_pairs(1000, 0.8, 0.01, &gt, 5);
+        let opts = RansacOptions {
+            max_distance: 0.05,
+            sample_size: 3,
+            seed: 3,
+            ..RansacOptions::default()
+        };
+        let plain = ransac_correspondences(&src, &matched, &opts).unwrap();
+        let checked = ransac_correspondences(
+            &src,
+            &matched,
+            &RansacOptions {
+                edge_length_ratio: Some(0.75),
+                ..opts
+            },
+        )
+        .unwrap();
+        for res in [&plain, &checked] {
+            let (re, te) = pose_errors(&res.target_from_source, &gt);
+            assert!(re < 0.5 && te < 0.01, "{re} deg, {te}");
+        }
+        // A rigid motion keeps distances, a scaled copy does not: every sample fails the check.
+        let scaled: Vec<Point3> = src.iter().map(|p| p.map(|v| 2.0 * v)).collect();
+        let res = ransac_correspondences(
+            &src,
+            &scaled,
+            &RansacOptions {
+                edge_length_ratio: Some(0.75),
+                max_iterations: 300,
+                ..opts
+            },
+        );
+        match res {
+            Err(PcamError::DegenerateGeometry { reason }) => {
+                assert!(reason.contains("edge-length"), "{reason}")
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+        assert!(edges_agree(
+            &[[0.0; 3], [1.0, 0.0, 0.0]],
+            &[[0.0; 3], [0.0, 0.8, 0.0]],
+            0.75
+        ));
+        assert!(!edges_agree(
+            &[[0.0; 3], [1.0, 0.0, 0.0]],
+            &[[0.0; 3], [0.0, 0.7, 0.0]],
+            0.75
+        ));
+        let bad = RansacOptions {
+            edge_length_ratio: Some(1.5),
+            ..opts
+        };
+        assert!(matches!(
+            ransac_correspondences(&src, &matched, &bad),
+            Err(PcamError::InvalidOption {
+                name: "edge_length_ratio",
+                ..
+            })
+        ));
     }
 
     #[test]
