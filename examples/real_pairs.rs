@@ -7,7 +7,7 @@
 //! `yaw`, `full` or `auto` the rotation search). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
-use nalgebra::{Matrix3, Matrix4, Vector3};
+use nalgebra::{Matrix4, Vector3};
 use pcam_core::{Model, PipelineSettings, Point3};
 use std::path::Path;
 use std::time::Instant;
@@ -32,16 +32,18 @@ fn matrix(text: &str) -> Matrix4<f64> {
     Matrix4::from_row_slice(&v)
 }
 
-/// Rotation error in degrees and translation error of `est` against `gt`.
+/// Rotation error in degrees and translation error of `est` against `gt` (the core's metrics).
 fn errors(est: &Matrix4<f64>, gt: &Matrix4<f64>) -> (f64, f64) {
-    let re: Matrix3<f64> = est.fixed_view::<3, 3>(0, 0).transpose() * gt.fixed_view::<3, 3>(0, 0);
-    let re_deg = ((re.trace() - 1.0) / 2.0)
-        .clamp(-1.0, 1.0)
-        .acos()
-        .to_degrees();
+    use pcam_core::metrics::{rotation_error_deg, translation_error};
     (
-        re_deg,
-        (est.fixed_view::<3, 1>(0, 3) - gt.fixed_view::<3, 1>(0, 3)).norm(),
+        rotation_error_deg(
+            &est.fixed_view::<3, 3>(0, 0).into_owned(),
+            &gt.fixed_view::<3, 3>(0, 0).into_owned(),
+        ),
+        translation_error(
+            &est.fixed_view::<3, 1>(0, 3).into_owned(),
+            &gt.fixed_view::<3, 1>(0, 3).into_owned(),
+        ),
     )
 }
 

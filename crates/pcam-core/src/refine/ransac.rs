@@ -2,7 +2,7 @@
 //! DGR safeguard): seeded minimal samples drawn in fixed-size batches, a Kabsch fit per sample
 //! scored by its inlier count, and a final refit on the best sample's inliers.
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
 use rand::SeedableRng;
 use rayon::prelude::*;
 
@@ -193,9 +193,7 @@ pub fn ransac_correspondences(
 
 /// Whether every pairwise distance of the sample is kept by the matches within `ratio`.
 fn edges_agree(x: &[Point3], y: &[Point3], ratio: f64) -> bool {
-    let dist = |a: &Point3, b: &Point3| {
-        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-    };
+    let dist = |a: &Point3, b: &Point3| (Vector3::from(*a) - Vector3::from(*b)).norm();
     (0..x.len()).all(|i| {
         (i + 1..x.len()).all(|j| {
             let (ds, dt) = (dist(&x[i], &x[j]), dist(&y[i], &y[j]));
