@@ -65,11 +65,9 @@ pub(crate) fn quality_with_index(
         .map(|chunk| {
             chunk.iter().fold((0usize, 0.0f64), |acc, p| {
                 let q = transform_point(target_from_source, p);
-                let (_, d2) = index.nearest(&q);
-                if d2 <= max_d2 {
-                    (acc.0 + 1, acc.1 + d2)
-                } else {
-                    acc
+                match index.nearest_within(&q, max_d2) {
+                    Some((_, d2)) => (acc.0 + 1, acc.1 + d2),
+                    None => acc,
                 }
             })
         })

@@ -168,8 +168,7 @@ fn correspondences(
             let mut pairs = Vec::with_capacity(chunk.len());
             let mut sum = 0.0;
             for (k, p) in chunk.iter().enumerate() {
-                let (j, d2) = index.nearest(p);
-                if d2 <= max_d2 {
+                if let Some((j, d2)) = index.nearest_within(p, max_d2) {
                     pairs.push((c * CHUNK + k, j));
                     sum += d2;
                 }
