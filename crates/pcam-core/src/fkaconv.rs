@@ -255,12 +255,10 @@ impl FkaConv {
         let mut out = vec![0.0f32; n * c_out];
         out.par_chunks_mut(POINT_BLOCK * c_out)
             .enumerate()
-            .for_each_init(
-                || (vec![0.0f32; POINT_BLOCK * width], Vec::new()),
-                |(z, pairs), (blk, out_blk)| {
-                    let i0 = blk * POINT_BLOCK;
-                    let count = out_blk.len() / c_out;
-                    let z = &mut z[..count * width];
+            .for_each_init(Vec::new, |pairs, (blk, out_blk)| {
+                let i0 = blk * POINT_BLOCK;
+                let count = out_blk.len() / c_out;
+                with_projection_buffer(count * width, |z| {
                     project_neighborhoods(
                         z,
                         x,
@@ -273,8 +271,8 @@ impl FkaConv {
                         Some(b) => matmul_a_bt_bf16(out_blk, z, b, count, pairs),
                         None => matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width),
                     }
-                },
-            );
+                });
+            });
         out
     }
 
@@ -433,6 +431,25 @@ fn project_neighborhoods_body(
             }
         }
     }
+}
+
+thread_local! {
+    /// Each worker's projection buffer, kept between blocks, layers and passes: a fresh zeroed
+    /// one per block of points cost 3-4 % of a pass in `memset` (every kernel overwrites it).
+    static PROJECTION: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `f` on this thread's projection buffer, `len` long (a fresh one if the buffer is in use).
+fn with_projection_buffer(len: usize, f: impl FnOnce(&mut [f32])) {
+    PROJECTION.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut z) => {
+            if z.len() < len {
+                z.resize(len, 0.0);
+            }
+            f(&mut z[..len]);
+        }
+        Err(_) => f(&mut vec![0.0; len]),
+    })
 }
 
 /// `Z[i, c, :] = Σ_k X[nbr[i,k], c] · Wk[i, k, :]` for a block of points: 16 kernel elements fill
