@@ -286,3 +286,62 @@ fn a_shared_target_neighbourhood_changes_nothing() {
         assert_eq!(out.weights, plain.weights, "pass {pass}");
     }
 }
+
+/// The rotation search runs its first stage through three encoders, then finishes the best
+/// hypotheses where they stopped: a matcher run in two calls gives the matches of one run, bit
+/// for bit.
+#[test]
+fn a_matcher_resumed_after_three_encoders_equals_one_run() {
+    use pcam_core::Precision;
+    use pcam_core::network::MatcherRun;
+    let run = runs().remove(0);
+    let whole = run.network.match_features(
+        &run.source,
+        &run.target,
+        &run.nb_source,
+        &run.nb_target,
+        None,
+    );
+    let mut resumed = MatcherRun::new(&run.source, &run.target);
+    run.network.advance_matcher(
+        &mut resumed,
+        &run.nb_source,
+        &run.nb_target,
+        3,
+        None,
+        Precision::F32,
+        &mut |_| {},
+    );
+    assert_eq!(resumed.depth(), 3);
+    let (partial, _) = resumed.combined().matches(&run.target, MatchMap::Soft);
+    let (full, _) = whole.matches(&run.target, MatchMap::Soft);
+    assert_ne!(partial, full, "three encoders are not six");
+    run.network.advance_matcher(
+        &mut resumed,
+        &run.nb_source,
+        &run.nb_target,
+        usize::MAX,
+        None,
+        Precision::F32,
+        &mut |_| {},
+    );
+    assert_eq!(resumed.depth(), 6);
+    for map in [MatchMap::Soft, MatchMap::Sparse] {
+        assert_eq!(
+            resumed.combined().matches(&run.target, map),
+            whole.matches(&run.target, map),
+            "{map:?}"
+        );
+    }
+    // Past the last encoder there is nothing left to run.
+    run.network.advance_matcher(
+        &mut resumed,
+        &run.nb_source,
+        &run.nb_target,
+        6,
+        None,
+        Precision::F32,
+        &mut |_| {},
+    );
+    assert_eq!(resumed.depth(), 6);
+}
