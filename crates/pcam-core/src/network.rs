@@ -188,38 +188,6 @@ pub struct Network {
     confidence_head: FkaConv,
 }
 
-/// The matcher's state between encoders: the next encoder's input features of both clouds
-/// and the attention combined so far ([`Network::advance_matcher`]).
-pub struct MatcherRun {
-    /// Encoders run so far.
-    depth: usize,
-    f_p: Vec<f32>,
-    f_q: Vec<f32>,
-    combined: CombinedAttention,
-}
-
-impl MatcherRun {
-    /// Before the first encoder: the clouds' coordinates are the input features.
-    pub fn new(source: &[[f32; 3]], target: &[[f32; 3]]) -> Self {
-        MatcherRun {
-            depth: 0,
-            f_p: source.iter().flatten().copied().collect(),
-            f_q: target.iter().flatten().copied().collect(),
-            combined: CombinedAttention::new(source.len(), target.len()),
-        }
-    }
-
-    /// Encoders run so far.
-    pub fn depth(&self) -> usize {
-        self.depth
-    }
-
-    /// The attention of the encoders run so far (their product, spec §5).
-    pub fn combined(&self) -> &CombinedAttention {
-        &self.combined
-    }
-}
-
 impl Network {
     pub fn from_weights(w: &Weights) -> Self {
         let encoders = MATCHER_CHANNELS
@@ -290,37 +258,10 @@ impl Network {
         target: &[[f32; 3]],
         nb_source: &Neighborhood,
         nb_target: &Neighborhood,
-        intermediates: Option<&mut Intermediates>,
-        precision: Precision,
-        lap: &mut dyn FnMut(&'static str),
-    ) -> CombinedAttention {
-        let mut run = MatcherRun::new(source, target);
-        self.advance_matcher(
-            &mut run,
-            nb_source,
-            nb_target,
-            self.encoders.len(),
-            intermediates,
-            precision,
-            lap,
-        );
-        run.combined
-    }
-
-    /// Run the encoders of `run` up to `depth` (of six), exchanging features after each but
-    /// the network's last, so that a later call can go on where this one stopped. Running in
-    /// several calls gives the same result as one call to the same depth.
-    #[allow(clippy::too_many_arguments)]
-    pub fn advance_matcher(
-        &self,
-        run: &mut MatcherRun,
-        nb_source: &Neighborhood,
-        nb_target: &Neighborhood,
-        depth: usize,
         mut intermediates: Option<&mut Intermediates>,
         precision: Precision,
         lap: &mut dyn FnMut(&'static str),
-    ) {
+    ) -> CombinedAttention {
         const ENCODER: [&str; MATCHER_CHANNELS.len()] = [
             "encoder 1",
             "encoder 2",
@@ -337,42 +278,43 @@ impl Network {
             "attention 5",
             "attention 6",
         ];
+        let mut f_p: Vec<f32> = source.iter().flatten().copied().collect();
+        let mut f_q: Vec<f32> = target.iter().flatten().copied().collect();
+        let mut combined = CombinedAttention::new(source.len(), target.len());
         let last = self.encoders.len() - 1;
-        let depth = depth.min(self.encoders.len());
         let mut scratch = Scratch::with_precision(precision);
-        for l in run.depth..depth {
-            let enc = &self.encoders[l];
-            let e_p = enc.forward(&run.f_p, nb_source, &mut scratch);
+        for (l, enc) in self.encoders.iter().enumerate() {
+            let e_p = enc.forward(&f_p, nb_source, &mut scratch);
             // The first encoder sees only the target's coordinates: a neighbourhood shared by
             // the passes of a rotation search computes it once.
             let e_q = if l == 0 {
                 nb_target
-                    .first_encoding(|| enc.forward(&run.f_q, nb_target, &mut scratch))
+                    .first_encoding(|| enc.forward(&f_q, nb_target, &mut scratch))
                     .into_owned()
             } else {
-                enc.forward(&run.f_q, nb_target, &mut scratch)
+                enc.forward(&f_q, nb_target, &mut scratch)
             };
             lap(ENCODER[l]);
             let c = enc.out_channels;
             let want_exchange = l < last;
             let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
-            run.combined.push_layer(&mut layer);
+            combined.push_layer(&mut layer);
             if let Some(out) = intermediates.as_deref_mut() {
                 out.encoded_source.push(e_p.clone());
                 out.encoded_target.push(e_q.clone());
             }
             if want_exchange {
                 let (x_p, x_q) = layer.exchanged.expect("requested exchange");
-                run.f_p = concat_channels(&e_p, &x_p, c);
-                run.f_q = concat_channels(&e_q, &x_q, c);
+                f_p = concat_channels(&e_p, &x_p, c);
+                f_q = concat_channels(&e_q, &x_q, c);
                 if let Some(out) = intermediates.as_deref_mut() {
                     out.exchanged_source.push(x_p);
                     out.exchanged_target.push(x_q);
                 }
             }
-            run.depth = l + 1;
             lap(ATTENTION[l]);
         }
+        combined
     }
 
     /// The confidence `w_P` of every matched pair (spec §7).

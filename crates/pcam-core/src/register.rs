@@ -9,7 +9,7 @@ use crate::fkaconv::Neighborhood;
 use crate::gemm::Precision;
 use crate::knn::{NUM_NEIGHBORS, NeighborTable, neighbor_table};
 use crate::metrics::evaluate_registration;
-use crate::network::{MatcherRun, Network, NetworkOutput};
+use crate::network::{Network, NetworkOutput};
 use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
 use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
 use crate::sampling;
@@ -18,12 +18,6 @@ use crate::weights::Weights;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::Path;
 use std::time::Instant;
-
-/// See [`Model::start_pass`].
-pub(crate) struct PartialPass {
-    nb_source: Neighborhood,
-    run: MatcherRun,
-}
 
 /// Refinement after the network's pose.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
@@ -362,60 +356,6 @@ impl Model {
             &mut |_| {},
             &mut Vec::new(),
         )
-    }
-
-    /// A pass of the native network that can stop after some encoders and go on later: the
-    /// source's neighbourhood and the matcher's state. The ONNX backend runs whole passes
-    /// only, and refuses.
-    pub(crate) fn start_pass(
-        &self,
-        source: &[[f32; 3]],
-        target: &[[f32; 3]],
-        table_s: &NeighborTable,
-    ) -> Result<PartialPass> {
-        match self.backend {
-            Backend::Native => Ok(PartialPass {
-                nb_source: Neighborhood::new(source, table_s.clone())?,
-                run: MatcherRun::new(source, target),
-            }),
-            #[cfg(feature = "onnx")]
-            Backend::Onnx(_) => Err(PcamError::Onnx(
-                "an ONNX graph runs whole network passes only".into(),
-            )),
-        }
-    }
-
-    /// Run `pass` to `depth` encoders, then the map and the confidences on the attention
-    /// so far: at the full depth, the output of [`Model::run_network_plain`].
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn advance_pass(
-        &self,
-        pass: &mut PartialPass,
-        source: &[[f32; 3]],
-        target: &[[f32; 3]],
-        nb_target: &Neighborhood,
-        depth: usize,
-        map: MatchMap,
-        precision: Precision,
-    ) -> NetworkOutput {
-        self.network.advance_matcher(
-            &mut pass.run,
-            &pass.nb_source,
-            nb_target,
-            depth,
-            None,
-            precision,
-            &mut |_| {},
-        );
-        let (matched, argmax) = pass.run.combined().matches(target, map);
-        let weights = self
-            .network
-            .confidence_with(source, &matched, &pass.nb_source, precision);
-        NetworkOutput {
-            matched,
-            weights,
-            argmax,
-        }
     }
 
     /// The network on prepared clouds (float32, at least 32 points each): kNN tables, matcher,

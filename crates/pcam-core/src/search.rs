@@ -19,7 +19,7 @@ use crate::metrics::quality_with_index;
 use crate::network::NetworkOutput;
 use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
 use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
-use crate::register::{Model, PartialPass, PointCounts, Refinement, RegisterOptions, Registration};
+use crate::register::{Model, PointCounts, Refinement, RegisterOptions, Registration};
 use crate::sampling::{self, PointIndex};
 
 /// Which rotations of the source are tried.
@@ -200,13 +200,6 @@ pub const SECOND_STAGE_HYPOTHESES: usize = 4;
 /// The first stage needs at least this many points per cloud.
 const MIN_FIRST_STAGE_POINTS: usize = 128;
 
-/// With more hypotheses than [`FINISHED_HYPOTHESES`], the first stage runs every one of them
-/// through this many encoders, scores the matches of the attention so far, and runs only the
-/// best [`FINISHED_HYPOTHESES`] through the rest (BENCHMARKS.md, "Pruning the first stage").
-pub const PRUNE_AFTER_ENCODERS: usize = 3;
-/// See [`PRUNE_AFTER_ENCODERS`].
-pub const FINISHED_HYPOTHESES: usize = 8;
-
 /// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
 /// and the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own).
 pub fn verdict(
@@ -310,19 +303,6 @@ fn voted_translation(
         .collect();
     let t = inliers.iter().fold(Vector3::zeros(), |acc, v| acc + *v) / inliers.len() as f64;
     Some(Isometry3::from_parts(Translation3::from(t), r))
-}
-
-/// The `count` hypotheses (of `hypotheses`) whose best candidate scored highest, best first
-/// (the lower index on ties).
-fn best_hypotheses(candidates: &[Candidate], hypotheses: usize, count: usize) -> Vec<usize> {
-    let mut best_of = vec![f64::NEG_INFINITY; hypotheses];
-    for c in candidates {
-        best_of[c.hypothesis] = best_of[c.hypothesis].max(c.score);
-    }
-    let mut order: Vec<usize> = (0..hypotheses).collect();
-    order.sort_by(|&a, &b| best_of[b].total_cmp(&best_of[a]).then(a.cmp(&b)));
-    order.truncate(count);
-    order
 }
 
 struct Candidate {
@@ -472,28 +452,6 @@ impl Model {
             top_n: opts.top_n,
             threshold: opts.threshold,
         };
-        let rotate = |h: usize, n_s: usize| -> Vec<[f32; 3]> {
-            let r = &rotations[h];
-            net_s[..n_s]
-                .iter()
-                .map(|p| {
-                    let q = r * Vector3::from(*p);
-                    [q.x as f32, q.y as f32, q.z as f32]
-                })
-                .collect()
-        };
-        let make_pass = |h: usize, rotated: Vec<[f32; 3]>, output: NetworkOutput| -> Pass {
-            let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
-            let filtered = filter_weights(&raw, &filter);
-            Pass {
-                hypothesis: h,
-                rotated64: to_f64(&rotated),
-                matched64: to_f64(&output.matched),
-                output,
-                filtered,
-                rotated,
-            }
-        };
         let run_passes = |hyps: &[usize],
                           n_s: usize,
                           n_t: usize,
@@ -511,7 +469,14 @@ impl Model {
             };
             hyps.par_iter()
                 .map(|&h| -> Result<Pass> {
-                    let rotated = rotate(h, n_s);
+                    let r = &rotations[h];
+                    let rotated: Vec<[f32; 3]> = net_s[..n_s]
+                        .iter()
+                        .map(|p| {
+                            let q = r * Vector3::from(*p);
+                            [q.x as f32, q.y as f32, q.z as f32]
+                        })
+                        .collect();
                     let output = self.run_network_plain(
                         &rotated,
                         &tgt32[..n_t],
@@ -520,7 +485,16 @@ impl Model {
                         map,
                         opts.precision,
                     )?;
-                    Ok(make_pass(h, rotated, output))
+                    let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
+                    let filtered = filter_weights(&raw, &filter);
+                    Ok(Pass {
+                        hypothesis: h,
+                        rotated64: to_f64(&rotated),
+                        matched64: to_f64(&output.matched),
+                        output,
+                        filtered,
+                        rotated,
+                    })
                 })
                 .collect()
         };
@@ -621,65 +595,8 @@ impl Model {
                 (passes, candidates)
             }
             Some((cs, ct)) => {
-                let prune = matches!(self.backend(), crate::register::Backend::Native)
-                    && rotations.len() > FINISHED_HYPOTHESES;
-                let passes = if prune {
-                    // Every hypothesis through the first encoders; the hypotheses whose matches
-                    // so far score best go on, where they stopped, through the rest.
-                    let tgt = &tgt32[..n_t1];
-                    let nb_t = Neighborhood::new_shared(tgt, ct.clone())?;
-                    let (states, partial): (Vec<_>, Vec<Pass>) = all
-                        .par_iter()
-                        .map(|&h| -> Result<(PartialPass, Pass)> {
-                            let rotated = rotate(h, n_s1);
-                            let mut state = self.start_pass(&rotated, tgt, cs)?;
-                            let output = self.advance_pass(
-                                &mut state,
-                                &rotated,
-                                tgt,
-                                &nb_t,
-                                PRUNE_AFTER_ENCODERS,
-                                map,
-                                opts.precision,
-                            );
-                            Ok((state, make_pass(h, rotated, output)))
-                        })
-                        .collect::<Result<Vec<_>>>()?
-                        .into_iter()
-                        .unzip();
-                    lap("network (first stage, pruning)", &mut timings);
-                    let kept = best_hypotheses(
-                        &make_candidates(&partial, 0),
-                        rotations.len(),
-                        FINISHED_HYPOTHESES,
-                    );
-                    lap("score (first stage, pruning)", &mut timings);
-                    let mut states: Vec<Option<(PartialPass, Pass)>> =
-                        states.into_iter().zip(partial).map(Some).collect();
-                    let chosen: Vec<(PartialPass, Pass)> =
-                        kept.iter().filter_map(|&h| states[h].take()).collect();
-                    let passes: Vec<Pass> = chosen
-                        .into_par_iter()
-                        .map(|(mut state, pass)| {
-                            let output = self.advance_pass(
-                                &mut state,
-                                &pass.rotated,
-                                tgt,
-                                &nb_t,
-                                usize::MAX,
-                                map,
-                                opts.precision,
-                            );
-                            make_pass(pass.hypothesis, pass.rotated, output)
-                        })
-                        .collect();
-                    lap("network (first stage)", &mut timings);
-                    passes
-                } else {
-                    let passes = run_passes(&all, n_s1, n_t1, (cs, ct))?;
-                    lap("network (first stage)", &mut timings);
-                    passes
-                };
+                let passes = run_passes(&all, n_s1, n_t1, (cs, ct))?;
+                lap("network (first stage)", &mut timings);
                 let candidates = make_candidates(&passes, 0);
                 lap("score (first stage)", &mut timings);
                 (passes, candidates)
@@ -687,7 +604,13 @@ impl Model {
         };
         if coarse_tables.is_some() {
             // The hypotheses whose best candidate scored highest, on the whole samples.
-            let order = best_hypotheses(&candidates, rotations.len(), SECOND_STAGE_HYPOTHESES);
+            let mut best_of = vec![f64::NEG_INFINITY; rotations.len()];
+            for c in &candidates {
+                best_of[c.hypothesis] = best_of[c.hypothesis].max(c.score);
+            }
+            let mut order: Vec<usize> = (0..rotations.len()).collect();
+            order.sort_by(|&a, &b| best_of[b].total_cmp(&best_of[a]).then(a.cmp(&b)));
+            order.truncate(SECOND_STAGE_HYPOTHESES);
             let second = run_passes(&order, src32.len(), tgt32.len(), (&table_s, &table_t))?;
             lap("network", &mut timings);
             let offset = passes.len();
