@@ -157,10 +157,12 @@ fn main() {
     let which = args.next().unwrap_or_else(|| "all".into());
     let model_path = args
         .next()
+        .filter(|s| s != "-")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| pcam_suite::repo_root().join("models/pcam-default.safetensors"));
     let precision: pcam_core::Precision = args
         .next()
+        .filter(|s| s != "-")
         .map(|s| s.parse().expect("f32 or bf16"))
         .unwrap_or_default();
     let refine: Option<pcam_core::RefineMethod> = args
