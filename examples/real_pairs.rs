@@ -203,7 +203,8 @@ fn main() {
         } else {
             (15.0, 0.3)
         };
-        let ok = re_deg < max_re && te < max_te;
+        let success = |re: f64, te: f64| re < max_re && te < max_te;
+        let ok = success(re_deg, te);
         let gt_iso = pcam_core::metrics::isometry_from_parts(
             &p.gt.fixed_view::<3, 3>(0, 0).into_owned(),
             &p.gt.fixed_view::<3, 1>(0, 3).into_owned(),
@@ -222,7 +223,7 @@ fn main() {
             let right = order.iter().position(|&i| {
                 let m = Matrix4::from_fn(|r, c| s.candidates[i].target_from_source[r][c]);
                 let (re, te) = errors(&m, &p.gt);
-                re < max_re && te < max_te
+                success(re, te)
             });
             match right {
                 Some(k) => format!(
