@@ -167,6 +167,9 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
     fs::create_dir_all(f("folder.safetensors")).unwrap();
 
     let m = s(model());
+    // The bundled model carries the scale-free convention, which derives settings from the clouds.
+    let bundled =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/pcam-default.safetensors");
     let (gs, t_json, moved) = (s(&good), out.join("T.json"), out.join("moved.ply"));
     let rows: Vec<(&str, Vec<String>, &str)> = vec![
         (
@@ -247,6 +250,16 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
         (
             "all points identical",
             vec![s(&f("identical.xyz")).into(), gs.into()],
+            "identical",
+        ),
+        (
+            "all points identical in both clouds (no extent to derive the settings from)",
+            vec![
+                s(&f("identical.xyz")).into(),
+                s(&f("identical.xyz")).into(),
+                "--model".into(),
+                s(&bundled).into(),
+            ],
             "identical",
         ),
         (

@@ -393,9 +393,11 @@ impl Model {
         target: &[Point3],
         opts: &RegisterOptions,
     ) -> Result<Registration> {
-        validate_options(opts)?;
+        // The clouds first: settings derived from degenerate clouds (a spacing of 0 from
+        // identical points) would otherwise be reported as a bad option the user never set.
         check_input(source, "source", opts.max_input_points)?;
         check_input(target, "target", opts.max_input_points)?;
+        validate_options(opts)?;
         let max_rotation = self.convention()?.map(|c| c.max_rotation_deg);
         let search = opts.rotation_search.resolve(max_rotation);
         if search != RotationSearch::None || opts.units == Units::ScaleFree {

@@ -107,6 +107,13 @@ def test_bad_clouds_raise_typed_errors(model, source, target):
             pcam.register(cloud, target, num_points=256, model=model)
         print(f"| {label} | register | {type(e.value).__name__} | {e.value} |")
         assert fragment in str(e.value), label
+    # Identical points in both clouds under the bundled model's scale-free convention, which
+    # derives the ICP distance from the clouds' extent (0 here): the clouds are reported, not the
+    # derived option.
+    same = np.tile([0.5, 0.25, -1.0], (500, 1))
+    with pytest.raises(pcam.DegenerateGeometryError) as e:
+        pcam.register(same, same)
+    assert "identical" in str(e.value)
     with pytest.raises(pcam.TooManyPointsError) as e:
         pcam.register(source, target, num_points=256, model=model, max_points=40_000)
     print(f"| bunny (40 256 points), max_points=40000 | register | {type(e.value).__name__} | {e.value} |")
