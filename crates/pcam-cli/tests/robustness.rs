@@ -390,34 +390,43 @@ fn a_planar_scan_registers_with_a_warning() {
     let path = dir.path().join("plane.npy");
     pcam_core::io::write_npy(&path, &plane).unwrap();
     let out = dir.path().join("T.json");
-    let o = pcam(
-        &[
-            "register",
-            s(&path),
-            s(&path),
-            "--model",
-            s(model()),
-            "--num-points",
-            "512",
-            "-o",
-            s(&out),
-        ],
-        &[],
-    );
-    let err = stderr(&o);
-    eprintln!(
-        "| planar scan | {} | `{}` |",
-        o.status.code().unwrap_or(-1),
-        err.trim_end()
-    );
-    assert!(o.status.success(), "{err}");
-    assert!(
-        err.lines()
-            .any(|l| l.starts_with("warning: ") && l.contains("planar")),
-        "{err}"
-    );
-    let v: Value = serde_json::from_str(&fs::read_to_string(&out).unwrap()).unwrap();
-    assert_eq!(v["planar_warning"], true, "{v}");
+    // The exact path (a synthetic model without a convention) and the default pipeline of the
+    // bundled model (rotation search, scale-free units).
+    let bundled =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/pcam-default.safetensors");
+    for (what, model_path, num_points) in [
+        ("exact path", model(), "512"),
+        ("default pipeline", bundled.as_path(), "768"),
+    ] {
+        let o = pcam(
+            &[
+                "register",
+                s(&path),
+                s(&path),
+                "--model",
+                s(model_path),
+                "--num-points",
+                num_points,
+                "-o",
+                s(&out),
+            ],
+            &[],
+        );
+        let err = stderr(&o);
+        eprintln!(
+            "| planar scan, {what} | {} | `{}` |",
+            o.status.code().unwrap_or(-1),
+            err.trim_end()
+        );
+        assert!(o.status.success(), "{what}: {err}");
+        assert!(
+            err.lines()
+                .any(|l| l.starts_with("warning: ") && l.contains("planar")),
+            "{what}: {err}"
+        );
+        let v: Value = serde_json::from_str(&fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(v["planar_warning"], true, "{what}: {v}");
+    }
 }
 
 fn record(path: &Path) -> Value {

@@ -811,7 +811,10 @@ impl Model {
             spacing,
             score_distance,
         };
-        let planar_warning = false;
+        // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
+        let planar_warning =
+            weighted_procrustes(&pass.rotated64, &pass.matched64, &pass.filtered.normalized)
+                .is_ok_and(|fit| fit.planar);
         let target_counts = counts(target.len(), full_t.len(), sample_t.len());
         Ok(Registration {
             target_from_source: pose,
