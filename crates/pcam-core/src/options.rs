@@ -303,6 +303,9 @@ impl Default for PipelineSettings {
     }
 }
 
+/// The warning of [`PipelineSettings::resolve`] when a safeguard is set off the exact path.
+pub const UNUSED_SAFEGUARD: &str = "the safeguard has no effect with the rotation search or scale-free units (the search already runs RANSAC on every pass's matches); it applies with rotation search none and metric units";
+
 /// The settings resolved against a model and a pair of clouds: what the engine runs, and what
 /// the record says about it.
 #[derive(Clone, Debug)]
@@ -525,6 +528,11 @@ impl PipelineSettings {
             None,
         );
         note("safeguard", serde_json::json!(safeguard), o);
+        // The search path (as `Model::register` chooses it) has RANSAC on every pass's matches
+        // among its candidates; the safeguard is a step of the exact path only.
+        if safeguard.is_some() && (search != RotationSearch::None || units == Units::ScaleFree) {
+            warnings.push(UNUSED_SAFEGUARD.into());
+        }
         if let Some(d) = self.fitness_distance {
             note("fitness_distance", d.into(), Origin::Explicit);
         }
@@ -745,6 +753,31 @@ mod tests {
             r.warnings
         );
         assert_eq!(r.get("num_points").unwrap().origin, Origin::Default);
+    }
+
+    #[test]
+    fn a_safeguard_off_the_exact_path_is_reported_as_unused() {
+        let conv = scan_convention();
+        let with_safeguard = PipelineSettings {
+            safeguard: Some(Some(930.0)),
+            ..PipelineSettings::default()
+        };
+        let r = resolve(&with_safeguard, Some(&conv));
+        assert!(
+            r.warnings
+                .iter()
+                .any(|w| w.contains("safeguard has no effect")),
+            "{:?}",
+            r.warnings
+        );
+        // A preset is the exact path: the safeguard of 3dmatch-soft-safeguard applies there.
+        let preset = PipelineSettings {
+            preset: Some(Preset::ThreeDMatchSoftSafeguard),
+            ..PipelineSettings::default()
+        };
+        let r = resolve(&preset, Some(&conv));
+        assert_eq!(r.options.safeguard, Some(930.0));
+        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
     }
 
     #[test]

@@ -59,9 +59,20 @@ pub(crate) fn register_with(
     let src = cloud_arg(source, "source")?;
     let tgt = cloud_arg(target, "target")?;
     let threads = rayon::current_num_threads();
-    py.detach(|| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
-        .map(PyRegistration::from)
-        .map_err(|f| f.to_pyerr(py))
+    let outcome = py
+        .detach(|| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
+        .map_err(|f| f.to_pyerr(py))?;
+    if outcome
+        .context
+        .resolved
+        .warnings
+        .iter()
+        .any(|w| w == pcam_core::options::UNUSED_SAFEGUARD)
+    {
+        let msg = CString::new(pcam_core::options::UNUSED_SAFEGUARD).expect("no NUL");
+        PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
+    }
+    Ok(PyRegistration::from(outcome))
 }
 
 /// Register ``source`` onto ``target``: estimate ``target_from_source`` (``p_target = R p_source + t``).

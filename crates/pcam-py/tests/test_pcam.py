@@ -286,6 +286,14 @@ def test_unused_icp_distance_warns(model, source):
             pcam.register(source[:10], source[:10], icp_distance=0.1, refine="none", model=model)
 
 
+def test_a_safeguard_off_the_exact_path_warns(source, target):
+    # The bundled model's default pipeline (rotation search, scale-free units) has no safeguard
+    # step: a safeguard set there is reported, not silently dropped.
+    small = dict(num_points=256, refine="none")
+    with pytest.warns(UserWarning, match="safeguard has no effect"):
+        pcam.register(source, target, safeguard=930.0, **small)
+
+
 def test_model_errors(tmp_path):
     with pytest.raises(pcam.FileReadError):
         pcam.Model.load(tmp_path / "none.safetensors")
