@@ -100,7 +100,9 @@ pub(crate) fn register_with(
 ///   target's bounding-box diagonal).
 /// * ``fitness_distance``: distance of the reported fitness / inlier RMSE (default: the ICP
 ///   distance, else 2·voxel, else 1 % of the target's bounding-box diagonal).
-/// * ``safeguard``: fall back to RANSAC when the confidence mass is below this value.
+/// * ``safeguard``: fall back to RANSAC when the confidence mass is below this value (the exact
+///   path only: with the rotation search or scale-free units it has no effect, and a
+///   ``UserWarning`` says so).
 /// * ``center``: centre each cloud on its mean first (3DMatch protocol); undone on the result.
 /// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
