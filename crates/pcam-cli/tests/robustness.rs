@@ -23,6 +23,11 @@ fn model() -> &'static Path {
     MODEL.get_or_init(|| common::synthetic_model(77))
 }
 
+/// The bundled default model (scale-free convention: the default pipeline of `pcam register`).
+fn bundled_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/pcam-default.safetensors")
+}
+
 fn pcam(args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut c = Command::new(BIN);
     c.args(args)
@@ -168,8 +173,7 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
 
     let m = s(model());
     // The bundled model carries the scale-free convention, which derives settings from the clouds.
-    let bundled =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/pcam-default.safetensors");
+    let bundled = bundled_model();
     let (gs, t_json, moved) = (s(&good), out.join("T.json"), out.join("moved.ply"));
     let rows: Vec<(&str, Vec<String>, &str)> = vec![
         (
@@ -392,8 +396,7 @@ fn a_planar_scan_registers_with_a_warning() {
     let out = dir.path().join("T.json");
     // The exact path (a synthetic model without a convention) and the default pipeline of the
     // bundled model (rotation search, scale-free units).
-    let bundled =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/pcam-default.safetensors");
+    let bundled = bundled_model();
     for (what, model_path, num_points) in [
         ("exact path", model(), "512"),
         ("default pipeline", bundled.as_path(), "768"),
