@@ -17,7 +17,9 @@ use crate::fkaconv::Neighborhood;
 use crate::knn::{NUM_NEIGHBORS, neighbor_table};
 use crate::metrics::quality_with_index;
 use crate::network::NetworkOutput;
-use crate::procrustes::{FilteredWeights, WeightFilter, filter_weights, weighted_procrustes};
+use crate::procrustes::{
+    FilteredWeights, RigidFit, WeightFilter, filter_weights, weighted_procrustes,
+};
 use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
 use crate::register::{Model, PointCounts, Refinement, RegisterOptions, Registration};
 use crate::sampling::{self, PointIndex};
@@ -326,6 +328,8 @@ struct Pass {
     output: NetworkOutput,
     filtered: FilteredWeights,
     rotated: Vec<[f32; 3]>,
+    /// Weighted Procrustes on the confident matches (`None` without any, or degenerate).
+    network_fit: Option<RigidFit>,
 }
 
 impl Model {
@@ -487,13 +491,19 @@ impl Model {
                     )?;
                     let raw: Vec<f64> = output.weights.iter().map(|&w| w as f64).collect();
                     let filtered = filter_weights(&raw, &filter);
+                    let rotated64 = to_f64(&rotated);
+                    let matched64 = to_f64(&output.matched);
+                    let network_fit = (filtered.num_kept > 0)
+                        .then(|| weighted_procrustes(&rotated64, &matched64, &filtered.normalized))
+                        .and_then(|fit| fit.ok());
                     Ok(Pass {
                         hypothesis: h,
-                        rotated64: to_f64(&rotated),
-                        matched64: to_f64(&output.matched),
+                        rotated64,
+                        matched64,
                         output,
                         filtered,
                         rotated,
+                        network_fit,
                     })
                 })
                 .collect()
@@ -530,10 +540,7 @@ impl Model {
                     let mut push = |estimator: &'static str, net: Isometry3<f64>| {
                         out.push((first_pass + k, estimator, to_input(&net, &rotations[h])));
                     };
-                    if pass.filtered.num_kept > 0
-                        && let Ok(fit) =
-                            weighted_procrustes(rotated, matched, &pass.filtered.normalized)
-                    {
+                    if let Some(fit) = &pass.network_fit {
                         let net = fit.isometry();
                         push("network", net);
                         if let Some(v) = voted_translation(&xs, &ys, &net, ransac_distance) {
@@ -812,9 +819,7 @@ impl Model {
             score_distance,
         };
         // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
-        let planar_warning =
-            weighted_procrustes(&pass.rotated64, &pass.matched64, &pass.filtered.normalized)
-                .is_ok_and(|fit| fit.planar);
+        let planar_warning = pass.network_fit.as_ref().is_some_and(|fit| fit.planar);
         let target_counts = counts(target.len(), full_t.len(), sample_t.len());
         Ok(Registration {
             target_from_source: pose,
