@@ -167,9 +167,9 @@ pub struct PipelineArgs {
     /// trained on a limited rotation range, else none. Default: auto.
     #[arg(long, value_enum, value_name = "MODE")]
     pub rotation_search: Option<RotationSearchArg>,
-    /// Arithmetic of the network's large products (FKAConv kernels, 1×1 projections). f32: the
-    /// reference; bf16: bfloat16 factors with f32 accumulation on AMX tiles (or AVX512-BF16),
-    /// an error on CPUs without them. Default: f32.
+    /// Arithmetic of the network's large products (FKAConv kernels and projections, attention
+    /// score tiles and exchanges). f32: the reference; bf16: bfloat16 factors with f32
+    /// accumulation on AMX tiles (or AVX512-BF16), an error on CPUs without them. Default: f32.
     #[arg(long, value_enum, value_name = "PRECISION")]
     pub precision: Option<PrecisionArg>,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.

@@ -2,7 +2,9 @@
 //! against the whole other cloud are formed, reduced and dropped, so memory grows with N + M and
 //! no N×M matrix is ever held.
 
-use crate::gemm::{matmul_a_b, matmul_a_bt, matmul_at_b_add};
+use crate::gemm::{
+    PackedBf16, Precision, matmul_a_b, matmul_a_bt, matmul_a_bt_bf16, matmul_at_b_add,
+};
 use rayon::prelude::*;
 
 /// The softmax temperature `s` of PCAM.
@@ -71,13 +73,61 @@ fn normalize_rows(e: &[f32], c: usize) -> Vec<f32> {
 
 /// Cosine scores, log-softmaxes and (optionally) the feature exchange of one layer.
 pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> LayerAttention {
+    cross_attention_with(e_p, e_q, c, exchange, Precision::F32)
+}
+
+/// The target's factors of the row-direction products, rounded to bf16 and packed once per
+/// layer: `Q̂` for the score tiles `S = P̂ Q̂ᵀ`, and `E_Q` for the exchange `X_P = softmax(S) E_Q`.
+struct PackedTarget {
+    q_hat: PackedBf16,
+    e_q: Option<PackedBf16>,
+}
+
+impl PackedTarget {
+    fn new(q_hat: &[f32], e_q: Option<&[f32]>, c: usize, precision: Precision) -> Option<Self> {
+        let m = q_hat.len() / c;
+        (precision == Precision::Bf16).then(|| PackedTarget {
+            q_hat: PackedBf16::new(q_hat, m, c),
+            e_q: e_q.map(|e| PackedBf16::from_transposed(e, c, m)),
+        })
+    }
+}
+
+/// `s (rows×m) = p̂_rows · q̂ᵀ`: in float32, or in bf16 against the packed `Q̂`.
+fn score_tile(
+    s: &mut [f32],
+    p_rows: &[f32],
+    q_hat: &[f32],
+    c: usize,
+    packed: Option<&PackedTarget>,
+    pairs: &mut Vec<u32>,
+) {
+    let rows = p_rows.len() / c;
+    match packed {
+        Some(t) => matmul_a_bt_bf16(s, p_rows, &t.q_hat, rows, pairs),
+        None => matmul_a_bt(s, p_rows, q_hat, rows, q_hat.len() / c, c),
+    }
+}
+
+/// [`cross_attention`] with the three products of each score tile (the scores, the row and the
+/// column exchange) at `precision` (bf16: both factors rounded, float32 accumulation); the
+/// normalisation, the softmaxes and their sums stay float32.
+/// [`Precision::Bf16`] panics where [`crate::gemm::bf16_available`] is false.
+pub fn cross_attention_with(
+    e_p: &[f32],
+    e_q: &[f32],
+    c: usize,
+    exchange: bool,
+    precision: Precision,
+) -> LayerAttention {
     let np = normalize_rows(e_p, c);
     let nq = normalize_rows(e_q, c);
+    let packed = PackedTarget::new(&nq, exchange.then_some(e_q), c, precision);
     let (row_lse, exchanged) = if exchange {
-        let (lse, x_p, x_q) = attend_both(&np, &nq, e_p, e_q, c);
+        let (lse, x_p, x_q) = attend_both(&np, &nq, e_p, e_q, c, packed.as_ref());
         (lse, Some((x_p, x_q)))
     } else {
-        (row_lse(&np, &nq, c), None)
+        (row_lse(&np, &nq, c, packed.as_ref()), None)
     };
     LayerAttention {
         channels: c,
@@ -89,7 +139,8 @@ pub fn cross_attention(e_p: &[f32], e_q: &[f32], c: usize, exchange: bool) -> La
 }
 
 /// Running column softmax state of one worker: per column the running max, the sum of
-/// `exp(S_ij − max_j)` and the exchange accumulator `Σ_i exp(S_ij − max_j) E_P[i]` (`M × C`).
+/// `exp(S_ij − max_j)` and the exchange accumulator `Σ_i exp(S_ij − max_j) E_P[i]`, held
+/// transposed (`C × M`: its tile product then reads the tile's `F` as it lies).
 struct ColumnState {
     max: Vec<f32>,
     sum: Vec<f32>,
@@ -106,20 +157,23 @@ impl ColumnState {
     }
 
     /// Combine two partial column softmaxes (log-sum-exp merge).
-    fn merge(mut self, other: ColumnState, c: usize) -> Self {
-        for j in 0..self.max.len() {
-            let m = self.max[j].max(other.max[j]);
-            if m == f32::NEG_INFINITY {
+    fn merge(mut self, other: ColumnState) -> Self {
+        let m = self.max.len();
+        let mut scale_self = vec![0.0f32; m];
+        let mut scale_other = vec![0.0f32; m];
+        for j in 0..m {
+            let mx = self.max[j].max(other.max[j]);
+            if mx == f32::NEG_INFINITY {
+                // Both empty: the accumulators are zero either way.
                 continue;
             }
-            let a = (self.max[j] - m).exp();
-            let b = (other.max[j] - m).exp();
-            self.max[j] = m;
-            self.sum[j] = self.sum[j] * a + other.sum[j] * b;
-            for (x, y) in self.acc[j * c..(j + 1) * c]
-                .iter_mut()
-                .zip(&other.acc[j * c..(j + 1) * c])
-            {
+            scale_self[j] = (self.max[j] - mx).exp();
+            scale_other[j] = (other.max[j] - mx).exp();
+            self.max[j] = mx;
+            self.sum[j] = self.sum[j] * scale_self[j] + other.sum[j] * scale_other[j];
+        }
+        for (xr, yr) in self.acc.chunks_exact_mut(m).zip(other.acc.chunks_exact(m)) {
+            for (((x, y), a), b) in xr.iter_mut().zip(yr).zip(&scale_self).zip(&scale_other) {
                 *x = *x * a + *y * b;
             }
         }
@@ -136,6 +190,7 @@ fn attend_both(
     e_p: &[f32],
     e_q: &[f32],
     c: usize,
+    packed: Option<&PackedTarget>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let n = p_hat.len() / c;
     let m = q_hat.len() / c;
@@ -155,6 +210,8 @@ fn attend_both(
             let mut s = vec![0.0f32; ROW_BLOCK * m];
             let mut f = vec![0.0f32; ROW_BLOCK * m];
             let mut tile_max = vec![0.0f32; m];
+            let mut pairs = Vec::new();
+            let mut column = ColumnScratch::default();
             for (t, (lse_t, x_t)) in lse_w
                 .chunks_mut(ROW_BLOCK)
                 .zip(x_w.chunks_mut(ROW_BLOCK * c))
@@ -164,7 +221,14 @@ fn attend_both(
                 let i0 = w * rows_per_worker + t * ROW_BLOCK;
                 let s = &mut s[..rows * m];
                 let f = &mut f[..rows * m];
-                matmul_a_bt(s, &p_hat[i0 * c..(i0 + rows) * c], q_hat, rows, m, c);
+                score_tile(
+                    s,
+                    &p_hat[i0 * c..(i0 + rows) * c],
+                    q_hat,
+                    c,
+                    packed,
+                    &mut pairs,
+                );
                 column_tile(
                     s,
                     f,
@@ -172,12 +236,18 @@ fn attend_both(
                     &mut state.max,
                     &mut state.sum,
                     &mut state.acc,
-                    c,
                 );
-                matmul_at_b_add(&mut state.acc, f, &e_p[i0 * c..(i0 + rows) * c], m, c, rows);
+                let e_rows = &e_p[i0 * c..(i0 + rows) * c];
+                match packed {
+                    Some(_) => column_exchange_bf16(&mut state.acc, f, e_rows, rows, &mut column),
+                    None => matmul_at_b_add(&mut state.acc, e_rows, f, c, m, rows),
+                }
                 let mut inv_sum = [0.0f32; ROW_BLOCK];
                 softmax_scaled_rows(s, lse_t, &mut inv_sum[..rows], m);
-                matmul_a_b(x_t, s, e_q, rows, c, m);
+                match packed.and_then(|t| t.e_q.as_ref()) {
+                    Some(b) => matmul_a_bt_bf16(x_t, s, b, rows, &mut pairs),
+                    None => matmul_a_b(x_t, s, e_q, rows, c, m),
+                }
                 for (row, &inv) in x_t.chunks_exact_mut(c).zip(&inv_sum) {
                     for v in row.iter_mut() {
                         *v *= inv;
@@ -188,21 +258,60 @@ fn attend_both(
         })
         .collect::<Vec<_>>()
         .into_iter()
-        .reduce(|a, b| a.merge(b, c))
+        .reduce(|a, b| a.merge(b))
         .unwrap_or_else(|| ColumnState::new(m, c));
-    let mut x_q = columns.acc;
-    for (row, &sum) in x_q.chunks_exact_mut(c).zip(&columns.sum) {
+    let mut x_q = vec![0.0f32; m * c];
+    for (j, (row, &sum)) in x_q.chunks_exact_mut(c).zip(&columns.sum).enumerate() {
         let inv = 1.0 / sum;
-        for v in row.iter_mut() {
-            *v *= inv;
+        for (cc, v) in row.iter_mut().enumerate() {
+            *v = columns.acc[cc * m + j] * inv;
         }
     }
     (lse, x_p, x_q)
 }
 
+/// Buffers of [`column_exchange_bf16`], kept by a worker across its tiles.
+#[derive(Default)]
+struct ColumnScratch {
+    e_t: Vec<f32>,
+    product: Vec<f32>,
+    pairs: Vec<u32>,
+}
+
+/// `acc (C×M) += E_rowsᵀ · F` in bf16 (both factors rounded, float32 sums): `F` (rows × M) is
+/// packed as it lies, `E_rows` (rows × C) transposed.
+fn column_exchange_bf16(
+    acc: &mut [f32],
+    f: &[f32],
+    e_rows: &[f32],
+    rows: usize,
+    scratch: &mut ColumnScratch,
+) {
+    let m = f.len() / rows;
+    let c = e_rows.len() / rows;
+    let packed = PackedBf16::from_transposed(f, m, rows);
+    scratch.e_t.resize(c * rows, 0.0);
+    for (r, row) in e_rows.chunks_exact(c).enumerate() {
+        for (cc, &v) in row.iter().enumerate() {
+            scratch.e_t[cc * rows + r] = v;
+        }
+    }
+    scratch.product.resize(c * m, 0.0);
+    matmul_a_bt_bf16(
+        &mut scratch.product,
+        &scratch.e_t,
+        &packed,
+        c,
+        &mut scratch.pairs,
+    );
+    for (a, p) in acc.iter_mut().zip(&scratch.product) {
+        *a += p;
+    }
+}
+
 /// One tile of the online column softmax: `S ← S / s`; per column the tile maximum raises the
-/// running maximum (rescaling the running sum and accumulator), and `F = exp(S − max)` is left in
-/// `f` for the accumulator's GEMM.
+/// running maximum (rescaling the running sum and the `C × M` accumulator), and
+/// `F = exp(S − max)` is left in `f` for the accumulator's GEMM.
 #[inline(always)]
 fn column_tile_body(
     s: &mut [f32],
@@ -211,7 +320,6 @@ fn column_tile_body(
     max: &mut [f32],
     sum: &mut [f32],
     acc: &mut [f32],
-    c: usize,
 ) {
     let m = max.len();
     tile_max.fill(f32::NEG_INFINITY);
@@ -221,6 +329,8 @@ fn column_tile_body(
             *t = if *v > *t { *v } else { *t };
         }
     }
+    // tile_max becomes each column's rescaling factor (1 where the maximum held).
+    let mut rescaled = false;
     for j in 0..m {
         let new_max = if tile_max[j] > max[j] {
             tile_max[j]
@@ -230,10 +340,18 @@ fn column_tile_body(
         if new_max > max[j] {
             let scale = crate::simd::exp(max[j] - new_max);
             sum[j] *= scale;
-            for v in &mut acc[j * c..(j + 1) * c] {
+            tile_max[j] = scale;
+            max[j] = new_max;
+            rescaled = true;
+        } else {
+            tile_max[j] = 1.0;
+        }
+    }
+    if rescaled {
+        for row in acc.chunks_exact_mut(m) {
+            for (v, &scale) in row.iter_mut().zip(tile_max.iter()) {
                 *v *= scale;
             }
-            max[j] = new_max;
         }
     }
     for (srow, frow) in s.chunks_exact(m).zip(f.chunks_exact_mut(m)) {
@@ -248,7 +366,7 @@ fn column_tile_body(
         }
     }
 }
-crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32], c: usize));
+crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32]));
 
 /// Row-wise `S ← exp(S − max_j S)` in place on scores already divided by the temperature, with
 /// `lse[r] = log Σ_j exp(S_rj)` and `inv_sum[r]` the reciprocal row sum (the exchange is
@@ -300,17 +418,17 @@ pub(crate) fn max_16_lanes(values: &[f32]) -> f32 {
 
 /// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s` (the last layer,
 /// whose exchange is never used).
-fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize) -> Vec<f32> {
+fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize, packed: Option<&PackedTarget>) -> Vec<f32> {
     let na = a_hat.len() / c;
     let nb = b_hat.len() / c;
     let mut lse = vec![0.0f32; na];
     lse.par_chunks_mut(ROW_BLOCK).enumerate().for_each_init(
-        || vec![0.0f32; ROW_BLOCK * nb],
-        |s, (blk, lse_blk)| {
+        || (vec![0.0f32; ROW_BLOCK * nb], Vec::new()),
+        |(s, pairs), (blk, lse_blk)| {
             let rows = lse_blk.len();
             let i0 = blk * ROW_BLOCK;
             let s = &mut s[..rows * nb];
-            matmul_a_bt(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, rows, nb, c);
+            score_tile(s, &a_hat[i0 * c..(i0 + rows) * c], b_hat, c, packed, pairs);
             for v in s.iter_mut() {
                 *v /= TEMPERATURE;
             }
@@ -496,10 +614,21 @@ impl CombinedAttention {
 
     /// The matched point `m_Q(p_i)` of every source point, and for the sparse map its index.
     pub fn matches(&self, target: &[[f32; 3]], map: MatchMap) -> (Vec<[f32; 3]>, Option<Vec<u32>>) {
+        self.matches_with(target, map, Precision::F32)
+    }
+
+    /// [`CombinedAttention::matches`] with the score tiles of Λ at `precision`.
+    pub fn matches_with(
+        &self,
+        target: &[[f32; 3]],
+        map: MatchMap,
+        precision: Precision,
+    ) -> (Vec<[f32; 3]>, Option<Vec<u32>>) {
         let d = self.width;
         let m = self.num_target;
         let p = self.concatenated(&self.source_features, self.num_source);
         let q = self.concatenated(&self.target_features, self.num_target);
+        let packed = PackedTarget::new(&q, None, d, precision);
         let mut matched = vec![[0.0f32; 3]; self.num_source];
         let mut argmax = vec![0u32; self.num_source];
         let tx: Vec<f32> = target.iter().map(|t| t[0]).collect();
@@ -510,12 +639,19 @@ impl CombinedAttention {
             .zip(argmax.par_chunks_mut(ROW_BLOCK))
             .enumerate()
             .for_each_init(
-                || vec![0.0f32; ROW_BLOCK * m],
-                |s, (blk, (mb, ab))| {
+                || (vec![0.0f32; ROW_BLOCK * m], Vec::new()),
+                |(s, pairs), (blk, (mb, ab))| {
                     let rows = mb.len();
                     let i0 = blk * ROW_BLOCK;
                     let s = &mut s[..rows * m];
-                    matmul_a_bt(s, &p[i0 * d..(i0 + rows) * d], &q, rows, m, d);
+                    score_tile(
+                        s,
+                        &p[i0 * d..(i0 + rows) * d],
+                        &q,
+                        d,
+                        packed.as_ref(),
+                        pairs,
+                    );
                     for (r, srow) in s.chunks_exact(m).enumerate() {
                         let lse = self.lse_sum[i0 + r];
                         match map {
@@ -631,5 +767,54 @@ mod tests {
         let (m, idx) = comb.matches(&target, MatchMap::Sparse);
         assert_eq!(idx.unwrap(), vec![1]);
         assert_eq!(m[0], [1.0, 0.0, 0.0]);
+    }
+
+    /// bf16 score tiles and exchanges against float32 on one layer: every output within the
+    /// rounding of 8 significant bits (relative RMS), and not equal (the bf16 path ran).
+    #[test]
+    fn bf16_attention_follows_f32() {
+        if !crate::gemm::bf16_available() {
+            eprintln!("skipped: this CPU has no bf16 kernel");
+            return;
+        }
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let (n, m, c) = (300usize, 517usize, 64usize);
+        let e_p: Vec<f32> = (0..n * c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let e_q: Vec<f32> = (0..m * c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let rel = |a: &[f32], b: &[f32]| {
+            let (num, den) = a.iter().zip(b).fold((0.0f64, 0.0f64), |(x, y), (&u, &v)| {
+                (x + (u as f64 - v as f64).powi(2), y + (u as f64).powi(2))
+            });
+            (num / den).sqrt()
+        };
+        for exchange in [true, false] {
+            let a = cross_attention_with(&e_p, &e_q, c, exchange, Precision::F32);
+            let b = cross_attention_with(&e_p, &e_q, c, exchange, Precision::Bf16);
+            let err = rel(&a.row_lse, &b.row_lse);
+            assert!(err < 1e-2 && err > 0.0, "lse: {err:e}");
+            if let (Some((xa, qa)), Some((xb, qb))) = (&a.exchanged, &b.exchanged) {
+                for (name, u, v) in [("X_P", xa, xb), ("X_Q", qa, qb)] {
+                    let err = rel(u, v);
+                    assert!(err < 2e-2 && err > 0.0, "{name}: {err:e}");
+                }
+            }
+            let target: Vec<[f32; 3]> = (0..m)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            let (mut ca, mut cb) = (CombinedAttention::new(n, m), CombinedAttention::new(n, m));
+            ca.push_layer(&mut cross_attention(&e_p, &e_q, c, false));
+            cb.push_layer(&mut cross_attention_with(
+                &e_p,
+                &e_q,
+                c,
+                false,
+                Precision::Bf16,
+            ));
+            let (ma, _) = ca.matches(&target, MatchMap::Soft);
+            let (mb, _) = cb.matches_with(&target, MatchMap::Soft, Precision::Bf16);
+            let err = rel(ma.as_flattened(), mb.as_flattened());
+            assert!(err < 2e-2 && err > 0.0, "soft matches: {err:e}");
+        }
     }
 }

@@ -169,6 +169,9 @@ pub struct FkaConv {
     kernel: Vec<f32>,
     /// `kernel` packed for the bf16 product, on first use.
     kernel_bf16: std::sync::OnceLock<PackedBf16>,
+    /// The same with its columns in the order of the tile projection (`cb·256 + j·16 + c` for
+    /// channel `16·cb + c`), on first use.
+    kernel_bf16_tiles: std::sync::OnceLock<PackedBf16>,
     fc1: [[f32; 3]; J],
     fc2: [[f32; 2 * J]; J],
     fc3: [[f32; 2 * J]; J],
@@ -215,6 +218,7 @@ impl FkaConv {
             beta: t("beta").data[0],
             kernel: cv.data.clone(),
             kernel_bf16: std::sync::OnceLock::new(),
+            kernel_bf16_tiles: std::sync::OnceLock::new(),
             fc1,
             fc2,
             fc3,
@@ -248,9 +252,16 @@ impl FkaConv {
         let c_in = self.c_in;
         let c_out = self.c_out;
         let width = c_in * J;
-        let packed = (scratch.precision == Precision::Bf16).then(|| {
-            self.kernel_bf16
-                .get_or_init(|| PackedBf16::new(&self.kernel, c_out, width))
+        let bf16 = scratch.precision == Precision::Bf16;
+        // In bf16 on AMX, the projection runs on tiles too, from the features rounded once.
+        let x_pairs = (bf16 && projection_on_tiles(c_in, k)).then(|| crate::gemm::bf16_pairs(x));
+        let packed = bf16.then(|| match x_pairs {
+            Some(_) => self
+                .kernel_bf16_tiles
+                .get_or_init(|| PackedBf16::new(&tile_order(&self.kernel, c_in), c_out, width)),
+            None => self
+                .kernel_bf16
+                .get_or_init(|| PackedBf16::new(&self.kernel, c_out, width)),
         });
         let mut out = vec![0.0f32; n * c_out];
         out.par_chunks_mut(POINT_BLOCK * c_out)
@@ -258,15 +269,23 @@ impl FkaConv {
             .for_each_init(Vec::new, |pairs, (blk, out_blk)| {
                 let i0 = blk * POINT_BLOCK;
                 let count = out_blk.len() / c_out;
+                let nbrs = &nb.table.indices()[i0 * k..(i0 + count) * k];
+                let wk = &wk[i0 * k * J..(i0 + count) * k * J];
+                #[cfg(target_arch = "x86_64")]
+                if let (Some(xp), Some(b)) = (&x_pairs, packed) {
+                    // Rows of Z in bf16 pairs, padded to whole blocks of the tile product.
+                    let padded = count.next_multiple_of(crate::simd::amx::BLOCK);
+                    pairs.resize(padded * width / 2, 0);
+                    let (z, pad) = pairs.split_at_mut(count * width / 2);
+                    pad.fill(0);
+                    // SAFETY: `projection_on_tiles` checked AMX, AVX-512BW and the shapes; the
+                    // kernel asserts every index it reads.
+                    unsafe { crate::simd::amx::project(z, xp, c_in, nbrs, wk, k) };
+                    crate::gemm::matmul_pairs_bt_amx(out_blk, pairs, b, count);
+                    return;
+                }
                 with_projection_buffer(count * width, |z| {
-                    project_neighborhoods(
-                        z,
-                        x,
-                        c_in,
-                        &nb.table.indices()[i0 * k..(i0 + count) * k],
-                        &wk[i0 * k * J..(i0 + count) * k * J],
-                        k,
-                    );
+                    project_neighborhoods(z, x, c_in, nbrs, wk, k);
                     match packed {
                         Some(b) => matmul_a_bt_bf16(out_blk, z, b, count, pairs),
                         None => matmul_a_bt(out_blk, z, &self.kernel, count, c_out, width),
@@ -401,6 +420,40 @@ impl Scratch {
             ..Scratch::default()
         }
     }
+}
+
+/// Whether the bf16 projection runs on AMX tiles for this layer (16-channel blocks, a full tile
+/// of neighbours).
+fn projection_on_tiles(c_in: usize, k: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::simd::amx;
+        k == amx::PROJECTION_NEIGHBORS
+            && c_in.is_multiple_of(amx::PROJECTION_CHANNELS)
+            && amx::available()
+            && std::arch::is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (c_in, k);
+        false
+    }
+}
+
+/// `kernel` (`C_out × 16·C_in`, column `c·16 + j`) with its columns in the tile projection's
+/// order: channel `c = 16·cb + cc` and kernel element `j` at column `cb·256 + j·16 + cc`.
+fn tile_order(kernel: &[f32], c_in: usize) -> Vec<f32> {
+    let width = c_in * J;
+    let mut out = vec![0.0f32; kernel.len()];
+    for (src, dst) in kernel.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+        for c in 0..c_in {
+            let (cb, cc) = (c / 16, c % 16);
+            for j in 0..J {
+                dst[cb * 256 + j * 16 + cc] = src[c * J + j];
+            }
+        }
+    }
+    out
 }
 
 /// Points per rayon task in the alignment MLP.

@@ -16,7 +16,9 @@ pub enum Precision {
     #[default]
     F32,
     /// Both factors rounded to bfloat16, products accumulated in float32 (AVX512-BF16 CPUs
-    /// only); instance norms, softmaxes, attention and Procrustes stay float32.
+    /// only): the FKAConv kernel products and 1×1 projections, on AMX the neighbourhood
+    /// projection too, and the attention's score tiles and exchanges. The alignment MLP,
+    /// instance norms, softmaxes and Procrustes stay float32.
     Bf16,
 }
 
@@ -128,6 +130,43 @@ impl PackedBf16 {
         }
         PackedBf16 { n, k, kp, panels }
     }
+
+    /// [`PackedBf16::new`] of `btᵀ`, for a factor stored the other way round: `bt` is (k×n)
+    /// row-major, and the product is `dst = a · bt`.
+    pub fn from_transposed(bt: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(bt.len(), n * k);
+        #[cfg(target_arch = "x86_64")]
+        if bf16_available() && std::arch::is_x86_feature_detected!("avx512bw") {
+            use crate::simd::avx512bf16::{PANEL, pack_transposed};
+            let kp = k.div_ceil(2).next_multiple_of(16);
+            let mut panels = vec![0u32; n.div_ceil(PANEL) * kp * PANEL];
+            // SAFETY: the CPU has AVX-512F/BW and AVX512-BF16 (checked); the sizes match.
+            unsafe { pack_transposed(&mut panels, bt, n, k, kp) };
+            clear_upper_simd_state();
+            return PackedBf16 { n, k, kp, panels };
+        }
+        let mut b = vec![0.0f32; n * k];
+        for (r, row) in bt.chunks_exact(n.max(1)).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                b[j * k + r] = v;
+            }
+        }
+        Self::new(&b, n, k)
+    }
+}
+
+/// `src` rounded to bf16, as pairs (low half first; the odd tail padded with zero). Panics where
+/// [`bf16_available`] is false.
+pub(crate) fn bf16_pairs(src: &[f32]) -> Vec<u32> {
+    assert!(bf16_available(), "the bf16 kernel needs AVX512-BF16");
+    let mut out = vec![0u32; src.len().div_ceil(2)];
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the CPU has AVX512-BF16 (asserted above); the lengths match.
+    unsafe {
+        crate::simd::avx512bf16::to_bf16_pairs(&mut out, src)
+    };
+    clear_upper_simd_state();
+    out
 }
 
 /// `dst (m×n) = round(a) · round(b)ᵀ` in bf16 with f32 accumulation. `a_pairs` is a reusable
@@ -175,23 +214,16 @@ fn bf16_product(
         };
         if use_amx {
             assert!(amx::available(), "AMX was not granted");
-            let mut out = [0.0f32; amx::BLOCK * amx::BLOCK];
             a_pairs.resize(amx::BLOCK * kp, 0);
+            // SAFETY: AMX is available (asserted).
+            unsafe { amx::configure_blocks() };
             for r0 in (0..m).step_by(amx::BLOCK) {
                 let rows = amx::BLOCK.min(m - r0);
                 convert(a_pairs, r0..r0 + rows);
-                for (panel, bp) in b.panels.chunks_exact(kp * amx::BLOCK).enumerate() {
-                    // SAFETY: AMX is available; kp is a multiple of 16; the buffers hold a
-                    // block of rows and one panel.
-                    unsafe { amx::block(&mut out, a_pairs, bp, kp) };
-                    let j0 = panel * amx::BLOCK;
-                    let cols = amx::BLOCK.min(n - j0);
-                    for r in 0..rows {
-                        dst[(r0 + r) * n + j0..(r0 + r) * n + j0 + cols]
-                            .copy_from_slice(&out[r * amx::BLOCK..r * amx::BLOCK + cols]);
-                    }
-                }
+                amx_row_block(dst, r0, rows, a_pairs, b);
             }
+            // SAFETY: configured above.
+            unsafe { amx::release() };
         } else {
             let block = avx512bf16::ROWS;
             a_pairs.resize(block * kp, 0);
@@ -209,6 +241,56 @@ fn bf16_product(
         let _ = (dst, a, a_pairs, n, k, use_amx);
         unreachable!("bf16_available is false off x86-64");
     }
+}
+
+/// Rows `r0..r0 + rows` of `dst = a · bᵀ` on AMX tiles (configured by the caller), from those
+/// rows of `a` as bf16 pairs (`a_block`: 32 rows of `b.kp` pairs, rows past `rows` ignored).
+#[cfg(target_arch = "x86_64")]
+fn amx_row_block(dst: &mut [f32], r0: usize, rows: usize, a_block: &[u32], b: &PackedBf16) {
+    use crate::simd::amx;
+    let (n, kp) = (b.n, b.kp);
+    assert!(rows <= amx::BLOCK && (r0 + rows) * n <= dst.len());
+    let mut out = [0.0f32; amx::BLOCK * amx::BLOCK];
+    for (panel, bp) in b.panels.chunks_exact(kp * amx::BLOCK).enumerate() {
+        let j0 = panel * amx::BLOCK;
+        let cols = amx::BLOCK.min(n - j0);
+        if rows == amx::BLOCK && cols == amx::BLOCK {
+            // SAFETY: AMX is configured (caller); kp is a multiple of 16; the buffers hold a
+            // block of rows and one panel (asserted by `block`); the 32 × 32 block lies inside
+            // `dst` (asserted above).
+            unsafe { amx::block(dst.as_mut_ptr().add(r0 * n + j0), n, a_block, bp, kp) };
+            continue;
+        }
+        // SAFETY: as above, into the local 32 × 32 block.
+        unsafe { amx::block(out.as_mut_ptr(), amx::BLOCK, a_block, bp, kp) };
+        for r in 0..rows {
+            dst[(r0 + r) * n + j0..(r0 + r) * n + j0 + cols]
+                .copy_from_slice(&out[r * amx::BLOCK..r * amx::BLOCK + cols]);
+        }
+    }
+}
+
+/// `dst (m×n) = a · bᵀ` on AMX tiles with `a` already in bf16 pairs (row stride `b.kp` pairs,
+/// at least `m` rounded up to 32 rows). Panics where AMX is not available.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn matmul_pairs_bt_amx(dst: &mut [f32], a_pairs: &[u32], b: &PackedBf16, m: usize) {
+    use crate::simd::amx;
+    assert!(amx::available(), "AMX was not granted");
+    assert_eq!(dst.len(), m * b.n);
+    let block = amx::BLOCK * b.kp;
+    assert!(a_pairs.len() >= m.div_ceil(amx::BLOCK) * block);
+    // SAFETY: AMX is available (asserted).
+    unsafe { amx::configure_blocks() };
+    for (i, a_block) in a_pairs
+        .chunks_exact(block)
+        .take(m.div_ceil(amx::BLOCK))
+        .enumerate()
+    {
+        let r0 = i * amx::BLOCK;
+        amx_row_block(dst, r0, amx::BLOCK.min(m - r0), a_block, b);
+    }
+    // SAFETY: configured above.
+    unsafe { amx::release() };
 }
 
 /// The rounding model of [`matmul_a_bt_bf16`], portable: both factors rounded to bf16, every
@@ -535,6 +617,28 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The vectorised packing of a transposed factor gives the panels of the plain packing, bit
+    /// for bit: odd k (a lone last row), n off the 16- and 32-column steps.
+    #[test]
+    fn transposed_packing_equals_packing_the_transpose() {
+        for (n, k) in [(1, 1), (16, 2), (33, 7), (64, 128), (100, 129), (4096, 31)] {
+            let bt = values(k * n, (n * 17 + k) as u64);
+            let mut b = vec![0.0f32; n * k];
+            for r in 0..k {
+                for j in 0..n {
+                    b[j * k + r] = bt[r * n + j];
+                }
+            }
+            let plain = PackedBf16::new(&b, n, k);
+            let transposed = PackedBf16::from_transposed(&bt, n, k);
+            assert_eq!(
+                (plain.n, plain.k, plain.kp),
+                (transposed.n, transposed.k, transposed.kp)
+            );
+            assert!(plain.panels == transposed.panels, "n {n}, k {k}");
         }
     }
 }

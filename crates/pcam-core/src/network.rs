@@ -297,7 +297,8 @@ impl Network {
             lap(ENCODER[l]);
             let c = enc.out_channels;
             let want_exchange = l < last;
-            let mut layer = attention::cross_attention(&e_p, &e_q, c, want_exchange);
+            let mut layer =
+                attention::cross_attention_with(&e_p, &e_q, c, want_exchange, precision);
             combined.push_layer(&mut layer);
             if let Some(out) = intermediates.as_deref_mut() {
                 out.encoded_source.push(e_p.clone());

@@ -313,7 +313,7 @@ impl Model {
                     },
                 );
                 lap("matcher");
-                let (matched, argmax) = combined.matches(target, map);
+                let (matched, argmax) = combined.matches_with(target, map, precision);
                 drop(combined);
                 lap("map");
                 let weights = self

@@ -122,3 +122,51 @@ unsafe fn block<const R: usize>(
         }
     }
 }
+
+/// The panels of [`crate::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n row-major):
+/// pair `p` of column `j` is `(bt[2p][j], bt[2p+1][j])`, so each step interleaves 16 columns of
+/// two rows of `bt`. `panels` must be zeroed beforehand (the padding stays zero).
+///
+/// # Safety
+/// The CPU must support AVX-512F/BW and AVX512-BF16. `bt.len() == k·n`,
+/// `panels.len() == n.div_ceil(PANEL)·kp·PANEL`, `kp >= k.div_ceil(2)` (asserted).
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+pub(crate) unsafe fn pack_transposed(
+    panels: &mut [u32],
+    bt: &[f32],
+    n: usize,
+    k: usize,
+    kp: usize,
+) {
+    assert!(bt.len() == k * n && kp >= k.div_ceil(2));
+    assert_eq!(panels.len(), n.div_ceil(PANEL) * kp * PANEL);
+    let interleave = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    let full = n - n % 16;
+    for p in 0..k.div_ceil(2) {
+        let lo_row = &bt[2 * p * n..(2 * p + 1) * n];
+        let hi_row = bt.get((2 * p + 1) * n..(2 * p + 2) * n);
+        for j0 in (0..full).step_by(16) {
+            // SAFETY: 16 floats from j0 < full lie inside each row; the 16 u32 written lie inside
+            // panel j0 / 32's row p (j0 % 32 is 0 or 16).
+            unsafe {
+                let lo = _mm512_loadu_ps(lo_row.as_ptr().add(j0));
+                let hi = match hi_row {
+                    Some(r) => _mm512_loadu_ps(r.as_ptr().add(j0)),
+                    None => _mm512_setzero_ps(),
+                };
+                let bf: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                let pairs = _mm512_permutexvar_epi16(interleave, bf);
+                let at = ((j0 / PANEL) * kp + p) * PANEL + j0 % PANEL;
+                _mm512_storeu_si512(panels.as_mut_ptr().add(at).cast(), pairs);
+            }
+        }
+        for j in full..n {
+            let lo = crate::gemm::bf16_bits(lo_row[j]) as u32;
+            let hi = hi_row.map_or(0, |r| crate::gemm::bf16_bits(r[j]) as u32);
+            panels[((j / PANEL) * kp + p) * PANEL + j % PANEL] = lo | (hi << 16);
+        }
+    }
+}
