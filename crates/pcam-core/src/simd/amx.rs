@@ -241,20 +241,11 @@ pub(crate) unsafe fn project(
     );
     // Pairs are stored low half first: as u16, the bf16 values in order.
     let x16 = x_pairs.as_ptr().cast::<u16>();
-    let mut cfg = TileConfig {
-        palette: 1,
-        start_row: 0,
-        reserved: [0; 14],
-        colsb: [0; 16],
-        rows: [0; 16],
-    };
-    // tmm1: Wkᵀ (16 × 32 bf16); three sets of (16 neighbour pairs × 16 channels, 16 × 16 f32
-    // accumulator) in rotation, so that consecutive blocks overlap: (tmm2, tmm3), (tmm4, tmm5),
-    // (tmm6, tmm7).
-    for t in 0..8 {
-        cfg.colsb[t] = 64;
-        cfg.rows[t] = 16;
-    }
+    // The configuration of `block`, eight tiles of 16 rows × 64 bytes. tmm1: Wkᵀ (16 × 32
+    // bf16); three sets of (16 neighbour pairs × 16 channels, 16 × 16 f32 accumulator) in
+    // rotation, so that consecutive blocks overlap: (tmm2, tmm3), (tmm4, tmm5), (tmm6, tmm7).
+    // SAFETY: AMX was granted (caller).
+    unsafe { configure_blocks() };
     let mut a = TileRows([0; 16 * 32]);
     let mut b: [TileRows; BLOCKS_AHEAD] = std::array::from_fn(|_| TileRows([0; 16 * 32]));
     // One f32 block, 16 × 16, before rounding.
@@ -270,7 +261,6 @@ pub(crate) unsafe fn project(
             31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
             4, 19, 3, 18, 2, 17, 1, 16, 0,
         );
-        asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileConfig, options(nostack, readonly));
         for p in 0..points {
             let w = wk.as_ptr().add(p * k * J);
             for j in 0..J {
@@ -321,7 +311,7 @@ pub(crate) unsafe fn project(
                 }
             }
         }
-        asm!("tilerelease", options(nostack, nomem));
+        release();
     }
 }
 
