@@ -173,8 +173,12 @@ pub fn run_pair(
     }
     // Said after a successful registration only: a failure prints its one error line.
     for w in &resolved.warnings {
-        if !(w.contains("no input convention") && input.name.is_some()) {
-            crate::warn(w);
+        match w {
+            // A named model is the user's choice; the ICP distance was reported when the
+            // options were checked.
+            pcam_core::Warning::NoConvention if input.name.is_some() => {}
+            pcam_core::Warning::UnusedIcpDistance { .. } => {}
+            w => crate::warn(&w.to_string()),
         }
     }
     if let Some(rel) = &registration.reliability

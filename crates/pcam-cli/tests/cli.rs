@@ -974,3 +974,39 @@ fn precision_bf16_runs_or_is_refused_clearly() {
     );
     assert_ne!(a["confidence"], b["confidence"], "bf16 did not run");
 }
+
+/// Options that do nothing are each said once on stderr (an ICP distance without ICP, a
+/// safeguard on the default pipeline), and the run still succeeds.
+#[test]
+fn each_unused_option_is_warned_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("t.json");
+    let o = pcam(&[
+        "register",
+        demo("bun000.ply").to_str().unwrap(),
+        demo("bun045.ply").to_str().unwrap(),
+        "--num-points",
+        "256",
+        "--refine",
+        "none",
+        "--icp-distance",
+        "0.1",
+        "--safeguard",
+        "930",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_ok(&o);
+    let err = stderr(&o);
+    let count = |what: &str| {
+        err.lines()
+            .filter(|l| l.starts_with("warning: ") && l.to_lowercase().contains(what))
+            .count()
+    };
+    assert_eq!(
+        count("icp-distance has no effect") + count("icp distance has no effect"),
+        1,
+        "{err}"
+    );
+    assert_eq!(count("safeguard has no effect"), 1, "{err}");
+}

@@ -36,7 +36,7 @@ pub mod weights;
 pub use convention::{InputConvention, Units};
 pub use gemm::Precision;
 pub use options::{
-    Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved,
+    Applied, Origin, PipelineSettings, Preset, PresetValues, RefineMethod, Resolved, Warning,
 };
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
 pub use search::{Reliability, RotationSearch, SearchReport};

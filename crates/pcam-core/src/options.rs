@@ -303,8 +303,34 @@ impl Default for PipelineSettings {
     }
 }
 
-/// The warning of [`PipelineSettings::resolve`] when a safeguard is set off the exact path.
-pub const UNUSED_SAFEGUARD: &str = "the safeguard has no effect with the rotation search or scale-free units (the search already runs RANSAC on every pass's matches); it applies with rotation search none and metric units";
+/// What [`PipelineSettings::resolve`] tells the user; the front ends print or raise them (the
+/// message is the `Display`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Warning {
+    /// The model file carries no input convention: the clouds go to the network as given.
+    NoConvention,
+    /// `icp_distance` was set with a refinement that runs no ICP (known before any file is read:
+    /// [`PipelineSettings::unused_icp_distance`], which the front ends check first).
+    UnusedIcpDistance { refine: RefineMethod },
+    /// A safeguard was set off the exact path.
+    UnusedSafeguard,
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Warning::NoConvention => f.write_str(
+                "the model file carries no input convention (pcam_convention): the clouds go to the network as given, in their own units",
+            ),
+            Warning::UnusedIcpDistance { refine } => {
+                write!(f, "the ICP distance has no effect with refine {}", refine.name())
+            }
+            Warning::UnusedSafeguard => f.write_str(
+                "the safeguard has no effect with the rotation search or scale-free units (the search already runs RANSAC on every pass's matches); it applies with rotation search none and metric units",
+            ),
+        }
+    }
+}
 
 /// The settings resolved against a model and a pair of clouds: what the engine runs, and what
 /// the record says about it.
@@ -317,7 +343,7 @@ pub struct Resolved {
     /// Every value applied, with its origin.
     pub applied: Vec<Applied>,
     /// Things the user should know (a model without a convention, an unused option).
-    pub warnings: Vec<String>,
+    pub warnings: Vec<Warning>,
 }
 
 impl Resolved {
@@ -427,10 +453,7 @@ impl PipelineSettings {
             convention
         };
         if convention.is_none() && self.preset.is_none() {
-            warnings.push(
-                "the model file carries no input convention (pcam_convention): the clouds go to the network as given, in their own units"
-                    .into(),
-            );
+            warnings.push(Warning::NoConvention);
         }
         let (units, o) = pick(
             self.units,
@@ -516,10 +539,7 @@ impl PipelineSettings {
             let _ = rule;
         }
         if self.unused_icp_distance() {
-            warnings.push(format!(
-                "the ICP distance has no effect with refine {}",
-                refine.name()
-            ));
+            warnings.push(Warning::UnusedIcpDistance { refine });
         }
         let (safeguard, o) = pick(
             self.safeguard,
@@ -531,7 +551,7 @@ impl PipelineSettings {
         // The search path (as `Model::register` chooses it) has RANSAC on every pass's matches
         // among its candidates; the safeguard is a step of the exact path only.
         if safeguard.is_some() && (search != RotationSearch::None || units == Units::ScaleFree) {
-            warnings.push(UNUSED_SAFEGUARD.into());
+            warnings.push(Warning::UnusedSafeguard);
         }
         if let Some(d) = self.fitness_distance {
             note("fitness_distance", d.into(), Origin::Explicit);
@@ -747,11 +767,7 @@ mod tests {
             (o.map, o.threshold, o.top_n, o.voxel, o.center, o.seed),
             (None, None, None, None, false, 0)
         );
-        assert!(
-            r.warnings[0].contains("no input convention"),
-            "{:?}",
-            r.warnings
-        );
+        assert!(r.warnings == [Warning::NoConvention], "{:?}", r.warnings);
         assert_eq!(r.get("num_points").unwrap().origin, Origin::Default);
     }
 
@@ -764,9 +780,7 @@ mod tests {
         };
         let r = resolve(&with_safeguard, Some(&conv));
         assert!(
-            r.warnings
-                .iter()
-                .any(|w| w.contains("safeguard has no effect")),
+            r.warnings.contains(&Warning::UnusedSafeguard),
             "{:?}",
             r.warnings
         );

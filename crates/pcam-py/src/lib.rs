@@ -62,15 +62,17 @@ pub(crate) fn register_with(
     let outcome = py
         .detach(|| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
         .map_err(|f| f.to_pyerr(py))?;
-    if outcome
-        .context
-        .resolved
-        .warnings
-        .iter()
-        .any(|w| w == pcam_core::options::UNUSED_SAFEGUARD)
-    {
-        let msg = CString::new(pcam_core::options::UNUSED_SAFEGUARD).expect("no NUL");
-        PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
+    for w in &outcome.context.resolved.warnings {
+        match w {
+            // The ICP distance was raised when the options were checked (before the run, so a
+            // failed run raises it too). A model without an input convention is a property of
+            // the model, not of this call: the record's `applied` settings show their origins.
+            pcam_core::Warning::UnusedIcpDistance { .. } | pcam_core::Warning::NoConvention => {}
+            w => {
+                let msg = CString::new(w.to_string()).expect("no NUL in the message");
+                PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
+            }
+        }
     }
     Ok(PyRegistration::from(outcome))
 }
