@@ -4,6 +4,7 @@
 
 use crate::gemm::{
     PackedBf16, Precision, matmul_a_b, matmul_a_bt, matmul_a_bt_bf16, matmul_at_b_add,
+    transpose_into,
 };
 use rayon::prelude::*;
 
@@ -290,12 +291,7 @@ fn column_exchange_bf16(
     let m = f.len() / rows;
     let c = e_rows.len() / rows;
     let packed = PackedBf16::from_transposed(f, m, rows);
-    scratch.e_t.resize(c * rows, 0.0);
-    for (r, row) in e_rows.chunks_exact(c).enumerate() {
-        for (cc, &v) in row.iter().enumerate() {
-            scratch.e_t[cc * rows + r] = v;
-        }
-    }
+    transpose_into(&mut scratch.e_t, e_rows, rows, c);
     scratch.product.resize(c * m, 0.0);
     matmul_a_bt_bf16(
         &mut scratch.product,

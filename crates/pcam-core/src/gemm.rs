@@ -116,8 +116,7 @@ impl PackedBf16 {
         let panel = crate::simd::avx512bf16::PANEL;
         #[cfg(not(target_arch = "x86_64"))]
         let panel = 32;
-        // k-pairs padded to whole AMX tile steps (zero pairs add nothing).
-        let kp = k.div_ceil(2).next_multiple_of(16);
+        let kp = padded_pairs(k);
         let mut panels = vec![0u32; n.div_ceil(panel) * kp * panel];
         for j in 0..n {
             let (p0, col) = (j / panel, j % panel);
@@ -138,20 +137,32 @@ impl PackedBf16 {
         #[cfg(target_arch = "x86_64")]
         if bf16_available() && std::arch::is_x86_feature_detected!("avx512bw") {
             use crate::simd::avx512bf16::{PANEL, pack_transposed};
-            let kp = k.div_ceil(2).next_multiple_of(16);
+            let kp = padded_pairs(k);
             let mut panels = vec![0u32; n.div_ceil(PANEL) * kp * PANEL];
             // SAFETY: the CPU has AVX-512F/BW and AVX512-BF16 (checked); the sizes match.
             unsafe { pack_transposed(&mut panels, bt, n, k, kp) };
             clear_upper_simd_state();
             return PackedBf16 { n, k, kp, panels };
         }
-        let mut b = vec![0.0f32; n * k];
-        for (r, row) in bt.chunks_exact(n.max(1)).enumerate() {
-            for (j, &v) in row.iter().enumerate() {
-                b[j * k + r] = v;
-            }
-        }
+        let mut b = Vec::new();
+        transpose_into(&mut b, bt, k, n);
         Self::new(&b, n, k)
+    }
+}
+
+/// k-pairs of a packed factor: padded to whole AMX tile steps (zero pairs add nothing).
+fn padded_pairs(k: usize) -> usize {
+    k.div_ceil(2).next_multiple_of(16)
+}
+
+/// `dst (cols×rows) = srcᵀ` for `src` (rows×cols) row-major; `dst` is resized.
+pub(crate) fn transpose_into(dst: &mut Vec<f32>, src: &[f32], rows: usize, cols: usize) {
+    assert_eq!(src.len(), rows * cols);
+    dst.resize(rows * cols, 0.0);
+    for (r, row) in src.chunks_exact(cols.max(1)).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            dst[j * rows + r] = v;
+        }
     }
 }
 
@@ -626,12 +637,8 @@ mod tests {
     fn transposed_packing_equals_packing_the_transpose() {
         for (n, k) in [(1, 1), (16, 2), (33, 7), (64, 128), (100, 129), (4096, 31)] {
             let bt = values(k * n, (n * 17 + k) as u64);
-            let mut b = vec![0.0f32; n * k];
-            for r in 0..k {
-                for j in 0..n {
-                    b[j * k + r] = bt[r * n + j];
-                }
-            }
+            let mut b = Vec::new();
+            transpose_into(&mut b, &bt, k, n);
             let plain = PackedBf16::new(&b, n, k);
             let transposed = PackedBf16::from_transposed(&bt, n, k);
             assert_eq!(

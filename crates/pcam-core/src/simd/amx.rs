@@ -257,10 +257,7 @@ pub(crate) unsafe fn project(
         let stride16 = _mm512_setr_epi32(
             0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240,
         );
-        let interleave = _mm512_set_epi16(
-            31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20,
-            4, 19, 3, 18, 2, 17, 1, 16, 0,
-        );
+        let interleave = super::avx512bf16::pair_interleave();
         for p in 0..points {
             let w = wk.as_ptr().add(p * k * J);
             for j in 0..J {

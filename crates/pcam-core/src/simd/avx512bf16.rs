@@ -123,6 +123,16 @@ unsafe fn block<const R: usize>(
     }
 }
 
+/// The `_mm512_permutexvar_epi16` index that turns two rows of 16 bf16 (`[a₀…a₁₅ | b₀…b₁₅]`)
+/// into 16 pairs `(aᵢ, bᵢ)`, low half first.
+#[target_feature(enable = "avx512f")]
+pub(crate) fn pair_interleave() -> __m512i {
+    _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    )
+}
+
 /// The panels of [`crate::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n row-major):
 /// pair `p` of column `j` is `(bt[2p][j], bt[2p+1][j])`, so each step interleaves 16 columns of
 /// two rows of `bt`. `panels` must be zeroed beforehand (the padding stays zero).
@@ -140,10 +150,7 @@ pub(crate) unsafe fn pack_transposed(
 ) {
     assert!(bt.len() == k * n && kp >= k.div_ceil(2));
     assert_eq!(panels.len(), n.div_ceil(PANEL) * kp * PANEL);
-    let interleave = _mm512_set_epi16(
-        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
-        19, 3, 18, 2, 17, 1, 16, 0,
-    );
+    let interleave = pair_interleave();
     let full = n - n % 16;
     for p in 0..k.div_ceil(2) {
         let lo_row = &bt[2 * p * n..(2 * p + 1) * n];
