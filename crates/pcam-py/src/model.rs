@@ -71,6 +71,27 @@ impl ModelInner {
     }
 }
 
+/// A `UserWarning` when a model read from a file or from bytes carries no input convention
+/// (the CLI says the same; a released model loaded by name is the user's explicit choice, and
+/// the bundled one has a convention). Raised at load, once per model, not at every call.
+fn warn_without_convention(py: Python<'_>, inner: &ModelInner) -> PyResult<()> {
+    if matches!(inner.model.convention(), Ok(None)) {
+        let what = match inner.origin.as_str() {
+            "bytes" => inner.model.name.as_str(),
+            path => path,
+        };
+        let msg = std::ffi::CString::new(format!("{what}: {}", pcam_core::Warning::NoConvention))
+            .expect("no NUL in the message");
+        PyErr::warn(
+            py,
+            &py.get_type::<pyo3::exceptions::PyUserWarning>(),
+            &msg,
+            2,
+        )?;
+    }
+    Ok(())
+}
+
 /// The bundled model, parsed once per process.
 fn default_model(py: Python<'_>) -> PyResult<Arc<ModelInner>> {
     if let Some(m) = DEFAULT_MODEL.get() {
@@ -119,7 +140,8 @@ impl PyModel {
     ///
     /// Raises FileReadError when the file cannot be read, SafetensorsError when it is not a
     /// safetensors file, InvalidWeightsError when tensors are missing or mis-shaped and
-    /// ModelNotFoundError when a name is unknown or not fetched yet.
+    /// ModelNotFoundError when a name is unknown or not fetched yet. Warns (``UserWarning``) when
+    /// a file carries no input convention: the clouds then go to the network as given.
     #[staticmethod]
     #[pyo3(signature = (path, *, backend="native", onnx_model=None, onnx_provider="cpu", onnx_library=None))]
     fn load(
@@ -132,7 +154,7 @@ impl PyModel {
     ) -> PyResult<Self> {
         let choice = BackendChoice::parse(backend, onnx_model, onnx_provider, onnx_library)
             .map_err(|e| Failure::from(e).to_pyerr(py))?;
-        let inner = py
+        let (inner, by_name) = py
             .detach(|| {
                 guarded(|| {
                     // A released model's name (no separator, no extension) reads from the cache.
@@ -142,12 +164,15 @@ impl PyModel {
                         && !path.exists()
                     {
                         let file = pcam_models::cache::Cache::from_env()?.resolve(name)?;
-                        return Ok(ModelInner::load(&file)?);
+                        return Ok((ModelInner::load(&file)?, true));
                     }
-                    Ok(ModelInner::load(&path)?)
+                    Ok((ModelInner::load(&path)?, false))
                 })
             })
             .map_err(|f| f.to_pyerr(py))?;
+        if !by_name {
+            warn_without_convention(py, &inner)?;
+        }
         choice.apply(py, Arc::new(inner))
     }
 
@@ -183,7 +208,8 @@ impl PyModel {
     }
 
     /// Load safetensors weights from memory; ``name`` is used in messages and as the model's
-    /// name when the metadata has no ``pcam_name``.
+    /// name when the metadata has no ``pcam_name``. Warns (``UserWarning``) when they carry no
+    /// input convention.
     #[staticmethod]
     #[pyo3(signature = (data, name = "<bytes>"))]
     fn from_bytes(py: Python<'_>, data: Vec<u8>, name: &str) -> PyResult<Self> {
@@ -191,6 +217,7 @@ impl PyModel {
         let inner = py
             .detach(|| guarded(|| Ok(ModelInner::from_bytes(&data, &name, "bytes".into())?)))
             .map_err(|f| f.to_pyerr(py))?;
+        warn_without_convention(py, &inner)?;
         Ok(PyModel {
             inner: Arc::new(inner),
         })
@@ -409,6 +436,7 @@ pub fn resolve_model(
                 let inner = py
                     .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
                     .map_err(|f: Failure| f.to_pyerr(py))?;
+                warn_without_convention(py, &inner)?;
                 return Ok(Arc::new(inner));
             }
             Err(PyTypeError::new_err(format!(

@@ -24,7 +24,9 @@ def model_bytes():
 
 @pytest.fixture(scope="session")
 def model(model_bytes):
-    return pcam.Model.from_bytes(model_bytes, "synthetic")
+    # Synthetic weights carry no input convention, which loading them says (tested on its own).
+    with pytest.warns(UserWarning, match="no input convention"):
+        return pcam.Model.from_bytes(model_bytes, "synthetic")
 
 
 @pytest.fixture(scope="session")

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -292,6 +293,27 @@ def test_a_safeguard_off_the_exact_path_warns(source, target):
     small = dict(num_points=256, refine="none")
     with pytest.warns(UserWarning, match="safeguard has no effect"):
         pcam.register(source, target, safeguard=930.0, **small)
+
+
+def test_a_model_without_input_convention_warns_once_at_load(model_bytes, model_file, source):
+    # The clouds go to such a network as given, in their own units: said when the model is
+    # read (from a file, from bytes, or from a path passed to register), not at every call.
+    for load in (
+        lambda: pcam.Model.load(model_file),
+        lambda: pcam.Model.from_bytes(model_bytes, "synthetic"),
+    ):
+        with pytest.warns(UserWarning, match="no input convention") as caught:
+            m = load()
+        assert len([w for w in caught if "no input convention" in str(w.message)]) == 1
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            pcam.register(source, source, num_points=256, refine="none", model=m)
+    with pytest.warns(UserWarning, match=str(model_file).replace("\\", "\\\\")):
+        pcam.register(source, source, num_points=256, refine="none", model=str(model_file))
+    if pcam.has_bundled_model():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert "pcam_convention" in pcam.Model.default().metadata
 
 
 def test_model_errors(tmp_path):
