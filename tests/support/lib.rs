@@ -46,12 +46,13 @@ pub fn cpu_description() -> String {
         .collect();
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     format!(
-        "cpu: {model}; {}; {threads} threads",
+        "cpu: {model}; {}; {threads} threads; pcam kernels: {}",
         if have.is_empty() {
             "no AVX2".to_string()
         } else {
             have.join(" ")
-        }
+        },
+        pcam_core::kernel_level()
     )
 }
 

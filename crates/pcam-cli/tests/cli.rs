@@ -1010,3 +1010,59 @@ fn each_unused_option_is_warned_once() {
     );
     assert_eq!(count("safeguard has no effect"), 1, "{err}");
 }
+
+/// pcam's own kernels at each instruction set the CPU has (`PCAM_SIMD` caps the level) give the
+/// same network output: the pose and the confidences of one pass of the bundled model agree to
+/// float rounding.
+#[test]
+fn kernels_at_every_level_give_the_same_pass() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |level: &str| -> Value {
+        let out = dir.path().join(format!("{level}.json"));
+        let o = Command::new(BIN)
+            .args([
+                "register",
+                s(&demo("bun000.ply")),
+                s(&demo("bun045.ply")),
+                "--num-points",
+                "512",
+                "--rotation-search",
+                "none",
+                "--refine",
+                "none",
+                "-o",
+                s(&out),
+            ])
+            .env_remove("PCAM_MODEL")
+            .env_remove("PCAM_NO_SIMD")
+            .env("PCAM_SIMD", level)
+            .output()
+            .expect("run pcam");
+        assert_ok(&o);
+        read_json(&out)
+    };
+    let best = run("avx512");
+    let m0 = matrix(&best["target_from_source"]);
+    let r0 = Matrix3::from_fn(|i, j| m0[i][j]);
+    for level in ["avx2", "generic"] {
+        let v = run(level);
+        let m = matrix(&v["target_from_source"]);
+        let r = Matrix3::from_fn(|i, j| m[i][j]);
+        let angle = ((((r0.transpose() * r).trace() - 1.0) / 2.0).clamp(-1.0, 1.0))
+            .acos()
+            .to_degrees();
+        let shift = (0..3)
+            .map(|i| (m[i][3] - m0[i][3]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(
+            angle < 1e-3 && shift < 1e-5,
+            "{level}: {angle}° and {shift} from the best level"
+        );
+        let mean = |v: &Value| v["confidence"]["mean_raw"].as_f64().unwrap();
+        assert!(
+            (mean(&v) - mean(&best)).abs() < 1e-5,
+            "{level}: confidences differ"
+        );
+    }
+}

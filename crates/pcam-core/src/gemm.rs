@@ -56,8 +56,8 @@ impl FromStr for Precision {
     }
 }
 
-/// Whether this CPU runs the bf16 product: AMX-BF16 (tiles) or AVX512-BF16 (dot products);
-/// `PCAM_NO_SIMD` unset.
+/// Whether this CPU runs the bf16 product: AMX-BF16 (tiles) or AVX512-BF16 (dot products), with
+/// pcam's kernels at AVX-512 (not capped by `PCAM_SIMD`).
 pub fn bf16_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {

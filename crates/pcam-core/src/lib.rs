@@ -40,6 +40,7 @@ pub use options::{
 };
 pub use register::{Backend, Model, Refinement, RegisterOptions, Registration};
 pub use search::{Reliability, RotationSearch, SearchReport};
+pub use simd::kernel_level;
 #[cfg(feature = "onnx")]
 pub mod onnx;
 pub use attention::MatchMap;

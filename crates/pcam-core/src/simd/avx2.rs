@@ -7,7 +7,7 @@
 //!
 //! The caller calls it only when [`level`](super::level) returns
 //! [`Level::Avx2`](super::Level::Avx2): the CPU has `avx2` and `fma` but not `avx512f` (which
-//! takes the kernel of [`avx512`](super::avx512) instead), and `PCAM_NO_SIMD` is unset; otherwise
+//! takes the kernel of [`avx512`](super::avx512) instead), and `PCAM_SIMD` does not cap it below; otherwise
 //! it runs its portable code, which stays next to it.
 
 use crate::fkaconv::KERNEL_SIZE as J;

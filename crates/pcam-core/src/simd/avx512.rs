@@ -10,7 +10,7 @@
 //!   and [`exp_avx512`], the 16-lane [`exp`](super::exp) it uses, bitwise equal to the scalar one.
 //!
 //! Each caller calls its kernel only when [`level`](super::level) returns
-//! [`Level::Avx512`](super::Level::Avx512) (the CPU has `avx512f`, and `PCAM_NO_SIMD` is unset);
+//! [`Level::Avx512`](super::Level::Avx512) (the CPU has `avx512f`, and `PCAM_SIMD` does not cap it);
 //! otherwise it falls back to the AVX2 kernel of [`avx2`](super::avx2) where there is one, then to
 //! its portable code, which stays next to it.
 

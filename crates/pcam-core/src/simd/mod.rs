@@ -5,8 +5,9 @@
 //! [`level`] picks the best the CPU has, once.
 //!
 //! This file holds the dispatch: [`Level`] and [`level`] (AVX-512 if the CPU has `avx512f`, else
-//! AVX2 if it has `avx2` and `fma`, else the generic code; `PCAM_NO_SIMD` set in the environment
-//! forces the generic code), the `dispatch!` macro that instantiates a portable body under each
+//! AVX2 if it has `avx2` and `fma`, else the generic code; `PCAM_SIMD=avx2` or `generic` in the
+//! environment caps it, to measure or test a lower level on a CPU that has more, and
+//! `PCAM_NO_SIMD` set means `generic`), the `dispatch!` macro that instantiates a portable body under each
 //! level, and the portable [`exp`]. The hand-written `#[target_feature]` kernels live in a file per
 //! instruction set, [`avx512`] and [`avx2`] (x86-64 only); their callers, next to the portable
 //! fallbacks in `fkaconv.rs` and `attention.rs`, call one when [`level`] returns its level. The
@@ -31,25 +32,47 @@ pub(crate) enum Level {
     Generic,
 }
 
+impl Level {
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Level::Avx512 => "avx512",
+            Level::Avx2 => "avx2",
+            Level::Generic => "generic",
+        }
+    }
+}
+
 pub(crate) fn level() -> Level {
     static LEVEL: OnceLock<Level> = OnceLock::new();
     *LEVEL.get_or_init(|| {
+        // The cap asked for in the environment (an unknown value caps nothing).
+        let cap = match std::env::var("PCAM_SIMD").as_deref() {
+            _ if std::env::var_os("PCAM_NO_SIMD").is_some() => Level::Generic,
+            Ok("generic") => Level::Generic,
+            Ok("avx2") => Level::Avx2,
+            _ => Level::Avx512,
+        };
         #[cfg(target_arch = "x86_64")]
         {
-            if std::env::var_os("PCAM_NO_SIMD").is_some() {
-                return Level::Generic;
-            }
-            if std::arch::is_x86_feature_detected!("avx512f") {
+            if cap == Level::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
                 return Level::Avx512;
             }
-            if std::arch::is_x86_feature_detected!("avx2")
+            if cap != Level::Generic
+                && std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 return Level::Avx2;
             }
         }
+        let _ = cap;
         Level::Generic
     })
+}
+
+/// The instruction set pcam's own kernels run on in this process (`avx512`, `avx2` or
+/// `generic`): the best the CPU has, capped by `PCAM_SIMD`. faer's GEMM picks its own.
+pub fn kernel_level() -> &'static str {
+    level().name()
 }
 
 /// Instantiate `$body` (an `#[inline(always)]` fn) under each dispatch level and call the best.
