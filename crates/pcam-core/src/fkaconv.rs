@@ -669,6 +669,7 @@ fn mix_features_body(
         }
     }
 }
+/// [`mix_features_body`] by the hand-written kernel of the CPU's level, else the portable code.
 fn mix_features(
     orows: &mut [f32],
     hrows: &[f32],
@@ -678,9 +679,17 @@ fn mix_features(
     k: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if crate::simd::level() == crate::simd::Level::Avx512 {
-        // SAFETY: AVX-512F checked at run time.
-        return unsafe { crate::simd::avx512::mix_features_avx512(orows, hrows, ms, fc, dw, k) };
+    match crate::simd::level() {
+        // SAFETY: the CPU features checked at run time.
+        crate::simd::Level::Avx512 => {
+            return unsafe {
+                crate::simd::avx512::mix_features_avx512(orows, hrows, ms, fc, dw, k)
+            };
+        }
+        crate::simd::Level::Avx2 => {
+            return unsafe { crate::simd::avx2::mix_features_avx2(orows, hrows, ms, fc, dw, k) };
+        }
+        crate::simd::Level::Generic => {}
     }
     mix_features_body(orows, hrows, ms, fc, dw, k)
 }
