@@ -700,7 +700,7 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// The contribution of the per-point max-pooled half of `[H, m]` to a 32→16 channel mix.
-pub(crate) fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
+fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
     let mut out = [0.0f32; J];
     for c in 0..J {
         let mut acc = 0.0f32;

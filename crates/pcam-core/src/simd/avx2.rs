@@ -82,7 +82,6 @@ pub(crate) unsafe fn mix_features_avx2(
     dw: Option<&[f32]>,
     k: usize,
 ) {
-    use crate::fkaconv::mix_half;
     use std::arch::x86_64::*;
     let mut wt = [[0.0f32; J]; J];
     for c in 0..J {
@@ -100,12 +99,24 @@ pub(crate) unsafe fn mix_features_avx2(
         let zero = _mm256_setzero_ps();
         let out_ptr = orows.as_mut_ptr();
         let w = wt.as_ptr().cast::<f32>();
+        // The max-pooled half, transposed: column cc of `fc[:, 16:]`.
+        let mut wm = [[0.0f32; J]; J];
+        for c in 0..J {
+            for cc in 0..J {
+                wm[cc][c] = fc[c][J + cc];
+            }
+        }
         for (p, m) in ms.iter().enumerate() {
-            let half = mix_half(fc, m);
-            let shared = [
-                _mm256_loadu_ps(half.as_ptr()),
-                _mm256_loadu_ps(half.as_ptr().add(8)),
-            ];
+            // `mix_half(fc, m)`, lane by lane the same products and sums in the same order
+            // (no FMA), so the same bits.
+            let mut shared = [zero; 2];
+            for (cc, col) in wm.iter().enumerate() {
+                let mv = _mm256_set1_ps(m[cc]);
+                for (h, s) in shared.iter_mut().enumerate() {
+                    let prod = _mm256_mul_ps(mv, _mm256_loadu_ps(col.as_ptr().add(8 * h)));
+                    *s = _mm256_add_ps(*s, prod);
+                }
+            }
             let base = p * k;
             let finish = |acc: [__m256; 2], kk: usize| {
                 let at = (base + kk) * J;

@@ -15,7 +15,7 @@
 //! its portable code, which stays next to it.
 
 use crate::attention::{TEMPERATURE, max_16_lanes, soft_match_exact, soft_match_finish};
-use crate::fkaconv::{KERNEL_SIZE as J, mix_half};
+use crate::fkaconv::KERNEL_SIZE as J;
 
 #[target_feature(enable = "avx512f")]
 /// # Safety
@@ -93,10 +93,23 @@ pub(crate) unsafe fn mix_features_avx512(
     // SAFETY: AVX-512F enabled by the caller's check; all offsets are within the asserted sizes.
     unsafe {
         let w: [__m512; J] = std::array::from_fn(|cc| _mm512_loadu_ps(wt[cc].as_ptr()));
+        // The max-pooled half, transposed: column cc of `fc[:, 16:]`.
+        let mut wm = [[0.0f32; J]; J];
+        for c in 0..J {
+            for cc in 0..J {
+                wm[cc][c] = fc[c][J + cc];
+            }
+        }
         let zero = _mm512_setzero_ps();
         let out_ptr = orows.as_mut_ptr();
         for (p, m) in ms.iter().enumerate() {
-            let shared = _mm512_loadu_ps(mix_half(fc, m).as_ptr());
+            // `mix_half(fc, m)`, lane by lane the same products and sums in the same order
+            // (no FMA), so the same bits.
+            let mut shared = zero;
+            for (cc, col) in wm.iter().enumerate() {
+                let prod = _mm512_mul_ps(_mm512_set1_ps(m[cc]), _mm512_loadu_ps(col.as_ptr()));
+                shared = _mm512_add_ps(shared, prod);
+            }
             let base = p * k;
             let finish = |acc: __m512, kk: usize| {
                 let at = (base + kk) * J;
