@@ -712,25 +712,78 @@ fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
     out
 }
 
+/// `s[c] += x` and `q[c] += x²` in f64 over the rows of point-major `x` (`s.len()` channels),
+/// row after row: each channel's sums in the same order at every SIMD level (the lanes run
+/// across channels), so the same bits.
+#[inline(always)]
+fn channel_sums_body(x: &[f32], s: &mut [f64], q: &mut [f64]) {
+    let channels = s.len();
+    assert_eq!(q.len(), channels);
+    for v in x.chunks_exact(channels) {
+        for ((sc, qc), &y) in s.iter_mut().zip(q.iter_mut()).zip(v) {
+            let y = y as f64;
+            *sc += y;
+            *qc += y * y;
+        }
+    }
+}
+crate::simd::dispatch!(channel_sums, channel_sums_body, (x: &[f32], s: &mut [f64], q: &mut [f64]));
+
+/// Rows per partial sum of [`stats_16`], and partial sums computed side by side.
+const STATS_ROWS: usize = 256;
+const STATS_PARTS: usize = 4;
+
+/// The partial sums of [`channel_sums_body`] over consecutive parts of `STATS_ROWS` rows of
+/// 16 channels (the last may be shorter), computed side by side: each part's sums are a chain
+/// of dependent f64 additions, and four chains at once hide their latency. Each part's sums
+/// are those it would have alone, bit for bit.
+#[inline(always)]
+fn channel_sums_16_body(
+    x: &[f32],
+    s: &mut [[f64; J]; STATS_PARTS],
+    q: &mut [[f64; J]; STATS_PARTS],
+) {
+    let rows = x.len() / J;
+    let part_rows = |p: usize| rows.saturating_sub(p * STATS_ROWS).min(STATS_ROWS);
+    // Rows present in every part, then the rest of the longer parts.
+    let common = part_rows(STATS_PARTS - 1);
+    let add = |s: &mut [f64; J], q: &mut [f64; J], row: &[f32]| {
+        for c in 0..J {
+            let y = row[c] as f64;
+            s[c] += y;
+            q[c] += y * y;
+        }
+    };
+    for r in 0..common {
+        for p in 0..STATS_PARTS {
+            let at = (p * STATS_ROWS + r) * J;
+            add(&mut s[p], &mut q[p], &x[at..at + J]);
+        }
+    }
+    for p in 0..STATS_PARTS {
+        for r in common..part_rows(p) {
+            let at = (p * STATS_ROWS + r) * J;
+            add(&mut s[p], &mut q[p], &x[at..at + J]);
+        }
+    }
+}
+crate::simd::dispatch!(channel_sums_16, channel_sums_16_body, (x: &[f32], s: &mut [[f64; J]; STATS_PARTS], q: &mut [[f64; J]; STATS_PARTS]));
+
 /// Per-channel mean and `1/sqrt(var + eps)` over all `N·K` entries of 16-channel `h`, with
 /// fixed-order partial sums (independent of the thread count).
 fn stats_16(h: &[f32]) -> ([f32; J], [f32; J]) {
     let (sum, sumsq) = h
-        .par_chunks(J * 256)
-        .map(|chunk| {
-            let mut s = [0.0f64; J];
-            let mut q = [0.0f64; J];
-            for v in chunk.chunks_exact(J) {
-                for c in 0..J {
-                    let x = v[c] as f64;
-                    s[c] += x;
-                    q[c] += x * x;
-                }
-            }
-            (s, q)
+        .par_chunks(J * STATS_ROWS * STATS_PARTS)
+        .map(|group| {
+            let mut s = [[0.0f64; J]; STATS_PARTS];
+            let mut q = [[0.0f64; J]; STATS_PARTS];
+            channel_sums_16(group, &mut s, &mut q);
+            let parts = group.len().div_ceil(J * STATS_ROWS);
+            s.into_iter().zip(q).take(parts)
         })
         .collect::<Vec<_>>()
         .into_iter()
+        .flatten()
         .fold(([0.0; J], [0.0; J]), |(mut a, mut b), (c, d)| {
             for i in 0..J {
                 a[i] += c[i];
@@ -760,13 +813,7 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
         .map(|chunk| {
             let mut s = vec![0.0f64; channels];
             let mut q = vec![0.0f64; channels];
-            for v in chunk.chunks_exact(channels) {
-                for c in 0..channels {
-                    let y = v[c] as f64;
-                    s[c] += y;
-                    q[c] += y * y;
-                }
-            }
+            channel_sums(chunk, &mut s, &mut q);
             (s, q)
         })
         .collect::<Vec<_>>()
@@ -805,6 +852,47 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
 mod tests {
     use super::*;
     use crate::knn::neighbor_table;
+
+    #[test]
+    fn side_by_side_statistics_equal_the_sequential_partial_sums() {
+        // Lengths around the part and group sizes: one row, a short part, whole groups, a tail.
+        for rows in [1usize, 255, 256, 1000, 1024, 2311] {
+            let h: Vec<f32> = (0..rows * J)
+                .map(|i| ((i * 7919) % 1013) as f32 * 0.37 - 150.0)
+                .collect();
+            let (mut sum, mut sumsq) = ([0.0f64; J], [0.0f64; J]);
+            for chunk in h.chunks(J * STATS_ROWS) {
+                let (mut s, mut q) = ([0.0f64; J], [0.0f64; J]);
+                for v in chunk.chunks_exact(J) {
+                    for c in 0..J {
+                        s[c] += v[c] as f64;
+                        q[c] += v[c] as f64 * v[c] as f64;
+                    }
+                }
+                for c in 0..J {
+                    sum[c] += s[c];
+                    sumsq[c] += q[c];
+                }
+            }
+            let count = rows as f64;
+            let (mean, inv_std) = stats_16(&h);
+            for c in 0..J {
+                let mu = sum[c] / count;
+                let var = (sumsq[c] / count - mu * mu).max(0.0);
+                assert_eq!(
+                    mean[c].to_bits(),
+                    (mu as f32).to_bits(),
+                    "{rows} rows, channel {c}"
+                );
+                let want = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+                assert_eq!(
+                    inv_std[c].to_bits(),
+                    want.to_bits(),
+                    "{rows} rows, channel {c}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn a_table_of_another_cloud_is_refused() {
