@@ -637,13 +637,8 @@ fn mix_features_body(
     dw: Option<&[f32]>,
     k: usize,
 ) {
-    // Transposed halves so that the inner loop runs over 16 contiguous output channels.
-    let mut wt = [[0.0f32; J]; J];
-    for c in 0..J {
-        for cc in 0..J {
-            wt[cc][c] = fc[c][cc];
-        }
-    }
+    // Transposed so that the inner loop runs over 16 contiguous output channels.
+    let (wt, _) = mix_columns(fc);
     for (p, m) in ms.iter().enumerate() {
         let shared = mix_half(fc, m);
         for kk in 0..k {
@@ -697,6 +692,35 @@ fn mix_features(
 #[inline]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
+}
+
+/// The two halves of a 32→16 mix `fc` transposed, `[cc][c] = fc[c][cc]` and
+/// `[cc][c] = fc[c][16 + cc]`: column by column, 16 output channels contiguous (the mix kernels'
+/// layout).
+pub(crate) fn mix_columns(fc: &[[f32; 2 * J]; J]) -> ([[f32; J]; J], [[f32; J]; J]) {
+    let mut features = [[0.0f32; J]; J];
+    let mut pooled = [[0.0f32; J]; J];
+    for c in 0..J {
+        for cc in 0..J {
+            features[cc][c] = fc[c][cc];
+            pooled[cc][c] = fc[c][J + cc];
+        }
+    }
+    (features, pooled)
+}
+
+/// The sizes every mix kernel reads and writes: `ms.len()` points of `k` neighbours.
+pub(crate) fn assert_mix_sizes(
+    orows: &[f32],
+    hrows: &[f32],
+    ms: &[[f32; J]],
+    dw: Option<&[f32]>,
+    k: usize,
+) {
+    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
+    if let Some(d) = dw {
+        assert!(d.len() >= ms.len() * k);
+    }
 }
 
 /// The contribution of the per-point max-pooled half of `[H, m]` to a 32→16 channel mix.

@@ -83,29 +83,14 @@ pub(crate) unsafe fn mix_features_avx2(
     k: usize,
 ) {
     use std::arch::x86_64::*;
-    let mut wt = [[0.0f32; J]; J];
-    for c in 0..J {
-        for cc in 0..J {
-            wt[cc][c] = fc[c][cc];
-        }
-    }
-    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
-    if let Some(d) = dw {
-        assert!(d.len() >= ms.len() * k);
-    }
+    let (wt, wm) = crate::fkaconv::mix_columns(fc);
+    crate::fkaconv::assert_mix_sizes(orows, hrows, ms, dw, k);
     // SAFETY: AVX2 and FMA enabled by the caller's check; all offsets are within the asserted
     // sizes.
     unsafe {
         let zero = _mm256_setzero_ps();
         let out_ptr = orows.as_mut_ptr();
         let w = wt.as_ptr().cast::<f32>();
-        // The max-pooled half, transposed: column cc of `fc[:, 16:]`.
-        let mut wm = [[0.0f32; J]; J];
-        for c in 0..J {
-            for cc in 0..J {
-                wm[cc][c] = fc[c][J + cc];
-            }
-        }
         for (p, m) in ms.iter().enumerate() {
             // `mix_half(fc, m)`, lane by lane the same products and sums in the same order
             // (no FMA), so the same bits.

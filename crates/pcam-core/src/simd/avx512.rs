@@ -80,26 +80,11 @@ pub(crate) unsafe fn mix_features_avx512(
     k: usize,
 ) {
     use std::arch::x86_64::*;
-    let mut wt = [[0.0f32; J]; J];
-    for c in 0..J {
-        for cc in 0..J {
-            wt[cc][c] = fc[c][cc];
-        }
-    }
-    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
-    if let Some(d) = dw {
-        assert!(d.len() >= ms.len() * k);
-    }
+    let (wt, wm) = crate::fkaconv::mix_columns(fc);
+    crate::fkaconv::assert_mix_sizes(orows, hrows, ms, dw, k);
     // SAFETY: AVX-512F enabled by the caller's check; all offsets are within the asserted sizes.
     unsafe {
         let w: [__m512; J] = std::array::from_fn(|cc| _mm512_loadu_ps(wt[cc].as_ptr()));
-        // The max-pooled half, transposed: column cc of `fc[:, 16:]`.
-        let mut wm = [[0.0f32; J]; J];
-        for c in 0..J {
-            for cc in 0..J {
-                wm[cc][c] = fc[c][J + cc];
-            }
-        }
         let zero = _mm512_setzero_ps();
         let out_ptr = orows.as_mut_ptr();
         for (p, m) in ms.iter().enumerate() {
