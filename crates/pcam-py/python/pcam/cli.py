@@ -16,6 +16,7 @@ import math
 import os
 import sys
 import tempfile
+import warnings
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -269,13 +270,21 @@ def run_batch(args: argparse.Namespace) -> int:
     return 0 if summary["complete"] else 1
 
 
+def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None,
+                  line: Optional[str] = None) -> None:
+    """Warnings as the Rust command prints them: one line, ``warning: ...``."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.command == "register":
-            return run_register(args)
-        if args.command == "batch":
-            return run_batch(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            if args.command == "register":
+                return run_register(args)
+            if args.command == "batch":
+                return run_batch(args)
     except PcamError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

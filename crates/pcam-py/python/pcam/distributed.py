@@ -33,6 +33,7 @@ import signal
 import socket
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -102,9 +103,14 @@ def pair_record(registration: Any, pair: Pair, config: Optional[str]) -> Dict[st
 _MODELS: Dict[Optional[str], Any] = {}
 
 
-def _model(path: Optional[str]) -> Any:
+def _model(path: Optional[str], quiet: bool = False) -> Any:
+    """The model at ``path`` (the bundled one for None), loaded once per process. ``quiet``: the
+    warning that the file has no input convention is not repeated (the driver gave it)."""
     if path not in _MODELS:
-        _MODELS[path] = Model.default() if path is None else Model.load(path)
+        with warnings.catch_warnings():
+            if quiet:
+                warnings.filterwarnings("ignore", message=".*no input convention", category=UserWarning)
+            _MODELS[path] = Model.default() if path is None else Model.load(path)
     return _MODELS[path]
 
 
@@ -161,7 +167,7 @@ def register_chunk(
         started = time.perf_counter()
         outcome: Dict[str, Any] = {"name": pair.name, "node": node, "pid": os.getpid()}
         try:
-            model = _model(model_path)
+            model = _model(model_path, quiet=True)
             (reg,) = register_many([(pair.source, pair.target)], threads=threads, model=model, **options)
             record = pair_record(reg, pair, config)
             json_name = pair.name + ".json"
@@ -358,8 +364,14 @@ def run_batch(
         raise PcamError(f"invalid option --ray-cpus: must be at least 1, got {num_cpus}")
     pairs = read_pairs(pairs_file, fragments)
     model_path = os.path.abspath(model) if model is not None else None
-    loaded = _model(model_path)  # fails here, once, on a bad model file
-    register_many([], model=loaded, **options)  # and here on a bad option, before any task
+    # A bad model file fails here, once, and a bad option next, before any task; the model's
+    # warnings (no input convention) follow only when both are good.
+    with warnings.catch_warnings(record=True) as model_warnings:
+        warnings.simplefilter("always")
+        loaded = _model(model_path)
+    register_many([], model=loaded, **options)
+    for w in model_warnings:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     settings = _batch_settings_record(config, **options)
     out_abs = os.path.abspath(os.fspath(out_dir))
     try:
