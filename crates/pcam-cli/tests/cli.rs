@@ -1013,7 +1013,7 @@ fn each_unused_option_is_warned_once() {
 
 /// pcam's own kernels at each instruction set the CPU has (`PCAM_SIMD` caps the level) give the
 /// same network output: the pose and the confidences of one pass of the bundled model agree to
-/// float rounding.
+/// float rounding, and the record names the level that ran.
 #[test]
 fn kernels_at_every_level_give_the_same_pass() {
     let dir = tempfile::tempdir().unwrap();
@@ -1042,10 +1042,17 @@ fn kernels_at_every_level_give_the_same_pass() {
         read_json(&out)
     };
     let best = run("avx512");
+    let kernels = |v: &Value| v["options"]["kernels"].as_str().unwrap().to_string();
+    if std::env::var_os("PCAM_SIMD").is_none() && std::env::var_os("PCAM_NO_SIMD").is_none() {
+        assert_eq!(kernels(&best), pcam_core::kernel_level());
+    }
     let m0 = matrix(&best["target_from_source"]);
     let r0 = Matrix3::from_fn(|i, j| m0[i][j]);
     for level in ["avx2", "generic"] {
         let v = run(level);
+        if level == "generic" || kernels(&best) != "generic" {
+            assert_eq!(kernels(&v), level);
+        }
         let m = matrix(&v["target_from_source"]);
         let r = Matrix3::from_fn(|i, j| m[i][j]);
         let angle = ((((r0.transpose() * r).trace() - 1.0) / 2.0).clamp(-1.0, 1.0))

@@ -82,6 +82,9 @@ pub struct OptionsRecord {
     pub center: bool,
     pub max_points: usize,
     pub threads: usize,
+    /// The instruction set pcam's kernels ran at (`avx512`, `avx2`, `generic`): what the CPU
+    /// has, capped by `PCAM_SIMD`.
+    pub kernels: &'static str,
 }
 
 /// The record of one registration.
@@ -211,6 +214,7 @@ impl Record {
                 center: resolved.options.center,
                 max_points: s.max_points,
                 threads: ctx.threads,
+                kernels: crate::simd::kernel_level(),
             },
             reliable: r.reliability.as_ref().map(|x| x.reliable),
             reliability_reasons: r

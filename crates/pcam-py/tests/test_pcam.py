@@ -444,7 +444,8 @@ def test_to_dict_schema(base, model):
     assert d["safeguard"] is None and d["safeguard_fired"] is False and isinstance(d["planar_warning"], bool)
     assert d["model"] == {"name": model.name, "sha256": model.sha256, "origin": "bytes"}
     assert d["seed"] == 0
-    assert list(d["options"]) == ["config", "voxel", "num_points", "center", "max_points", "threads"]
+    assert list(d["options"]) == ["config", "voxel", "num_points", "center", "max_points", "threads", "kernels"]
+    assert d["options"]["kernels"] in ("avx512", "avx2", "generic")
     assert d["options"]["num_points"] == NUM_POINTS and d["options"]["threads"] >= 1
     assert d["timings_s"] == base.timings
 
