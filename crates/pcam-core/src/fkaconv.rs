@@ -743,12 +743,18 @@ fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
 fn channel_sums_body(x: &[f32], s: &mut [f64], q: &mut [f64]) {
     let channels = s.len();
     assert_eq!(q.len(), channels);
-    for v in x.chunks_exact(channels) {
-        for ((sc, qc), &y) in s.iter_mut().zip(q.iter_mut()).zip(v) {
-            let y = y as f64;
-            *sc += y;
-            *qc += y * y;
-        }
+    for row in x.chunks_exact(channels) {
+        add_row_sums(s, q, row);
+    }
+}
+
+/// One row of [`channel_sums_body`]: `s[c] += x[c]`, `q[c] += x[c]²` in f64.
+#[inline(always)]
+fn add_row_sums(s: &mut [f64], q: &mut [f64], row: &[f32]) {
+    for ((sc, qc), &y) in s.iter_mut().zip(q.iter_mut()).zip(row) {
+        let y = y as f64;
+        *sc += y;
+        *qc += y * y;
     }
 }
 crate::simd::dispatch!(channel_sums, channel_sums_body, (x: &[f32], s: &mut [f64], q: &mut [f64]));
@@ -771,23 +777,16 @@ fn channel_sums_16_body(
     let part_rows = |p: usize| rows.saturating_sub(p * STATS_ROWS).min(STATS_ROWS);
     // Rows present in every part, then the rest of the longer parts.
     let common = part_rows(STATS_PARTS - 1);
-    let add = |s: &mut [f64; J], q: &mut [f64; J], row: &[f32]| {
-        for c in 0..J {
-            let y = row[c] as f64;
-            s[c] += y;
-            q[c] += y * y;
-        }
-    };
     for r in 0..common {
         for p in 0..STATS_PARTS {
             let at = (p * STATS_ROWS + r) * J;
-            add(&mut s[p], &mut q[p], &x[at..at + J]);
+            add_row_sums(&mut s[p], &mut q[p], &x[at..at + J]);
         }
     }
     for p in 0..STATS_PARTS {
         for r in common..part_rows(p) {
             let at = (p * STATS_ROWS + r) * J;
-            add(&mut s[p], &mut q[p], &x[at..at + J]);
+            add_row_sums(&mut s[p], &mut q[p], &x[at..at + J]);
         }
     }
 }

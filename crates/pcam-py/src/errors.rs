@@ -229,6 +229,17 @@ pub fn new_err(py: Python<'_>, kind: Kind, msg: &str, attrs: Attrs<'_>) -> PyErr
 }
 
 /// A `PcamError` (the base class) with a message.
+/// A `UserWarning` with `msg`, attributed to the caller's caller (the user's line).
+pub fn user_warning(py: Python<'_>, msg: &str) -> PyResult<()> {
+    let msg = std::ffi::CString::new(msg).expect("no NUL in the message");
+    PyErr::warn(
+        py,
+        &py.get_type::<pyo3::exceptions::PyUserWarning>(),
+        &msg,
+        2,
+    )
+}
+
 pub fn base_err(py: Python<'_>, msg: &str) -> PyErr {
     new_err(py, Kind::Base, msg, Vec::new())
 }

@@ -13,7 +13,6 @@ mod model;
 mod registration;
 mod settings;
 
-use std::ffi::CString;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,13 +21,13 @@ use std::time::{Duration, Instant};
 
 use numpy::{IntoPyArray, PyArray2};
 use pcam_core::PcamError;
-use pyo3::exceptions::{PyTypeError, PyUserWarning};
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 
 use crate::convert::{Cloud, cloud_arg, pair_items, type_name};
-use crate::errors::{Failure, guarded, to_pyerr};
+use crate::errors::{Failure, guarded, to_pyerr, user_warning};
 use crate::model::{ModelInner, PyModel, resolve_model};
 use crate::registration::{Outcome, PyRegistration, run_pair};
 use crate::settings::{RawOptions, Settings, settings_from_raw};
@@ -37,12 +36,13 @@ use crate::settings::{RawOptions, Settings, settings_from_raw};
 fn settings_from(py: Python<'_>, raw: &RawOptions) -> PyResult<Settings> {
     let s = settings_from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
     if s.unused_icp_distance() {
-        let msg = CString::new(format!(
-            "icp_distance has no effect with refine={:?}",
-            s.refine.map(|r| r.name()).unwrap_or("none")
-        ))
-        .expect("no NUL in the message");
-        PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
+        user_warning(
+            py,
+            &format!(
+                "icp_distance has no effect with refine={:?}",
+                s.refine.map(|r| r.name()).unwrap_or("none")
+            ),
+        )?;
     }
     Ok(s)
 }
@@ -68,10 +68,7 @@ pub(crate) fn register_with(
             // failed run raises it too). A model without an input convention is a property of
             // the model, not of this call: the record's `applied` settings show their origins.
             pcam_core::Warning::UnusedIcpDistance { .. } | pcam_core::Warning::NoConvention => {}
-            w => {
-                let msg = CString::new(w.to_string()).expect("no NUL in the message");
-                PyErr::warn(py, &py.get_type::<PyUserWarning>(), &msg, 2)?;
-            }
+            w => user_warning(py, &w.to_string())?,
         }
     }
     Ok(PyRegistration::from(outcome))

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
 use crate::convert::{is_path_like, type_name};
-use crate::errors::{Failure, base_err, guarded};
+use crate::errors::{Failure, base_err, guarded, user_warning};
 
 /// The model embedded at build time (repo `models/pcam-default.safetensors`, see build.rs).
 #[cfg(bundled_model)]
@@ -80,14 +80,7 @@ fn warn_without_convention(py: Python<'_>, inner: &ModelInner) -> PyResult<()> {
             "bytes" => inner.model.name.as_str(),
             path => path,
         };
-        let msg = std::ffi::CString::new(format!("{what}: {}", pcam_core::Warning::NoConvention))
-            .expect("no NUL in the message");
-        PyErr::warn(
-            py,
-            &py.get_type::<pyo3::exceptions::PyUserWarning>(),
-            &msg,
-            2,
-        )?;
+        user_warning(py, &format!("{what}: {}", pcam_core::Warning::NoConvention))?;
     }
     Ok(())
 }
