@@ -206,6 +206,25 @@ impl PointIndex {
             .map(|r| (r.item as usize, r.distance))
     }
 
+    /// [`PointIndex::nearest_within`] given a candidate: `hint` (squared distance `hint_d2` from
+    /// `q`) bounds the search, so that a query near its last answer (ICP's next iteration) prunes
+    /// most of the tree. The answer is the same: the nearest point within `max_d2`.
+    pub(crate) fn nearest_within_hinted(
+        &self,
+        q: &Point3,
+        max_d2: f64,
+        hint_d2: f64,
+    ) -> Option<(usize, f64)> {
+        if hint_d2 <= max_d2 {
+            // A hair wider than the hint, so that rounding never drops the hinted point.
+            let bound = (hint_d2 * (1.0 + 1e-9)).min(max_d2);
+            if let Some(found) = self.nearest_within(q, bound) {
+                return Some(found);
+            }
+        }
+        self.nearest_within(q, max_d2)
+    }
+
     /// The `k` nearest points, closest first: (index, squared distance).
     pub(crate) fn knn(&self, q: &Point3, k: usize) -> Vec<(usize, f64)> {
         let Some(k) = NonZeroUsize::new(k.min(self.len)) else {
@@ -328,5 +347,38 @@ mod tests {
             assert!(k.windows(2).all(|w| w[0].1 <= w[1].1));
         }
         assert!(PointIndex::new(&[]).is_err());
+    }
+
+    #[test]
+    fn a_hinted_query_answers_as_the_bounded_one() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let pts: Vec<Point3> = (0..400)
+            .map(|_| [rng.random(), rng.random(), rng.random()])
+            .collect();
+        let idx = PointIndex::new(&pts).unwrap();
+        let max_d2 = 0.01;
+        let (mut near_hints, mut far_hints) = (0, 0);
+        for _ in 0..300 {
+            let q: Point3 = [rng.random(), rng.random(), rng.random()];
+            let expected = idx.nearest_within(&q, max_d2);
+            // Any point as the hint: the nearest itself, a neighbour, or one out of range.
+            let hint = rng.random_range(0..pts.len());
+            let hint = match rng.random_range(0..3) {
+                0 => expected.map_or(hint, |(j, _)| j),
+                1 => idx.knn(&q, 4)[3].0,
+                _ => hint,
+            };
+            let hint_d2: f64 = (0..3).map(|k| (pts[hint][k] - q[k]).powi(2)).sum();
+            if hint_d2 <= max_d2 {
+                near_hints += 1;
+            } else {
+                far_hints += 1;
+            }
+            assert_eq!(idx.nearest_within_hinted(&q, max_d2, hint_d2), expected);
+        }
+        assert!(
+            near_hints > 30 && far_hints > 30,
+            "{near_hints} {far_hints}"
+        );
     }
 }

@@ -127,7 +127,7 @@ fn icp_loop(
     };
     let mut transformation = *init;
     let mut moved = transform_points(&transformation, source);
-    let (mut corr, mut quality) = correspondences(&moved, index, opts.max_distance);
+    let (mut corr, mut quality) = correspondences(&moved, target, index, None, opts.max_distance);
     let mut iterations = 0;
     for _ in 0..opts.max_iterations {
         let update = match normals {
@@ -137,7 +137,7 @@ fn icp_loop(
         transformation = update * transformation;
         moved = transform_points(&transformation, source);
         let previous = quality;
-        (corr, quality) = correspondences(&moved, index, opts.max_distance);
+        (corr, quality) = correspondences(&moved, target, index, Some(&corr), opts.max_distance);
         iterations += 1;
         if (previous.fitness - quality.fitness).abs() < opts.relative_fitness
             && (previous.inlier_rmse - quality.inlier_rmse).abs() < opts.relative_rmse
@@ -154,13 +154,23 @@ fn icp_loop(
 }
 
 /// Nearest target point of each moved source point within `max_distance` (inclusive):
-/// `(source index, target index)` pairs in source order, and the matching quality.
+/// `(source index, target index)` pairs in source order, and the matching quality. The pairs of
+/// the previous iteration, where given, bound each search by the distance to the last match.
 fn correspondences(
     moved: &[Point3],
+    target: &[Point3],
     index: &PointIndex,
+    previous: Option<&[(usize, usize)]>,
     max_distance: f64,
 ) -> (Vec<(usize, usize)>, RegistrationQuality) {
     let max_d2 = max_distance * max_distance;
+    let mut last_match = Vec::new();
+    if let Some(prev) = previous {
+        last_match = vec![u32::MAX; moved.len()];
+        for &(i, j) in prev {
+            last_match[i] = j as u32;
+        }
+    }
     let parts: Vec<(Vec<(usize, usize)>, f64)> = moved
         .par_chunks(CHUNK)
         .enumerate()
@@ -168,8 +178,18 @@ fn correspondences(
             let mut pairs = Vec::with_capacity(chunk.len());
             let mut sum = 0.0;
             for (k, p) in chunk.iter().enumerate() {
-                if let Some((j, d2)) = index.nearest_within(p, max_d2) {
-                    pairs.push((c * CHUNK + k, j));
+                let i = c * CHUNK + k;
+                let found = match last_match.get(i) {
+                    Some(&j) if j != u32::MAX => {
+                        let t = &target[j as usize];
+                        let hint_d2 =
+                            (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2);
+                        index.nearest_within_hinted(p, max_d2, hint_d2)
+                    }
+                    _ => index.nearest_within(p, max_d2),
+                };
+                if let Some((j, d2)) = found {
+                    pairs.push((i, j));
                     sum += d2;
                 }
             }
