@@ -131,6 +131,14 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
     .unwrap();
     write_xyz(&f("identical.xyz"), &vec![[0.5, 0.25, -1.0]; 500]);
     write_xyz(&f("few.xyz"), &blob(31));
+    write_xyz(&f("metres.xyz"), &blob(2000));
+    write_xyz(
+        &f("millimetres.xyz"),
+        &blob(2000)
+            .iter()
+            .map(|p| p.map(|v| v * 1000.0))
+            .collect::<Vec<_>>(),
+    );
     write_xyz(
         &f("line.xyz"),
         &(0..500)
@@ -272,6 +280,16 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
             "fewer than the 32 neighbours",
         ),
         (
+            "a cloud in metres against one in millimetres (the bundled model's shared voxel)",
+            vec![
+                s(&f("metres.xyz")).into(),
+                s(&f("millimetres.xyz")).into(),
+                "--model".into(),
+                s(&bundled).into(),
+            ],
+            "source cloud keeps 4 of its 2000 points after voxelisation",
+        ),
+        (
             "collinear points",
             vec![gs.into(), s(&f("line.xyz")).into()],
             "collinear",
@@ -384,6 +402,45 @@ fn every_bad_input_gets_one_error_line_and_no_output() {
             files_in(&out)
         );
     }
+}
+
+#[test]
+fn clouds_in_two_units_are_said_when_the_run_succeeds() {
+    // The exact path (no voxel) registers a cloud in metres to the same cloud in millimetres:
+    // a pose comes out, and the warning tells the user why it means nothing.
+    let dir = tempfile::tempdir().unwrap();
+    let (metres, millimetres) = (dir.path().join("m.xyz"), dir.path().join("mm.xyz"));
+    write_xyz(&metres, &blob(600));
+    let scaled: Vec<[f64; 3]> = blob(600).iter().map(|p| p.map(|v| v * 1000.0)).collect();
+    write_xyz(&millimetres, &scaled);
+    let out = dir.path().join("T.json");
+    let run = |a: &Path, b: &Path| {
+        let o = pcam(
+            &[
+                "register",
+                s(a),
+                s(b),
+                "--model",
+                s(model()),
+                "--num-points",
+                "256",
+                "-o",
+                s(&out),
+            ],
+            &[],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        stderr(&o)
+    };
+    let err = run(&metres, &millimetres);
+    assert!(
+        err.lines().any(|l| l.starts_with("warning: ")
+            && l.contains("the target cloud is 1000x the size of the source")
+            && l.contains("same units")),
+        "{err}"
+    );
+    let err = run(&metres, &metres);
+    assert!(!err.contains("the size of the"), "{err}");
 }
 
 #[test]

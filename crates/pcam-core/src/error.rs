@@ -30,14 +30,14 @@ pub enum PcamError {
     #[error("the {which} cloud is empty")]
     EmptyCloud { which: &'static str },
 
-    /// A cloud has fewer points than the neighbourhood size the network needs.
-    #[error(
-        "the {which} cloud has {num_points} points, fewer than the {num_neighbors} neighbours the network needs"
-    )]
+    /// A cloud has fewer points than the neighbourhood size the network needs, as given or
+    /// after voxelisation (`before_voxel`: how many it had before, when the voxel removed them).
+    #[error("{}", too_few_message(which, *num_points, *num_neighbors, *before_voxel))]
     TooFewPoints {
         which: &'static str,
         num_points: usize,
         num_neighbors: usize,
+        before_voxel: Option<usize>,
     },
 
     /// A coordinate is NaN or infinite.
@@ -84,6 +84,22 @@ pub enum PcamError {
     /// The computation was cancelled by the caller.
     #[error("cancelled")]
     Cancelled,
+}
+
+fn too_few_message(
+    which: &str,
+    num_points: usize,
+    num_neighbors: usize,
+    before_voxel: Option<usize>,
+) -> String {
+    match before_voxel {
+        Some(before) if before > num_points => format!(
+            "the {which} cloud keeps {num_points} of its {before} points after voxelisation, fewer than the {num_neighbors} neighbours the network needs: the voxel is too coarse for it (a smaller voxel, or both clouds in the same units)"
+        ),
+        _ => format!(
+            "the {which} cloud has {num_points} points, fewer than the {num_neighbors} neighbours the network needs"
+        ),
+    }
 }
 
 fn no_confident_message(threshold: Option<f32>, top_n: Option<usize>) -> String {

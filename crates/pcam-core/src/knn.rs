@@ -79,6 +79,7 @@ pub fn neighbor_table(points: &[[f32; 3]], num_neighbors: usize) -> Result<Neigh
             which: "input",
             num_points: n,
             num_neighbors,
+            before_voxel: None,
         });
     }
     let k = NonZeroUsize::new(num_neighbors).ok_or(PcamError::InvalidOption {

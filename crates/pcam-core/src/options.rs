@@ -314,7 +314,15 @@ pub enum Warning {
     UnusedIcpDistance { refine: RefineMethod },
     /// A safeguard was set off the exact path.
     UnusedSafeguard,
+    /// One cloud is [`SIZE_MISMATCH_RATIO`] times the other's size or more (robust radii): most
+    /// often two units (millimetres and metres), else a small part of a large scene.
+    SizeMismatch { larger: &'static str, ratio: u32 },
 }
+
+/// The ratio of the clouds' robust radii from which [`Warning::SizeMismatch`] is said. Scans of
+/// one scene in one unit lie within a few times each other's size; millimetres against metres
+/// give 1000, centimetres 100, inches 39.
+pub const SIZE_MISMATCH_RATIO: f64 = 10.0;
 
 impl std::fmt::Display for Warning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -328,6 +336,13 @@ impl std::fmt::Display for Warning {
             Warning::UnusedSafeguard => f.write_str(
                 "the safeguard has no effect with the rotation search or scale-free units (the search already runs RANSAC on every pass's matches); it applies with rotation search none and metric units",
             ),
+            Warning::SizeMismatch { larger, ratio } => {
+                let smaller = if *larger == "source" { "target" } else { "source" };
+                write!(
+                    f,
+                    "the {larger} cloud is {ratio}x the size of the {smaller} (95th-percentile distance to the centroid): are both in the same units?"
+                )
+            }
         }
     }
 }
@@ -454,6 +469,9 @@ impl PipelineSettings {
         };
         if convention.is_none() && self.preset.is_none() {
             warnings.push(Warning::NoConvention);
+        }
+        if let Some(w) = size_mismatch(source, target) {
+            warnings.push(w);
         }
         let (units, o) = pick(
             self.units,
@@ -594,6 +612,25 @@ impl PipelineSettings {
     }
 }
 
+/// [`Warning::SizeMismatch`] when the clouds' robust radii differ by [`SIZE_MISMATCH_RATIO`] or
+/// more (none when either has no extent: the run reports that itself).
+fn size_mismatch(source: &[Point3], target: &[Point3]) -> Option<Warning> {
+    let rs = convention::radius_quantile(source, convention::RADIUS_QUANTILE);
+    let rt = convention::radius_quantile(target, convention::RADIUS_QUANTILE);
+    if !(rs > 0.0 && rt > 0.0 && rs.is_finite() && rt.is_finite()) {
+        return None;
+    }
+    let (larger, ratio) = if rs >= rt {
+        ("source", rs / rt)
+    } else {
+        ("target", rt / rs)
+    };
+    (ratio >= SIZE_MISMATCH_RATIO).then(|| Warning::SizeMismatch {
+        larger,
+        ratio: ratio.round().min(u32::MAX as f64) as u32,
+    })
+}
+
 /// The ICP distance derived from the data, and its rule: scale-free, `ICP_SPACINGS ×` the voxel
 /// in input units (the voxel fraction times the robust radius); otherwise 2·voxel, else 2 % of
 /// the target's bounding-box diagonal (the exact path's rule).
@@ -718,6 +755,52 @@ mod tests {
                 .options
                 .threshold,
             Some(0.6)
+        );
+    }
+
+    #[test]
+    fn clouds_of_different_units_are_said() {
+        let metres: Vec<Point3> = (0..200)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                [t.cos(), t.sin(), 0.01 * i as f64]
+            })
+            .collect();
+        let millimetres: Vec<Point3> = metres.iter().map(|p| p.map(|v| v * 1000.0)).collect();
+        let half: Vec<Point3> = metres.iter().map(|p| p.map(|v| v * 0.5)).collect();
+        let s = PipelineSettings::default();
+        let said = |a: &[Point3], b: &[Point3]| {
+            s.resolve(None, a, b, "--icp-distance")
+                .warnings
+                .into_iter()
+                .filter(|w| matches!(w, Warning::SizeMismatch { .. }))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            said(&metres, &millimetres),
+            [Warning::SizeMismatch {
+                larger: "target",
+                ratio: 1000
+            }]
+        );
+        let w = said(&millimetres, &metres);
+        assert_eq!(
+            w,
+            [Warning::SizeMismatch {
+                larger: "source",
+                ratio: 1000
+            }]
+        );
+        let text = w[0].to_string();
+        assert!(
+            text.contains("1000x the size of the target") && text.contains("units"),
+            "{text}"
+        );
+        assert!(said(&metres, &half).is_empty());
+        assert!(said(&metres, &metres).is_empty());
+        assert!(
+            said(&metres, &[[1.0, 2.0, 3.0]]).is_empty(),
+            "a cloud of no extent"
         );
     }
 

@@ -532,12 +532,16 @@ fn prepare(source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Resu
     };
     let (full_s, sample_s, source_counts) = prep(source, mu_s, opts.seed)?;
     let (full_t, sample_t, target_counts) = prep(target, mu_t, opts.seed.wrapping_add(1))?;
-    for (pts, which) in [(&sample_s, "source"), (&sample_t, "target")] {
+    for (pts, which, counts) in [
+        (&sample_s, "source", &source_counts),
+        (&sample_t, "target", &target_counts),
+    ] {
         if pts.len() < NUM_NEIGHBORS {
             return Err(PcamError::TooFewPoints {
                 which,
                 num_points: pts.len(),
                 num_neighbors: NUM_NEIGHBORS,
+                before_voxel: opts.voxel.map(|_| counts.input),
             });
         }
     }
@@ -794,11 +798,13 @@ fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {
         PcamError::TooFewPoints {
             num_points,
             num_neighbors,
+            before_voxel,
             ..
         } => PcamError::TooFewPoints {
             which,
             num_points,
             num_neighbors,
+            before_voxel,
         },
         other => other,
     }
@@ -971,6 +977,7 @@ fn check_cloud(points: &[[f32; 3]], which: &'static str) -> Result<()> {
             which,
             num_points: points.len(),
             num_neighbors: NUM_NEIGHBORS,
+            before_voxel: None,
         });
     }
     Ok(())

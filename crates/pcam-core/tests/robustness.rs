@@ -469,7 +469,8 @@ fn degenerate_clouds_are_typed_errors() {
             PcamError::TooFewPoints {
                 which: "source",
                 num_points: 31,
-                num_neighbors: 32
+                num_neighbors: 32,
+                before_voxel: None | Some(31),
             }
         ),
         "{e}"

@@ -90,8 +90,9 @@ const SPECS: [Spec; 17] = [
         kind: Kind::TooFewPoints,
         name: "TooFewPointsError",
         mixin: Mixin::ValueError,
-        doc: "A cloud has fewer points than the neighbourhood size the network needs. \
-              Attributes: which, num_points, num_neighbors.",
+        doc: "A cloud has fewer points than the neighbourhood size the network needs, as given \
+              or after voxelisation. Attributes: which, num_points, num_neighbors, before_voxel \
+              (the count before the voxel removed points, else None).",
     },
     Spec {
         kind: Kind::NonFiniteCoordinate,
@@ -295,12 +296,14 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
             which,
             num_points,
             num_neighbors,
+            before_voxel,
         } => (
             Kind::TooFewPoints,
             vec![
                 ("which", v!(*which)),
                 ("num_points", v!(*num_points)),
                 ("num_neighbors", v!(*num_neighbors)),
+                ("before_voxel", v!(*before_voxel)),
             ],
         ),
         PcamError::NonFiniteCoordinate { which, index } => (
@@ -468,6 +471,7 @@ pub fn sample_core_error(variant: &str) -> Option<PcamError> {
             which: "target",
             num_points: 10,
             num_neighbors: 32,
+            before_voxel: Some(3000),
         },
         "NonFiniteCoordinate" => PcamError::NonFiniteCoordinate {
             which: "source",

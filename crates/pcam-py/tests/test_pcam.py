@@ -171,7 +171,11 @@ EXPECTED_CLASSES = {
     "MalformedFile": ("MalformedFileError", ValueError, {"path": "bad.ply", "format": "PLY", "reason": "truncated"}),
     "UnsupportedFormat": ("UnsupportedFormatError", ValueError, {"path": "cloud.foo"}),
     "EmptyCloud": ("EmptyCloudError", ValueError, {"which": "source"}),
-    "TooFewPoints": ("TooFewPointsError", ValueError, {"which": "target", "num_points": 10, "num_neighbors": 32}),
+    "TooFewPoints": (
+        "TooFewPointsError",
+        ValueError,
+        {"which": "target", "num_points": 10, "num_neighbors": 32, "before_voxel": 3000},
+    ),
     "NonFiniteCoordinate": ("NonFiniteCoordinateError", ValueError, {"which": "source", "index": 7}),
     "DegenerateGeometry": ("DegenerateGeometryError", ValueError, {"reason": "collinear"}),
     "NoConfidentMatches": ("NoConfidentMatchesError", None, {"threshold": 0.5, "top_n": 3}),
@@ -216,6 +220,7 @@ def test_too_few_points(model, source):
     with pytest.raises(pcam.TooFewPointsError) as e:
         pcam.register(source, source[:10], model=model)
     assert (e.value.which, e.value.num_points, e.value.num_neighbors) == ("target", 10, pcam.NUM_NEIGHBORS)
+    assert e.value.before_voxel in (None, 10)
 
 
 def test_non_finite_coordinate(model, source, target):

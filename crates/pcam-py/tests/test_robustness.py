@@ -150,6 +150,19 @@ def test_bad_weight_files_raise_typed_errors(tmp_path, model_bytes):
             pcam.Model.from_bytes(data, "w")
 
 
+def test_clouds_in_two_units_raise_or_warn(model, target):
+    # The bundled model's one voxel for both clouds leaves the one in metres a few points.
+    metres, millimetres = blob(2000), blob(2000) * 1000.0
+    with pytest.raises(pcam.TooFewPointsError) as e:
+        pcam.register(metres, millimetres)
+    print(f"| a cloud in metres against one in millimetres | register | {type(e.value).__name__} | {e.value} |")
+    assert (e.value.which, e.value.before_voxel) == ("source", 2000)
+    assert e.value.num_points < 32 and "same units" in str(e.value)
+    # The exact path (no voxel) gives a pose, and a warning that says why it means nothing.
+    with pytest.warns(UserWarning, match="the target cloud is 1000x the size of the source"):
+        pcam.register(metres, millimetres, num_points=256, model=model)
+
+
 def test_a_planar_scan_registers_with_the_warning(model, source):
     plane = source.copy()
     plane[:, 2] = 0.25

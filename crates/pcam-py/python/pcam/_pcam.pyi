@@ -82,6 +82,7 @@ class TooFewPointsError(PcamError, ValueError):
     which: str
     num_points: int
     num_neighbors: int
+    before_voxel: Optional[int]
 
 class NonFiniteCoordinateError(PcamError, ValueError):
     which: str
