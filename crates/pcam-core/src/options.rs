@@ -9,6 +9,7 @@ use crate::attention::MatchMap;
 use crate::convention::{self, InputConvention, Units};
 use crate::error::{PcamError, Result};
 use crate::gemm::Precision;
+use crate::knn::NUM_NEIGHBORS;
 use crate::refine::IcpMethod;
 use crate::register::{Refinement, RegisterOptions, default_icp_distance};
 use crate::search::{ICP_SPACINGS, RotationSearch};
@@ -428,6 +429,16 @@ impl PipelineSettings {
         }
         if self.max_points == 0 {
             return Err(invalid("max_points", "must be at least 1, got 0".into()));
+        }
+        if let Some(n) = self.num_points
+            && (1..NUM_NEIGHBORS).contains(&n)
+        {
+            return Err(invalid(
+                "num_points",
+                format!(
+                    "must be 0 (every point) or at least {NUM_NEIGHBORS}, the neighbours the network needs; got {n}"
+                ),
+            ));
         }
         if let Some(p) = self.precision {
             p.check_supported()?;
@@ -985,6 +996,23 @@ mod tests {
             }),
             "icp_distance"
         );
+        for n in [1, 31] {
+            assert_eq!(
+                option_name(&PipelineSettings {
+                    num_points: Some(n),
+                    ..d()
+                }),
+                "num_points"
+            );
+        }
+        for n in [0, 32] {
+            PipelineSettings {
+                num_points: Some(n),
+                ..d()
+            }
+            .validate()
+            .unwrap();
+        }
         assert_eq!(
             option_name(&PipelineSettings {
                 fitness_distance: Some(-1.0),

@@ -541,7 +541,8 @@ fn prepare(source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Resu
                 which,
                 num_points: pts.len(),
                 num_neighbors: NUM_NEIGHBORS,
-                before_voxel: opts.voxel.map(|_| counts.input),
+                before_voxel: (counts.voxelized < NUM_NEIGHBORS && counts.input > counts.voxelized)
+                    .then_some(counts.input),
             });
         }
     }

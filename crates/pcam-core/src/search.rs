@@ -377,16 +377,17 @@ impl Model {
         let full_t = voxelise(clipped_t)?;
         let sample_s = sampling::random_sample(&full_s, opts.num_points, opts.seed);
         let sample_t = sampling::random_sample(&full_t, opts.num_points, opts.seed.wrapping_add(1));
-        for (pts, which, before) in [
-            (&sample_s, "source", before_voxel.0),
-            (&sample_t, "target", before_voxel.1),
+        for (pts, which, full, before) in [
+            (&sample_s, "source", &full_s, before_voxel.0),
+            (&sample_t, "target", &full_t, before_voxel.1),
         ] {
             if pts.len() < NUM_NEIGHBORS {
                 return Err(PcamError::TooFewPoints {
                     which,
                     num_points: pts.len(),
                     num_neighbors: NUM_NEIGHBORS,
-                    before_voxel: voxel.map(|_| before),
+                    before_voxel: (full.len() < NUM_NEIGHBORS && before > full.len())
+                        .then_some(before),
                 });
             }
         }
