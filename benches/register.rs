@@ -19,6 +19,11 @@ fn bench(c: &mut Criterion) {
     let (model, weights) = pcam_suite::bench_model();
     println!("weights: {weights}");
     let (source, target) = clouds();
+    // Each registration runs inside the pool, as `pcam register` runs it (a parallel region
+    // started outside the pool blocks and wakes its caller per region).
+    let pool = rayon::ThreadPoolBuilder::new()
+        .build()
+        .expect("thread pool");
     let mut group = c.benchmark_group("register");
     group.sample_size(10);
     for n in [1024usize, 4096] {
@@ -31,7 +36,7 @@ fn bench(c: &mut Criterion) {
             .expect("registration");
         println!("N = M = {n}: {}", pcam_suite::stage_breakdown(&r));
         group.bench_function(format!("N=M={n}"), |b| {
-            b.iter(|| black_box(model.register(&source, &target, &opts).unwrap()))
+            b.iter(|| pool.install(|| black_box(model.register(&source, &target, &opts).unwrap())))
         });
     }
     group.finish();

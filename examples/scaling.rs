@@ -8,6 +8,15 @@ use pcam_core::RegisterOptions;
 use std::time::Instant;
 
 fn main() {
+    // Inside the pool, as `pcam register` runs: parallel regions started from a thread outside
+    // it block and wake per region (23 % of a 384-point pass on one thread in the scheduler).
+    rayon::ThreadPoolBuilder::new()
+        .build()
+        .expect("thread pool")
+        .install(run);
+}
+
+fn run() {
     let mut args = std::env::args().skip(1);
     let n: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(4096);
     let repeats: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(1);
