@@ -59,8 +59,13 @@ pub(crate) fn register_with(
     let src = cloud_arg(source, "source")?;
     let tgt = cloud_arg(target, "target")?;
     let threads = rayon::current_num_threads();
+    // `rayon::scope` from this (Python) thread runs the pair on a worker of the pool, as the
+    // command does: parallel regions started from outside the pool block and wake the caller
+    // each time (a 768-point exact pass on one thread: 0.39 s outside, 0.34 s inside).
     let outcome = py
-        .detach(|| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
+        .detach(|| {
+            rayon::scope(|_| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
+        })
         .map_err(|f| f.to_pyerr(py))?;
     for w in &outcome.context.resolved.warnings {
         match w {
