@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
-use crate::geometry::Point3;
+use crate::geometry::{Point3, squared_distance};
 use crate::options::RefineMethod;
 use crate::sampling;
 
@@ -155,7 +155,7 @@ pub fn radius_quantile(points: &[Point3], q: f64) -> f64 {
     let c = sampling::centroid(points);
     let mut d: Vec<f64> = points
         .iter()
-        .map(|p| ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt())
+        .map(|p| squared_distance(p, &c).sqrt())
         .collect();
     let pos = q.clamp(0.0, 1.0) * (d.len() - 1) as f64;
     let lo = pos.floor() as usize;
@@ -168,9 +168,30 @@ pub fn radius_quantile(points: &[Point3], q: f64) -> f64 {
     a + frac * (b - a)
 }
 
+/// Each cloud's robust radius (the [`RADIUS_QUANTILE`] of its distances to its centroid).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RobustRadii {
+    pub source: f64,
+    pub target: f64,
+}
+
+impl RobustRadii {
+    pub fn of(source: &[Point3], target: &[Point3]) -> Self {
+        RobustRadii {
+            source: radius_quantile(source, RADIUS_QUANTILE),
+            target: radius_quantile(target, RADIUS_QUANTILE),
+        }
+    }
+
+    /// The radius both clouds are measured by: the larger.
+    pub fn shared(&self) -> f64 {
+        self.source.max(self.target)
+    }
+}
+
 /// The robust radius shared by both clouds.
 pub fn shared_radius(source: &[Point3], target: &[Point3]) -> f64 {
-    radius_quantile(source, RADIUS_QUANTILE).max(radius_quantile(target, RADIUS_QUANTILE))
+    RobustRadii::of(source, target).shared()
 }
 
 /// The points within `CLIP_FACTOR · radius` of the cloud's centroid.
@@ -179,7 +200,7 @@ pub fn clip_outliers(points: &[Point3], radius: f64) -> Vec<Point3> {
     let r2 = (CLIP_FACTOR * radius).powi(2);
     points
         .iter()
-        .filter(|p| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2) <= r2)
+        .filter(|p| squared_distance(p, &c) <= r2)
         .copied()
         .collect()
 }

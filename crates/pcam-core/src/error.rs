@@ -93,7 +93,7 @@ fn too_few_message(
     before_voxel: Option<usize>,
 ) -> String {
     match before_voxel {
-        Some(before) if before > num_points => format!(
+        Some(before) => format!(
             "the {which} cloud keeps {num_points} of its {before} points after voxelisation, fewer than the {num_neighbors} neighbours the network needs: the voxel is too coarse for it (a smaller voxel, or both clouds in the same units)"
         ),
         _ => format!(

@@ -6,3 +6,9 @@
 
 /// A 3-D point.
 pub type Point3 = [f64; 3];
+
+/// `|a − b|²`, summed x, y, z in that order.
+#[inline]
+pub fn squared_distance(a: &Point3, b: &Point3) -> f64 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}

@@ -481,7 +481,9 @@ impl PipelineSettings {
         if convention.is_none() && self.preset.is_none() {
             warnings.push(Warning::NoConvention);
         }
-        if let Some(w) = size_mismatch(source, target) {
+        // Both clouds' robust radii, once: the size check and the scale-free ICP distance.
+        let radii = convention::RobustRadii::of(source, target);
+        if let Some(w) = size_mismatch(&radii) {
             warnings.push(w);
         }
         let (units, o) = pick(
@@ -558,7 +560,7 @@ impl PipelineSettings {
                 (None, Some(d), _) => (d, "preset".to_string(), Origin::Preset),
                 (None, None, Some(d)) => (d, "model".to_string(), Origin::Model),
                 (None, None, None) => {
-                    let (d, rule) = data_icp_distance(units, voxel, source, target);
+                    let (d, rule) = data_icp_distance(units, voxel, radii.shared(), target);
                     (d, rule, Origin::Data)
                 }
             }
@@ -625,9 +627,8 @@ impl PipelineSettings {
 
 /// [`Warning::SizeMismatch`] when the clouds' robust radii differ by [`SIZE_MISMATCH_RATIO`] or
 /// more (none when either has no extent: the run reports that itself).
-fn size_mismatch(source: &[Point3], target: &[Point3]) -> Option<Warning> {
-    let rs = convention::radius_quantile(source, convention::RADIUS_QUANTILE);
-    let rt = convention::radius_quantile(target, convention::RADIUS_QUANTILE);
+fn size_mismatch(radii: &convention::RobustRadii) -> Option<Warning> {
+    let (rs, rt) = (radii.source, radii.target);
     if !(rs > 0.0 && rt > 0.0 && rs.is_finite() && rt.is_finite()) {
         return None;
     }
@@ -643,17 +644,17 @@ fn size_mismatch(source: &[Point3], target: &[Point3]) -> Option<Warning> {
 }
 
 /// The ICP distance derived from the data, and its rule: scale-free, `ICP_SPACINGS ×` the voxel
-/// in input units (the voxel fraction times the robust radius); otherwise 2·voxel, else 2 % of
-/// the target's bounding-box diagonal (the exact path's rule).
+/// in input units (the voxel fraction times the clouds' shared robust radius `shared_radius`);
+/// otherwise 2·voxel, else 2 % of the target's bounding-box diagonal (the exact path's rule).
 pub fn data_icp_distance(
     units: Units,
     voxel: Option<f64>,
-    source: &[Point3],
+    shared_radius: f64,
     target: &[Point3],
 ) -> (f64, String) {
     match (units, voxel) {
         (Units::ScaleFree, Some(v)) => {
-            let r = convention::shared_radius(source, target);
+            let r = shared_radius;
             (
                 ICP_SPACINGS * v * r,
                 format!("{ICP_SPACINGS}·voxel (voxel {v} × robust radius {r:.4})"),

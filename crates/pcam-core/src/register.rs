@@ -532,20 +532,8 @@ fn prepare(source: &[Point3], target: &[Point3], opts: &RegisterOptions) -> Resu
     };
     let (full_s, sample_s, source_counts) = prep(source, mu_s, opts.seed)?;
     let (full_t, sample_t, target_counts) = prep(target, mu_t, opts.seed.wrapping_add(1))?;
-    for (pts, which, counts) in [
-        (&sample_s, "source", &source_counts),
-        (&sample_t, "target", &target_counts),
-    ] {
-        if pts.len() < NUM_NEIGHBORS {
-            return Err(PcamError::TooFewPoints {
-                which,
-                num_points: pts.len(),
-                num_neighbors: NUM_NEIGHBORS,
-                before_voxel: (counts.voxelized < NUM_NEIGHBORS && counts.input > counts.voxelized)
-                    .then_some(counts.input),
-            });
-        }
-    }
+    check_sample_size("source", &source_counts)?;
+    check_sample_size("target", &target_counts)?;
     check_float32_range(&full_s, "source")?;
     check_float32_range(&full_t, "target")?;
     let src32: Vec<[f32; 3]> = sample_s.iter().map(|p| p.map(|v| v as f32)).collect();
@@ -792,6 +780,21 @@ fn finish(
         search: None,
         reliability: None,
     }
+}
+
+/// A sample smaller than the network's neighbourhood is an error, which names the voxel where it
+/// is what removed the points (the count before it in `before_voxel`).
+pub(crate) fn check_sample_size(which: &'static str, counts: &PointCounts) -> Result<()> {
+    if counts.sampled >= NUM_NEIGHBORS {
+        return Ok(());
+    }
+    Err(PcamError::TooFewPoints {
+        which,
+        num_points: counts.sampled,
+        num_neighbors: NUM_NEIGHBORS,
+        before_voxel: (counts.voxelized < NUM_NEIGHBORS && counts.input > counts.voxelized)
+            .then_some(counts.input),
+    })
 }
 
 fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {

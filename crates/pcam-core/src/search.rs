@@ -372,25 +372,19 @@ impl Model {
                 None => Ok(pts),
             }
         };
-        let before_voxel = (clipped_s.len(), clipped_t.len());
         let full_s = voxelise(clipped_s)?;
         let full_t = voxelise(clipped_t)?;
         let sample_s = sampling::random_sample(&full_s, opts.num_points, opts.seed);
         let sample_t = sampling::random_sample(&full_t, opts.num_points, opts.seed.wrapping_add(1));
-        for (pts, which, full, before) in [
-            (&sample_s, "source", &full_s, before_voxel.0),
-            (&sample_t, "target", &full_t, before_voxel.1),
-        ] {
-            if pts.len() < NUM_NEIGHBORS {
-                return Err(PcamError::TooFewPoints {
-                    which,
-                    num_points: pts.len(),
-                    num_neighbors: NUM_NEIGHBORS,
-                    before_voxel: (full.len() < NUM_NEIGHBORS && before > full.len())
-                        .then_some(before),
-                });
-            }
-        }
+        let counts = |input: &[Point3], voxelized: &[Point3], sampled: &[Point3]| PointCounts {
+            input: input.len(),
+            voxelized: voxelized.len(),
+            sampled: sampled.len(),
+        };
+        let source_counts = counts(source, &full_s, &sample_s);
+        let target_counts = counts(target, &full_t, &sample_t);
+        crate::register::check_sample_size("source", &source_counts)?;
+        crate::register::check_sample_size("target", &target_counts)?;
         let mu_s = Vector3::from(sampling::centroid(&sample_s));
         let mu_t = Vector3::from(sampling::centroid(&sample_t));
         let max_radius = |pts: &[Point3], mu: &Vector3<f64>| {
@@ -798,11 +792,6 @@ impl Model {
                     })
                     .collect()
             };
-        let counts = |input: usize, voxelized: usize, sampled: usize| PointCounts {
-            input,
-            voxelized,
-            sampled,
-        };
         let report = SearchReport {
             mode,
             hypotheses: rotations.len(),
@@ -826,7 +815,6 @@ impl Model {
         };
         // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
         let planar_warning = pass.network_fit.as_ref().is_some_and(|fit| fit.planar);
-        let target_counts = counts(target.len(), full_t.len(), sample_t.len());
         Ok(Registration {
             target_from_source: pose,
             network_target_from_source: network_pose,
@@ -842,7 +830,7 @@ impl Model {
             safeguard_fired: false,
             refinement: opts.refinement,
             planar_warning,
-            source_counts: counts(source.len(), full_s.len(), sample_s.len()),
+            source_counts,
             target_counts,
             fitness: quality.fitness,
             inlier_rmse: quality.inlier_rmse,

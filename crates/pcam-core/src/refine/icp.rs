@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::CHUNK;
 use crate::error::{PcamError, Result};
-use crate::geometry::Point3;
+use crate::geometry::{Point3, squared_distance};
 use crate::metrics::{
     RegistrationQuality, check_max_distance, isometry_from_parts, quality_from_sums,
     transform_points,
@@ -181,9 +181,7 @@ fn correspondences(
                 let i = c * CHUNK + k;
                 let found = match last_match.get(i) {
                     Some(&j) if j != u32::MAX => {
-                        let t = &target[j as usize];
-                        let hint_d2 =
-                            (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2);
+                        let hint_d2 = squared_distance(p, &target[j as usize]);
                         index.nearest_within_hinted(p, max_d2, hint_d2)
                     }
                     _ => index.nearest_within(p, max_d2),
