@@ -100,18 +100,22 @@ pub(crate) fn register_with(
 /// * ``refine``: 'none', 'icp', 'icp-plane' (ICP between the voxelised full clouds) or 'opt'
 ///   (DGR's robust optimisation, skipped when the safeguard fires); default: 'icp-plane' with a
 ///   model that carries an input convention, else 'none'.
-/// * ``icp_distance``: maximum ICP correspondence distance (default: 2·voxel, else 2 % of the
-///   target's bounding-box diagonal).
-/// * ``fitness_distance``: distance of the reported fitness / inlier RMSE (default: the ICP
-///   distance, else 2·voxel, else 1 % of the target's bounding-box diagonal).
+/// * ``icp_distance``: maximum ICP correspondence distance (default: from the sampling density,
+///   2·voxel in input units, else 2 % of the target's bounding-box diagonal).
+/// * ``fitness_distance``: distance of the reported fitness / inlier RMSE (default: 1.5 × the
+///   sampling spacing with a convention or a rotation search; else the ICP distance, else
+///   2·voxel, else 1 % of the target's bounding-box diagonal).
 /// * ``safeguard``: fall back to RANSAC when the confidence mass is below this value (the exact
 ///   path only: with the rotation search or scale-free units it has no effect, and a
 ///   ``UserWarning`` says so).
+/// * ``precision``: 'f32' (default) or 'bf16' (the network's large products with bfloat16
+///   factors and float32 sums, on CPUs with AMX or AVX512-BF16; InvalidOptionError elsewhere).
 /// * ``center``: centre each cloud on its mean first (3DMatch protocol); undone on the result.
 /// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
 ///   safetensors weights (loaded on every call: prefer a Model for repeated use).
 ///
+/// Returns a :class:`Registration` (``target_from_source``, ``fitness``, ``reliable``, ...).
 /// The computation releases the GIL (a Ctrl-C during it is raised when it returns). Errors:
 /// :class:`PcamError` subclasses; TypeError for a wrong dtype or argument type, ValueError for a
 /// wrong shape.
@@ -217,7 +221,8 @@ fn tag_pair(py: Python<'_>, err: &PyErr, index: usize, note: bool) {
 /// ``pairs`` is a sequence of ``(source, target)``, each an (N, 3) array or a path (files are
 /// read in parallel too). The pairs run at once on a Rayon pool of ``threads`` threads (default:
 /// the global pool, one thread per core), which also runs the work inside each pair; results
-/// equal those of :func:`register` with the same options. The other keyword options are those of
+/// equal those of :func:`register` with the same options. ``model`` is as in :func:`register`
+/// (None: the bundled model), loaded once for all pairs. The other keyword options are those of
 /// :func:`register`, shared by every pair.
 ///
 /// A failing pair raises its exception (the first failing pair in pair order, with a
@@ -302,7 +307,7 @@ fn register_many<'py>(
     Ok(out)
 }
 
-/// Read a point-cloud file into an (N, 3) float64 array.
+/// Read the point-cloud file ``path`` (str or path-like) into an (N, 3) float64 array.
 ///
 /// Formats by extension (case-insensitive): .ply, .xyz/.txt/.pts/.csv, .npy, .pcd, KITTI .bin,
 /// .off, .obj. Raises FileReadError, MalformedFileError or UnsupportedFormatError.
@@ -317,7 +322,8 @@ fn read_point_cloud(py: Python<'_>, path: PathBuf) -> PyResult<Bound<'_, PyArray
     Ok(arr.into_pyarray(py))
 }
 
-/// Write an (N, 3) array as a point-cloud file, atomically, in the format of the extension:
+/// Write ``points``, an (N, 3) float32 or float64 array, to the point-cloud file ``path`` (str or
+/// path-like), atomically, in the format of the extension:
 /// .ply (binary little-endian float32 x y z), .xyz / .txt (one ``x y z`` line per point, exact
 /// shortest decimals) or .npy (float64). Raises UnsupportedFormatError for another extension.
 #[pyfunction]

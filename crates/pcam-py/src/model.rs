@@ -128,8 +128,10 @@ impl PyModel {
     /// ``'kitti-sparse'``, …) from the cache that ``pcam models fetch NAME`` fills (``PCAM_HOME``,
     /// else the platform's cache folder).
     ///
-    /// ``backend``: 'native' (default) or 'onnx'; with 'onnx', the network runs in ONNX Runtime
-    /// on the graph ``onnx_model`` exported from this file (see :meth:`Model.with_backend`).
+    /// ``path``: the file (str or path-like), or a released model's name. ``backend``: 'native'
+    /// (default) or 'onnx'; with 'onnx', the network runs in ONNX Runtime on the graph
+    /// ``onnx_model`` exported from this file, with ``onnx_provider`` and ``onnx_library`` as in
+    /// :meth:`Model.with_backend`.
     ///
     /// Raises FileReadError when the file cannot be read, SafetensorsError when it is not a
     /// safetensors file, InvalidWeightsError when tensors are missing or mis-shaped and
@@ -218,7 +220,8 @@ impl PyModel {
 
     /// The model bundled at build time (``models/pcam-default.safetensors``).
     ///
-    /// ``backend`` and the ``onnx_*`` options as in :meth:`Model.with_backend`.
+    /// ``backend``, ``onnx_model``, ``onnx_provider`` and ``onnx_library`` as in
+    /// :meth:`Model.with_backend`.
     ///
     /// Raises PcamError when this build has no bundled model. The model is parsed once per
     /// process; every call returns the same weights.
@@ -272,7 +275,12 @@ impl PyModel {
         &self.inner.origin
     }
 
-    /// Register ``source`` onto ``target`` with this model; see :func:`pcam.register`.
+    /// Register ``source`` onto ``target`` with this model; returns a :class:`Registration`.
+    ///
+    /// ``source`` and ``target`` are (N, 3) float32 or float64 arrays or point-cloud paths. The
+    /// keyword ``options`` (``voxel``, ``num_points``, ``units``, ``rotation_search``, ``map``,
+    /// ``threshold``, ``refine``, ``seed``, ...) are those of :func:`pcam.register`, where each
+    /// is described (``pcam._pcam._OPTION_DEFAULTS`` lists them all with their defaults).
     #[pyo3(signature = (source, target, **options))]
     fn register(
         &self,
@@ -440,7 +448,8 @@ pub fn resolve_model(
     }
 }
 
-/// Whether this build embeds a default model.
+/// Whether this build embeds a default model (``models/pcam-default.safetensors`` at build
+/// time): when False, :meth:`Model.default` and ``register(..., model=None)`` raise PcamError.
 #[pyfunction]
 pub fn has_bundled_model() -> bool {
     BUNDLED_MODEL.is_some()

@@ -63,7 +63,9 @@ class Pair:
 
 
 def read_pairs(path: "os.PathLike[str] | str", fragments: "os.PathLike[str] | str | None" = None) -> List[Pair]:
-    """The pairs of a TSV or gt.log, exactly as ``pcam batch`` reads them (its parser)."""
+    """The pairs of the pair list ``path`` (a TSV or a 3DMatch gt.log), exactly as ``pcam batch``
+    reads them (its parser); ``fragments`` is the folder of a gt.log's ``cloud_bin_*.ply`` files
+    (default: the log's folder). Returns one :class:`Pair` per line, in order."""
     rows = _read_pairs(os.fspath(path), None if fragments is None else os.fspath(fragments))
     return [Pair(name, source, target, gt) for name, source, target, gt in rows]
 
@@ -80,13 +82,16 @@ def _finite_or_none(value: Any) -> Any:
 
 
 def write_json_atomic(path: str, value: Any, before_rename: Optional[Callable[[], None]] = None) -> None:
-    """Writes ``value`` as strict JSON, whole (see :func:`pcam._files.write_text_atomic`)."""
+    """Writes ``value`` to ``path`` as strict JSON (NaN and infinities as null), whole (see
+    :func:`pcam._files.write_text_atomic`); ``before_rename`` is a test hook."""
     text = json.dumps(_finite_or_none(value), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     write_text_atomic(path, text, before_rename)
 
 
 def pair_record(registration: Any, pair: Pair, config: Optional[str]) -> Dict[str, Any]:
-    """The pair's JSON: the register record with ``name`` and ``gt``, in the command's key order."""
+    """The JSON record of ``pair``: the record of ``registration`` (a :class:`pcam.Registration`)
+    with the pair's ``name`` and ``gt``, in the command's key order; ``config`` is the released
+    configuration's name, or None."""
     out: Dict[str, Any] = {}
     for key, value in registration.to_dict().items():
         out[key] = value
@@ -156,7 +161,11 @@ def register_chunk(
     threads: int,
     out_dir: str,
 ) -> List[Dict[str, Any]]:
-    """Registers each pair and writes ``out_dir/<name>.json``; one outcome dict per pair.
+    """Registers each of ``pairs`` and writes ``out_dir/<name>.json``; one outcome dict per pair.
+
+    ``options``: the keyword options of :func:`pcam.register`; ``config``: the released
+    configuration's name, only recorded; ``model_path``: a safetensors file (None: the bundled
+    model), loaded once per process; ``threads``: threads per registration.
 
     The body of a Ray task (and of the in-process batch). A failing pair does not stop the chunk:
     its outcome holds the error.
@@ -346,12 +355,15 @@ def run_batch(
 ) -> Dict[str, Any]:
     """Registers every pair of ``pairs_file`` into ``out_dir``; returns the final summary dict.
 
-    ``address``: None (in this process), ``"local"`` (a Ray instance on this machine, ``num_cpus``
-    CPUs, default all) or a Ray cluster address. ``threads``: threads per registration = CPUs per
+    ``pairs_file``: a TSV or a 3DMatch gt.log, as for ``pcam batch``; ``fragments``: the folder of a
+    gt.log's fragments (default: the log's folder). ``address``: None (in this process),
+    ``"local"`` (a Ray instance on this machine, ``num_cpus`` CPUs, default all) or a Ray cluster
+    address. ``threads``: threads per registration = CPUs per
     Ray task (default: 1 on Ray, every core in this process). ``chunk_size``: pairs per task.
     ``model``: a safetensors path visible to every node (None: the bundled model). ``options``:
     the keyword options of :func:`pcam.register` (``seed``, ``num_points``, ...); ``config`` is
-    only recorded. ``progress`` receives one line per finished pair (None: quiet).
+    only recorded. ``force``: recompute pairs whose valid JSON already exists (default: keep
+    them). ``progress`` receives one line per finished pair (None: quiet).
     """
     started = time.perf_counter()
     say = progress or (lambda line: None)
@@ -502,4 +514,5 @@ def _remove_leftover_temporaries(out_dir: str, pairs: Sequence[Pair]) -> None:
 
 
 def stderr_progress(line: str) -> None:
+    """A ``progress`` callback for :func:`run_batch`: prints ``line`` on stderr at once."""
     print(line, file=sys.stderr, flush=True)
