@@ -49,12 +49,14 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "training"))
 
-import open3d as o3d  # noqa: E402
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
+
+import open3d as o3d  # noqa: E402,F401
 import pcam  # noqa: E402
+from fpfh_pairs import REG, fpfh, fpfh_ransac, o3d_icp, rotation_error_deg, to_o3d  # noqa: E402,F401
 from pcam_train import data as D  # noqa: E402
 
 SEED = 777
-REG = o3d.pipelines.registration
 
 
 # ----------------------------------------------------------------------------------------------
@@ -68,11 +70,6 @@ def euler_zyx_deg(R: np.ndarray) -> np.ndarray:
     z = math.atan2(-R[0, 1], R[0, 0])
     x = math.atan2(-R[1, 2], R[2, 2])
     return np.degrees([z, y, x])
-
-
-def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    c = (np.trace(R_est.T @ R_gt) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def summarise(records: List[Dict], thresholds) -> Dict[str, float]:
@@ -110,41 +107,8 @@ def summarise(records: List[Dict], thresholds) -> Dict[str, float]:
 # ----------------------------------------------------------------------------------------------
 
 
-def to_o3d(points: np.ndarray) -> "o3d.geometry.PointCloud":
-    pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
-    return pc
-
-
-def fpfh(pc, voxel: float):
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
-    return REG.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))
-
-
-def fpfh_ransac(P, Q, prm, seed: int) -> np.ndarray:
-    """Open3D's global registration recipe: FPFH (normal radius 2v, feature radius 5v), RANSAC on
-    feature matches (distance 1.5v, edge-length 0.9 and distance checkers, 100k iterations,
-    confidence 0.999)."""
-    v = prm["feature_voxel"]
-    src, tgt = to_o3d(P), to_o3d(Q)
-    if prm.get("downsample"):
-        src, tgt = src.voxel_down_sample(v), tgt.voxel_down_sample(v)
-    fs, ft = fpfh(src, v), fpfh(tgt, v)
-    dist = 1.5 * v
-    o3d.utility.random.seed(seed)
-    result = REG.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, True, dist,
-        REG.TransformationEstimationPointToPoint(False), 3,
-        [REG.CorrespondenceCheckerBasedOnEdgeLength(0.9), REG.CorrespondenceCheckerBasedOnDistance(dist)],
-        REG.RANSACConvergenceCriteria(100000, 0.999))
-    return np.asarray(result.transformation)
-
-
-def o3d_icp(P, Q, init: np.ndarray, distance: float) -> np.ndarray:
-    result = REG.registration_icp(to_o3d(P), to_o3d(Q), distance, init,
-                                  REG.TransformationEstimationPointToPoint(),
-                                  REG.ICPConvergenceCriteria(max_iteration=100))
-    return np.asarray(result.transformation)
+# to_o3d, fpfh, fpfh_ransac (Open3D's global registration recipe) and o3d_icp live in
+# scripts/fpfh_pairs.py (imported above), which runs the same recipe on pair lists.
 
 
 def run_defaults(model: "pcam.Model", P, Q, seed, **settings):
