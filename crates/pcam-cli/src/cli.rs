@@ -98,11 +98,12 @@ pub struct RegisterArgs {
     pub source: PathBuf,
     /// The cloud that stays fixed.
     pub target: PathBuf,
-    /// Write the result here (in --format), atomically.
+    /// Write the result here, atomically: the full JSON record (the 4x4 matrix alone with
+    /// --format txt).
     #[arg(short = 'o', long = "output", value_name = "FILE")]
     pub output: Option<PathBuf>,
-    /// json: the full record; txt: the 4x4 row-major matrix alone, one row per line.
-    #[arg(long, value_enum, default_value_t = Format::Json)]
+    /// What stdout shows. -o gets the full JSON record with every format but txt.
+    #[arg(long, value_enum, default_value_t = Format::Auto)]
     pub format: Format,
     /// Write the full-resolution source moved into the target frame (.ply, .xyz/.txt or .npy).
     #[arg(long, value_name = "OUT")]
@@ -122,9 +123,16 @@ pub struct RegisterArgs {
     pub pipeline: PipelineArgs,
 }
 
+/// `pcam register --format`: what stdout shows.
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Format {
+    /// The summary on a terminal, the JSON record when stdout is piped or redirected.
+    Auto,
+    /// The 4x4, the fitness, the reliability verdict with its reasons, and the time.
+    Summary,
+    /// The full JSON record.
     Json,
+    /// The 4x4 row-major matrix alone, one row per line (in -o too).
     Txt,
 }
 

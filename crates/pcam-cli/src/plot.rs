@@ -22,8 +22,16 @@ use crate::output::temp_beside;
 const PANEL: u32 = 520;
 /// Room above each panel for its title.
 const TITLE: u32 = 22;
-/// The footer: legend, fitness, verdict.
-const FOOTER: u32 = 64;
+/// The footer: the legend row, then the fitness and the verdict lines, wrapped to the width.
+const FOOTER_LEGEND: u32 = 28;
+const FOOTER_MARGIN: u32 = 8;
+/// Line heights and glyph widths of the footer's two fonts (embedded-graphics' 7×13 and 9×15).
+const BODY_LINE: u32 = 16;
+const BODY_CHAR: u32 = 7;
+const VERDICT_LINE: u32 = 17;
+const VERDICT_CHAR: u32 = 9;
+/// Left margin of the footer's text, and as much on the right.
+const TEXT_X: u32 = 10;
 const MAX_DRAWN: usize = 12_000;
 const NUM_MATCHES: usize = 256;
 const TARGET_COLOR: RGBColor = RGBColor(40, 90, 200);
@@ -157,7 +165,9 @@ pub fn plot_registration(
     let shift = axes[0] * (1.15 * extent(&tgt).max(extent(&r.source_points)).max(1e-9));
     let shift_point = |p: &Point3| -> Point3 { (Vector3::from(*p) + shift).into() };
 
-    let (width, height) = (3 * PANEL, 2 * (PANEL + TITLE) + FOOTER);
+    let width = 3 * PANEL;
+    let footer_text = FooterText::new(r, width);
+    let height = 2 * (PANEL + TITLE) + footer_text.height();
     let mut pixels = vec![255u8; (width * height * 3) as usize];
     let err = |e: &dyn std::fmt::Display| anyhow!("cannot draw the plot {}: {e}", path.display());
     {
@@ -255,7 +265,7 @@ pub fn plot_registration(
         }
         root.present().map_err(|e| err(&e))?;
     }
-    draw_text(&mut pixels, width, height, r, order.len());
+    draw_text(&mut pixels, width, height, &footer_text, order.len());
     let tmp = temp_beside(path, ".tmp.png")?;
     image::save_buffer_with_format(
         tmp.path(),
@@ -271,8 +281,113 @@ pub fn plot_registration(
     Ok(())
 }
 
+/// The footer's lines: the fitness, and the verdict with its reasons, each wrapped to the
+/// picture's width (a long verdict used to run off the right edge).
+struct FooterText {
+    fitness: Vec<String>,
+    verdict: Vec<String>,
+    verdict_color: (u8, u8, u8),
+}
+
+impl FooterText {
+    fn new(r: &Registration, width: u32) -> Self {
+        let mut line = format!(
+            "fitness {:.3} within {:.4} (inlier RMSE {:.4}); {} map, refinement: {}",
+            r.fitness,
+            r.fitness_distance,
+            r.inlier_rmse,
+            r.map,
+            refinement_name(r)
+        );
+        if r.safeguard_fired {
+            line.push_str("; safeguard fired");
+        }
+        let text_width = width.saturating_sub(2 * TEXT_X);
+        let fitness = wrap(&line, (text_width / BODY_CHAR) as usize, "");
+        let verdict_chars = (text_width / VERDICT_CHAR) as usize;
+        let (verdict, verdict_color) = match &r.reliability {
+            Some(rel) if rel.reliable => (vec!["reliable".to_string()], (20, 130, 40)),
+            Some(rel) => {
+                let mut lines = Vec::new();
+                for (k, reason) in rel.reasons.iter().enumerate() {
+                    let text = if k == 0 {
+                        format!("UNRELIABLE: {reason}")
+                    } else {
+                        format!("and {reason}")
+                    };
+                    lines.extend(wrap(&text, verdict_chars, "  "));
+                }
+                if lines.is_empty() {
+                    lines.push("UNRELIABLE".into());
+                }
+                (lines, (200, 20, 20))
+            }
+            None => (
+                wrap(
+                    "no reliability verdict (exact PCAM path: no rotation search)",
+                    verdict_chars,
+                    "  ",
+                ),
+                (90, 90, 90),
+            ),
+        };
+        FooterText {
+            fitness,
+            verdict,
+            verdict_color,
+        }
+    }
+
+    fn height(&self) -> u32 {
+        FOOTER_LEGEND
+            + BODY_LINE * self.fitness.len() as u32
+            + VERDICT_LINE * self.verdict.len() as u32
+            + FOOTER_MARGIN
+    }
+}
+
+/// Greedy word wrap to at most `max_chars` characters a line; continuation lines start with
+/// `indent`, and a word longer than a line is cut.
+fn wrap(text: &str, max_chars: usize, indent: &str) -> Vec<String> {
+    let max_chars = max_chars.max(indent.chars().count() + 8);
+    let mut lines = Vec::new();
+    let mut line = String::new();
+    let mut len = 0;
+    for word in text.split_whitespace() {
+        let mut word: Vec<char> = word.chars().collect();
+        loop {
+            let sep = usize::from(len > 0 && !line.trim().is_empty());
+            if len + sep + word.len() <= max_chars {
+                if sep == 1 {
+                    line.push(' ');
+                }
+                line.extend(&word);
+                len += sep + word.len();
+                break;
+            }
+            if !line.trim().is_empty() {
+                lines.push(std::mem::take(&mut line));
+                line.push_str(indent);
+                len = indent.chars().count();
+                continue;
+            }
+            // A word longer than a whole line: cut it.
+            let room = max_chars - len;
+            line.extend(&word[..room]);
+            word.drain(..room);
+            lines.push(std::mem::take(&mut line));
+            line.push_str(indent);
+            len = indent.chars().count();
+        }
+    }
+    if !line.trim().is_empty() || lines.is_empty() {
+        lines.push(line);
+    }
+    lines
+}
+
 /// The image's text: panel titles, legend labels, fitness and the reliability verdict.
-fn draw_text(pixels: &mut [u8], width: u32, height: u32, r: &Registration, num_matches: usize) {
+fn draw_text(pixels: &mut [u8], width: u32, height: u32, footer: &FooterText, num_matches: usize) {
     use embedded_graphics::mono_font::MonoTextStyle;
     use embedded_graphics::mono_font::ascii::{FONT_7X13, FONT_9X15_BOLD};
     use embedded_graphics::pixelcolor::Rgb888;
@@ -312,37 +427,17 @@ fn draw_text(pixels: &mut [u8], width: u32, height: u32, r: &Registration, num_m
         y0 + 10,
         body,
     );
-    let mut line = format!(
-        "fitness {:.3} within {:.4} (inlier RMSE {:.4}); {} map, refinement: {}",
-        r.fitness,
-        r.fitness_distance,
-        r.inlier_rmse,
-        r.map,
-        refinement_name(r)
-    );
-    if r.safeguard_fired {
-        line.push_str("; safeguard fired");
+    let mut y = y0 + FOOTER_LEGEND;
+    for line in &footer.fitness {
+        put(line, TEXT_X, y, body);
+        y += BODY_LINE;
     }
-    put(&line, 10, y0 + 28, body);
-    let (verdict, color) = match &r.reliability {
-        Some(rel) if rel.reliable => ("reliable".to_string(), Rgb888::new(20, 130, 40)),
-        Some(rel) => (
-            format!("UNRELIABLE: {}", rel.reasons.join("; ")),
-            Rgb888::new(200, 20, 20),
-        ),
-        None => (
-            "no reliability verdict (exact PCAM path: no rotation search)".to_string(),
-            Rgb888::new(90, 90, 90),
-        ),
-    };
-    let max_chars = (width as usize - 20) / 9;
-    let verdict: String = verdict.chars().take(max_chars).collect();
-    put(
-        &verdict,
-        10,
-        y0 + 44,
-        MonoTextStyle::new(&FONT_9X15_BOLD, color),
-    );
+    let (r, g, b) = footer.verdict_color;
+    let verdict = MonoTextStyle::new(&FONT_9X15_BOLD, Rgb888::new(r, g, b));
+    for line in &footer.verdict {
+        put(line, TEXT_X, y, verdict);
+        y += VERDICT_LINE;
+    }
 }
 
 fn refinement_name(r: &Registration) -> String {
@@ -382,5 +477,29 @@ impl embedded_graphics::draw_target::DrawTarget for Canvas<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wrap;
+
+    #[test]
+    fn wrap_keeps_every_word_within_the_width() {
+        let text = "UNRELIABLE: low fitness: 0.21 of the source points lie within 0.004 of the \
+                    target (below 0.35); loose fit: the inlier RMSE 0.002 is 0.52 of the fitness distance";
+        let lines = wrap(text, 40, "  ");
+        assert!(lines.len() > 2, "{lines:?}");
+        assert!(lines.iter().all(|l| l.chars().count() <= 40), "{lines:?}");
+        assert!(lines[1..].iter().all(|l| l.starts_with("  ")));
+        let words: Vec<&str> = lines.iter().flat_map(|l| l.split_whitespace()).collect();
+        assert_eq!(words, text.split_whitespace().collect::<Vec<_>>());
+        // a word longer than a line is cut, not lost
+        let long = "x".repeat(50);
+        let cut = wrap(&long, 20, "");
+        assert!(cut.iter().all(|l| l.chars().count() <= 20), "{cut:?}");
+        assert_eq!(cut.concat(), long);
+        assert_eq!(wrap("short", 40, ""), vec!["short".to_string()]);
+        assert_eq!(wrap("", 40, ""), vec![String::new()]);
     }
 }

@@ -1,10 +1,15 @@
 //! `pcam register SOURCE TARGET`.
+//!
+//! stdout shows a short summary on a terminal and the full JSON record when it is piped
+//! (`--format` chooses); `-o` always gets the full record (the matrix alone with `--format txt`).
 
-use std::io::Write;
+use std::io::{IsTerminal, Write};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Result, bail};
 use pcam_core::metrics::transform_points;
+use pcam_core::record::Record;
 
 use crate::cli::{Format, RegisterArgs};
 use crate::model::load_model;
@@ -70,14 +75,25 @@ pub fn run(args: RegisterArgs, threads: Option<usize>) -> Result<()> {
             out.record.push_timing("write_outputs", clock.elapsed().as_secs_f64());
         }
         out.record.push_timing("total", started.elapsed().as_secs_f64());
-        let text = match args.format {
-            Format::Json => out.record.to_json(),
+        // -o holds the full record (the matrix with txt); stdout what --format says.
+        let file_text = match args.format {
             Format::Txt => matrix_text(&out.record.target_from_source),
+            Format::Auto | Format::Summary | Format::Json => out.record.to_json(),
         };
         if let Some(p) = &args.output {
-            write_text(p, &text)?;
+            write_text(p, &file_text)?;
             written.push(p);
         }
+        let summary = match args.format {
+            Format::Summary => true,
+            Format::Auto => std::io::stdout().is_terminal(),
+            Format::Json | Format::Txt => false,
+        };
+        let text = if summary {
+            summary_text(&out.record, args.output.as_deref())
+        } else {
+            file_text
+        };
         if reg.planar_warning {
             crate::warn("the weighted matches are nearly planar: the rotation is poorly determined");
         }
@@ -99,4 +115,113 @@ pub fn run(args: RegisterArgs, threads: Option<usize>) -> Result<()> {
         written.remove_all();
     }
     result
+}
+
+/// The short summary of a registration: the 4×4, the fitness, the verdict with its reasons, the
+/// time, and where the full record is.
+pub fn summary_text(record: &Record, output: Option<&Path>) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let name = |p: &Option<String>| p.as_deref().unwrap_or("?").to_string();
+    let _ = writeln!(out, "{} -> {}", name(&record.source), name(&record.target));
+    let _ = writeln!(out, "target_from_source (p_target = R p_source + t):");
+    let cells: Vec<Vec<String>> = record
+        .target_from_source
+        .iter()
+        .map(|row| row.iter().map(|v| fixed6(*v)).collect())
+        .collect();
+    let width = cells.iter().flatten().map(String::len).max().unwrap_or(0);
+    for row in &cells {
+        let row: Vec<String> = row.iter().map(|c| format!("{c:>width$}")).collect();
+        let _ = writeln!(out, "  {}", row.join("  "));
+    }
+    let _ = writeln!(
+        out,
+        "rotation {:.2}°, translation {}",
+        record.rotation_angle_deg,
+        significant(record.translation_norm)
+    );
+    let _ = writeln!(
+        out,
+        "fitness {:.3} within {} (inlier RMSE {})",
+        record.fitness,
+        significant(record.fitness_distance),
+        significant(record.inlier_rmse)
+    );
+    match record.reliable {
+        Some(true) => {
+            let _ = writeln!(out, "verdict: reliable");
+        }
+        Some(false) => {
+            let _ = writeln!(out, "verdict: UNRELIABLE");
+            for reason in &record.reliability_reasons {
+                let _ = writeln!(out, "  - {reason}");
+            }
+        }
+        None => {
+            let _ = writeln!(
+                out,
+                "verdict: not assessed (the exact PCAM path: no rotation search)"
+            );
+        }
+    }
+    let total = record
+        .timings_s
+        .0
+        .iter()
+        .find(|(stage, _)| stage == "total")
+        .map(|(_, t)| *t);
+    if let Some(t) = total {
+        let _ = writeln!(out, "time {t:.2} s");
+    }
+    match output {
+        Some(p) => {
+            let _ = writeln!(out, "full record: {}", p.display());
+        }
+        None => {
+            let _ = writeln!(out, "full record: -o FILE, or --format json");
+        }
+    }
+    out
+}
+
+/// Six decimals, without the sign of a value that rounds to zero.
+fn fixed6(v: f64) -> String {
+    let s = format!("{v:.6}");
+    match s.strip_prefix('-') {
+        Some(rest) if rest.bytes().all(|b| b == b'0' || b == b'.') => rest.to_string(),
+        _ => s,
+    }
+}
+
+/// Four significant digits (scientific notation for very small or large magnitudes).
+fn significant(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let decimals = 3 - v.abs().log10().floor() as i32;
+    if (0..=9).contains(&decimals) {
+        format!("{v:.*}", decimals as usize)
+    } else if decimals < 0 && v.abs() < 1e15 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.3e}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numbers_of_the_summary() {
+        assert_eq!(fixed6(-1e-9), "0.000000");
+        assert_eq!(fixed6(-0.5), "-0.500000");
+        assert_eq!(significant(0.0015000000000000002), "0.001500");
+        assert_eq!(significant(0.05229), "0.05229");
+        assert_eq!(significant(2.71234), "2.712");
+        assert_eq!(significant(12345.6), "12346");
+        assert_eq!(significant(2e-12), "2.000e-12");
+        assert_eq!(significant(0.0), "0");
+    }
 }
