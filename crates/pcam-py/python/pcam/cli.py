@@ -88,6 +88,8 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m pcam``: the ``register`` and ``batch`` subcommands, with
+    the options of the Rust command of the same name."""
     parser = argparse.ArgumentParser(
         prog="python -m pcam",
         description=(
@@ -177,7 +179,8 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def format_number(v: float) -> str:
-    """The Rust command's number format: shortest round-trip, scientific when tiny or huge."""
+    """``v`` in the Rust command's number format: the shortest text that reads back as the same
+    float, in scientific notation below 1e-4 or from 1e15 on."""
     if math.isnan(v):
         return "NaN"
     if math.isinf(v):
@@ -195,6 +198,7 @@ def format_number(v: float) -> str:
 
 
 def matrix_text(m: Sequence[Sequence[float]]) -> str:
+    """The 4x4 matrix ``m`` as ``--format txt`` writes it: four lines of four numbers."""
     return "".join(" ".join(format_number(float(x)) for x in row) + "\n" for row in m)
 
 
@@ -222,6 +226,9 @@ def _write_matches(path: str, reg: Any) -> None:
 
 
 def run_register(args: argparse.Namespace) -> int:
+    """``python -m pcam register``: registers ``args.source`` onto ``args.target`` with the parsed
+    options ``args``, prints the record (or the matrix with ``--format txt``) and writes the
+    requested files. Returns the exit code (0)."""
     if args.output:
         _check_output(args.output)
     if args.transformed:
@@ -257,6 +264,8 @@ def run_register(args: argparse.Namespace) -> int:
 
 
 def run_batch(args: argparse.Namespace) -> int:
+    """``python -m pcam batch``: runs :func:`pcam.distributed.run_batch` with the parsed options
+    ``args``. Returns the exit code: 0 when every pair succeeded, else 1."""
     from . import distributed
 
     model: Optional[str] = args.model or os.environ.get("PCAM_MODEL") or None
@@ -277,6 +286,9 @@ def _show_warning(message: Any, category: Any, filename: str, lineno: int, file:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    """The entry point of ``python -m pcam``: parses ``argv`` (default: ``sys.argv[1:]``), runs the
+    subcommand and returns the exit code (1 with one ``error:`` line for a PcamError, 130 on
+    Ctrl-C)."""
     args = build_parser().parse_args(argv)
     try:
         with warnings.catch_warnings():
