@@ -49,6 +49,7 @@ impl std::fmt::Display for MatchMap {
 
 /// One layer's attention, reduced to per-point quantities.
 pub struct LayerAttention {
+    /// The channels `C` of the layer's encoder output.
     pub channels: usize,
     /// `Ê_P`, unit rows (`N × C`).
     pub normalized_source: Vec<f32>,
@@ -552,6 +553,8 @@ pub struct CombinedAttention {
 }
 
 impl CombinedAttention {
+    /// An empty combination for `num_source` × `num_target` points; layers are added by
+    /// [`CombinedAttention::push_layer`].
     pub fn new(num_source: usize, num_target: usize) -> Self {
         CombinedAttention {
             num_source,

@@ -34,14 +34,18 @@ pub fn result_file_name(pair_name: &str) -> String {
 /// One pair in summary.json.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Entry {
+    /// The pair's name (unique and file-safe; its result is DIR/<name>.json).
     pub name: String,
+    /// The source cloud's path.
     pub source: String,
+    /// The target cloud's path.
     pub target: String,
     /// [`OK`], [`FAILED`] or [`PENDING`].
     pub status: String,
     /// The result was already in DIR/<name>.json from an earlier run and was kept.
     #[serde(default)]
     pub skipped: bool,
+    /// Why the pair failed (failed pairs only), one line.
     #[serde(default)]
     pub error: Option<String>,
     /// Seconds of this pair's registration (the earlier run's, when skipped).
@@ -121,8 +125,10 @@ impl<'de> Deserialize<'de> for Fields {
 /// attempted, where it ran, ...): written after them, in their order.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct ExtendedEntry {
+    /// The common fields.
     #[serde(flatten)]
     pub entry: Entry,
+    /// The runner's own fields.
     #[serde(flatten)]
     pub extra: Fields,
 }
@@ -137,24 +143,38 @@ impl AsRef<Entry> for ExtendedEntry {
 /// model's or the data's value was used), in key order.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct SettingsRecord {
+    /// `center`: each cloud centred on its mean first.
     pub center: Option<bool>,
     /// The released configuration the options started from.
     pub config: Option<String>,
+    /// `fitness_distance`: the distance of the reported fitness.
     pub fitness_distance: Option<f64>,
+    /// `icp_distance`: ICP's maximum correspondence distance.
     pub icp_distance: Option<f64>,
+    /// `map`: `soft` or `sparse`.
     pub map: Option<String>,
+    /// `max_points`: the largest cloud accepted.
     pub max_points: usize,
+    /// `num_points`: the sample size after voxelisation.
     pub num_points: Option<usize>,
     /// Absent when not given (summaries written before the option existed have none).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub precision: Option<String>,
+    /// `refine`: `none`, `icp`, `icp-plane` or `opt`.
     pub refine: Option<String>,
+    /// `rotation_search`: `none`, `yaw`, `full` or `auto`.
     pub rotation_search: Option<String>,
+    /// `safeguard`: the confidence mass below which RANSAC takes over.
     pub safeguard: Option<f64>,
+    /// `seed`: of the sampling and of RANSAC.
     pub seed: u64,
+    /// `threshold`: the confidence threshold φ.
     pub threshold: Option<f64>,
+    /// `top_n`: the most confident matches kept.
     pub top_n: Option<usize>,
+    /// `units`: `scale-free` or `metric`.
     pub units: Option<String>,
+    /// `voxel`: the voxel size.
     pub voxel: Option<f64>,
 }
 
@@ -191,8 +211,11 @@ pub struct BatchInfo {
     pub out_dir: String,
     /// Pairs registered at once.
     pub jobs: usize,
+    /// Threads of each registration.
     pub threads_per_job: usize,
+    /// The model every pair ran with.
     pub model: ModelRecord,
+    /// The options every pair ran with.
     pub settings: SettingsRecord,
     /// How the pairs are run, as the runner describes it (`None`: no `executor` key).
     pub executor: Option<Fields>,
@@ -201,26 +224,40 @@ pub struct BatchInfo {
 /// summary.json: the batch, its counts and every pair, in the order of the pair list.
 #[derive(Serialize, Debug)]
 pub struct Summary<'a, E> {
+    /// pcam's version.
     pub version: &'static str,
+    /// The pair list, as given.
     pub pairs_file: &'a str,
+    /// The output folder, as given.
     pub out_dir: &'a str,
     /// Every pair has been attempted.
     pub complete: bool,
+    /// Pairs in the list.
     pub num_pairs: usize,
+    /// Pairs registered (now or kept from an earlier run).
     pub num_ok: usize,
+    /// Pairs that failed.
     pub num_failed: usize,
+    /// Pairs not attempted yet.
     pub num_pending: usize,
     /// Ok pairs kept from an earlier run.
     pub num_skipped: usize,
     /// Ok pairs whose registration was flagged unreliable.
     pub num_unreliable: usize,
+    /// Pairs registered at once.
     pub jobs: usize,
+    /// Threads of each registration.
     pub threads_per_job: usize,
+    /// Seconds since the batch started.
     pub elapsed_s: f64,
+    /// The model every pair ran with.
     pub model: &'a ModelRecord,
+    /// The options every pair ran with.
     pub settings: &'a SettingsRecord,
+    /// How the pairs are run, as the runner describes it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub executor: Option<&'a Fields>,
+    /// Every pair, in the order of the pair list.
     pub pairs: &'a [E],
 }
 

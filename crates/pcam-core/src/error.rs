@@ -9,7 +9,9 @@ pub enum PcamError {
     /// A file could not be opened or read.
     #[error("cannot read {path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// What the operating system said.
         #[source]
         source: std::io::Error,
     },
@@ -17,63 +19,106 @@ pub enum PcamError {
     /// A point-cloud file exists but its content is not what its format requires.
     #[error("malformed {format} file {path}: {reason}")]
     MalformedFile {
+        /// The file.
         path: PathBuf,
+        /// The format it was read as (`PLY`, `PCD`, ...).
         format: &'static str,
+        /// What is wrong, for a user.
         reason: String,
     },
 
     /// The file extension (or content) names no format pcam can read.
     #[error("unsupported point-cloud format for {path}: {reason}")]
-    UnsupportedFormat { path: PathBuf, reason: String },
+    UnsupportedFormat {
+        /// The file.
+        path: PathBuf,
+        /// Why no reader applies.
+        reason: String,
+    },
 
     /// A cloud has no points.
     #[error("the {which} cloud is empty")]
-    EmptyCloud { which: &'static str },
+    EmptyCloud {
+        /// `"source"` or `"target"`.
+        which: &'static str,
+    },
 
     /// A cloud has fewer points than the neighbourhood size the network needs, as given or
     /// after voxelisation (`before_voxel`: how many it had before, when the voxel removed them).
     #[error("{}", too_few_message(which, *num_points, *num_neighbors, *before_voxel))]
     TooFewPoints {
+        /// `"source"` or `"target"`.
         which: &'static str,
+        /// The points it has (after voxelisation, when a voxel applies).
         num_points: usize,
+        /// The neighbours per point the network needs.
         num_neighbors: usize,
+        /// The points it had before the voxel, when the voxel is what removed them.
         before_voxel: Option<usize>,
     },
 
     /// A coordinate is NaN or infinite.
     #[error("the {which} cloud has a non-finite coordinate at point {index}")]
-    NonFiniteCoordinate { which: &'static str, index: usize },
+    NonFiniteCoordinate {
+        /// `"source"` or `"target"`.
+        which: &'static str,
+        /// The point's index in the cloud.
+        index: usize,
+    },
 
     /// The geometry does not determine a rigid transform (all points identical, collinear, ...).
     #[error("degenerate geometry: {reason}")]
-    DegenerateGeometry { reason: String },
+    DegenerateGeometry {
+        /// What is degenerate, for a user.
+        reason: String,
+    },
 
     /// No correspondence keeps a positive weight (e.g. every confidence is below the threshold).
     #[error("{}", no_confident_message(*threshold, *top_n))]
     NoConfidentMatches {
+        /// The confidence threshold φ applied, if any.
         threshold: Option<f32>,
+        /// The top-N selection applied, if any.
         top_n: Option<usize>,
     },
 
     /// A weight file is missing tensors or has tensors of the wrong shape or type.
     #[error("invalid weights in {source_name}: {reason}")]
-    InvalidWeights { source_name: String, reason: String },
+    InvalidWeights {
+        /// The weight file (or the name given to bytes).
+        source_name: String,
+        /// The missing or mis-shaped tensors.
+        reason: String,
+    },
 
     /// A safetensors container could not be parsed.
     #[error("cannot parse safetensors file {source_name}: {reason}")]
-    Safetensors { source_name: String, reason: String },
+    Safetensors {
+        /// The weight file (or the name given to bytes).
+        source_name: String,
+        /// The parser's message.
+        reason: String,
+    },
 
     /// An option has a value outside its domain.
     #[error("invalid option {name}: {reason}")]
-    InvalidOption { name: &'static str, reason: String },
+    InvalidOption {
+        /// The option, as named in the settings (`num_points`, `voxel`, ...).
+        name: &'static str,
+        /// Why the value is refused.
+        reason: String,
+    },
 
     /// The input is larger than the configured memory guard allows.
     #[error(
         "the {which} cloud has {num_points} points, more than the limit of {limit}; downsample it first (e.g. a voxel size)"
     )]
     TooManyPoints {
+        /// `"source"` or `"target"`.
         which: &'static str,
+        /// The points it has.
         num_points: usize,
+        /// The largest cloud accepted (`max_points`).
         limit: usize,
     },
 
@@ -120,6 +165,7 @@ fn no_confident_message(threshold: Option<f32>, top_n: Option<usize>) -> String 
     }
 }
 
+/// The result of every fallible pcam-core function.
 pub type Result<T, E = PcamError> = std::result::Result<T, E>;
 
 impl PcamError {

@@ -137,14 +137,17 @@ impl Neighborhood {
         }
     }
 
+    /// The neighbour table the neighbourhood was built on.
     pub fn table(&self) -> &NeighborTable {
         &self.table
     }
 
+    /// The points of the cloud.
     pub fn num_points(&self) -> usize {
         self.table.num_points()
     }
 
+    /// The neighbours per point (32 for PCAM).
     pub fn num_neighbors(&self) -> usize {
         self.table.num_neighbors()
     }
@@ -160,7 +163,9 @@ pub(crate) struct Affine16 {
 /// One FKAConv layer's parameters.
 #[derive(Clone, Debug)]
 pub struct FkaConv {
+    /// Input channels.
     pub c_in: usize,
+    /// Output channels.
     pub c_out: usize,
     norm_radius: f32,
     alpha: f32,
@@ -414,6 +419,7 @@ pub struct Scratch {
 }
 
 impl Scratch {
+    /// Empty buffers for layers run at `precision`.
     pub fn with_precision(precision: Precision) -> Self {
         Scratch {
             precision,

@@ -23,6 +23,7 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// The option's spelling: `"f32"` or `"bf16"`.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
@@ -110,6 +111,7 @@ pub struct PackedBf16 {
 }
 
 impl PackedBf16 {
+    /// Packs `b` (n×k, row-major), rounded to bf16.
     pub fn new(b: &[f32], n: usize, k: usize) -> Self {
         assert_eq!(b.len(), n * k);
         #[cfg(target_arch = "x86_64")]

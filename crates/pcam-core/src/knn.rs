@@ -50,10 +50,12 @@ impl NeighborTable {
         })
     }
 
+    /// The points of the cloud (rows of the table).
     pub fn num_points(&self) -> usize {
         self.num_points
     }
 
+    /// The neighbours per point (columns of the table).
     pub fn num_neighbors(&self) -> usize {
         self.num_neighbors
     }

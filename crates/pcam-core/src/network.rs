@@ -189,6 +189,7 @@ pub struct Network {
 }
 
 impl Network {
+    /// The network of validated weights (the matcher's six encoders, the confidence network).
     pub fn from_weights(w: &Weights) -> Self {
         let encoders = MATCHER_CHANNELS
             .iter()

@@ -61,7 +61,9 @@ pub fn filter_weights(raw: &[f64], filter: &WeightFilter) -> FilteredWeights {
 /// Result of a weighted Procrustes fit.
 #[derive(Clone, Debug)]
 pub struct RigidFit {
+    /// `R` of `y ≈ R x + t`.
     pub rotation: Matrix3<f64>,
+    /// `t` of `y ≈ R x + t`.
     pub translation: Vector3<f64>,
     /// Singular values of the weighted cross-covariance, descending.
     pub singular_values: [f64; 3],
@@ -71,6 +73,7 @@ pub struct RigidFit {
 }
 
 impl RigidFit {
+    /// The fit as an isometry (`target_from_source` when `x` is the source).
     pub fn isometry(&self) -> Isometry3<f64> {
         let rot = Rotation3::from_matrix_unchecked(self.rotation);
         Isometry3::from_parts(

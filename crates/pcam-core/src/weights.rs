@@ -11,7 +11,9 @@ use std::path::Path;
 /// One dense f32 tensor, row-major (C order) like torch.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tensor {
+    /// Its dimensions, outermost first.
     pub shape: Vec<usize>,
+    /// Its values, row-major, widened to f32.
     pub data: Vec<f32>,
 }
 
@@ -154,6 +156,7 @@ impl Weights {
             .unwrap_or_else(|| panic!("validated weights lack {key}"))
     }
 
+    /// Every tensor by its state-dict name.
     pub fn tensors(&self) -> &BTreeMap<String, Tensor> {
         &self.tensors
     }
