@@ -133,12 +133,15 @@ def match(run_path: str, lst: Optional[str], fpfh: List[Dict]):
     return cpu, matched, only_pcam, only_fpfh
 
 
-def set_row(label: str, pairs: List[Tuple[Dict, Dict]]) -> Dict:
+def set_row(label: str, pairs: List[Tuple[Dict, Dict]], errors: bool = True) -> Dict:
+    """One row; ``errors`` False leaves out the TE / RE medians (the all-sets row mixes units)."""
     both = [(p, f) for p, f in pairs if p["ok"] and f["ok"]]
     wrong = [p for p, _ in pairs if not p["ok"]]
     right = [p for p, _ in pairs if p["ok"]]
     te_p, te_f = median([p["te"] for p, _ in both]), median([f["te"] for _, f in both])
     re_p, re_f = median([p["re"] for p, _ in both]), median([f["re"] for _, f in both])
+    if not errors:
+        te_p = te_f = re_p = re_f = math.nan
     ratio = lambda a, b: a / b if b and not (math.isnan(a) or math.isnan(b)) else math.nan  # noqa: E731
     return dict(set=label, pairs=len(pairs), pcam_ok=len(right), fpfh_ok=sum(f["ok"] for _, f in pairs),
                 both=len(both), te_p=te_p, te_f=te_f, te_ratio=ratio(te_p, te_f),
@@ -220,16 +223,17 @@ def main(argv=None):
     if args.by_run:
         for path, lst, run_groups in per_run:
             rows = [set_row(s, ps) for s, ps in run_groups.items()]
-            rows.append(set_row("all", [x for ps in run_groups.values() for x in ps]))
+            rows.append(set_row("all", [x for ps in run_groups.values() for x in ps], errors=False))
             print(f"\n{'### ' if args.markdown else ''}{path}" + (f" (FPFH list {lst})" if lst else ""))
             print(table(rows, args.markdown))
     else:
         rows = [set_row(s, ps) for s, ps in groups.items()]
-        rows.append(set_row("all", [x for ps in groups.values() for x in ps]))
+        rows.append(set_row("all", [x for ps in groups.values() for x in ps], errors=False))
         print()
         print(table(rows, args.markdown))
-    print("\nTE in metres, medians over the pairs both got right; s/pair: medians over all pairs; "
-          "wrong / right flagged: pcam's verdict (not reliable) on its wrong / right poses.")
+    print("\nTE in metres; TE / RE: medians over the pairs both got right (not over all sets: their units differ); "
+          "s/pair: medians over all pairs (even counts: the mean of the middle two); wrong / right flagged: "
+          "pcam's verdict (not reliable) on its wrong / right poses.")
 
 
 if __name__ == "__main__":
