@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 from collections import OrderedDict
 from pathlib import Path
 
@@ -13,6 +14,8 @@ from safetensors import safe_open
 from safetensors.numpy import load_file as load_np
 from safetensors.torch import load_file as load_pt
 
+import f32_error
+from conftest import absent, present_or_absent
 from pcam_train import convert, parity, synthetic
 from pcam_train.model import (
     FKAConv, Geometry, InstanceNorm, PoseEstimator, estimate_rot_trans, filter_weights, knn,
@@ -57,7 +60,8 @@ def test_state_dict_keys_and_shapes():
     assert len(list(model.buffers())) == 0
     radii = [(n, p) for n, p in model.named_parameters() if n.endswith("norm_radius")]
     assert len(radii) == 55 and all(not p.requires_grad for _, p in radii)
-    if SHARED_KEYS.exists():   # the committed copy must stay identical to the design file
+    # the committed copy must stay identical to the design file
+    if present_or_absent("shared-data", SHARED_KEYS.exists(), f"no {SHARED_KEYS}"):
         assert KEYS_FILE.read_text() == SHARED_KEYS.read_text()
 
 
@@ -181,24 +185,53 @@ def test_synthetic_cli(tmp_path, synth_sd):
 # parity vectors
 # --------------------------------------------------------------------------------------------
 
+def _full_log_attention(t, rows=None):
+    """Λ of the committed clouds with the synthetic weights (rows of it), for near-tie checks."""
+    model = parity.build_model()
+    P = torch.from_numpy(t["P"]).T[None]
+    Q = torch.from_numpy(t["Q"]).T[None]
+    with torch.no_grad():
+        out = model(P, Q, torch.from_numpy(t["nbr_P"])[None], torch.from_numpy(t["nbr_Q"])[None],
+                    both_directions=False)
+    lam = out["log_attn"][0].numpy()
+    return lam if rows is None else lam[rows]
+
+
 def test_parity_regenerates(tmp_path):
+    """The committed vectors are what pcam_train.parity computes today, within the float32
+    error model of tests/f32_error.py (they were made on another CPU: torch's float32 sums are
+    ordered differently on AVX-512 and AVX2), end to end and, for the head, stage by stage from
+    the committed inputs."""
+    bunny = parity.default_bunny_path()
+    if not os.path.isfile(bunny):
+        absent("shared-data", f"the clouds are crops of {bunny} (or $PCAM_BUNNY)")
     written = parity.export(str(tmp_path))
-    for fname, _, _, _ in parity.PAIRS:
+    model = parity.build_model()
+    for fname, n, m, _ in parity.PAIRS:
         committed = DATA / fname
         assert committed.stat().st_size <= 3_000_000
         a, b = load_np(str(committed)), load_np(written[fname])
         assert list(sorted(a)) == list(sorted(b))
         for k in a:
-            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
-            if a[k].dtype == np.int64:
-                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-            else:
-                np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-6, err_msg=k)
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, (fname, k)
+        for k in ("nbr_P", "nbr_Q", "rows_P", "rows_Q"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{fname}: {k}")
+        lam_tol = f32_error.tolerance(f32_error.parity_rule("log_attention", n, m))
+        flips = f32_error.argmax_flips(b["sparse_argmax"], a["sparse_argmax"],
+                                       lambda rows: _full_log_attention(a, rows),
+                                       lam_tol * float(np.abs(a["log_attention"]).max()))
+        keys = [k for k in sorted(a) if a[k].dtype != np.int64
+                and not (len(flips) and k in f32_error.SPARSE_HEAD)]
+        checks = f32_error.compare_parity(b, a, n, m, keys) + f32_error.staged_head_errors(model, a)
+        for c in checks:
+            print(f"{fname}: {c}")
+        f32_error.assert_checks(checks, fname)
         with safe_open(str(committed), "np") as f:
             ma = f.metadata()
         with safe_open(written[fname], "np") as f:
             mb = f.metadata()
-        for key in ("weight_seed", "N", "M", "soft_phi"):
+        # (soft_phi, a percentile of the raw weights, is the tensor soft_phi checked above)
+        for key in ("weight_seed", "N", "M"):
             assert ma[key] == mb[key]
 
 
@@ -238,8 +271,10 @@ def test_parity_file_contents():
 
 
 def test_full_sparse_model_matches_parity(synth_sd):
-    """A PoseEstimator(sparse=True) forward reproduces the sparse entries (built via head())."""
+    """A PoseEstimator(sparse=True) forward reproduces the sparse entries (built via head()),
+    within the float32 error model of tests/f32_error.py."""
     t = load_np(str(DATA / "parity_700x900.safetensors"))
+    n, m = len(t["P"]), len(t["Q"])
     model = PoseEstimator(sparse=True)
     model.load_state_dict(synth_sd, strict=True)
     model.eval()
@@ -247,15 +282,22 @@ def test_full_sparse_model_matches_parity(synth_sd):
     Q = torch.from_numpy(t["Q"]).T[None]
     with torch.no_grad():
         out = model(P, Q, torch.from_numpy(t["nbr_P"])[None], torch.from_numpy(t["nbr_Q"])[None])
-    np.testing.assert_array_equal(out["argmax"][0].numpy(), t["sparse_argmax"])
-    np.testing.assert_allclose(out["m_Q"][0].T.numpy(), t["sparse_matched"], rtol=0, atol=0)
-    np.testing.assert_allclose(out["w_raw"][0].numpy(), t["sparse_weights_raw"], rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(out["w"][0].numpy(), t["sparse_weights"], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(out["R"][0].numpy(), t["sparse_R"], atol=1e-6)
-    np.testing.assert_allclose(out["t"][0].numpy(), t["sparse_t"], atol=1e-6)
-    np.testing.assert_allclose(out["log_attn"][0][t["rows_P"]].numpy(), t["log_attention"],
-                               rtol=1e-6, atol=1e-6)
     assert "log_attn_col" not in out   # eval: only P->Q
+    lam = out["log_attn"][0].numpy()
+    new = {"log_attention": lam[t["rows_P"]], "sparse_matched": out["m_Q"][0].T.numpy(),
+           "sparse_weights_raw": out["w_raw"][0].numpy(), "sparse_weights": out["w"][0].numpy(),
+           "sparse_R": out["R"][0].numpy(), "sparse_t": out["t"][0].numpy()}
+    lam_tol = f32_error.tolerance(f32_error.parity_rule("log_attention", n, m))
+    flips = f32_error.argmax_flips(out["argmax"][0].numpy(), t["sparse_argmax"], lambda rows: lam[rows],
+                                   lam_tol * float(np.abs(t["log_attention"]).max()))
+    keys = ["log_attention"] + ([] if len(flips) else [k for k in new if k != "log_attention"])
+    checks = f32_error.compare_parity(new, t, n, m, keys)
+    for c in checks:
+        print(c)
+    f32_error.assert_checks(checks, "sparse forward")
+    # the matched points are rows of Q: exact where the argmax agrees
+    same = np.setdiff1d(np.arange(n), flips)
+    np.testing.assert_array_equal(new["sparse_matched"][same], t["sparse_matched"][same])
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-onnx = pytest.importorskip("onnx")
-ort = pytest.importorskip("onnxruntime")
+from conftest import import_or_absent
+
+onnx = import_or_absent("onnx", "onnx")
+ort = import_or_absent("onnxruntime", "onnx")
 
 from safetensors import safe_open
 from safetensors.numpy import load_file

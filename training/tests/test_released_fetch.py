@@ -24,6 +24,7 @@ import pytest
 import torch
 from safetensors import safe_open
 
+from conftest import absent
 from pcam_train import convert, release_fixture as rf
 
 TRAINING = Path(__file__).resolve().parents[1]
@@ -72,10 +73,10 @@ def pcam_bin():
         return env
     default = REPO / "target" / "release" / "pcam"
     if not default.is_file():
-        pytest.skip(f"no pcam binary at {default} (cargo build --release, or set PCAM_BIN)")
+        absent("pcam-bin", f"no pcam binary at {default} (cargo build --release, or set PCAM_BIN)")
     probe = subprocess.run([str(default), "models", "--help"], capture_output=True, text=True)
     if probe.returncode != 0:
-        pytest.skip(f"{default} predates `pcam models` (rebuild it, or set PCAM_BIN)")
+        absent("pcam-bin", f"{default} predates `pcam models` (rebuild it, or set PCAM_BIN)")
     return str(default)
 
 

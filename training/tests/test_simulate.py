@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("open3d")
+from conftest import import_or_absent  # noqa: E402
+
+import_or_absent("open3d", "open3d")
 
 from pcam_train import simulate as S  # noqa: E402
 

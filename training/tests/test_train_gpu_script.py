@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import absent
+
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "scripts" / "train_gpu.sh"
@@ -59,7 +61,7 @@ def test_run_split_join_resume(tmp_path):
 
 def test_cuda_device_without_gpu_is_a_clear_error(tmp_path):
     if torch.cuda.is_available():
-        pytest.skip("this machine has a GPU: the error path does not apply")
+        absent("cpu-only", "this machine has a GPU: the no-CUDA error path does not apply")
     from pcam_train.train import Trainer, load_config
     cfg = load_config(str(REPO / "training" / "configs" / "gpu-short.json"))
     cfg.update({"run_dir": str(tmp_path / "run"), "compile": False, "init": None})

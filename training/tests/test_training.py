@@ -12,6 +12,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
+from conftest import absent
 from pcam_train import data as D
 from pcam_train import model as M
 from pcam_train.losses import attention_loss, pcam_losses
@@ -64,7 +65,7 @@ def test_procedural_categories():
 def test_shared_meshes_load():
     ms = D.list_object_meshes()
     if not ms["train"]:
-        pytest.skip("shared data not present")
+        absent("shared-data", f"no object meshes under {D.DATA_ROOT}")
     assert all("/train/" in p for p in ms["train"])
     assert not any("/train/" in p for p in ms["test"])
     v, t = D.read_mesh([p for p in ms["test"] if p.endswith("suzanne.obj")][0])
@@ -169,7 +170,7 @@ def test_converted_released_models_carry_their_convention(tmp_path):
 
 def test_bunny_val_pairs():
     if not os.path.exists(os.path.join(D.DATA_ROOT, "stanford_bunny", "pairs.tsv")):
-        pytest.skip("shared data not present")
+        absent("shared-data", f"no stanford_bunny/pairs.tsv under {D.DATA_ROOT}")
     pairs = D.bunny_val_pairs(num_points=256, min_overlap=0.8)
     assert len(pairs) >= 1
     pr = D.prepare(pairs[0])
@@ -365,26 +366,51 @@ def test_compiled_kernel_weights_match_eager():
 
 
 # ------------------------------------------------------------------------------------------
-# trainer: loss decreases, resume is exact, export
+# trainer: converges on a tiny set, resume is exact, export
 # ------------------------------------------------------------------------------------------
 
-def test_few_steps_decrease_loss():
-    pr = _tiny_pair(64, 2)
+CONVERGENCE_STEPS = 8
+CONVERGENCE_TOTAL = 0.40    # total loss over the set after the steps, at most this share of the initial
+CONVERGENCE_CA = 0.30       # the cross-attention loss, likewise
+CONVERGENCE_INLIERS = 0.50  # and at least this share of the points matched within κ
+
+
+def test_training_converges_on_a_fixed_tiny_set():
+    """The trainer's step (fast path, AdamW 1e-3) fits a fixed set: two 48-point superquadric
+    pairs (data seeds 2 and 3), weights seeded 1, one thread, 8 steps alternating the pairs.
+    Evaluated on the whole set before and after, the total loss falls to at most 40 % of its
+    initial value (51.2 -> 14.8 here, 29 %), the cross-attention loss to at most 30 % (48.7 ->
+    10.3, 21 %) and the share of points matched within κ = 0.06 rises from 9 % to at least 50 %
+    (73 %): a margin of ~1.4x on each, for other CPUs' rounding and torch versions. A step
+    that learns too little fails: at lr 1e-5 the total only falls to 70 % (inliers 18 %)."""
+    pairs = [_tiny_pair(48, seed) for seed in (2, 3)]
+
+    def set_losses(model):
+        with torch.no_grad():
+            ls = [_loss(model, pr)[0] for pr in pairs]
+        return {k: float(sum(L[k] for L in ls)) / len(ls) for k in ("total", "ca", "inlier_frac")}
+
     torch.manual_seed(1)
     model = M.PoseEstimator().train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-3)
     M.set_fast_training(True)
     try:
-        losses = []
-        for _ in range(6):
-            L, _ = _loss(model, pr)
+        before = set_losses(model)
+        for step in range(CONVERGENCE_STEPS):
+            L, _ = _loss(model, pairs[step % len(pairs)])
             opt.zero_grad()
             L["total"].backward()
             opt.step()
-            losses.append(float(L["total"].detach()))
+        after = set_losses(model)
     finally:
         M.set_fast_training(False)
-    assert losses[-1] < losses[0]
+    report = (f"before {before}, after {CONVERGENCE_STEPS} steps {after}: total "
+              f"{after['total'] / before['total']:.1%}, ca {after['ca'] / before['ca']:.1%}")
+    print(report)
+    assert math.isfinite(after["total"]), report
+    assert after["total"] <= CONVERGENCE_TOTAL * before["total"], report
+    assert after["ca"] <= CONVERGENCE_CA * before["ca"], report
+    assert before["inlier_frac"] < 0.2 and after["inlier_frac"] >= CONVERGENCE_INLIERS, report
 
 
 def _tiny_cfg(run_dir, steps):

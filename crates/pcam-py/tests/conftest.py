@@ -1,4 +1,5 @@
-"""Shared fixtures: synthetic weights (no trained model needed) and the demo pair."""
+"""Shared fixtures: synthetic weights (no trained model needed) and the demo pair; the rules
+for parts a machine may lack (``absent``)."""
 
 import os
 from pathlib import Path
@@ -74,3 +75,25 @@ def same_result(a, b):
     assert a.fitness == b.fitness
     assert a.inlier_rmse == b.inlier_rmse
     assert a.confidence_mass == b.confidence_mass
+
+
+def _load_absent_parts():
+    """training/tests/absent_parts.py, by path (one definition for both suites)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "pcam_absent_parts", REPO / "training" / "tests" / "absent_parts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# Parts a machine may lack (shared data, the onnx wheel, a bf16 CPU, ...): a skip on a
+# developer's machine, a failure in CI unless PCAM_ABSENT declares the part. The two report
+# hooks fail any other skip in CI. See training/tests/absent_parts.py.
+_parts = _load_absent_parts()
+absent = _parts.absent
+import_or_absent = _parts.import_or_absent
+present_or_absent = _parts.present_or_absent
+in_ci = _parts.in_ci
+pytest_runtest_makereport = _parts.pytest_runtest_makereport
+pytest_make_collect_report = _parts.pytest_make_collect_report

@@ -19,7 +19,7 @@ import pytest
 
 import pcam
 from pcam import distributed
-from conftest import DEMO, REPO, cli_binary
+from conftest import DEMO, REPO, absent, cli_binary, present_or_absent
 
 # Before ray is imported anywhere in this process: a loopback-only instance, no usage reports.
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
@@ -33,7 +33,7 @@ except ImportError:
         raise
     ray = None
 
-needs_ray = pytest.mark.skipif(ray is None, reason="ray is not installed (pip install 'pcam[ray]')")
+needs_ray = pytest.mark.skipif(ray is None, reason="[absent: ray] ray is not installed (pip install 'pcam[ray]')")
 
 NUM_POINTS = "1024"
 KILLED = "killed-pair"  # the pair whose first attempt kills its Ray worker
@@ -44,7 +44,7 @@ def scans():
     """(name, source, target) of the real pairs the batches run."""
     rows = [("bun000-bun045", DEMO / "bun000.ply", DEMO / "bun045.ply"),
             ("bun045-bun000", DEMO / "bun045.ply", DEMO / "bun000.ply")]
-    if SHARED.is_dir():
+    if present_or_absent("shared-data", SHARED.is_dir(), f"no {SHARED}: the demo pair only"):
         rows += [("bun045-bun090", SHARED / "bun045.ply", SHARED / "bun090.ply"),
                  ("bun180-top2", SHARED / "bun180.ply", SHARED / "top2.ply")]
     return rows
@@ -131,7 +131,7 @@ def rust_command():
             return Path(value)
     default = cli_binary()
     if not default.is_file():
-        pytest.skip(f"the Rust command is not built ({default}; cargo build --release, or set PCAM_BIN)")
+        absent("pcam-bin", f"the Rust command is not built ({default}; cargo build --release, or set PCAM_BIN)")
     return default
 
 
@@ -206,7 +206,7 @@ def test_the_driver_rejects_results_it_cannot_trust(tmp_path, model_file, monkey
 def cluster():
     """A Ray instance on 127.0.0.1 for the module: its address."""
     if ray is None:
-        pytest.skip("ray is not installed")
+        absent("ray", "ray is not installed")
     os.environ[distributed.KILL_HOOK_ENV] = KILLED  # inherited by the workers
     ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 1024 * 1024,
              logging_level=logging.WARNING)
@@ -284,7 +284,7 @@ def test_ray_batch_equals_the_single_machine_batch(batches):
 def test_pcam_eval_gives_the_same_figures(batches, tmp_path):
     binary = batches["binary"]
     if batches["kind"] != "rust":
-        pytest.skip(f"the Rust command is not built ({binary})")
+        absent("pcam-bin", f"the Rust command is not built ({binary})")
     reports = []
     for d in ("ray", "single"):
         p = subprocess.run([binary, "eval", batches[d], "--rot", "45", "--trans", "0.05"],

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import pcam
+from conftest import absent
 
 REPO = Path(__file__).resolve().parents[3]
 WEIGHTS = REPO / "models" / "pcam-default.safetensors"
@@ -54,7 +55,7 @@ def onnx_graph():
     if not ready:
         if os.environ.get("PCAM_ONNX_REQUIRED") == "1":
             pytest.fail("ONNX tests required: an onnx wheel, PCAM_ONNX_DEFAULT and ORT_DYLIB_PATH")
-        pytest.skip("needs a wheel with the onnx feature, PCAM_ONNX_DEFAULT and ORT_DYLIB_PATH")
+        absent("onnx", "needs a wheel with the onnx feature, PCAM_ONNX_DEFAULT and ORT_DYLIB_PATH")
     return graph
 
 

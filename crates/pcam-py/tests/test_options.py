@@ -10,7 +10,7 @@ import pytest
 
 import pcam
 from pcam import _pcam
-from conftest import NUM_POINTS, REPO, same_result
+from conftest import NUM_POINTS, REPO, absent, same_result
 
 STUB = REPO / "crates" / "pcam-py" / "python" / "pcam" / "_pcam.pyi"
 
@@ -131,7 +131,8 @@ def test_options_stay_keyword_only(model, source, target):
 
 def test_precision_bf16_follows_f32_or_is_refused(source, target):
     """The bundled model, exact path: bf16 (AMX or AVX512-BF16) within 0.05° of f32 where the
-    CPU has it; otherwise an InvalidOptionError naming ``precision``."""
+    CPU has it; otherwise an InvalidOptionError naming ``precision`` (and the test reports the
+    bf16 part absent: a skip, or in CI a failure unless PCAM_ABSENT names bf16)."""
     kw = dict(units="metric", rotation_search="none", num_points=512)
     a = pcam.register(source, target, precision="f32", **kw)
     applied = {x["name"]: x for x in a.to_dict()["applied"]}
@@ -140,7 +141,7 @@ def test_precision_bf16_follows_f32_or_is_refused(source, target):
         b = pcam.register(source, target, precision="bf16", **kw)
     except pcam.InvalidOptionError as e:
         assert e.name == "precision" and "BF16" in str(e)
-        return
+        absent("bf16", "this CPU has no AVX512-BF16: the refusal was checked, the bf16 run was not")
     assert {x["name"]: x for x in b.to_dict()["applied"]}["precision"]["value"] == "bf16"
     ra, rb = a.target_from_source[:3, :3], b.target_from_source[:3, :3]
     angle = np.degrees(np.arccos(np.clip((np.trace(ra.T @ rb) - 1) / 2, -1, 1)))

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import pcam
-from conftest import GT, NUM_POINTS, SEED, SOURCE, TARGET, cli_binary, same_result
+from conftest import GT, NUM_POINTS, SEED, SOURCE, TARGET, absent, cli_binary, same_result
 
 # --------------------------------------------------------------------------------------------
 # Reading clouds
@@ -493,7 +493,7 @@ def test_two_threads_register_at_once(model, source, target):
         same_result(a, b)
 
 
-@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes (POSIX)")
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="[absent: posix] named pipes (POSIX)")
 def test_the_gil_is_released_while_computing(tmp_path, model, source, target):
     """Other Python threads run while a registration computes, whatever the machine's speed.
 
@@ -613,7 +613,7 @@ def test_register_many_errors(model, source, target):
         pcam.register_many([(source, target)], map="dense", model=model)
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.skipif(sys.platform == "win32", reason="[absent: posix] POSIX signals")
 def test_register_many_stops_on_ctrl_c(model, source, target):
     small_s, small_t = source[::8], target[::8]
     # Warm timing (the first call pays one-off costs), so that the batch surely outlasts the timer.
@@ -806,7 +806,7 @@ def test_python_m_pcam_register(model, model_file, tmp_path):
 def test_results_equal_the_rust_command(model_file, tmp_path):
     exe = cli_binary()
     if not exe.is_file():
-        pytest.skip(f"the Rust command {exe} is not built (cargo build --release -p pcam-cli)")
+        absent("pcam-bin", f"the Rust command {exe} is not built (cargo build --release -p pcam-cli)")
     out = tmp_path / "T.json"
     cmd = [str(exe), "register", str(SOURCE), str(TARGET), "-o", str(out), "--model", str(model_file),
            "--num-points", str(NUM_POINTS), "--seed", "0"]
