@@ -2,9 +2,9 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH]`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
-//! `yaw`, `full` or `auto` the rotation search). The set `tsv:FILE`
+//! `yaw`, `full` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -173,6 +173,11 @@ fn main() {
         .next()
         .filter(|s| s != "-")
         .map(|s| s.parse().expect("none, yaw, full or auto"));
+    let fine: Option<bool> = args.next().filter(|s| s != "-").map(|s| match s.as_str() {
+        "on" => true,
+        "off" => false,
+        _ => panic!("FINE is on or off"),
+    });
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
@@ -180,6 +185,7 @@ fn main() {
     let settings = PipelineSettings {
         refine,
         rotation_search,
+        fine,
         ..PipelineSettings::default()
     };
     let mut by_set: std::collections::BTreeMap<String, SetTally> = Default::default();
@@ -244,8 +250,23 @@ fn main() {
         if ok && !reliable {
             entry.3[1] += 1;
         }
+        let fine_text = r.fine.as_ref().map(|f| {
+            format!(
+                "fine {} spacing {:.4} fitness {:.3} rmse/d {:.3} ratio {:.1e} sd {:.3}° {:.4} {}",
+                if f.applied { "applied" } else { "refused" },
+                f.input_spacing,
+                f.fitness,
+                f.inlier_rmse / f.fitness_distance,
+                f.constraint_ratio,
+                f.rotation_std_deg
+                    .map_or(f64::NAN, |s| s.iter().fold(0.0, |a: f64, b| a.max(*b))),
+                f.translation_std
+                    .map_or(f64::NAN, |s| s.iter().fold(0.0, |a: f64, b| a.max(*b))),
+                f.warnings.join("; ")
+            )
+        });
         println!(
-            "{:9} {:28} {} RE {:7.2} TE {:7.3} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {}",
+            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -266,7 +287,8 @@ fn main() {
                 .as_ref()
                 .map(|v| v.reasons.join("; "))
                 .unwrap_or_default(),
-            oracle.unwrap_or_default()
+            oracle.unwrap_or_default(),
+            fine_text.unwrap_or_default()
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

@@ -180,6 +180,12 @@ pub struct PipelineArgs {
     /// accumulation on AMX tiles (or AVX512-BF16), an error on CPUs without them. Default: f32.
     #[arg(long, value_enum, value_name = "PRECISION")]
     pub precision: Option<PrecisionArg>,
+    /// The fine stage after the search's ICP: point-to-plane ICP on the input clouds at distances
+    /// halving down to twice their own point spacing, then the pose's information matrix and
+    /// standard deviations (the record's `fine`). It runs on the search path with ICP only.
+    /// Default: on.
+    #[arg(long, value_enum, value_name = "ON|OFF")]
+    pub fine: Option<OnOff>,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
     #[arg(long, overrides_with = "no_center")]
     pub center: bool,
@@ -264,6 +270,12 @@ impl RotationSearchArg {
             RotationSearchArg::Auto => R::Auto,
         }
     }
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum OnOff {
+    On,
+    Off,
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]

@@ -58,6 +58,7 @@ impl Settings {
             rotation_search: a.rotation_search.map(|m| m.mode()),
             units: a.units.map(|u| u.units()),
             precision: a.precision.map(|p| p.precision()),
+            fine: a.fine.map(|f| f == crate::cli::OnOff::On),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {

@@ -121,7 +121,7 @@ fn register_demo_pair_json_transformed_matches_plot() {
     }
     // The core's record, the layout of the committed example (less the batch-only name and gt).
     let example: Value = serde_json::from_str(
-        &fs::read_to_string(common::repo_root().join("tests/data/record-v1.json")).unwrap(),
+        &fs::read_to_string(common::repo_root().join("tests/data/record-v2.json")).unwrap(),
     )
     .unwrap();
     let keys = |v: &Value| -> Vec<String> {

@@ -147,6 +147,9 @@ pub struct SettingsRecord {
     pub center: Option<bool>,
     /// The released configuration the options started from.
     pub config: Option<String>,
+    /// Absent when not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fine: Option<bool>,
     /// `fitness_distance`: the distance of the reported fitness.
     pub fitness_distance: Option<f64>,
     /// `icp_distance`: ICP's maximum correspondence distance.
@@ -184,6 +187,7 @@ impl SettingsRecord {
         SettingsRecord {
             center: s.center,
             config: s.preset.map(|p| Preset::name(p).to_string()),
+            fine: s.fine,
             fitness_distance: s.fitness_distance,
             icp_distance: s.icp_distance,
             map: s.map.map(|m| m.to_string()),

@@ -276,6 +276,9 @@ pub struct PipelineSettings {
     pub units: Option<Units>,
     /// Arithmetic of the network's large products; `None`: f32.
     pub precision: Option<Precision>,
+    /// The fine stage after the search's ICP (at the input's own point spacing, with the pose's
+    /// uncertainty); `None`: on. It runs on the search path with ICP only.
+    pub fine: Option<bool>,
 }
 
 /// The default sample size when neither a preset nor the model says.
@@ -300,6 +303,7 @@ impl Default for PipelineSettings {
             rotation_search: None,
             units: None,
             precision: None,
+            fine: None,
         }
     }
 }
@@ -542,6 +546,8 @@ impl PipelineSettings {
         note("rotation_search", search.name().into(), o);
         let (precision, o) = pick(self.precision, None, None, Precision::F32);
         note("precision", precision.name().into(), o);
+        let (fine, o) = pick(self.fine, None, None, true);
+        note("fine", fine.into(), o);
         // With a convention the default pipeline ends with point-to-plane ICP.
         let (refine, o) = pick(
             self.refine,
@@ -614,6 +620,7 @@ impl PipelineSettings {
             units,
             rotation_search: search,
             precision,
+            fine,
         };
         Resolved {
             options,

@@ -1,7 +1,7 @@
 //! The JSON record of one registration, defined once: `pcam register` writes it, each pair of
 //! `pcam batch` is one, and Python's `Registration.to_dict()` is the same object. Its layout is
 //! versioned by [`RECORD_VERSION`] and checked against a committed example
-//! (`crates/pcam-core/tests/data/record-v1.json`).
+//! (`crates/pcam-core/tests/data/record-v2.json`).
 
 use serde::Serialize;
 use serde::ser::SerializeMap;
@@ -9,10 +9,10 @@ use serde::ser::SerializeMap;
 use crate::metrics::{euler_zyx_deg, matrix_from_isometry};
 use crate::options::{Applied, PipelineSettings, Preset, Resolved};
 use crate::register::{PointCounts, Registration};
-use crate::search::SearchReport;
+use crate::search::{FineReport, SearchReport};
 
 /// The record layout's version: raised when a field changes meaning or goes away.
-pub const RECORD_VERSION: u32 = 1;
+pub const RECORD_VERSION: u32 = 2;
 
 /// The transform convention, written into every record.
 pub const CONVENTION: &str =
@@ -131,6 +131,9 @@ pub struct Record {
     pub applied: Vec<Applied>,
     /// The rotation search and the convention's scale (`null` on the exact PCAM path).
     pub search: Option<SearchReport>,
+    /// The fine stage at the input's resolution, with the pose's information matrix and
+    /// uncertainty (`null`: not run: the exact PCAM path, `--fine off`, or no ICP).
+    pub fine: Option<FineReport>,
     /// Seconds per stage; `total` is the wall time up to writing this record.
     pub timings_s: Timings,
 }
@@ -224,6 +227,7 @@ impl Record {
                 .unwrap_or_default(),
             applied: resolved.applied.clone(),
             search: r.search.clone(),
+            fine: r.fine.clone(),
             timings_s: Timings(ctx.timings),
         }
     }

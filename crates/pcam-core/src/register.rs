@@ -68,6 +68,9 @@ pub struct RegisterOptions {
     /// Arithmetic of the network's large products ([`Precision::Bf16`] needs AMX or
     /// AVX512-BF16).
     pub precision: Precision,
+    /// After the search's ICP, the fine stage ([`crate::refine::fine_icp`]): ICP on the input
+    /// clouds down to their own point spacing, and the pose's uncertainty. The search path only.
+    pub fine: bool,
 }
 
 impl RegisterOptions {
@@ -94,6 +97,7 @@ impl Default for RegisterOptions {
             units: Units::Metric,
             rotation_search: RotationSearch::None,
             precision: Precision::F32,
+            fine: false,
         }
     }
 }
@@ -163,6 +167,8 @@ pub struct Registration {
     pub search: Option<SearchReport>,
     /// Whether the pose can be trusted (`None`: not assessed, the exact PCAM path).
     pub reliability: Option<Reliability>,
+    /// The fine stage at the input's resolution (`None`: not run).
+    pub fine: Option<crate::search::FineReport>,
 }
 
 impl Registration {
@@ -779,6 +785,7 @@ fn finish(
         matcher_timings,
         search: None,
         reliability: None,
+        fine: None,
     }
 }
 

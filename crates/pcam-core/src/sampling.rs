@@ -123,7 +123,7 @@ pub fn estimate_normals(points: &[Point3], num_neighbors: usize) -> Vec<[f64; 3]
         .collect()
 }
 
-fn normal_from_neighbours(points: &[Point3], nn: &[(usize, f64)]) -> [f64; 3] {
+pub(crate) fn normal_from_neighbours(points: &[Point3], nn: &[(usize, f64)]) -> [f64; 3] {
     let n = nn.len() as f64;
     let mut mean = Vector3::zeros();
     for &(j, _) in nn {

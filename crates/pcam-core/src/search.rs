@@ -20,7 +20,10 @@ use crate::network::NetworkOutput;
 use crate::procrustes::{
     FilteredWeights, RigidFit, WeightFilter, filter_weights, weighted_procrustes,
 };
-use crate::refine::{self, DgrOptions, IcpMethod, IcpOptions, RansacOptions};
+use crate::refine::{
+    self, DgrOptions, FINE_END_SPACINGS, FINE_SOURCE_POINTS, FineLevel, FineResult, IcpMethod,
+    IcpOptions, RansacOptions,
+};
 use crate::register::{Model, PointCounts, Refinement, RegisterOptions, Registration};
 use crate::sampling::{self, PointIndex};
 
@@ -159,6 +162,129 @@ pub struct SearchReport {
     pub score_distance: f64,
 }
 
+/// The fine stage at the input's own resolution (recorded in the JSON record).
+#[derive(Clone, Debug, Serialize)]
+pub struct FineReport {
+    /// Whether the refined pose was kept (else the coarse pose is, and `warnings` says why).
+    pub applied: bool,
+    /// The input's point spacing: the larger of the two clouds' [`FINE_SPACING_QUANTILE`]
+    /// quantiles of the nearest-neighbour distances, input units.
+    pub input_spacing: f64,
+    /// Source points that took part (a seeded sample of the input).
+    pub source_points: usize,
+    pub levels: Vec<FineLevel>,
+    /// Open3D's `evaluate_registration` of the input clouds at `fitness_distance`
+    /// ([`FITNESS_SPACINGS`] input spacings).
+    pub fitness_distance: f64,
+    pub fitness: f64,
+    pub inlier_rmse: f64,
+    /// Open3D's `get_information_matrix_from_point_clouds` of the input clouds at
+    /// `fitness_distance`: order (ωx, ωy, ωz, tx, ty, tz), rotation first.
+    pub information_matrix: [[f64; 6]; 6],
+    /// `σ² (JᵀJ)⁻¹` of the last level's point-to-plane residuals, same order (`null`: refused or
+    /// singular). It measures the noise of the residuals only; it says nothing of a wrong basin.
+    pub covariance: Option<[[f64; 6]; 6]>,
+    /// Standard deviations from `covariance`: the rotation about x, y, z (degrees), and the
+    /// translation vector of `target_from_source`.
+    pub rotation_std_deg: Option<[f64; 3]>,
+    pub translation_std: Option<[f64; 3]>,
+    /// σ of the last level's point-to-plane residuals, and their number.
+    pub residual_std: f64,
+    pub num_residuals: usize,
+    /// The smallest over the largest eigenvalue of the normalised point-to-plane Hessian: near 0
+    /// when a direction is free (a plane, a corridor).
+    pub constraint_ratio: f64,
+    pub warnings: Vec<String>,
+}
+
+fn matrix6(m: &nalgebra::Matrix6<f64>) -> [[f64; 6]; 6] {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+/// The quantile of the nearest-neighbour distances that is the input's spacing for the fine
+/// stage: nine points in ten have a neighbour that near. The median would do on even scans, but
+/// a LiDAR sweep's median is its dense near field's (a quarter of the 90 % figure on the
+/// rotating-LiDAR pair), and a fine stage that fine keeps only the near field.
+pub const FINE_SPACING_QUANTILE: f64 = 0.9;
+
+/// The fine stage from half the coarse ICP distance (where that ICP converged) on the input
+/// clouds, and its report.
+fn fine_stage(
+    source: &[Point3],
+    target: &[Point3],
+    coarse: &Isometry3<f64>,
+    start_distance: f64,
+    seed: u64,
+) -> Result<(Isometry3<f64>, FineReport)> {
+    let index_t = PointIndex::new(target)?;
+    let index_s = PointIndex::new(source)?;
+    let input_spacing = spacing_quantile(target, &index_t, seed, FINE_SPACING_QUANTILE).max(
+        spacing_quantile(source, &index_s, seed, FINE_SPACING_QUANTILE),
+    );
+    let sample = sampling::random_sample(source, FINE_SOURCE_POINTS, seed.wrapping_add(3));
+    let result = if input_spacing > 0.0 && input_spacing.is_finite() {
+        refine::fine_icp(
+            &sample,
+            target,
+            &index_t,
+            coarse,
+            start_distance / 2.0,
+            FINE_END_SPACINGS * input_spacing,
+        )
+    } else {
+        FineResult {
+            target_from_source: *coarse,
+            applied: false,
+            levels: Vec::new(),
+            covariance: None,
+            residual_std: 0.0,
+            num_residuals: 0,
+            constraint_ratio: 0.0,
+            warnings: vec![
+                "fine refinement skipped: the input points have no spacing (duplicates only); the coarse pose is kept".into(),
+            ],
+        }
+    };
+    let pose = result.target_from_source;
+    let fitness_distance = FITNESS_SPACINGS * input_spacing;
+    let (quality, information) = if fitness_distance > 0.0 && fitness_distance.is_finite() {
+        refine::quality_and_information(source, target, &index_t, &pose, fitness_distance)
+    } else {
+        (
+            crate::metrics::RegistrationQuality {
+                fitness: 0.0,
+                inlier_rmse: 0.0,
+                num_inliers: 0,
+            },
+            nalgebra::Matrix6::zeros(),
+        )
+    };
+    let stds = result
+        .covariance
+        .as_ref()
+        .map(|c| refine::pose_std(c, &pose));
+    Ok((
+        pose,
+        FineReport {
+            applied: result.applied,
+            input_spacing,
+            source_points: sample.len(),
+            levels: result.levels,
+            fitness_distance,
+            fitness: quality.fitness,
+            inlier_rmse: quality.inlier_rmse,
+            information_matrix: matrix6(&information),
+            covariance: result.covariance.as_ref().map(matrix6),
+            rotation_std_deg: stds.map(|s| s.0),
+            translation_std: stds.map(|s| s.1),
+            residual_std: result.residual_std,
+            num_residuals: result.num_residuals,
+            constraint_ratio: result.constraint_ratio,
+            warnings: result.warnings,
+        },
+    ))
+}
+
 /// Whether the result can be trusted, and why not.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Reliability {
@@ -245,6 +371,11 @@ fn truncated_quadratic_score(fitness: f64, inlier_rmse: f64, max_distance: f64) 
 
 /// Median nearest-neighbour spacing of up to 1000 seeded points of `points`.
 fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
+    spacing_quantile(points, index, seed, 0.5)
+}
+
+/// The `quantile` of the nearest-neighbour distances of up to 1000 seeded points of `points`.
+fn spacing_quantile(points: &[Point3], index: &PointIndex, seed: u64, quantile: f64) -> f64 {
     let idx = sampling::random_sample_indices(points.len(), 1000, seed);
     let mut d: Vec<f64> = idx
         .iter()
@@ -253,8 +384,8 @@ fn median_spacing(points: &[Point3], index: &PointIndex, seed: u64) -> f64 {
     if d.is_empty() {
         return 0.0;
     }
-    let mid = d.len() / 2;
-    *d.select_nth_unstable_by(mid, f64::total_cmp).1
+    let k = ((d.len() - 1) as f64 * quantile).round() as usize;
+    *d.select_nth_unstable_by(k, f64::total_cmp).1
 }
 
 fn to_f64(points: &[[f32; 3]]) -> Vec<Point3> {
@@ -746,6 +877,15 @@ impl Model {
             }
             Refinement::Icp { .. } => pose = finals[0].1,
         }
+        let fine = match opts.refinement {
+            Refinement::Icp { max_distance, .. } if opts.fine => {
+                let report = fine_stage(source, target, &pose, max_distance, opts.seed)?;
+                pose = report.0;
+                lap("fine", &mut timings);
+                Some(report.1)
+            }
+            _ => None,
+        };
 
         // 6. Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
@@ -839,6 +979,7 @@ impl Model {
             matcher_timings: Vec::new(),
             search: Some(report),
             reliability: Some(reliability),
+            fine,
         })
     }
 }

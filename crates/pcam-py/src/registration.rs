@@ -114,6 +114,10 @@ fn matrix_array<'py>(py: Python<'py>, t: &Isometry3<f64>) -> Bound<'py, PyArray2
     ndarray::Array2::from_shape_fn((4, 4), |(i, j)| m[i][j]).into_pyarray(py)
 }
 
+fn matrix6_array<'py>(py: Python<'py>, m: &[[f64; 6]; 6]) -> Bound<'py, PyArray2<f64>> {
+    ndarray::Array2::from_shape_fn((6, 6), |(i, j)| m[i][j]).into_pyarray(py)
+}
+
 fn points_array<'py>(py: Python<'py>, pts: &[Point3]) -> Bound<'py, PyArray2<f64>> {
     ndarray::Array2::from_shape_fn((pts.len(), 3), |(i, j)| pts[i][j]).into_pyarray(py)
 }
@@ -252,6 +256,30 @@ impl PyRegistration {
         Ok(d)
     }
 
+    /// The final pose's 6×6 information matrix, as Open3D's
+    /// ``get_information_matrix_from_point_clouds`` defines it on the input clouds at
+    /// ``fine["fitness_distance"]`` (order ωx, ωy, ωz, tx, ty, tz), float64; None when the fine
+    /// stage did not run (the exact PCAM path, ``fine=False``, or no ICP).
+    #[getter]
+    fn information_matrix<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<f64>>> {
+        self.r
+            .fine
+            .as_ref()
+            .map(|f| matrix6_array(py, &f.information_matrix))
+    }
+
+    /// The final pose's 6×6 covariance σ²·(JᵀJ)⁻¹ from the fine stage's point-to-plane residuals
+    /// (same order as ``information_matrix``), float64; None when the fine stage did not run or
+    /// refused. It reflects the residuals' noise only: a wrong basin is the verdict's concern.
+    #[getter]
+    fn covariance<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<f64>>> {
+        self.r
+            .fine
+            .as_ref()
+            .and_then(|f| f.covariance.as_ref())
+            .map(|c| matrix6_array(py, c))
+    }
+
     /// Whether the safeguard fell back to RANSAC (confidence_mass below ``safeguard``).
     #[getter]
     fn safeguard_fired(&self) -> bool {
@@ -334,7 +362,9 @@ impl PyRegistration {
     /// (nested lists), rotation_angle_deg, translation_norm, euler_zyx_deg,
     /// network_target_from_source, points, fitness, inlier_rmse, fitness_distance, confidence,
     /// map, refinement, safeguard, safeguard_fired, planar_warning, model, seed, options,
-    /// timings_s.
+    /// reliable, reliability_reasons, applied, search, fine (the fine stage: its levels, fitness
+    /// at the input's resolution, information_matrix, covariance, rotation_std_deg,
+    /// translation_std, warnings), timings_s.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let json = py.import("json")?;
         json.call_method1("loads", (self.record_json(),))?

@@ -72,6 +72,7 @@ keyword_options! {
     precision: Option<String> = None,
     seed: i128 = 0,
     max_points: i64 = PipelineSettings::default().max_points as i64,
+    fine: Option<bool> = None,
 }
 
 /// `value` as the option `name`: the conversion of a pyo3 parameter of type `T`, and its error
@@ -200,6 +201,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         rotation_search,
         units,
         precision,
+        fine: r.fine,
         map,
         threshold: r.threshold.map(Some),
         top_n,

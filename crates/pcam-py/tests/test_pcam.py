@@ -415,7 +415,7 @@ def test_registration_attributes(base):
 
 # The record is the core's (pcam_core::record), the same object `pcam register` writes: its keys
 # are those of the committed example, less the batch-only ones (name, gt).
-RECORD_EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "record-v1.json")
+RECORD_EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "record-v2.json")
 with open(RECORD_EXAMPLE) as _f:
     RECORD_KEYS = [k for k in json.load(_f) if k not in ("name", "gt")]
 

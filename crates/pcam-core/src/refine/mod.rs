@@ -10,10 +10,16 @@
 //! `icp.rs`, `ransac.rs` and `dgr.rs`.
 
 mod dgr;
+mod fine;
 mod icp;
 mod ransac;
 
 pub use dgr::{DgrOptions, DgrResult, dgr_optimize, dgr_optimize_detailed};
+pub use fine::{
+    FINE_END_SPACINGS, FINE_NORMAL_NEIGHBORS, FINE_SOURCE_POINTS, FineLevel, FineResult,
+    MIN_CONSTRAINT_RATIO, MIN_FINE_CORRESPONDENCES, information_matrix, pose_std,
+};
+pub(crate) use fine::{fine_icp, quality_and_information};
 pub(crate) use icp::icp_with_index;
 pub use icp::{ICP_NORMAL_NEIGHBORS, IcpMethod, IcpOptions, IcpResult, icp};
 pub use ransac::{RansacOptions, RansacResult, ransac_correspondences};

@@ -160,6 +160,10 @@ class Registration:
     @property
     def fitness_distance(self) -> float: ...
     @property
+    def information_matrix(self) -> Optional[npt.NDArray[np.float64]]: ...
+    @property
+    def covariance(self) -> Optional[npt.NDArray[np.float64]]: ...
+    @property
     def weights(self) -> npt.NDArray[np.float64]: ...
     @property
     def weights_raw(self) -> npt.NDArray[np.float32]: ...
@@ -261,6 +265,7 @@ class Model:
         precision: Optional[Literal["f32", "bf16"]] = None,
         seed: int = 0,
         max_points: int = 50_000_000,
+        fine: Optional[bool] = None,
     ) -> Registration: ...
 
 def register(
@@ -282,6 +287,7 @@ def register(
     precision: Optional[Literal["f32", "bf16"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
+    fine: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> Registration: ...
 @overload
@@ -305,6 +311,7 @@ def register_many(
     precision: Optional[Literal["f32", "bf16"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
+    fine: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Registration]: ...
 @overload
@@ -328,6 +335,7 @@ def register_many(
     precision: Optional[Literal["f32", "bf16"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
+    fine: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Union[Registration, PcamError]]: ...
 def read_point_cloud(path: _PathLike) -> npt.NDArray[np.float64]: ...
@@ -373,6 +381,7 @@ def _batch_settings_record(
     precision: Optional[Literal["f32", "bf16"]] = None,
     seed: int = 0,
     max_points: int = 50_000_000,
+    fine: Optional[bool] = None,
 ) -> Dict[str, Any]: ...
 def _existing_result(path: _PathLike, source: str, target: str) -> Optional[float]: ...
 def _batch_summary(

@@ -76,6 +76,9 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                    help="units of the network's input sizes (default: the model's convention)")
     p.add_argument("--precision", choices=["f32", "bf16"], default=_UNSET,
                    help="arithmetic of the network's large products (bf16: AMX or AVX512-BF16; default f32)")
+    p.add_argument("--fine", choices=["on", "off"], default=_UNSET, metavar="ON|OFF",
+                   help="the fine stage after the search's ICP, at the input's point spacing, "
+                   "with the pose's uncertainty (default on)")
     p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
                    help="maximum ICP correspondence distance")
     p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
@@ -161,6 +164,7 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
         "rotation_search": args.rotation_search,
         "units": args.units,
         "precision": args.precision,
+        "fine": args.fine if args.fine is _UNSET else args.fine == "on",
         "icp_distance": args.icp_distance,
         "fitness_distance": args.fitness_distance,
         "safeguard": args.safeguard,
