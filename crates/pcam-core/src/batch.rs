@@ -34,7 +34,7 @@ pub fn result_file_name(pair_name: &str) -> String {
 /// One pair in summary.json.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Entry {
-    /// The pair's name (unique and file-safe; its result is DIR/<name>.json).
+    /// The pair's name (unique and file-safe; its result is `DIR/<name>.json`).
     pub name: String,
     /// The source cloud's path.
     pub source: String,
@@ -42,7 +42,7 @@ pub struct Entry {
     pub target: String,
     /// [`OK`], [`FAILED`] or [`PENDING`].
     pub status: String,
-    /// The result was already in DIR/<name>.json from an earlier run and was kept.
+    /// The result was already in `DIR/<name>.json` from an earlier run and was kept.
     #[serde(default)]
     pub skipped: bool,
     /// Why the pair failed (failed pairs only), one line.
