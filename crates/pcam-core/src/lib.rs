@@ -9,6 +9,8 @@
 //! it all together; [`options`] holds the user-facing settings every front end validates the same
 //! way, and [`record`] the JSON record of a registration that every front end writes.
 
+#![doc = include_str!("../README.md")]
+
 pub mod error;
 pub mod geometry;
 pub mod io;

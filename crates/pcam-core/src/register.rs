@@ -68,7 +68,7 @@ pub struct RegisterOptions {
     /// Arithmetic of the network's large products ([`Precision::Bf16`] needs AMX or
     /// AVX512-BF16).
     pub precision: Precision,
-    /// After the search's ICP, the fine stage ([`crate::refine::fine_icp`]): ICP on the input
+    /// After the search's ICP, the fine stage (`refine::fine`, [`crate::search::FineReport`]): ICP on the input
     /// clouds down to their own point spacing, and the pose's uncertainty. The search path only.
     pub fine: bool,
 }

@@ -207,82 +207,114 @@ fn matrix6(m: &nalgebra::Matrix6<f64>) -> [[f64; 6]; 6] {
 /// rotating-LiDAR pair), and a fine stage that fine keeps only the near field.
 pub const FINE_SPACING_QUANTILE: f64 = 0.9;
 
-/// The fine stage from half the coarse ICP distance (where that ICP converged) on the input
-/// clouds, and its report.
-fn fine_stage(
-    source: &[Point3],
-    target: &[Point3],
-    coarse: &Isometry3<f64>,
-    start_distance: f64,
-    seed: u64,
-) -> Result<(Isometry3<f64>, FineReport)> {
-    let index_t = PointIndex::new(target)?;
-    let index_s = PointIndex::new(source)?;
-    let input_spacing = spacing_quantile(target, &index_t, seed, FINE_SPACING_QUANTILE).max(
-        spacing_quantile(source, &index_s, seed, FINE_SPACING_QUANTILE),
-    );
-    let sample = sampling::random_sample(source, FINE_SOURCE_POINTS, seed.wrapping_add(3));
-    let result = if input_spacing > 0.0 && input_spacing.is_finite() {
-        refine::fine_icp(
-            &sample,
+/// What every fine stage of one pair shares: the target's index, the input's spacing and the
+/// source sample.
+struct FineInputs<'a> {
+    source: &'a [Point3],
+    target: &'a [Point3],
+    index_t: PointIndex,
+    input_spacing: f64,
+    sample: Vec<Point3>,
+}
+
+impl<'a> FineInputs<'a> {
+    fn new(source: &'a [Point3], target: &'a [Point3], seed: u64) -> Result<Self> {
+        let index_t = PointIndex::new(target)?;
+        let index_s = PointIndex::new(source)?;
+        let input_spacing = spacing_quantile(target, &index_t, seed, FINE_SPACING_QUANTILE).max(
+            spacing_quantile(source, &index_s, seed, FINE_SPACING_QUANTILE),
+        );
+        let sample = sampling::random_sample(source, FINE_SOURCE_POINTS, seed.wrapping_add(3));
+        Ok(FineInputs {
+            source,
             target,
-            &index_t,
-            coarse,
-            start_distance / 2.0,
-            FINE_END_SPACINGS * input_spacing,
-        )
-    } else {
-        FineResult {
-            target_from_source: *coarse,
-            applied: false,
-            levels: Vec::new(),
-            covariance: None,
-            residual_std: 0.0,
-            num_residuals: 0,
-            constraint_ratio: 0.0,
-            warnings: vec![
-                "fine refinement skipped: the input points have no spacing (duplicates only); the coarse pose is kept".into(),
-            ],
-        }
-    };
-    let pose = result.target_from_source;
-    let fitness_distance = FITNESS_SPACINGS * input_spacing;
-    let (quality, information) = if fitness_distance > 0.0 && fitness_distance.is_finite() {
-        refine::quality_and_information(source, target, &index_t, &pose, fitness_distance)
-    } else {
-        (
-            crate::metrics::RegistrationQuality {
-                fitness: 0.0,
-                inlier_rmse: 0.0,
-                num_inliers: 0,
-            },
-            nalgebra::Matrix6::zeros(),
-        )
-    };
-    let stds = result
-        .covariance
-        .as_ref()
-        .map(|c| refine::pose_std(c, &pose));
-    Ok((
-        pose,
-        FineReport {
-            applied: result.applied,
+            index_t,
             input_spacing,
-            source_points: sample.len(),
-            levels: result.levels,
-            fitness_distance,
-            fitness: quality.fitness,
-            inlier_rmse: quality.inlier_rmse,
-            information_matrix: matrix6(&information),
-            covariance: result.covariance.as_ref().map(matrix6),
-            rotation_std_deg: stds.map(|s| s.0),
-            translation_std: stds.map(|s| s.1),
-            residual_std: result.residual_std,
-            num_residuals: result.num_residuals,
-            constraint_ratio: result.constraint_ratio,
-            warnings: result.warnings,
-        },
-    ))
+            sample,
+        })
+    }
+
+    /// The fine stage from `coarse`, starting at half the coarse ICP distance (where that ICP
+    /// converged), and its report.
+    fn refine(&self, coarse: &Isometry3<f64>, start_distance: f64) -> (Isometry3<f64>, FineReport) {
+        let spacing = self.input_spacing;
+        let result = if spacing > 0.0 && spacing.is_finite() {
+            refine::fine_icp(
+                &self.sample,
+                self.target,
+                &self.index_t,
+                coarse,
+                start_distance / 2.0,
+                FINE_END_SPACINGS * spacing,
+            )
+        } else {
+            FineResult {
+                target_from_source: *coarse,
+                applied: false,
+                levels: Vec::new(),
+                covariance: None,
+                residual_std: 0.0,
+                num_residuals: 0,
+                constraint_ratio: 0.0,
+                warnings: vec![
+                    "fine refinement skipped: the input points have no spacing (duplicates only); the coarse pose is kept".into(),
+                ],
+            }
+        };
+        let pose = result.target_from_source;
+        let fitness_distance = FITNESS_SPACINGS * spacing;
+        let (quality, information) = if fitness_distance > 0.0 && fitness_distance.is_finite() {
+            refine::quality_and_information(
+                self.source,
+                self.target,
+                &self.index_t,
+                &pose,
+                fitness_distance,
+            )
+        } else {
+            (
+                crate::metrics::RegistrationQuality {
+                    fitness: 0.0,
+                    inlier_rmse: 0.0,
+                    num_inliers: 0,
+                },
+                nalgebra::Matrix6::zeros(),
+            )
+        };
+        let stds = result
+            .covariance
+            .as_ref()
+            .map(|c| refine::pose_std(c, &pose));
+        (
+            pose,
+            FineReport {
+                applied: result.applied,
+                input_spacing: spacing,
+                source_points: self.sample.len(),
+                levels: result.levels,
+                fitness_distance,
+                fitness: quality.fitness,
+                inlier_rmse: quality.inlier_rmse,
+                information_matrix: matrix6(&information),
+                covariance: result.covariance.as_ref().map(matrix6),
+                rotation_std_deg: stds.map(|s| s.0),
+                translation_std: stds.map(|s| s.1),
+                residual_std: result.residual_std,
+                num_residuals: result.num_residuals,
+                constraint_ratio: result.constraint_ratio,
+                warnings: result.warnings,
+            },
+        )
+    }
+}
+
+/// The truncated quadratic score of a fine stage's pose at the input's resolution.
+fn fine_score(report: &FineReport) -> f64 {
+    if report.fitness_distance > 0.0 {
+        truncated_quadratic_score(report.fitness, report.inlier_rmse, report.fitness_distance)
+    } else {
+        0.0
+    }
 }
 
 /// Whether the result can be trusted, and why not.
@@ -353,7 +385,7 @@ pub fn verdict(
         && rival_fitness >= AMBIGUOUS_SCORE_RATIO * own
     {
         reasons.push(format!(
-            "ambiguous: hypothesis {h} fits {rival_fitness:.2} against the best's {own:.2} at a different pose"
+            "ambiguous: hypothesis {h} scores {rival_fitness:.2} against the best's {own:.2} at a different pose"
         ));
     }
     Reliability {
@@ -780,6 +812,10 @@ impl Model {
         let fitness_distance = opts.fitness_distance.unwrap_or(FITNESS_SPACINGS * spacing);
         let mut best = best;
         let mut finals: Vec<(usize, Isometry3<f64>, f64, f64)> = Vec::new();
+        let mut fine: Option<FineReport> = None;
+        // The rival as the fine stage left it, when it refined one: (its hypothesis, its fine
+        // score, the winner's), or none when both ended at one pose.
+        let mut fine_rival: Option<Option<(usize, f64, f64)>> = None;
         if let Refinement::Icp {
             method,
             max_distance,
@@ -848,8 +884,40 @@ impl Model {
                 })
                 .expect("at least one finalist");
             finals.swap(0, top);
-            best = finals[0].0;
             lap("icp", &mut timings);
+            if opts.fine {
+                let inputs = FineInputs::new(source, target, opts.seed)?;
+                let (fine_pose, report) = inputs.refine(&finals[0].1, max_distance);
+                // The closest rival at a different pose, when it fitted almost as well at the
+                // search's resolution, is refined the same way: the input's resolution tells
+                // the two apart, and the better one wins.
+                let rival = (1..finals.len())
+                    .filter(|&k| distinct(&finals[k].1, &finals[0].1, spacing))
+                    .max_by(|&a, &b| finals[a].2.total_cmp(&finals[b].2).then(b.cmp(&a)))
+                    .filter(|&k| finals[k].2 >= AMBIGUOUS_SCORE_RATIO * finals[0].2);
+                let mut chosen_fine = (fine_pose, report);
+                if let Some(k) = rival {
+                    let (rival_pose, rival_report) = inputs.refine(&finals[k].1, max_distance);
+                    let (own, theirs) = (fine_score(&chosen_fine.1), fine_score(&rival_report));
+                    let apart = distinct(&rival_pose, &chosen_fine.0, spacing);
+                    if apart && theirs > own {
+                        finals.swap(0, k);
+                        chosen_fine = (rival_pose, rival_report);
+                    }
+                    // Both ended at one pose: no rival left.
+                    fine_rival = Some(apart.then(|| {
+                        (
+                            candidates[finals[k].0].hypothesis,
+                            own.min(theirs),
+                            own.max(theirs),
+                        )
+                    }));
+                }
+                finals[0].1 = chosen_fine.0;
+                fine = Some(chosen_fine.1);
+                lap("fine", &mut timings);
+            }
+            best = finals[0].0;
         }
         let chosen = &candidates[best];
         let pass = &passes[chosen.pass];
@@ -877,21 +945,13 @@ impl Model {
             }
             Refinement::Icp { .. } => pose = finals[0].1,
         }
-        let fine = match opts.refinement {
-            Refinement::Icp { max_distance, .. } if opts.fine => {
-                let report = fine_stage(source, target, &pose, max_distance, opts.seed)?;
-                pose = report.0;
-                lap("fine", &mut timings);
-                Some(report.1)
-            }
-            _ => None,
-        };
-
         // 6. Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
         // A different pose that fits almost as well: after the full refinement when it ran,
         // else among the scored candidates.
-        let rival = if finals.is_empty() {
+        let rival = if let Some(r) = fine_rival {
+            r
+        } else if finals.is_empty() {
             candidates
                 .iter()
                 .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
