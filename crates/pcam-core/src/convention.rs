@@ -36,6 +36,7 @@ pub enum Units {
 }
 
 impl Units {
+    /// The name as written in the metadata: `scale-free` or `metric`.
     pub fn name(self) -> &'static str {
         match self {
             Units::ScaleFree => "scale-free",
@@ -48,7 +49,9 @@ impl Units {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InputConvention {
+    /// Version of this metadata format ([`FORMAT_VERSION`]).
     pub format_version: u32,
+    /// Units of the convention's sizes.
     pub units: Units,
     /// Voxel size in `units` (a fraction of the robust radius when scale-free); `None`: none.
     pub voxel: Option<f64>,
@@ -60,6 +63,7 @@ pub struct InputConvention {
     pub map: String,
     /// Confidence threshold φ of the model's best configuration, if any.
     pub threshold: Option<f64>,
+    /// Keep only the `top_n` most confident pairs in the model's best configuration, if any.
     pub top_n: Option<usize>,
     /// The largest rotation per axis (degrees) of the training pairs; 180: any rotation.
     pub max_rotation_deg: f64,
@@ -87,10 +91,12 @@ impl InputConvention {
         Ok(c)
     }
 
+    /// Serialises the convention as the metadata's JSON value.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("the convention serialises")
     }
 
+    /// Checks the format version and every value's domain.
     pub fn validate(&self) -> Result<()> {
         let bad = |reason: String| {
             Err(PcamError::InvalidOption {
@@ -136,6 +142,7 @@ impl InputConvention {
         Ok(())
     }
 
+    /// The match map named by `map` (soft when it does not parse).
     pub fn match_map(&self) -> MatchMap {
         self.map.parse().unwrap_or_default()
     }
@@ -171,11 +178,14 @@ pub fn radius_quantile(points: &[Point3], q: f64) -> f64 {
 /// Each cloud's robust radius (the [`RADIUS_QUANTILE`] of its distances to its centroid).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RobustRadii {
+    /// Robust radius of the source cloud, input units.
     pub source: f64,
+    /// Robust radius of the target cloud, input units.
     pub target: f64,
 }
 
 impl RobustRadii {
+    /// Both clouds' robust radii.
     pub fn of(source: &[Point3], target: &[Point3]) -> Self {
         RobustRadii {
             source: radius_quantile(source, RADIUS_QUANTILE),

@@ -10,6 +10,7 @@
 //! way, and [`record`] the JSON record of a registration that every front end writes.
 
 #![doc = include_str!("../README.md")]
+#![warn(missing_docs)]
 
 pub mod error;
 pub mod geometry;

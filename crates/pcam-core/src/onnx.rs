@@ -44,7 +44,10 @@ pub enum OnnxProvider {
     Cpu,
     /// The CUDA execution provider on GPU `device_id` (needs an ONNX Runtime built with CUDA,
     /// e.g. the `onnxruntime-gpu` wheel, and the CUDA / cuDNN libraries it was built against).
-    Cuda { device_id: i32 },
+    Cuda {
+        /// The CUDA device index.
+        device_id: i32,
+    },
 }
 
 impl std::str::FromStr for OnnxProvider {
@@ -79,6 +82,7 @@ impl std::fmt::Display for OnnxProvider {
 pub struct OnnxOptions {
     /// The ONNX Runtime library; `None`: `ORT_DYLIB_PATH`, else `libonnxruntime.so`.
     pub library: Option<PathBuf>,
+    /// The execution provider to run on.
     pub provider: OnnxProvider,
     /// Intra-op threads; `None`: the current rayon pool's size.
     pub threads: Option<usize>,
@@ -92,6 +96,7 @@ pub struct OnnxNetwork {
     pub path: PathBuf,
     /// The graph's `metadata_props` (`pcam_name`, `pcam_map`, `pcam_weights_sha256`, ...).
     pub metadata: HashMap<String, String>,
+    /// The execution provider the session runs on.
     pub provider: OnnxProvider,
     /// ONNX Runtime's intra-op threads.
     pub threads: usize,

@@ -17,6 +17,7 @@ use crate::search::{ICP_SPACINGS, RotationSearch};
 /// Refinement as users name it: `none`, `icp`, `icp-plane` or `opt`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum RefineMethod {
+    /// No refinement: the network's pose as is.
     #[default]
     None,
     /// Point-to-point ICP.
@@ -28,6 +29,7 @@ pub enum RefineMethod {
 }
 
 impl RefineMethod {
+    /// The name users give: `none`, `icp`, `icp-plane` or `opt`.
     pub fn name(self) -> &'static str {
         match self {
             RefineMethod::None => "none",
@@ -37,6 +39,7 @@ impl RefineMethod {
         }
     }
 
+    /// Whether this refinement runs ICP (point-to-point or point-to-plane).
     pub fn runs_icp(self) -> bool {
         matches!(self, RefineMethod::Icp | RefineMethod::IcpPlane)
     }
@@ -65,36 +68,59 @@ impl FromStr for RefineMethod {
 /// The released configurations (spec §13), by the names of the authors' config files.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Preset {
+    /// `3dmatch-soft`: 3DMatch, 4096 points, voxel 0.05, soft map, centring.
     ThreeDMatchSoft,
+    /// `3dmatch-soft-filter`: `3dmatch-soft` with φ 0.6.
     ThreeDMatchSoftFilter,
+    /// `3dmatch-soft-refinement`: `3dmatch-soft` with φ 0.6 and `opt`.
     ThreeDMatchSoftRefinement,
+    /// `3dmatch-soft-safeguard`: `3dmatch-soft` with φ 0.6, `opt` and safeguard 930.
     ThreeDMatchSoftSafeguard,
+    /// `3dmatch-sparse`: 3DMatch, 4096 points, voxel 0.05, sparse map, centring.
     ThreeDMatchSparse,
+    /// `3dmatch-sparse-filter`: `3dmatch-sparse` with φ 0.5.
     ThreeDMatchSparseFilter,
+    /// `3dmatch-sparse-refinement`: `3dmatch-sparse` with φ 0.5 and `opt`.
     ThreeDMatchSparseRefinement,
+    /// `3dmatch-sparse-safeguard`: `3dmatch-sparse` with φ 0.5, `opt` and safeguard 930.
     ThreeDMatchSparseSafeguard,
+    /// `kitti-soft`: KITTI, 2048 points, voxel 0.3, soft map.
     KittiSoft,
+    /// `kitti-sparse`: KITTI, 2048 points, voxel 0.3, sparse map.
     KittiSparse,
+    /// `kitti-soft-icp`: `kitti-soft` with point-to-point ICP at 0.6.
     KittiSoftIcp,
+    /// `kitti-sparse-icp`: `kitti-sparse` with point-to-point ICP at 0.6.
     KittiSparseIcp,
+    /// `modelnet-soft`: ModelNet40 crops, all points, soft map.
     ModelnetSoft,
+    /// `modelnet-sparse`: ModelNet40 crops, all points, sparse map.
     ModelnetSparse,
 }
 
 /// What a preset sets; `None` (and `center: false`) leaves the front end's default.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PresetValues {
+    /// Soft or sparse map.
     pub map: Option<MatchMap>,
+    /// Confidence threshold φ.
     pub threshold: Option<f64>,
+    /// Voxel size, input units.
     pub voxel: Option<f64>,
+    /// Sample size per cloud; 0 keeps every point.
     pub num_points: Option<usize>,
+    /// Centre each cloud on its own mean.
     pub center: bool,
+    /// Refinement after the network's pose.
     pub refine: Option<RefineMethod>,
+    /// ICP's maximum correspondence distance, input units.
     pub icp_distance: Option<f64>,
+    /// Safeguard threshold on the confidence mass Σw.
     pub safeguard: Option<f64>,
 }
 
 impl Preset {
+    /// Every released configuration, in the order of [`Preset::name`]'s list.
     pub const ALL: [Preset; 14] = [
         Preset::ThreeDMatchSoft,
         Preset::ThreeDMatchSoftFilter,
@@ -112,6 +138,7 @@ impl Preset {
         Preset::ModelnetSparse,
     ];
 
+    /// The configuration's name, as given to `--config`.
     pub fn name(self) -> &'static str {
         use Preset::*;
         match self {
@@ -153,6 +180,7 @@ impl Preset {
         }
     }
 
+    /// The values this configuration sets.
     pub fn values(self) -> PresetValues {
         use MatchMap::{Soft, Sparse};
         use Preset::*;
@@ -239,8 +267,11 @@ pub enum Origin {
 /// One resolved setting, for the record: its name, value and origin.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct Applied {
+    /// The option's name.
     pub name: &'static str,
+    /// The value applied, as JSON.
     pub value: serde_json::Value,
+    /// Where the value came from.
     pub origin: Origin,
 }
 
@@ -256,17 +287,23 @@ pub struct PipelineSettings {
     /// The confidence threshold φ. Here and for `voxel` and `safeguard`: `None` not given,
     /// `Some(None)` given as "none" (it clears a preset's or the model's value).
     pub threshold: Option<Option<f64>>,
+    /// Keep only the `top_n` most confident pairs; `None`: not given.
     pub top_n: Option<usize>,
     /// Voxel size: input units, or a fraction of the robust radius with `units = scale-free`.
     pub voxel: Option<Option<f64>>,
     /// Random sample size after voxelisation; 0 keeps every point.
     pub num_points: Option<usize>,
+    /// Centre each cloud on its own mean; `None`: not given.
     pub center: Option<bool>,
+    /// Refinement after the network's pose; `None`: not given.
     pub refine: Option<RefineMethod>,
     /// ICP's maximum correspondence distance; `None`: from the data.
     pub icp_distance: Option<f64>,
+    /// Distance for the reported fitness / inlier RMSE, input units; `None`: from the data.
     pub fitness_distance: Option<f64>,
+    /// Safeguard threshold on the confidence mass Σw (`None` not given, `Some(None)` none).
     pub safeguard: Option<Option<f64>>,
+    /// Seed of the random sampling and of RANSAC.
     pub seed: u64,
     /// Memory guard: the largest cloud accepted.
     pub max_points: usize,
@@ -316,12 +353,20 @@ pub enum Warning {
     NoConvention,
     /// `icp_distance` was set with a refinement that runs no ICP (known before any file is read:
     /// [`PipelineSettings::unused_icp_distance`], which the front ends check first).
-    UnusedIcpDistance { refine: RefineMethod },
+    UnusedIcpDistance {
+        /// The refinement that was set.
+        refine: RefineMethod,
+    },
     /// A safeguard was set off the exact path.
     UnusedSafeguard,
     /// One cloud is [`SIZE_MISMATCH_RATIO`] times the other's size or more (robust radii): most
     /// often two units (millimetres and metres), else a small part of a large scene.
-    SizeMismatch { larger: &'static str, ratio: u32 },
+    SizeMismatch {
+        /// The larger cloud: `source` or `target`.
+        larger: &'static str,
+        /// How many times the smaller one's robust radius, rounded.
+        ratio: u32,
+    },
 }
 
 /// The ratio of the clouds' robust radii from which [`Warning::SizeMismatch`] is said. Scans of
@@ -356,7 +401,9 @@ impl std::fmt::Display for Warning {
 /// the record says about it.
 #[derive(Clone, Debug)]
 pub struct Resolved {
+    /// The options [`crate::register::Model::register`] runs with.
     pub options: RegisterOptions,
+    /// The refinement as the user named it.
     pub refine: RefineMethod,
     /// The ICP distance and the rule that gave it, when ICP runs.
     pub icp: Option<(f64, String)>,

@@ -32,14 +32,18 @@ impl Serialize for Timings {
     }
 }
 
+/// Point counts of the record (`points`).
 #[derive(Serialize, Clone, Debug)]
 pub struct PointsRecord {
+    /// Source point counts after each preprocessing step.
     pub source: PointCounts,
+    /// Target point counts after each preprocessing step.
     pub target: PointCounts,
     /// Matches through the network (= sampled source points).
     pub matches: usize,
 }
 
+/// The confidences of the matches (`confidence`).
 #[derive(Serialize, Clone, Debug)]
 pub struct ConfidenceRecord {
     /// Σ of the thresholded (top-N, φ) raw weights, before L1 normalisation: what the
@@ -47,18 +51,26 @@ pub struct ConfidenceRecord {
     pub mass: f64,
     /// Matches kept by top-N and φ (all positive weights without them).
     pub num_above_threshold: usize,
+    /// Matches through the network.
     pub num_matches: usize,
+    /// Confidence threshold φ applied, if any.
     pub threshold: Option<f64>,
+    /// Top-N applied, if any.
     pub top_n: Option<usize>,
+    /// Mean raw confidence (sigmoid output).
     pub mean_raw: f64,
+    /// Smallest raw confidence.
     pub min_raw: f64,
+    /// Largest raw confidence.
     pub max_raw: f64,
 }
 
+/// The refinement after the network's pose (`refinement`).
 #[derive(Serialize, Clone, Debug)]
 pub struct RefinementRecord {
     /// none, icp, icp-plane or opt.
     pub method: &'static str,
+    /// ICP's maximum correspondence distance, input units, when ICP runs.
     pub icp_distance: Option<f64>,
     /// How the ICP distance was chosen.
     pub icp_distance_rule: Option<String>,
@@ -66,21 +78,31 @@ pub struct RefinementRecord {
     pub applied: bool,
 }
 
+/// The model file (`model`).
 #[derive(Serialize, Clone, Debug, PartialEq, Eq)]
 pub struct ModelRecord {
+    /// The model's name.
     pub name: String,
+    /// SHA-256 of the model file, hex.
     pub sha256: String,
     /// A path, `embedded` or `bytes`.
     pub origin: String,
 }
 
+/// The options of the run (`options`).
 #[derive(Serialize, Clone, Debug)]
 pub struct OptionsRecord {
+    /// The `--config` preset's name, if any.
     pub config: Option<&'static str>,
+    /// Voxel size applied, input units.
     pub voxel: Option<f64>,
+    /// Sample size per cloud; 0 keeps every point.
     pub num_points: usize,
+    /// Whether each cloud was centred on its own mean.
     pub center: bool,
+    /// Memory guard: the largest cloud accepted.
     pub max_points: usize,
+    /// Worker threads.
     pub threads: usize,
     /// The instruction set pcam's kernels ran at (`avx512`, `avx2`, `generic`): what the CPU
     /// has, capped by `PCAM_SIMD`.
@@ -90,18 +112,24 @@ pub struct OptionsRecord {
 /// The record of one registration.
 #[derive(Serialize, Clone, Debug)]
 pub struct Record {
+    /// The record layout's version ([`RECORD_VERSION`]).
     pub record_version: u32,
+    /// Version of the pcam-core crate that wrote the record.
     pub version: &'static str,
     /// The pair's name in a batch.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
     /// The clouds' files (`null` for arrays given in memory).
     pub source: Option<String>,
+    /// The target cloud's file.
     pub target: Option<String>,
+    /// The transform convention ([`CONVENTION`]).
     pub convention: &'static str,
+    /// The estimated pose, row-major 4×4.
     pub target_from_source: [[f64; 4]; 4],
     /// Angle of the rotation, degrees.
     pub rotation_angle_deg: f64,
+    /// Length of the translation, input units.
     pub translation_norm: f64,
     /// scipy `as_euler('zyx', degrees=True)` of R.
     pub euler_zyx_deg: [f64; 3],
@@ -110,18 +138,31 @@ pub struct Record {
     /// The ground truth of a batch pair, when the pair list has one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gt: Option<[[f64; 4]; 4]>,
+    /// Point counts of both clouds.
     pub points: PointsRecord,
+    /// Open3D-style fitness between the (voxelised) clouds at `fitness_distance`.
     pub fitness: f64,
+    /// Inlier RMSE at `fitness_distance`, input units.
     pub inlier_rmse: f64,
+    /// Distance of `fitness` and `inlier_rmse`, input units.
     pub fitness_distance: f64,
+    /// Statistics of the match confidences.
     pub confidence: ConfidenceRecord,
+    /// The map used: `soft` or `sparse`.
     pub map: String,
+    /// The refinement after the network's pose.
     pub refinement: RefinementRecord,
+    /// Safeguard threshold on the confidence mass, if any.
     pub safeguard: Option<f64>,
+    /// Whether the safeguard fired.
     pub safeguard_fired: bool,
+    /// The weighted points are (nearly) planar: the rotation is less well determined.
     pub planar_warning: bool,
+    /// The model that ran.
     pub model: ModelRecord,
+    /// Seed of the random sampling and of RANSAC.
     pub seed: u64,
+    /// The options of the run.
     pub options: OptionsRecord,
     /// Whether the pose can be trusted; `null`: not assessed (the exact PCAM path).
     pub reliable: Option<bool>,
@@ -140,17 +181,26 @@ pub struct Record {
 
 /// What the record needs besides the registration and the resolved options.
 pub struct RecordContext<'a> {
+    /// The pair's name in a batch.
     pub name: Option<&'a str>,
+    /// The source cloud's file (`None` for arrays given in memory).
     pub source: Option<String>,
+    /// The target cloud's file (`None` for arrays given in memory).
     pub target: Option<String>,
+    /// The ground truth of a batch pair, row-major 4×4, if any.
     pub gt: Option<[[f64; 4]; 4]>,
+    /// The model file.
     pub model: ModelRecord,
+    /// The settings as the user gave them.
     pub settings: &'a PipelineSettings,
+    /// Worker threads.
     pub threads: usize,
+    /// Seconds per stage so far, in pipeline order.
     pub timings: Vec<(String, f64)>,
 }
 
 impl Record {
+    /// The record of registration `r` run with `resolved`.
     pub fn new(ctx: RecordContext<'_>, resolved: &Resolved, r: &Registration) -> Self {
         let raw = &r.weights_raw;
         let n = raw.len();
@@ -232,6 +282,7 @@ impl Record {
         }
     }
 
+    /// Appends a stage's time, seconds.
     pub fn push_timing(&mut self, stage: &str, seconds: f64) {
         self.timings_s.0.push((stage.to_string(), seconds));
     }

@@ -22,11 +22,14 @@ use std::time::Instant;
 /// Refinement after the network's pose.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub enum Refinement {
+    /// No refinement: the network's pose as is.
     #[default]
     None,
     /// ICP between the (voxelised) full clouds.
     Icp {
+        /// Point-to-point or point-to-plane.
         method: IcpMethod,
+        /// Maximum correspondence distance, input units.
         max_distance: f64,
     },
     /// DGR's robust pose optimisation on the weighted pairs (spec §12.6).
@@ -51,6 +54,7 @@ pub struct RegisterOptions {
     pub center: bool,
     /// Seed of the random sampling and of RANSAC.
     pub seed: u64,
+    /// Refinement after the network's pose.
     pub refinement: Refinement,
     /// Fall back to RANSAC on the matched pairs when the confidence mass Σw (thresholded, before
     /// normalisation) is below this value.
@@ -118,8 +122,11 @@ pub fn default_icp_distance(voxel: Option<f64>, target: &[Point3]) -> (f64, &'st
 /// Point counts after each preprocessing step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct PointCounts {
+    /// Points read from the input.
     pub input: usize,
+    /// Points left after voxelisation.
     pub voxelized: usize,
+    /// Points sampled for the network.
     pub sampled: usize,
 }
 
@@ -146,16 +153,23 @@ pub struct Registration {
     pub confidence_mass: f64,
     /// Number of pairs kept by top-N and φ.
     pub num_confident: usize,
+    /// The map that was used (soft or sparse).
     pub map: MatchMap,
+    /// Whether the safeguard fired (the confidence mass fell below its threshold).
     pub safeguard_fired: bool,
+    /// The refinement that was asked for.
     pub refinement: Refinement,
     /// The weighted points are (nearly) planar: the rotation is less well determined.
     pub planar_warning: bool,
+    /// Point counts of the source cloud.
     pub source_counts: PointCounts,
+    /// Point counts of the target cloud.
     pub target_counts: PointCounts,
     /// Open3D-style fitness and inlier RMSE between the (voxelised) clouds at `fitness_distance`.
     pub fitness: f64,
+    /// Inlier RMSE at `fitness_distance`, input units.
     pub inlier_rmse: f64,
+    /// Distance of `fitness` and `inlier_rmse`, input units.
     pub fitness_distance: f64,
     /// Seconds per stage, in pipeline order.
     pub timings: Vec<(&'static str, f64)>,
@@ -203,6 +217,7 @@ pub enum Backend {
 }
 
 impl Backend {
+    /// The backend's name: `native` or `onnx`.
     pub fn name(&self) -> &'static str {
         match self {
             Backend::Native => "native",
@@ -221,10 +236,12 @@ pub struct Model {
     pub name: String,
     /// The map the model was trained for (metadata `pcam_map`), soft by default.
     pub default_map: MatchMap,
+    /// The safetensors file's metadata.
     pub metadata: std::collections::HashMap<String, String>,
 }
 
 impl Model {
+    /// A model from loaded weights (name and map from their metadata).
     pub fn from_weights(weights: &Weights) -> Self {
         let default_map = weights
             .metadata
@@ -266,6 +283,7 @@ impl Model {
             .transpose()
     }
 
+    /// The native network.
     pub fn network(&self) -> &Network {
         &self.network
     }
@@ -276,6 +294,7 @@ impl Model {
         self
     }
 
+    /// The implementation that runs the network.
     pub fn backend(&self) -> &Backend {
         &self.backend
     }

@@ -46,6 +46,7 @@ pub enum RotationSearch {
 pub const YAW_HYPOTHESES: usize = 8;
 
 impl RotationSearch {
+    /// The name users give: `none`, `yaw`, `full` or `auto`.
     pub fn name(self) -> &'static str {
         match self {
             RotationSearch::None => "none",
@@ -135,6 +136,7 @@ pub struct HypothesisScore {
     pub estimator: &'static str,
     /// Share of the scoring points within the score distance after a short ICP.
     pub score: f64,
+    /// Inlier RMSE of the scoring points after the short ICP, input units.
     pub rmse: f64,
     /// Σ of the thresholded confidences of that pass.
     pub confidence_mass: f64,
@@ -145,10 +147,13 @@ pub struct HypothesisScore {
 /// What the search did (recorded in the JSON record).
 #[derive(Clone, Debug, Serialize)]
 pub struct SearchReport {
+    /// The rotation search that ran.
     pub mode: RotationSearch,
+    /// Number of rotation hypotheses tried.
     pub hypotheses: usize,
     /// The winning candidate, an index into `candidates`.
     pub best: usize,
+    /// Every candidate pose and its score.
     pub candidates: Vec<HypothesisScore>,
     /// The robust radius of the inputs (scale-free convention), input units.
     pub radius: Option<f64>,
@@ -159,6 +164,7 @@ pub struct SearchReport {
     /// Sampling density of the (voxelised) target, input units: the voxel, else the median
     /// nearest-neighbour spacing. Score, ICP and fitness distances are multiples of it.
     pub spacing: f64,
+    /// Score distance, input units ([`SCORE_SPACINGS`] spacings).
     pub score_distance: f64,
 }
 
@@ -172,11 +178,14 @@ pub struct FineReport {
     pub input_spacing: f64,
     /// Source points that took part (a seeded sample of the input).
     pub source_points: usize,
+    /// The ICP levels run, coarse to fine.
     pub levels: Vec<FineLevel>,
     /// Open3D's `evaluate_registration` of the input clouds at `fitness_distance`
     /// ([`FITNESS_SPACINGS`] input spacings).
     pub fitness_distance: f64,
+    /// Fitness of the input clouds at `fitness_distance`.
     pub fitness: f64,
+    /// Inlier RMSE of the input clouds at `fitness_distance`, input units.
     pub inlier_rmse: f64,
     /// Open3D's `get_information_matrix_from_point_clouds` of the input clouds at
     /// `fitness_distance`: order (ωx, ωy, ωz, tx, ty, tz), rotation first.
@@ -187,13 +196,16 @@ pub struct FineReport {
     /// Standard deviations from `covariance`: the rotation about x, y, z (degrees), and the
     /// translation vector of `target_from_source`.
     pub rotation_std_deg: Option<[f64; 3]>,
+    /// Standard deviations of the translation along x, y, z, input units.
     pub translation_std: Option<[f64; 3]>,
     /// σ of the last level's point-to-plane residuals, and their number.
     pub residual_std: f64,
+    /// Number of point-to-plane residuals behind `residual_std`.
     pub num_residuals: usize,
     /// The smallest over the largest eigenvalue of the normalised point-to-plane Hessian: near 0
     /// when a direction is free (a plane, a corridor).
     pub constraint_ratio: f64,
+    /// Why the refined pose was not kept, or what to be careful of.
     pub warnings: Vec<String>,
 }
 
@@ -320,7 +332,9 @@ fn fine_score(report: &FineReport) -> f64 {
 /// Whether the result can be trusted, and why not.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Reliability {
+    /// Whether the pose can be trusted.
     pub reliable: bool,
+    /// Why not, when `reliable` is false.
     pub reasons: Vec<String>,
 }
 
@@ -340,7 +354,9 @@ const DISTINCT_TRANSLATION_SPACINGS: f64 = 5.0;
 
 /// Score distance, ICP distance and fitness distance in multiples of the spacing.
 pub const SCORE_SPACINGS: f64 = 1.5;
+/// ICP distance in multiples of the spacing.
 pub const ICP_SPACINGS: f64 = 2.0;
+/// Fitness distance in multiples of the spacing.
 pub const FITNESS_SPACINGS: f64 = 1.5;
 /// At most this many source points score a candidate.
 const SCORE_POINTS: usize = 1000;

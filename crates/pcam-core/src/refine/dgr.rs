@@ -53,6 +53,7 @@ impl Default for DgrOptions {
 /// Outcome of [`dgr_optimize_detailed`].
 #[derive(Clone, Copy, Debug)]
 pub struct DgrResult {
+    /// The optimised pose.
     pub target_from_source: Isometry3<f64>,
     /// Loss at the initial pose.
     pub initial_loss: f64,

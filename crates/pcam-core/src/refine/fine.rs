@@ -58,6 +58,7 @@ pub struct FineResult {
     pub target_from_source: Isometry3<f64>,
     /// Whether the refined pose was kept.
     pub applied: bool,
+    /// The ICP levels run, coarse to fine.
     pub levels: Vec<FineLevel>,
     /// `σ² (JᵀJ)⁻¹` of the point-to-plane residuals at the last level (`None` when singular).
     pub covariance: Option<Matrix6<f64>>,

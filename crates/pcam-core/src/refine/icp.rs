@@ -60,6 +60,7 @@ impl Default for IcpOptions {
 /// Outcome of [`icp`].
 #[derive(Clone, Copy, Debug)]
 pub struct IcpResult {
+    /// The final pose.
     pub target_from_source: Isometry3<f64>,
     /// Share of source points with a target point within `max_distance` at the final pose.
     pub fitness: f64,

@@ -48,7 +48,9 @@ impl Default for RansacOptions {
 /// Outcome of [`ransac_correspondences`].
 #[derive(Clone, Copy, Debug)]
 pub struct RansacResult {
+    /// The best pose found, refitted on its inliers.
     pub target_from_source: Isometry3<f64>,
+    /// Number of pairs within the inlier distance of that pose.
     pub num_inliers: usize,
     /// Inliers divided by the number of pairs.
     pub fitness: f64,
