@@ -401,7 +401,7 @@ pub fn verdict(
         && rival_fitness >= AMBIGUOUS_SCORE_RATIO * own
     {
         reasons.push(format!(
-            "ambiguous: hypothesis {h} scores {rival_fitness:.2} against the best's {own:.2} at a different pose"
+            "ambiguous: hypothesis {h} fits {rival_fitness:.2} against the best's {own:.2} at a different pose"
         ));
     }
     Reliability {
@@ -829,9 +829,6 @@ impl Model {
         let mut best = best;
         let mut finals: Vec<(usize, Isometry3<f64>, f64, f64)> = Vec::new();
         let mut fine: Option<FineReport> = None;
-        // The rival as the fine stage left it, when it refined one: (its hypothesis, its fine
-        // score, the winner's), or none when both ended at one pose.
-        let mut fine_rival: Option<Option<(usize, f64, f64)>> = None;
         if let Refinement::Icp {
             method,
             max_distance,
@@ -920,14 +917,6 @@ impl Model {
                         finals.swap(0, k);
                         chosen_fine = (rival_pose, rival_report);
                     }
-                    // Both ended at one pose: no rival left.
-                    fine_rival = Some(apart.then(|| {
-                        (
-                            candidates[finals[k].0].hypothesis,
-                            own.min(theirs),
-                            own.max(theirs),
-                        )
-                    }));
                 }
                 finals[0].1 = chosen_fine.0;
                 fine = Some(chosen_fine.1);
@@ -965,9 +954,10 @@ impl Model {
         let quality = quality_with_index(&full_s, &index_t, &pose, fitness_distance);
         // A different pose that fits almost as well: after the full refinement when it ran,
         // else among the scored candidates.
-        let rival = if let Some(r) = fine_rival {
-            r
-        } else if finals.is_empty() {
+        // The verdict's rival stays the search's: judged at the input's resolution instead, a
+        // rival that lost was dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the
+        // fine stage").
+        let rival = if finals.is_empty() {
             candidates
                 .iter()
                 .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
