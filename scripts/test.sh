@@ -178,9 +178,12 @@ export ORT_DYLIB_PATH
 export PCAM_ONNX_SYNTHETIC="$ONNX_DIR/synthetic-1234.onnx"
 export PCAM_ONNX_DEFAULT="$ONNX_DIR/pcam-default.onnx"
 export PCAM_ONNX_REQUIRED=1
-cargo test --release -p pcam-core --features onnx --lib onnx
-cargo test --release --features onnx --test onnx_parity
-cargo test --release -p pcam-cli --features onnx --test onnx_backend
+# --workspace with the members' onnx features: the same feature resolution as the rust stage's
+# `cargo test --workspace`, plus onnx, so that the dependencies it built are reused (a single
+# package, -p, resolves the shared dependencies' features differently and rebuilds them).
+ONNX_FEATURES="onnx,pcam-core/onnx,pcam-cli/onnx"
+cargo test --release --workspace --features "$ONNX_FEATURES" --lib onnx
+cargo test --release --workspace --features "$ONNX_FEATURES" --test onnx_parity --test onnx_backend
 # The Python bindings with the onnx feature: a second wheel, into the torch venv (numpy, pytest).
 ONNX_WHEELS="$(mktemp -d)"
 "$PY_VENV/bin/maturin" build --release --quiet --features onnx \
