@@ -240,10 +240,11 @@ mod tests {
     fn defaults_are_the_stubs() {
         let d = raw();
         assert_eq!((d.seed, d.max_points), (0, 50_000_000));
-        assert_eq!(OPTION_NAMES.len(), 15);
+        assert_eq!(OPTION_NAMES.len(), 16);
         assert_eq!(OPTION_NAMES[0], "voxel");
         assert_eq!(OPTION_NAMES[12], "precision");
         assert_eq!(OPTION_NAMES[14], "max_points");
+        assert_eq!(OPTION_NAMES[15], "fine");
     }
 
     #[test]
