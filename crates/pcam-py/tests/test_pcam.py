@@ -423,7 +423,7 @@ with open(RECORD_EXAMPLE) as _f:
 def test_to_dict_schema(base, model):
     d = base.to_dict()
     assert list(d) == RECORD_KEYS
-    assert d["record_version"] == 1
+    assert d["record_version"] == 2
     json.loads(json.dumps(d))  # plain JSON types only
     assert json.loads(base.to_json()) == json.loads(json.dumps(d))
     assert d["version"] == pcam.__version__
@@ -844,7 +844,10 @@ def test_presets_are_the_core_table(model_file, tmp_path):
     exe = cli_binary()
     if exe.is_file():
         help_text = subprocess.run([str(exe), "register", "--help"], capture_output=True, text=True).stdout
-        listed = [line.strip()[2:].split(":")[0] for line in help_text.splitlines()
+        # The "- name: ..." lines of --config's section (--format lists its values the same way).
+        config = help_text[help_text.index("--config"):]
+        config = config[: config.index("\n      --", 1)] if "\n      --" in config[1:] else config
+        listed = [line.strip()[2:].split(":")[0] for line in config.splitlines()
                   if line.strip().startswith("- ") and ":" in line]
         assert listed == list(PRESETS)
     out = tmp_path / "T.json"
