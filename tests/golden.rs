@@ -14,17 +14,8 @@ fn bundled() -> Model {
 }
 
 fn demo() -> (Vec<Point3>, Vec<Point3>, Matrix4<f64>) {
-    let dir = pcam_suite::repo_root().join("data/demo");
-    let gt: Vec<f64> = std::fs::read_to_string(dir.join("bun000_to_bun045_gt.txt"))
-        .unwrap()
-        .split_whitespace()
-        .map(|v| v.parse().unwrap())
-        .collect();
-    (
-        pcam_core::io::read_point_cloud(&dir.join("bun000.ply")).unwrap(),
-        pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).unwrap(),
-        Matrix4::from_row_slice(&gt),
-    )
+    let (source, target, gt) = pcam_suite::demo_pair();
+    (source, target, Matrix4::from_row_slice(&gt))
 }
 
 fn errors(r: &pcam_core::Registration, gt: &Matrix4<f64>) -> (f64, f64) {

@@ -258,3 +258,20 @@ pub fn max_scaled_error(a: &[f32], b: &[f32]) -> (f64, usize) {
     }
     worst
 }
+
+/// The demo pair (`data/demo`): the two bunny scans and their ground truth, 16 row-major values
+/// of `target_from_source`.
+pub fn demo_pair() -> (Vec<pcam_core::Point3>, Vec<pcam_core::Point3>, Vec<f64>) {
+    let dir = repo_root().join("data/demo");
+    let gt: Vec<f64> = std::fs::read_to_string(dir.join("bun000_to_bun045_gt.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(gt.len(), 16, "a 4x4 row-major matrix");
+    (
+        pcam_core::io::read_point_cloud(&dir.join("bun000.ply")).unwrap(),
+        pcam_core::io::read_point_cloud(&dir.join("bun045.ply")).unwrap(),
+        gt,
+    )
+}
