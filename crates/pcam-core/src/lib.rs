@@ -12,6 +12,8 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
+#[doc(hidden)]
+pub mod absent;
 pub mod error;
 pub mod geometry;
 pub mod io;
