@@ -11,7 +11,7 @@ use std::num::NonZeroUsize;
 pub const NUM_NEIGHBORS: usize = 32;
 
 /// A row-major `(num_points, num_neighbors)` table of point indices, every one `< num_points`.
-/// The fields are private: the unchecked SIMD gathers of [`crate::fkaconv`] rely on that range,
+/// The fields are private: the unchecked SIMD gathers of [`crate::net::fkaconv`] rely on that range,
 /// which only [`NeighborTable::from_indices`] and [`neighbor_table`] establish.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NeighborTable {

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
-use crate::sampling::PointIndex;
+use crate::geometry::sampling::PointIndex;
 
 /// What Open3D's `evaluate_registration` reports.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -2,7 +2,7 @@
 //! reflectance) per point; the reflectance is dropped, and the point count comes from the file
 //! size, which must be a multiple of 16 bytes.
 
-use super::{Parsed, check_count, malformed};
+use super::parse::{Parsed, check_count, malformed};
 
 pub(super) fn parse_kitti_bin(bytes: &[u8], limit: usize) -> Parsed {
     if !bytes.len().is_multiple_of(16) {

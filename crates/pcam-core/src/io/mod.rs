@@ -7,14 +7,13 @@
 //! A cloud with no points, or with a NaN/infinite coordinate, is rejected as malformed.
 //!
 //! This file holds the public entry points (format detection by extension, read and parse with
-//! their memory guard), the error plumbing and text helpers the parsers share, and the atomic
-//! writer; each format's parser (and writer, where there is one) lives in its own file: `ply.rs`,
+//! their memory guard); the error plumbing and text helpers the parsers share are in `parse.rs`,
+//! the atomic writer in `write.rs`, both below every format; each format's parser (and writer, where there is one) lives in its own file: `ply.rs`,
 //! `xyz.rs` (XYZ-style text), `npy.rs`, `pcd.rs`, `kitti.rs` (KITTI `.bin`), `off.rs` and `obj.rs`.
 
-use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufWriter};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::fs;
+use std::io;
+use std::path::Path;
 
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
@@ -23,13 +22,17 @@ mod kitti;
 mod npy;
 mod obj;
 mod off;
+mod parse;
 mod pcd;
 mod ply;
+mod write;
 mod xyz;
 
 pub use npy::{write_npy, write_npy_header};
 pub use ply::{write_ply, write_ply_with_colors};
 pub use xyz::write_xyz;
+
+use parse::Fail;
 
 /// The point-cloud formats pcam reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -154,39 +157,6 @@ fn check_readable(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// What a format parser reports; the caller adds the path and format name.
-#[derive(Debug)]
-enum Fail {
-    Malformed(String),
-    Unsupported(String),
-    /// The file declares or holds this many points, more than the caller's limit.
-    TooMany(usize),
-}
-
-type Parsed = std::result::Result<Vec<Point3>, Fail>;
-
-fn malformed<T>(reason: impl Into<String>) -> std::result::Result<T, Fail> {
-    Err(Fail::Malformed(reason.into()))
-}
-
-/// The memory guard on a declared point count.
-fn check_count(declared: usize, limit: usize) -> std::result::Result<(), Fail> {
-    if declared > limit {
-        return Err(Fail::TooMany(declared));
-    }
-    Ok(())
-}
-
-/// The memory guard for formats without a count: once `kept` points exceed the limit, the
-/// remaining data lines are counted (not parsed) for the message.
-fn too_many_lines<'a>(kept: usize, rest: impl Iterator<Item = &'a str>) -> Fail {
-    let more = rest
-        .map(str::trim)
-        .filter(|l| !l.is_empty() && !l.starts_with('#'))
-        .count();
-    Fail::TooMany(kept + more)
-}
-
 fn parse_with_path(
     bytes: &[u8],
     format: PointCloudFormat,
@@ -238,130 +208,13 @@ fn parse_with_path(
     Ok(points)
 }
 
-/// Shortens a token or line for an error message.
-fn clip(s: &str) -> String {
-    const MAX: usize = 60;
-    if s.chars().count() <= MAX {
-        s.to_string()
-    } else {
-        let mut out: String = s.chars().take(MAX).collect();
-        out.push('…');
-        out
-    }
-}
-
-// Helpers shared by the format parsers.
-
-fn as_text(bytes: &[u8]) -> std::result::Result<&str, Fail> {
-    std::str::from_utf8(bytes).map_err(|e| {
-        Fail::Malformed(format!(
-            "not UTF-8 text (invalid byte at offset {})",
-            e.valid_up_to()
-        ))
-    })
-}
-
-fn parse_coord(tok: &str, line: usize) -> std::result::Result<f64, Fail> {
-    tok.parse::<f64>().map_err(|_| {
-        Fail::Malformed(format!(
-            "line {line}: cannot parse '{}' as a number",
-            clip(tok)
-        ))
-    })
-}
-
-/// Non-empty lines with `#` comments removed, numbered from 1.
-fn content_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines().enumerate().filter_map(|(i, l)| {
-        let l = l.split('#').next().unwrap_or("").trim();
-        (!l.is_empty()).then_some((i + 1, l))
-    })
-}
-
-fn read_f(bytes: &[u8], item: usize, le: bool) -> f64 {
-    if item == 4 {
-        let b = [bytes[0], bytes[1], bytes[2], bytes[3]];
-        (if le {
-            f32::from_le_bytes(b)
-        } else {
-            f32::from_be_bytes(b)
-        }) as f64
-    } else {
-        let b = [
-            bytes[0], bytes[1], bytes[2], bytes[3], bytes[4], bytes[5], bytes[6], bytes[7],
-        ];
-        if le {
-            f64::from_le_bytes(b)
-        } else {
-            f64::from_be_bytes(b)
-        }
-    }
-}
-
-// Helpers shared by the writers.
-
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Writes through a temporary file in the destination's directory, then renames it into place,
-/// so the destination is either the old file or the complete new one.
-fn write_atomically(
-    path: &Path,
-    write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
-) -> Result<()> {
-    let Some(name) = path.file_name() else {
-        return Err(PcamError::io(
-            path,
-            io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name"),
-        ));
-    };
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let (tmp, file) = loop {
-        let tmp = dir.join(format!(
-            ".{}.{}-{}.tmp",
-            name.to_string_lossy(),
-            std::process::id(),
-            TMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        match OpenOptions::new().write(true).create_new(true).open(&tmp) {
-            Ok(f) => break (tmp, f),
-            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
-            Err(e) => return Err(PcamError::io(path, e)),
-        }
-    };
-    let result = (|| {
-        let mut w = BufWriter::new(file);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        drop(file);
-        fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(PcamError::io(path, e));
-    }
-    Ok(())
-}
-
-fn check_finite_output(points: &[Point3]) -> Result<()> {
-    match points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        Some(index) => Err(PcamError::NonFiniteCoordinate {
-            which: "output",
-            index,
-        }),
-        None => Ok(()),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     //! The fixtures shared by the per-format tests, and the tests of the entry points and
     //! writers as a whole.
 
     use super::*;
+    use std::path::PathBuf;
 
     pub(super) fn sample_points() -> Vec<Point3> {
         (0..37)

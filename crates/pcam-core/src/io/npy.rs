@@ -7,9 +7,8 @@
 use std::io::Write;
 use std::path::Path;
 
-use super::{
-    Fail, Parsed, check_count, check_finite_output, clip, malformed, read_f, write_atomically,
-};
+use super::parse::{Fail, Parsed, check_count, clip, malformed, read_f};
+use super::write::{check_finite_output, write_atomically};
 use crate::error::Result;
 use crate::geometry::Point3;
 

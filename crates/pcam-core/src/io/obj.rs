@@ -2,7 +2,7 @@
 //! coordinate dropped, and ignores every other line (normals, texture coordinates, faces); `#`
 //! comments and blank lines are skipped. Its test is `off_and_obj`, in `off.rs`.
 
-use super::{Fail, Parsed, as_text, content_lines, malformed, parse_coord};
+use super::parse::{Fail, Parsed, as_text, content_lines, malformed, parse_coord};
 
 pub(super) fn parse_obj(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;

@@ -2,7 +2,7 @@
 //! comes from the count line after the `OFF` magic, or from the same line in ModelNet's
 //! `OFF<nv> <nf> <ne>` quirk, and `#` comments and blank lines are skipped.
 
-use super::{Parsed, as_text, check_count, clip, content_lines, malformed, parse_coord};
+use super::parse::{Parsed, as_text, check_count, clip, content_lines, malformed, parse_coord};
 
 pub(super) fn parse_off(bytes: &[u8], limit: usize) -> Parsed {
     let text = as_text(bytes)?;

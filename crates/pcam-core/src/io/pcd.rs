@@ -3,7 +3,7 @@
 //! skips every other field, and reads ascii or binary data; `binary_compressed` is reported as
 //! unsupported.
 
-use super::{Fail, Parsed, as_text, check_count, clip, malformed, parse_coord, read_f};
+use super::parse::{Fail, Parsed, as_text, check_count, clip, malformed, parse_coord, read_f};
 
 pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
     let mut fields: Option<Vec<String>> = None;

@@ -11,7 +11,8 @@ use ply_rs_bw::ply::{
     ElementDef, Encoding, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType,
 };
 
-use super::{Fail, Parsed, check_count, check_finite_output, clip, malformed, write_atomically};
+use super::parse::{Fail, Parsed, check_count, clip, malformed};
+use super::write::{check_finite_output, write_atomically};
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
 

@@ -6,10 +6,8 @@
 use std::io::Write;
 use std::path::Path;
 
-use super::{
-    Parsed, as_text, check_count, check_finite_output, clip, malformed, parse_coord,
-    too_many_lines, write_atomically,
-};
+use super::parse::{Parsed, as_text, check_count, clip, malformed, parse_coord, too_many_lines};
+use super::write::{check_finite_output, write_atomically};
 use crate::error::Result;
 use crate::geometry::Point3;
 

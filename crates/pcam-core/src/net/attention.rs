@@ -2,14 +2,15 @@
 //! against the whole other cloud are formed, reduced and dropped, so memory grows with N + M and
 //! no N×M matrix is ever held.
 
-use crate::gemm::{
+use crate::net::gemm::{
     PackedBf16, Precision, matmul_a_b, matmul_a_bt, matmul_a_bt_bf16, matmul_at_b_add,
     transpose_into,
 };
+use crate::net::kernels::soft_match::{max_16_lanes, soft_match_vectorised};
 use rayon::prelude::*;
 
-/// The softmax temperature `s` of PCAM.
-pub const TEMPERATURE: f32 = 0.03;
+pub use crate::net::kernels::soft_match::TEMPERATURE;
+
 /// Rows of a score tile.
 const ROW_BLOCK: usize = 128;
 /// Independent column-softmax accumulators per layer (each `M × C`), merged in order.
@@ -114,7 +115,7 @@ fn score_tile(
 /// [`cross_attention`] with the three products of each score tile (the scores, the row and the
 /// column exchange) at `precision` (bf16: both factors rounded, float32 accumulation); the
 /// normalisation, the softmaxes and their sums stay float32.
-/// [`Precision::Bf16`] panics where [`crate::gemm::bf16_available`] is false.
+/// [`Precision::Bf16`] panics where [`crate::net::gemm::bf16_available`] is false.
 pub fn cross_attention_with(
     e_p: &[f32],
     e_q: &[f32],
@@ -335,7 +336,7 @@ fn column_tile_body(
             max[j]
         };
         if new_max > max[j] {
-            let scale = crate::simd::exp(max[j] - new_max);
+            let scale = crate::net::kernels::exp::exp(max[j] - new_max);
             sum[j] *= scale;
             tile_max[j] = scale;
             max[j] = new_max;
@@ -357,13 +358,13 @@ fn column_tile_body(
             .zip(frow.iter_mut())
             .zip(max.iter().zip(sum.iter_mut()))
         {
-            let e = crate::simd::exp(*v - *mx);
+            let e = crate::net::kernels::exp::exp(*v - *mx);
             *o = e;
             *sm += e;
         }
     }
 }
-crate::simd::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32]));
+crate::net::kernels::dispatch!(column_tile, column_tile_body, (s: &mut [f32], f: &mut [f32], tile_max: &mut [f32], max: &mut [f32], sum: &mut [f32], acc: &mut [f32]));
 
 /// Row-wise `S ← exp(S − max_j S)` in place on scores already divided by the temperature, with
 /// `lse[r] = log Σ_j exp(S_rj)` and `inv_sum[r]` the reciprocal row sum (the exchange is
@@ -376,14 +377,14 @@ fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32],
         let mut chunks = srow.chunks_exact_mut(16);
         for ch in &mut chunks {
             for (a, v) in acc.iter_mut().zip(ch.iter_mut()) {
-                let e = crate::simd::exp(*v - max);
+                let e = crate::net::kernels::exp::exp(*v - max);
                 *v = e;
                 *a += e;
             }
         }
         let mut sum = 0.0f32;
         for v in chunks.into_remainder() {
-            let e = crate::simd::exp(*v - max);
+            let e = crate::net::kernels::exp::exp(*v - max);
             *v = e;
             sum += e;
         }
@@ -392,26 +393,7 @@ fn softmax_scaled_rows_body(s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32],
         inv_sum[r] = 1.0 / sum;
     }
 }
-crate::simd::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
-
-/// The maximum of `values` (no NaN), taken in 16 independent lanes so that the loop vectorises
-/// (a single running maximum is a loop-carried dependency that stays scalar); the maximum does
-/// not depend on the order, so the result is the plain one.
-#[inline(always)]
-pub(crate) fn max_16_lanes(values: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; 16];
-    let mut chunks = values.chunks_exact(16);
-    for ch in &mut chunks {
-        for (lane, &v) in lanes.iter_mut().zip(ch) {
-            *lane = if v > *lane { v } else { *lane };
-        }
-    }
-    let mut max = f32::NEG_INFINITY;
-    for &v in chunks.remainder().iter().chain(lanes.iter()) {
-        max = if v > max { v } else { max };
-    }
-    max
-}
+crate::net::kernels::dispatch!(softmax_scaled_rows, softmax_scaled_rows_body, (s: &mut [f32], lse: &mut [f32], inv_sum: &mut [f32], m: usize));
 
 /// For each row `i` of `a`: `lse_i = log Σ_j exp(S_ij)` with `S = â b̂ᵀ / s` (the last layer,
 /// whose exchange is never used).
@@ -436,109 +418,17 @@ fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize, packed: Option<&PackedTarget>
     lse
 }
 
-/// One soft match: `Σ_j exp(Λ_j) q_j / max(Σ_j exp(Λ_j), 1e-12)` with `Λ_j = t_j / s − lse`,
-/// unstabilised as in the released code.
-///
-/// float32 `exp` goes denormal below −87.3, and denormal arithmetic is ~100× slower on x86. When
-/// the row's maximum is above −50, every entry below −87.3 is smaller than the row sum by more
-/// than e⁻³⁷ and contributes under 1e-12 relative in all: they are skipped, which is exact at
-/// float32 precision. Rows whose maximum is below −50 (where the denormals carry the result) take
-/// an exact path: each `exp` rounded to a float32 (denormal included), summed in float64.
-#[inline(always)]
-fn soft_match_body(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
-    // v ↦ v / s − lse is monotonic under rounding, so the maximum of Λ is that of the scores.
-    let max = max_16_lanes(scores) / TEMPERATURE - lse;
-    if max < -50.0 {
-        return soft_match_exact(scores, lse, tx, ty, tz);
-    }
-    let mut sums = [[0.0f32; 16]; 4];
-    let m = scores.len();
-    let full = m - m % 16;
-    for b in (0..full).step_by(16) {
-        let mut e = [0.0f32; 16];
-        for l in 0..16 {
-            let x = scores[b + l] / TEMPERATURE - lse;
-            // clamped so that skipped lanes never compute a (slow) denormal
-            let v = crate::simd::exp(if x > -87.0 { x } else { -87.0 });
-            e[l] = if x > -87.0 { v } else { 0.0 };
-        }
-        for l in 0..16 {
-            sums[0][l] += e[l];
-            sums[1][l] += e[l] * tx[b + l];
-            sums[2][l] += e[l] * ty[b + l];
-            sums[3][l] += e[l] * tz[b + l];
-        }
-    }
-    soft_match_finish(&sums, full, scores, lse, tx, ty, tz)
-}
-
-/// The tail (`full..`) in float64 and the lane sums of the 16-lane blocks, in a fixed order.
-#[inline(always)]
-pub(crate) fn soft_match_finish(
-    sums: &[[f32; 16]; 4],
-    full: usize,
-    scores: &[f32],
-    lse: f32,
-    tx: &[f32],
-    ty: &[f32],
-    tz: &[f32],
-) -> [f32; 3] {
-    let mut tail = [0.0f64; 4];
-    for j in full..scores.len() {
-        let x = scores[j] / TEMPERATURE - lse;
-        let e = if x > -87.0 {
-            crate::simd::exp(x) as f64
-        } else {
-            0.0
-        };
-        tail[0] += e;
-        tail[1] += e * tx[j] as f64;
-        tail[2] += e * ty[j] as f64;
-        tail[3] += e * tz[j] as f64;
-    }
-    let total = |a: &[f32; 16], t: f64| a.iter().map(|&v| v as f64).sum::<f64>() + t;
-    let denom = total(&sums[0], tail[0]).max(1e-12);
-    [
-        (total(&sums[1], tail[1]) / denom) as f32,
-        (total(&sums[2], tail[2]) / denom) as f32,
-        (total(&sums[3], tail[3]) / denom) as f32,
-    ]
-}
-
-/// One soft match (see [`soft_match_body`]), AVX-512 where the CPU has it.
+/// One soft match (see [`soft_match_body`](crate::net::kernels::soft_match::soft_match_body)), AVX-512 where the CPU has it.
 fn soft_match(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
     #[cfg(target_arch = "x86_64")]
-    if crate::simd::level() == crate::simd::Level::Avx512 {
+    if crate::net::kernels::level() == crate::net::kernels::Level::Avx512 {
         // SAFETY: avx512f checked at run time by `level`.
-        return unsafe { crate::simd::avx512::soft_match_avx512(scores, lse, tx, ty, tz) };
+        return unsafe {
+            crate::net::kernels::soft_match::avx512::soft_match_avx512(scores, lse, tx, ty, tz)
+        };
     }
     soft_match_vectorised(scores, lse, tx, ty, tz)
 }
-
-#[cold]
-pub(crate) fn soft_match_exact(
-    scores: &[f32],
-    lse: f32,
-    tx: &[f32],
-    ty: &[f32],
-    tz: &[f32],
-) -> [f32; 3] {
-    let mut acc = [0.0f64; 4];
-    for (j, &v) in scores.iter().enumerate() {
-        let e = ((v / TEMPERATURE - lse) as f64).exp() as f32 as f64;
-        acc[0] += e;
-        acc[1] += e * tx[j] as f64;
-        acc[2] += e * ty[j] as f64;
-        acc[3] += e * tz[j] as f64;
-    }
-    let denom = acc[0].max(1e-12);
-    [
-        (acc[1] / denom) as f32,
-        (acc[2] / denom) as f32,
-        (acc[3] / denom) as f32,
-    ]
-}
-crate::simd::dispatch!(soft_match_vectorised, soft_match_body, (scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3]);
 
 /// `Λ = Σ_ℓ LA_row(ℓ)`, kept factorised: `Λ_ij = (Σ_ℓ Ê^ℓ_P[i]·Ê^ℓ_Q[j]) / s − Σ_ℓ lse^ℓ_i`. The
 /// concatenated unit features of all layers turn the sum of six score matrices into one product.
@@ -684,6 +574,7 @@ impl CombinedAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::net::kernels::soft_match::soft_match_body;
 
     fn layer(np: Vec<f32>, nq: Vec<f32>, lse: Vec<f32>) -> LayerAttention {
         LayerAttention {
@@ -772,8 +663,11 @@ mod tests {
     /// rounding of 8 significant bits (relative RMS), and not equal (the bf16 path ran).
     #[test]
     fn bf16_attention_follows_f32() {
-        if !crate::gemm::bf16_available() {
-            eprintln!("skipped: this CPU has no bf16 kernel");
+        if !crate::net::gemm::bf16_available() {
+            crate::absent::absent(
+                "bf16",
+                "this CPU has no bf16 kernel: the bf16 attention not exercised",
+            );
             return;
         }
         use rand::{Rng, SeedableRng};

@@ -6,13 +6,14 @@
 //! applies the `(C_out × 16·C_in)` kernel.
 
 use crate::error::{PcamError, Result};
-use crate::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
-use crate::knn::NeighborTable;
-use crate::weights::Weights;
+use crate::geometry::knn::NeighborTable;
+use crate::net::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
+use crate::net::kernels::{mix, projection};
+use crate::net::weights::Weights;
 use rayon::prelude::*;
 
 /// Kernel elements of every FKAConv in PCAM (defined with the state-dict layout).
-pub use crate::state_dict::KERNEL_SIZE;
+pub use crate::net::state_dict::KERNEL_SIZE;
 const J: usize = KERNEL_SIZE;
 /// Instance-norm epsilon of torch.
 pub(crate) const NORM_EPS: f64 = 1e-5;
@@ -259,7 +260,8 @@ impl FkaConv {
         let width = c_in * J;
         let bf16 = scratch.precision == Precision::Bf16;
         // In bf16 on AMX, the projection runs on tiles too, from the features rounded once.
-        let x_pairs = (bf16 && projection_on_tiles(c_in, k)).then(|| crate::gemm::bf16_pairs(x));
+        let x_pairs =
+            (bf16 && projection_on_tiles(c_in, k)).then(|| crate::net::gemm::bf16_pairs(x));
         let packed = bf16.then(|| match x_pairs {
             Some(_) => self
                 .kernel_bf16_tiles
@@ -279,14 +281,14 @@ impl FkaConv {
                 #[cfg(target_arch = "x86_64")]
                 if let (Some(xp), Some(b)) = (&x_pairs, packed) {
                     // Rows of Z in bf16 pairs, padded to whole blocks of the tile product.
-                    let padded = count.next_multiple_of(crate::simd::amx::BLOCK);
+                    let padded = count.next_multiple_of(crate::net::kernels::bf16::amx::BLOCK);
                     pairs.resize(padded * width / 2, 0);
                     let (z, pad) = pairs.split_at_mut(count * width / 2);
                     pad.fill(0);
                     // SAFETY: `projection_on_tiles` checked AMX, AVX-512BW and the shapes; the
                     // kernel asserts every index it reads.
-                    unsafe { crate::simd::amx::project(z, xp, c_in, nbrs, wk, k) };
-                    crate::gemm::matmul_pairs_bt_amx(out_blk, pairs, b, count);
+                    unsafe { crate::net::kernels::bf16::amx::project(z, xp, c_in, nbrs, wk, k) };
+                    crate::net::gemm::matmul_pairs_bt_amx(out_blk, pairs, b, count);
                     return;
                 }
                 with_projection_buffer(count * width, |z| {
@@ -433,7 +435,7 @@ impl Scratch {
 fn projection_on_tiles(c_in: usize, k: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        use crate::simd::amx;
+        use crate::net::kernels::bf16::amx;
         k == amx::PROJECTION_NEIGHBORS
             && c_in.is_multiple_of(amx::PROJECTION_CHANNELS)
             && amx::available()
@@ -464,33 +466,6 @@ fn tile_order(kernel: &[f32], c_in: usize) -> Vec<f32> {
 
 /// Points per rayon task in the alignment MLP.
 const ROWS_PER_TASK: usize = 32;
-
-fn project_neighborhoods_body(
-    z: &mut [f32],
-    x: &[f32],
-    c_in: usize,
-    nbrs: &[u32],
-    wk: &[f32],
-    k: usize,
-) {
-    let width = c_in * J;
-    z.fill(0.0);
-    for (bi, zrow) in z.chunks_exact_mut(width).enumerate() {
-        for kk in 0..k {
-            let src = nbrs[bi * k + kk] as usize;
-            let xrow = &x[src * c_in..(src + 1) * c_in];
-            let w: &[f32; J] = wk[(bi * k + kk) * J..(bi * k + kk + 1) * J]
-                .try_into()
-                .expect("16");
-            for (zc, &xv) in zrow.chunks_exact_mut(J).zip(xrow) {
-                let zc: &mut [f32; J] = zc.try_into().expect("16");
-                for j in 0..J {
-                    zc[j] += xv * w[j];
-                }
-            }
-        }
-    }
-}
 
 thread_local! {
     /// Each worker's projection buffer, kept between blocks, layers and passes: a fresh zeroed
@@ -525,18 +500,22 @@ fn project_neighborhoods(
     debug_assert!(nbrs.iter().all(|&n| (n as usize + 1) * c_in <= x.len()));
     #[cfg(target_arch = "x86_64")]
     if c_in.is_multiple_of(8) {
-        match crate::simd::level() {
+        match crate::net::kernels::level() {
             // SAFETY: features checked at run time; the kernels assert every index they read.
-            crate::simd::Level::Avx512 => {
-                return unsafe { crate::simd::avx512::project_avx512(z, x, c_in, nbrs, wk, k) };
+            crate::net::kernels::Level::Avx512 => {
+                return unsafe {
+                    crate::net::kernels::projection::avx512::project_avx512(z, x, c_in, nbrs, wk, k)
+                };
             }
-            crate::simd::Level::Avx2 => {
-                return unsafe { crate::simd::avx2::project_avx2(z, x, c_in, nbrs, wk, k) };
+            crate::net::kernels::Level::Avx2 => {
+                return unsafe {
+                    crate::net::kernels::projection::avx2::project_avx2(z, x, c_in, nbrs, wk, k)
+                };
             }
-            crate::simd::Level::Generic => {}
+            crate::net::kernels::Level::Generic => {}
         }
     }
-    project_neighborhoods_body(z, x, c_in, nbrs, wk, k)
+    projection::project_neighborhoods_body(z, x, c_in, nbrs, wk, k)
 }
 
 /// For a chunk of points: `H1 = relu((fc1 · L/r − μ) · σ⁻¹ · γ + β)` into `hrows` and
@@ -585,7 +564,7 @@ fn first_stage_body(
         *m = mx;
     }
 }
-crate::simd::dispatch!(first_stage, first_stage_body, (hrows: &mut [f32], offs: &[[f32; 3]], dw: &[f32], ms: &mut [[f32; J]], fc1: &[[f32; 3]; J], r: f32, norm: &[[f32; J]; 2], affine: &Affine16, k: usize));
+crate::net::kernels::dispatch!(first_stage, first_stage_body, (hrows: &mut [f32], offs: &[[f32; 3]], dw: &[f32], ms: &mut [[f32; J]], fc1: &[[f32; 3]; J], r: f32, norm: &[[f32; J]; 2], affine: &Affine16, k: usize));
 
 /// Instance norm over all `N·K` entries of each of the 16 channels, ReLU, and the weighted
 /// max-pool `m[i] = max_k h[i,k,:] · dw[i,k]`: one statistics pass and one fused pass.
@@ -631,46 +610,9 @@ fn normalize_max_chunk_body(
         *m = mx;
     }
 }
-crate::simd::dispatch!(normalize_max_chunk, normalize_max_chunk_body, (hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize));
+crate::net::kernels::dispatch!(normalize_max_chunk, normalize_max_chunk_body, (hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize));
 
-/// `out[i,k,:] = fc[:, :16] · h[i,k,:] + fc[:, 16:] · m[i]`, then for the last layer of the MLP
-/// `relu(·) · dw[i,k]`.
-fn mix_features_body(
-    orows: &mut [f32],
-    hrows: &[f32],
-    ms: &[[f32; J]],
-    fc: &[[f32; 2 * J]; J],
-    dw: Option<&[f32]>,
-    k: usize,
-) {
-    // Transposed so that the inner loop runs over 16 contiguous output channels.
-    let (wt, _) = mix_columns(fc);
-    for (p, m) in ms.iter().enumerate() {
-        let shared = mix_half(fc, m);
-        for kk in 0..k {
-            let at = (p * k + kk) * J;
-            let hin: &[f32; J] = hrows[at..at + J].try_into().expect("16");
-            let mut acc = shared;
-            for cc in 0..J {
-                let hv = hin[cc];
-                for c in 0..J {
-                    acc[c] += wt[cc][c] * hv;
-                }
-            }
-            let o: &mut [f32; J] = (&mut orows[at..at + J]).try_into().expect("16");
-            match dw {
-                Some(d) => {
-                    let d = d[p * k + kk];
-                    for c in 0..J {
-                        o[c] = acc[c].max(0.0) * d;
-                    }
-                }
-                None => *o = acc,
-            }
-        }
-    }
-}
-/// [`mix_features_body`] by the hand-written kernel of the CPU's level, else the portable code.
+/// [`mix::mix_features_body`] by the hand-written kernel of the CPU's level, else the portable code.
 fn mix_features(
     orows: &mut [f32],
     hrows: &[f32],
@@ -680,66 +622,26 @@ fn mix_features(
     k: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    match crate::simd::level() {
+    match crate::net::kernels::level() {
         // SAFETY: the CPU features checked at run time.
-        crate::simd::Level::Avx512 => {
+        crate::net::kernels::Level::Avx512 => {
             return unsafe {
-                crate::simd::avx512::mix_features_avx512(orows, hrows, ms, fc, dw, k)
+                crate::net::kernels::mix::avx512::mix_features_avx512(orows, hrows, ms, fc, dw, k)
             };
         }
-        crate::simd::Level::Avx2 => {
-            return unsafe { crate::simd::avx2::mix_features_avx2(orows, hrows, ms, fc, dw, k) };
+        crate::net::kernels::Level::Avx2 => {
+            return unsafe {
+                crate::net::kernels::mix::avx2::mix_features_avx2(orows, hrows, ms, fc, dw, k)
+            };
         }
-        crate::simd::Level::Generic => {}
+        crate::net::kernels::Level::Generic => {}
     }
-    mix_features_body(orows, hrows, ms, fc, dw, k)
+    mix::mix_features_body(orows, hrows, ms, fc, dw, k)
 }
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
-}
-
-/// The two halves of a 32→16 mix `fc` transposed, `[cc][c] = fc[c][cc]` and
-/// `[cc][c] = fc[c][16 + cc]`: column by column, 16 output channels contiguous (the mix kernels'
-/// layout).
-pub(crate) fn mix_columns(fc: &[[f32; 2 * J]; J]) -> ([[f32; J]; J], [[f32; J]; J]) {
-    let mut features = [[0.0f32; J]; J];
-    let mut pooled = [[0.0f32; J]; J];
-    for c in 0..J {
-        for cc in 0..J {
-            features[cc][c] = fc[c][cc];
-            pooled[cc][c] = fc[c][J + cc];
-        }
-    }
-    (features, pooled)
-}
-
-/// The sizes every mix kernel reads and writes: `ms.len()` points of `k` neighbours.
-pub(crate) fn assert_mix_sizes(
-    orows: &[f32],
-    hrows: &[f32],
-    ms: &[[f32; J]],
-    dw: Option<&[f32]>,
-    k: usize,
-) {
-    assert!(orows.len() >= ms.len() * k * J && hrows.len() >= ms.len() * k * J);
-    if let Some(d) = dw {
-        assert!(d.len() >= ms.len() * k);
-    }
-}
-
-/// The contribution of the per-point max-pooled half of `[H, m]` to a 32→16 channel mix.
-fn mix_half(fc: &[[f32; 2 * J]; J], m: &[f32; J]) -> [f32; J] {
-    let mut out = [0.0f32; J];
-    for c in 0..J {
-        let mut acc = 0.0f32;
-        for cc in 0..J {
-            acc += fc[c][J + cc] * m[cc];
-        }
-        out[c] = acc;
-    }
-    out
 }
 
 /// `s[c] += x` and `q[c] += x²` in f64 over the rows of point-major `x` (`s.len()` channels),
@@ -763,7 +665,7 @@ fn add_row_sums(s: &mut [f64], q: &mut [f64], row: &[f32]) {
         *qc += y * y;
     }
 }
-crate::simd::dispatch!(channel_sums, channel_sums_body, (x: &[f32], s: &mut [f64], q: &mut [f64]));
+crate::net::kernels::dispatch!(channel_sums, channel_sums_body, (x: &[f32], s: &mut [f64], q: &mut [f64]));
 
 /// Rows per partial sum of [`stats_16`], and partial sums computed side by side.
 const STATS_ROWS: usize = 256;
@@ -796,7 +698,7 @@ fn channel_sums_16_body(
         }
     }
 }
-crate::simd::dispatch!(channel_sums_16, channel_sums_16_body, (x: &[f32], s: &mut [[f64; J]; STATS_PARTS], q: &mut [[f64; J]; STATS_PARTS]));
+crate::net::kernels::dispatch!(channel_sums_16, channel_sums_16_body, (x: &[f32], s: &mut [[f64; J]; STATS_PARTS], q: &mut [[f64; J]; STATS_PARTS]));
 
 /// Per-channel mean and `1/sqrt(var + eps)` over all `N·K` entries of 16-channel `h`, with
 /// fixed-order partial sums (independent of the thread count).
@@ -880,7 +782,7 @@ pub fn instance_norm(x: &mut [f32], channels: usize, weight: &[f32], bias: &[f32
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::knn::neighbor_table;
+    use crate::geometry::knn::neighbor_table;
 
     #[test]
     fn side_by_side_statistics_equal_the_sequential_partial_sums() {

@@ -7,6 +7,9 @@ use faer::{Accum, MatMut, MatRef, Par};
 use serde::Serialize;
 
 use crate::error::{PcamError, Result};
+#[cfg(test)]
+use crate::net::kernels::bf16::round_bf16;
+use crate::net::kernels::bf16::{PANEL, bf16_bits};
 
 /// Arithmetic of the network's large products (the FKAConv kernels and the 1×1 projections).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -62,7 +65,7 @@ impl FromStr for Precision {
 pub fn bf16_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        crate::simd::level() == crate::simd::Level::Avx512
+        crate::net::kernels::level() == crate::net::kernels::Level::Avx512
             && std::arch::is_x86_feature_detected!("avx512bf16")
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -77,26 +80,10 @@ pub fn bf16_kernel() -> Option<&'static str> {
         return None;
     }
     #[cfg(target_arch = "x86_64")]
-    if crate::simd::amx::available() {
+    if crate::net::kernels::bf16::amx::available() {
         return Some("amx");
     }
     Some("avx512-bf16")
-}
-
-/// The bfloat16 bits of `x`, rounded to nearest even (NaN kept quiet), as `vcvtne2ps2bf16` does.
-pub(crate) fn bf16_bits(x: f32) -> u16 {
-    let bits = x.to_bits();
-    if x.is_nan() {
-        return ((bits >> 16) | 0x40) as u16;
-    }
-    let round = 0x7fff + ((bits >> 16) & 1);
-    (bits.wrapping_add(round) >> 16) as u16
-}
-
-/// `x` rounded to the nearest bfloat16, as an f32.
-#[cfg(test)]
-pub(crate) fn round_bf16(x: f32) -> f32 {
-    f32::from_bits((bf16_bits(x) as u32) << 16)
 }
 
 /// A weight matrix `b` (n×k, row-major: `dst = a · bᵀ`) rounded to bf16 and packed in panels of
@@ -114,10 +101,7 @@ impl PackedBf16 {
     /// Packs `b` (n×k, row-major), rounded to bf16.
     pub fn new(b: &[f32], n: usize, k: usize) -> Self {
         assert_eq!(b.len(), n * k);
-        #[cfg(target_arch = "x86_64")]
-        let panel = crate::simd::avx512bf16::PANEL;
-        #[cfg(not(target_arch = "x86_64"))]
-        let panel = 32;
+        let panel = PANEL;
         let kp = padded_pairs(k);
         let mut panels = vec![0u32; n.div_ceil(panel) * kp * panel];
         for j in 0..n {
@@ -138,7 +122,7 @@ impl PackedBf16 {
         assert_eq!(bt.len(), n * k);
         #[cfg(target_arch = "x86_64")]
         if bf16_available() && std::arch::is_x86_feature_detected!("avx512bw") {
-            use crate::simd::avx512bf16::{PANEL, pack_transposed};
+            use crate::net::kernels::bf16::avx512bf16::pack_transposed;
             let kp = padded_pairs(k);
             let mut panels = vec![0u32; n.div_ceil(PANEL) * kp * PANEL];
             // SAFETY: the CPU has AVX-512F/BW and AVX512-BF16 (checked); the sizes match.
@@ -176,7 +160,7 @@ pub(crate) fn bf16_pairs(src: &[f32]) -> Vec<u32> {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the CPU has AVX512-BF16 (asserted above); the lengths match.
     unsafe {
-        crate::simd::avx512bf16::to_bf16_pairs(&mut out, src)
+        crate::net::kernels::bf16::avx512bf16::to_bf16_pairs(&mut out, src)
     };
     clear_upper_simd_state();
     out
@@ -192,7 +176,7 @@ pub fn matmul_a_bt_bf16(
     a_pairs: &mut Vec<u32>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    let amx = crate::simd::amx::available();
+    let amx = crate::net::kernels::bf16::amx::available();
     #[cfg(not(target_arch = "x86_64"))]
     let amx = false;
     bf16_product(dst, a, b, m, a_pairs, amx)
@@ -213,7 +197,7 @@ fn bf16_product(
     assert!(bf16_available(), "the bf16 kernel needs AVX512-BF16");
     #[cfg(target_arch = "x86_64")]
     {
-        use crate::simd::{amx, avx512bf16};
+        use crate::net::kernels::bf16::{amx, avx512bf16};
         let kp = b.kp;
         let pairs = k.div_ceil(2);
         // Rows of `a` as bf16 pairs, zero-padded to kp pairs (and to whole blocks of rows).
@@ -260,7 +244,7 @@ fn bf16_product(
 /// rows of `a` as bf16 pairs (`a_block`: 32 rows of `b.kp` pairs, rows past `rows` ignored).
 #[cfg(target_arch = "x86_64")]
 fn amx_row_block(dst: &mut [f32], r0: usize, rows: usize, a_block: &[u32], b: &PackedBf16) {
-    use crate::simd::amx;
+    use crate::net::kernels::bf16::amx;
     let (n, kp) = (b.n, b.kp);
     assert!(rows <= amx::BLOCK && (r0 + rows) * n <= dst.len());
     let mut out = [0.0f32; amx::BLOCK * amx::BLOCK];
@@ -287,7 +271,7 @@ fn amx_row_block(dst: &mut [f32], r0: usize, rows: usize, a_block: &[u32], b: &P
 /// at least `m` rounded up to 32 rows). Panics where AMX is not available.
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn matmul_pairs_bt_amx(dst: &mut [f32], a_pairs: &[u32], b: &PackedBf16, m: usize) {
-    use crate::simd::amx;
+    use crate::net::kernels::bf16::amx;
     assert!(amx::available(), "AMX was not granted");
     assert_eq!(dst.len(), m * b.n);
     let block = amx::BLOCK * b.kp;
@@ -596,8 +580,15 @@ mod tests {
     #[test]
     fn bf16_kernel_matches_the_rounding_model() {
         if !bf16_available() {
-            eprintln!("skipped: this CPU has no AVX512-BF16");
+            crate::absent::absent(
+                "bf16",
+                "this CPU has no AVX512-BF16: the bf16 kernels not exercised",
+            );
             return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if !crate::net::kernels::bf16::amx::available() {
+            crate::absent::absent("amx", "this CPU has no AMX: the tile product not exercised");
         }
         for (m, n, k) in [
             (1, 1, 2),
@@ -614,7 +605,7 @@ mod tests {
             #[cfg(target_arch = "x86_64")]
             let kernels = [(false, "avx512-bf16"), (true, "amx")]
                 .into_iter()
-                .filter(|&(amx, _)| !amx || crate::simd::amx::available());
+                .filter(|&(amx, _)| !amx || crate::net::kernels::bf16::amx::available());
             #[cfg(not(target_arch = "x86_64"))]
             let kernels = std::iter::empty::<(bool, &str)>();
             for (amx, name) in kernels {

@@ -1,13 +1,13 @@
 //! The PCAM network (spec §4–§7): residual FKAConv blocks, the six-encoder point matcher with its
 //! cross-attention exchanges, and the confidence estimator.
 
-use crate::attention::{self, CombinedAttention, MatchMap};
-use crate::fkaconv::{FkaConv, Neighborhood, Scratch, instance_norm};
-use crate::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
-use crate::weights::Weights;
+use crate::net::attention::{self, CombinedAttention, MatchMap};
+use crate::net::fkaconv::{FkaConv, Neighborhood, Scratch, instance_norm};
+use crate::net::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
+use crate::net::weights::Weights;
 
-/// The state-dict layout lives in [`crate::state_dict`]; re-exported here for existing callers.
-pub use crate::state_dict::{CONFIDENCE_CHANNELS, MATCHER_CHANNELS, state_dict_spec};
+/// The state-dict layout lives in [`crate::net::state_dict`]; re-exported here for existing callers.
+pub use crate::net::state_dict::{CONFIDENCE_CHANNELS, MATCHER_CHANNELS, state_dict_spec};
 
 #[derive(Clone, Debug)]
 struct Norm {
@@ -252,7 +252,7 @@ impl Network {
     /// [`Network::match_features`], calling `lap` after each encoder (both clouds:
     /// `"encoder N"`) and after each cross-attention with its exchange (`"attention N"`), with
     /// the large products at `precision`. [`Precision::Bf16`] panics where
-    /// [`crate::gemm::bf16_available`] is false ([`crate::Model::register`] refuses it first).
+    /// [`crate::net::gemm::bf16_available`] is false ([`crate::Model::register`] refuses it first).
     pub fn match_features_timed(
         &self,
         source: &[[f32; 3]],

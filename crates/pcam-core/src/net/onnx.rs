@@ -6,10 +6,10 @@
 //! ONNX Runtime is loaded at run time (ort's `load-dynamic` mode), from an explicit path, else
 //! `ORT_DYLIB_PATH`, else `libonnxruntime.so` on the loader path; nothing is needed at build time.
 
-use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
-use crate::knn::{NUM_NEIGHBORS, NeighborTable};
-use crate::network::NetworkOutput;
+use crate::geometry::knn::{NUM_NEIGHBORS, NeighborTable};
+use crate::net::attention::MatchMap;
+use crate::net::network::NetworkOutput;
 use ndarray::{ArrayView1, ArrayView2};
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;

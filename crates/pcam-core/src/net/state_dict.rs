@@ -2,8 +2,8 @@
 //!
 //! [`state_dict_spec`] lists every key of `PoseEstimator(nb_encoders=6)` in state_dict order,
 //! built from the channel lists ([`MATCHER_CHANNELS`], [`CONFIDENCE_CHANNELS`]) and the FKAConv
-//! kernel size ([`KERNEL_SIZE`]). A leaf module: [`crate::weights`] validates files against it and
-//! [`crate::fkaconv`] and [`crate::network`] read the same constants, so none of them depends on
+//! kernel size ([`KERNEL_SIZE`]). A leaf module: [`crate::net::weights`] validates files against it and
+//! [`crate::net::fkaconv`] and [`crate::net::network`] read the same constants, so none of them depends on
 //! another for the layout. The items stay reachable under their old paths
 //! (`pcam_core::network::{state_dict_spec, MATCHER_CHANNELS, CONFIDENCE_CHANNELS}`,
 //! `pcam_core::fkaconv::KERNEL_SIZE`).

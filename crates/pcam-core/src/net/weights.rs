@@ -4,7 +4,7 @@
 //! renaming. f32, f16 and bf16 tensors are accepted (halves are upcast to f32).
 
 use crate::error::{PcamError, Result};
-use crate::state_dict::state_dict_spec;
+use crate::net::state_dict::state_dict_spec;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 

@@ -6,10 +6,10 @@
 use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::CHUNK;
+use super::parallel::CHUNK;
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
-use crate::metrics::isometry_from_parts;
+use crate::geometry::metrics::isometry_from_parts;
 
 /// Settings of [`dgr_optimize`]; the defaults are DGR's as PCAM calls it (spec §12.6).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -359,7 +359,7 @@ fn pair_loss(r2: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::refine::tests::{motion, noisy_pairs, pose_errors};
+    use crate::geometry::refine::tests::{motion, noisy_pairs, pose_errors};
     use rand::{Rng, SeedableRng};
 
     fn problem<'a>(src: &'a [Point3], m: &'a [Point3], w: &'a [f64], voxel: f64) -> DgrProblem<'a> {

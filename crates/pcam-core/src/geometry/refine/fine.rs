@@ -15,10 +15,10 @@ use nalgebra::{
 };
 use rayon::prelude::*;
 
-use super::CHUNK;
+use super::parallel::CHUNK;
+use crate::geometry::metrics::{RegistrationQuality, quality_from_sums, transform_points};
+use crate::geometry::sampling::{PointIndex, normal_from_neighbours};
 use crate::geometry::{Point3, squared_distance};
-use crate::metrics::{RegistrationQuality, quality_from_sums, transform_points};
-use crate::sampling::{PointIndex, normal_from_neighbours};
 
 /// Neighbours of a target point's normal (Open3D's customary `max_nn`).
 pub const FINE_NORMAL_NEIGHBORS: usize = 30;
@@ -416,7 +416,7 @@ pub fn information_matrix(
     target_from_source: &Isometry3<f64>,
     max_distance: f64,
 ) -> crate::error::Result<(RegistrationQuality, Matrix6<f64>)> {
-    crate::metrics::check_max_distance(max_distance)?;
+    crate::geometry::metrics::check_max_distance(max_distance)?;
     if target.is_empty() {
         return Err(crate::error::PcamError::EmptyCloud { which: "target" });
     }
@@ -451,7 +451,7 @@ pub(crate) fn quality_and_information(
             let mut s = Vector3::zeros();
             let mut ss = Matrix3::zeros();
             for p in chunk {
-                let q = crate::metrics::transform_point(target_from_source, p);
+                let q = crate::geometry::metrics::transform_point(target_from_source, p);
                 if let Some((j, d2)) = index.nearest_within(&q, max_d2) {
                     count += 1;
                     sum += d2;
@@ -491,8 +491,8 @@ fn information_from_moments(count: usize, s: &Vector3<f64>, ss: &Matrix3<f64>) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::transform_point;
-    use crate::refine::tests::{motion, pose_errors};
+    use crate::geometry::metrics::transform_point;
+    use crate::geometry::refine::tests::{motion, pose_errors};
     use rand::{Rng, SeedableRng};
 
     /// Two samplings of a smooth, asymmetric surface (every direction constrained), the second
@@ -647,9 +647,9 @@ mod tests {
                 .filter_map(|s| s.parse().ok())
                 .collect();
             let m: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
-            crate::metrics::isometry_from_matrix(&m).unwrap()
+            crate::geometry::metrics::isometry_from_matrix(&m).unwrap()
         };
-        let source = crate::sampling::random_sample(&source, 300, 1);
+        let source = crate::geometry::sampling::random_sample(&source, 300, 1);
         let index = PointIndex::new(&target).unwrap();
         let moved = transform_points(&gt, &source);
         let corr = matches(&moved, &target, &index, &[], 0.003);

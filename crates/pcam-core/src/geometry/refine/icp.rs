@@ -6,15 +6,15 @@
 use nalgebra::{Isometry3, Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 
-use super::CHUNK;
+use super::parallel::CHUNK;
 use crate::error::{PcamError, Result};
-use crate::geometry::{Point3, squared_distance};
-use crate::metrics::{
+use crate::geometry::metrics::{
     RegistrationQuality, check_max_distance, isometry_from_parts, quality_from_sums,
     transform_points,
 };
-use crate::procrustes::weighted_procrustes;
-use crate::sampling::{PointIndex, estimate_normals};
+use crate::geometry::procrustes::weighted_procrustes;
+use crate::geometry::sampling::{PointIndex, estimate_normals};
+use crate::geometry::{Point3, squared_distance};
 
 /// Number of neighbours used for the target normals of point-to-plane ICP.
 pub const ICP_NORMAL_NEIGHBORS: usize = 30;
@@ -274,8 +274,8 @@ fn point_to_plane_update(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::transform_point;
-    use crate::refine::tests::{motion, pose_errors};
+    use crate::geometry::metrics::transform_point;
+    use crate::geometry::refine::tests::{motion, pose_errors};
     use rand::{Rng, SeedableRng};
 
     /// A smooth, asymmetric height field, `n` random samples.

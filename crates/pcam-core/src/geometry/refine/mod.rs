@@ -5,13 +5,14 @@
 //! All transforms are `target_from_source` (`p_tgt = R p_src + t`). Sums over points are taken
 //! over fixed-size chunks in a fixed order, so results do not depend on the number of threads.
 //!
-//! This file holds what the three share (the chunk size of the parallel sums) and re-exports
-//! their public items, so every `refine::` path stays as it was; the algorithms live in
-//! `icp.rs`, `ransac.rs` and `dgr.rs`.
+//! This file re-exports their public items, so every `refine::` path stays as it was; the
+//! algorithms live in `icp.rs`, `fine.rs`, `ransac.rs` and `dgr.rs`, and what they share (the
+//! chunk size of the parallel sums) in `parallel.rs`, below them.
 
 mod dgr;
 mod fine;
 mod icp;
+mod parallel;
 mod ransac;
 
 pub use dgr::{DgrOptions, DgrResult, dgr_optimize, dgr_optimize_detailed};
@@ -24,9 +25,6 @@ pub(crate) use icp::icp_with_index;
 pub use icp::{ICP_NORMAL_NEIGHBORS, IcpMethod, IcpOptions, IcpResult, icp};
 pub use ransac::{RansacOptions, RansacResult, ransac_correspondences};
 
-/// Points per work item in the parallel loops (fixed, for thread-count-independent sums).
-const CHUNK: usize = 1024;
-
 #[cfg(test)]
 mod tests {
     //! The fixtures shared by the per-algorithm tests.
@@ -35,7 +33,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     use crate::geometry::Point3;
-    use crate::metrics::{
+    use crate::geometry::metrics::{
         isometry_from_parts, rotation_error_deg, transform_point, translation_error,
     };
 

@@ -8,8 +8,10 @@ use rayon::prelude::*;
 
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
-use crate::metrics::{RegistrationQuality, check_max_distance, quality_from_sums, transform_point};
-use crate::procrustes::weighted_procrustes;
+use crate::geometry::metrics::{
+    RegistrationQuality, check_max_distance, quality_from_sums, transform_point,
+};
+use crate::geometry::procrustes::weighted_procrustes;
 
 /// RANSAC settings (Open3D `registration_ransac_based_on_correspondence`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -240,7 +242,7 @@ fn score_pairs(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::refine::tests::{motion, noisy_pairs, pose_errors};
+    use crate::geometry::refine::tests::{motion, noisy_pairs, pose_errors};
 
     #[test]
     fn ransac_recovers_motion_with_half_outliers() {

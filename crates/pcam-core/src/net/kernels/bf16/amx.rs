@@ -4,7 +4,7 @@
 //!
 //! Blocks of 32 rows × 32 columns: four 16×16 f32 accumulator tiles (tmm0–3), two tiles of `a`
 //! (16 rows × 32 bf16, tmm4–5) and two of `b` (16 k-pairs × 16 columns, tmm6–7) per step of 32
-//! along k. `b` comes packed by [`crate::gemm::PackedBf16`] (panels of 32 columns, k-pairs padded
+//! along k. `b` comes packed by [`crate::net::gemm::PackedBf16`] (panels of 32 columns, k-pairs padded
 //! to a multiple of 16), so a `b` tile is 16 rows of a panel at a 128-byte stride. `a`'s 32 rows
 //! are converted to bf16 first ([`super::avx512bf16::to_bf16_pairs`]), zero-padded to 32 rows and
 //! to the packed k. Linux hands a process the AMX state only on request
@@ -315,7 +315,8 @@ pub(crate) unsafe fn project(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gemm::{bf16_pairs, round_bf16};
+    use crate::net::gemm::bf16_pairs;
+    use crate::net::kernels::bf16::round_bf16;
     use rand::{Rng, SeedableRng};
 
     /// The tile projection against its rounding model: factors rounded to bf16, products summed
@@ -323,7 +324,10 @@ mod tests {
     #[test]
     fn tile_projection_matches_the_rounding_model() {
         if !available() || !std::arch::is_x86_feature_detected!("avx512bw") {
-            eprintln!("skipped: this CPU has no AMX");
+            crate::absent::absent(
+                "amx",
+                "this CPU has no AMX (or no AVX-512BW): the tile projection not exercised",
+            );
             return;
         }
         let (k, j) = (PROJECTION_NEIGHBORS, 16);

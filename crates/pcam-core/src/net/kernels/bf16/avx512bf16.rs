@@ -1,7 +1,7 @@
 //! AVX512-BF16 kernel: `dst (m×n) = a (m×k) · bᵀ` with both factors rounded to bfloat16 and
 //! f32 accumulation (`vdpbf16ps`: each f32 lane adds the products of one pair of bf16 values).
 //!
-//! `b` is packed once by [`crate::gemm::PackedBf16`] into panels of 32 columns: for every pair of
+//! `b` is packed once by [`crate::net::gemm::PackedBf16`] into panels of 32 columns: for every pair of
 //! the k dimension, the 32 columns' `(b[j][2p], b[j][2p+1])` as one u32 each (low half first), so
 //! one panel step is two 64-byte loads. `a`'s rows are converted to bf16 per block of
 //! [`ROWS`] rows (round to nearest even, as the packing does); each row's pair `p` is then
@@ -9,10 +9,10 @@
 
 use std::arch::x86_64::*;
 
+use super::{PANEL, bf16_bits};
+
 /// Rows of the micro-kernel: 8 rows × 32 columns hold 16 accumulators.
 pub(crate) const ROWS: usize = 8;
-/// Columns of a packed panel.
-pub(crate) const PANEL: usize = 32;
 
 /// Converts `src` (f32) to bf16 pairs in `dst`, `dst.len() == src.len().div_ceil(2)`, the odd
 /// tail padded with zero.
@@ -35,7 +35,7 @@ pub(crate) unsafe fn to_bf16_pairs(dst: &mut [u32], src: &[f32]) {
     for (p, d) in dst.iter_mut().enumerate().skip(full * 16) {
         let a = src[2 * p];
         let b = src.get(2 * p + 1).copied().unwrap_or(0.0);
-        *d = crate::gemm::bf16_bits(a) as u32 | ((crate::gemm::bf16_bits(b) as u32) << 16);
+        *d = bf16_bits(a) as u32 | ((bf16_bits(b) as u32) << 16);
     }
 }
 
@@ -133,7 +133,7 @@ pub(crate) fn pair_interleave() -> __m512i {
     )
 }
 
-/// The panels of [`crate::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n row-major):
+/// The panels of [`crate::net::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n row-major):
 /// pair `p` of column `j` is `(bt[2p][j], bt[2p+1][j])`, so each step interleaves 16 columns of
 /// two rows of `bt`. `panels` must be zeroed beforehand (the padding stays zero).
 ///
@@ -171,8 +171,8 @@ pub(crate) unsafe fn pack_transposed(
             }
         }
         for j in full..n {
-            let lo = crate::gemm::bf16_bits(lo_row[j]) as u32;
-            let hi = hi_row.map_or(0, |r| crate::gemm::bf16_bits(r[j]) as u32);
+            let lo = bf16_bits(lo_row[j]) as u32;
+            let hi = hi_row.map_or(0, |r| bf16_bits(r[j]) as u32);
             panels[((j / PANEL) * kp + p) * PANEL + j % PANEL] = lo | (hi << 16);
         }
     }

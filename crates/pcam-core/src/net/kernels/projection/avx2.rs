@@ -1,18 +1,8 @@
-//! The AVX2 kernels (x86-64 only): the hot loops that are hand-written with `avx2` and `fma`
-//! intrinsics rather than instantiated from a portable body by `dispatch!`.
-//!
-//! - [`project_avx2`]: the neighbourhood projection `Z = Σ_k X[nbr] · Wk` of FKAConv, the 16
-//!   kernel elements in two registers (its caller is `fkaconv::project_neighborhoods`, for `c_in`
-//!   a multiple of 8);
-//! - [`mix_features_avx2`]: the 32→16 channel mix of the alignment MLP
-//!   (`fkaconv::mix_features`).
-//!
-//! Each caller calls its kernel only when [`level`](super::level) returns
-//! [`Level::Avx2`](super::Level::Avx2): the CPU has `avx2` and `fma` but not `avx512f` (which
-//! takes the kernel of [`avx512`](super::avx512) instead), or `PCAM_SIMD=avx2` caps it there;
-//! otherwise it runs its portable code, which stays next to it.
+//! The AVX2 neighbourhood projection (x86-64 only), hand-written with `avx2` and `fma`
+//! intrinsics: the 16 kernel elements in two registers. Its caller, `fkaconv`, calls it for
+//! `c_in` a multiple of 8 when [`level`](crate::net::kernels::level) returns `Avx2`.
 
-use crate::fkaconv::KERNEL_SIZE as J;
+use crate::net::state_dict::KERNEL_SIZE as J;
 
 #[target_feature(enable = "avx2,fma")]
 /// # Safety
@@ -62,90 +52,6 @@ pub(crate) unsafe fn project_avx2(
                     _mm256_storeu_ps(zrow.add((c0 + c) * J), lo[c]);
                     _mm256_storeu_ps(zrow.add((c0 + c) * J + 8), hi[c]);
                 }
-            }
-        }
-    }
-}
-
-/// `fkaconv::mix_features_body` with the 16 output channels in two registers, four neighbours
-/// at a time (eight independent FMA chains hide the FMA latency; the 16×16 half of `fc` is read
-/// from L1, as sixteen registers would not fit beside them).
-#[target_feature(enable = "avx2,fma")]
-/// # Safety
-/// The CPU must support AVX2 and FMA. The pointer offsets stay inside the slices by the sizes
-/// asserted on entry, in release builds too.
-pub(crate) unsafe fn mix_features_avx2(
-    orows: &mut [f32],
-    hrows: &[f32],
-    ms: &[[f32; J]],
-    fc: &[[f32; 2 * J]; J],
-    dw: Option<&[f32]>,
-    k: usize,
-) {
-    use std::arch::x86_64::*;
-    let (wt, wm) = crate::fkaconv::mix_columns(fc);
-    crate::fkaconv::assert_mix_sizes(orows, hrows, ms, dw, k);
-    // SAFETY: AVX2 and FMA enabled by the caller's check; all offsets are within the asserted
-    // sizes.
-    unsafe {
-        let zero = _mm256_setzero_ps();
-        let out_ptr = orows.as_mut_ptr();
-        let w = wt.as_ptr().cast::<f32>();
-        for (p, m) in ms.iter().enumerate() {
-            // `mix_half(fc, m)`, lane by lane the same products and sums in the same order
-            // (no FMA), so the same bits.
-            let mut shared = [zero; 2];
-            for (cc, col) in wm.iter().enumerate() {
-                let mv = _mm256_set1_ps(m[cc]);
-                for (h, s) in shared.iter_mut().enumerate() {
-                    let prod = _mm256_mul_ps(mv, _mm256_loadu_ps(col.as_ptr().add(8 * h)));
-                    *s = _mm256_add_ps(*s, prod);
-                }
-            }
-            let base = p * k;
-            let finish = |acc: [__m256; 2], kk: usize| {
-                let at = (base + kk) * J;
-                let acc = match dw {
-                    Some(d) => {
-                        let s = _mm256_set1_ps(*d.get_unchecked(base + kk));
-                        [
-                            _mm256_mul_ps(_mm256_max_ps(acc[0], zero), s),
-                            _mm256_mul_ps(_mm256_max_ps(acc[1], zero), s),
-                        ]
-                    }
-                    None => acc,
-                };
-                _mm256_storeu_ps(out_ptr.add(at), acc[0]);
-                _mm256_storeu_ps(out_ptr.add(at + 8), acc[1]);
-            };
-            let mut kk = 0;
-            while kk + 4 <= k {
-                let h = hrows.as_ptr().add((base + kk) * J);
-                let mut acc = [shared; 4];
-                for cc in 0..J {
-                    let wl = _mm256_loadu_ps(w.add(cc * J));
-                    let wh = _mm256_loadu_ps(w.add(cc * J + 8));
-                    for (n, a) in acc.iter_mut().enumerate() {
-                        let hv = _mm256_set1_ps(*h.add(n * J + cc));
-                        a[0] = _mm256_fmadd_ps(hv, wl, a[0]);
-                        a[1] = _mm256_fmadd_ps(hv, wh, a[1]);
-                    }
-                }
-                for (n, a) in acc.into_iter().enumerate() {
-                    finish(a, kk + n);
-                }
-                kk += 4;
-            }
-            while kk < k {
-                let h = hrows.as_ptr().add((base + kk) * J);
-                let mut a = shared;
-                for cc in 0..J {
-                    let hv = _mm256_set1_ps(*h.add(cc));
-                    a[0] = _mm256_fmadd_ps(hv, _mm256_loadu_ps(w.add(cc * J)), a[0]);
-                    a[1] = _mm256_fmadd_ps(hv, _mm256_loadu_ps(w.add(cc * J + 8)), a[1]);
-                }
-                finish(a, kk);
-                kk += 1;
             }
         }
     }

@@ -1,0 +1,11 @@
+//! The geometry layer, below the network: points, sampling, the kNN table, Procrustes, the
+//! metrics of a registration and the pose refinements. It depends on nothing above it.
+
+pub mod knn;
+pub mod metrics;
+mod points;
+pub mod procrustes;
+pub mod refine;
+pub mod sampling;
+
+pub use points::{Point3, squared_distance};
