@@ -10,8 +10,8 @@ use std::num::NonZeroUsize;
 /// The neighbourhood size of every released PCAM model.
 pub const NUM_NEIGHBORS: usize = 32;
 
-/// A row-major `(num_points, num_neighbors)` table of point indices, every one `< num_points`.
-/// The fields are private: the unchecked SIMD gathers of [`crate::net::fkaconv`] rely on that range,
+/// A row-major `(num_points, num_neighbors)` table of point indices, every one `< num_points`. The
+/// fields are private: the unchecked SIMD gathers of [`crate::net::fkaconv`] rely on that range,
 /// which only [`NeighborTable::from_indices`] and [`neighbor_table`] establish.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NeighborTable {

@@ -8,8 +8,9 @@
 //!
 //! This file holds the public entry points (format detection by extension, read and parse with
 //! their memory guard); the error plumbing and text helpers the parsers share are in `parse.rs`,
-//! the atomic writer in `write.rs`, both below every format; each format's parser (and writer, where there is one) lives in its own file: `ply.rs`,
-//! `xyz.rs` (XYZ-style text), `npy.rs`, `pcd.rs`, `kitti.rs` (KITTI `.bin`), `off.rs` and `obj.rs`.
+//! the atomic writer in `write.rs`, both below every format; each format's parser (and writer,
+//! where there is one) lives in its own file: `ply.rs`, `xyz.rs` (XYZ-style text), `npy.rs`,
+//! `pcd.rs`, `kitti.rs` (KITTI `.bin`), `off.rs` and `obj.rs`.
 
 use std::fs;
 use std::io;
@@ -37,7 +38,8 @@ use parse::Fail;
 /// The point-cloud formats pcam reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PointCloudFormat {
-    /// `.ply`: ascii, binary_little_endian or binary_big_endian; `vertex` x, y, z of any scalar type.
+    /// `.ply`: ascii, binary_little_endian or binary_big_endian; `vertex` x, y, z of any scalar
+    /// type.
     Ply,
     /// `.xyz`, `.txt`, `.pts`, `.csv`: the first three columns of each line, separated by
     /// whitespace or commas; `#` comment lines and blank lines are skipped, as is a first line of

@@ -6,16 +6,56 @@
 use super::parse::{Fail, Parsed, as_text, check_count, clip, malformed, parse_coord, read_f};
 
 pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
-    let mut fields: Option<Vec<String>> = None;
-    let mut sizes: Option<Vec<usize>> = None;
-    let mut types: Option<Vec<String>> = None;
-    let mut counts: Option<Vec<usize>> = None;
-    let mut width: Option<usize> = None;
-    let mut height: Option<usize> = None;
-    let mut npoints: Option<usize> = None;
+    let (raw, end) = read_header(bytes)?;
+    let header = check_header(raw)?;
+    check_count(header.points, limit)?;
+    let xyz = header.xyz_fields()?;
+    let data = &bytes[end.data_start..];
+    match end.data_kind.as_str() {
+        "ascii" => parse_ascii(data, end.lineno, &header, xyz),
+        "binary" => parse_binary(data, &header, xyz),
+        "binary_compressed" => Err(Fail::Unsupported(
+            "DATA binary_compressed is not supported; save the cloud as binary or ascii PCD".into(),
+        )),
+        other => malformed(format!("unknown DATA kind '{}'", clip(other))),
+    }
+}
+
+/// The header entries as written (`None`: no such line).
+#[derive(Default)]
+struct RawHeader {
+    fields: Option<Vec<String>>,
+    sizes: Option<Vec<usize>>,
+    types: Option<Vec<String>>,
+    counts: Option<Vec<usize>>,
+    width: Option<usize>,
+    height: Option<usize>,
+    npoints: Option<usize>,
+}
+
+/// Where the header ends: its DATA kind (lower case), the offset of the data, and the number of
+/// the DATA line.
+struct HeaderEnd {
+    data_kind: String,
+    data_start: usize,
+    lineno: usize,
+}
+
+/// The checked header: SIZE, TYPE and COUNT for each of the FIELDS, and the point count.
+struct Header {
+    fields: Vec<String>,
+    sizes: Vec<usize>,
+    types: Vec<String>,
+    counts: Vec<usize>,
+    points: usize,
+}
+
+/// Reads the header lines up to DATA.
+fn read_header(bytes: &[u8]) -> std::result::Result<(RawHeader, HeaderEnd), Fail> {
+    let mut h = RawHeader::default();
     let mut pos = 0usize;
     let mut lineno = 0usize;
-    let data_kind = loop {
+    loop {
         if pos >= bytes.len() {
             return malformed("the header ends without a DATA line");
         }
@@ -58,18 +98,24 @@ pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
         };
         match key.as_str() {
             "VERSION" | "VIEWPOINT" => {}
-            "FIELDS" | "COLUMNS" => fields = Some(rest.iter().map(|s| s.to_string()).collect()),
-            "SIZE" => sizes = Some(nums("SIZE")?),
-            "TYPE" => types = Some(rest.iter().map(|s| s.to_ascii_uppercase()).collect()),
-            "COUNT" => counts = Some(nums("COUNT")?),
-            "WIDTH" => width = Some(one("WIDTH")?),
-            "HEIGHT" => height = Some(one("HEIGHT")?),
-            "POINTS" => npoints = Some(one("POINTS")?),
+            "FIELDS" | "COLUMNS" => h.fields = Some(rest.iter().map(|s| s.to_string()).collect()),
+            "SIZE" => h.sizes = Some(nums("SIZE")?),
+            "TYPE" => h.types = Some(rest.iter().map(|s| s.to_ascii_uppercase()).collect()),
+            "COUNT" => h.counts = Some(nums("COUNT")?),
+            "WIDTH" => h.width = Some(one("WIDTH")?),
+            "HEIGHT" => h.height = Some(one("HEIGHT")?),
+            "POINTS" => h.npoints = Some(one("POINTS")?),
             "DATA" => {
-                break rest
+                let data_kind = rest
                     .first()
                     .map(|s| s.to_ascii_lowercase())
                     .unwrap_or_default();
+                let end = HeaderEnd {
+                    data_kind,
+                    data_start: pos,
+                    lineno,
+                };
+                return Ok((h, end));
             }
             _ => {
                 return malformed(format!(
@@ -78,18 +124,23 @@ pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
                 ));
             }
         }
-    };
-    let Some(fields) = fields.filter(|f| !f.is_empty()) else {
+    }
+}
+
+/// The header's entries present, of one length, each field of a known SIZE and TYPE, and the
+/// point count from POINTS or WIDTH × HEIGHT (which must agree).
+fn check_header(raw: RawHeader) -> std::result::Result<Header, Fail> {
+    let Some(fields) = raw.fields.filter(|f| !f.is_empty()) else {
         return malformed("the header has no FIELDS line");
     };
     let nf = fields.len();
-    let Some(sizes) = sizes else {
+    let Some(sizes) = raw.sizes else {
         return malformed("the header has no SIZE line");
     };
-    let Some(types) = types else {
+    let Some(types) = raw.types else {
         return malformed("the header has no TYPE line");
     };
-    let counts = counts.unwrap_or_else(|| vec![1; nf]);
+    let counts = raw.counts.unwrap_or_else(|| vec![1; nf]);
     for (what, n) in [
         ("SIZE", sizes.len()),
         ("TYPE", types.len()),
@@ -112,7 +163,7 @@ pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
             ));
         }
     }
-    let n = match (npoints, width, height) {
+    let points = match (raw.npoints, raw.width, raw.height) {
         (Some(p), Some(w), Some(h)) if w.checked_mul(h) != Some(p) => {
             return malformed(format!(
                 "POINTS {p} disagrees with WIDTH × HEIGHT = {w} × {h}"
@@ -125,96 +176,109 @@ pub(super) fn parse_pcd(bytes: &[u8], limit: usize) -> Parsed {
         },
         (None, None, _) => return malformed("the header has neither POINTS nor WIDTH"),
     };
-    check_count(n, limit)?;
-    let mut xyz = [0usize; 3];
-    for (slot, name) in xyz.iter_mut().zip(["x", "y", "z"]) {
-        let Some(k) = fields.iter().position(|f| f == name) else {
-            return malformed(format!("no field '{name}'"));
-        };
-        if types[k] != "F" || !matches!(sizes[k], 4 | 8) || counts[k] != 1 {
-            return Err(Fail::Unsupported(format!(
-                "field '{name}' is TYPE {} SIZE {} COUNT {}; TYPE F, SIZE 4 or 8, COUNT 1 is needed",
-                types[k], sizes[k], counts[k]
-            )));
+    Ok(Header {
+        fields,
+        sizes,
+        types,
+        counts,
+        points,
+    })
+}
+
+impl Header {
+    /// The indices of fields x, y and z, each of TYPE F, SIZE 4 or 8, COUNT 1.
+    fn xyz_fields(&self) -> std::result::Result<[usize; 3], Fail> {
+        let mut xyz = [0usize; 3];
+        for (slot, name) in xyz.iter_mut().zip(["x", "y", "z"]) {
+            let Some(k) = self.fields.iter().position(|f| f == name) else {
+                return malformed(format!("no field '{name}'"));
+            };
+            let (size, ty, count) = (self.sizes[k], &self.types[k], self.counts[k]);
+            if ty != "F" || !matches!(size, 4 | 8) || count != 1 {
+                return Err(Fail::Unsupported(format!(
+                    "field '{name}' is TYPE {ty} SIZE {size} COUNT {count}; TYPE F, SIZE 4 or 8, COUNT 1 is needed"
+                )));
+            }
+            *slot = k;
         }
-        *slot = k;
+        Ok(xyz)
     }
-    match data_kind.as_str() {
-        "ascii" => {
-            let mut col = vec![0usize; nf];
-            let mut total = 0;
-            for k in 0..nf {
-                col[k] = total;
-                total += counts[k];
-            }
-            let text = as_text(&bytes[pos..])?;
-            let mut points = Vec::with_capacity(n.min(1 << 20));
-            for (i, line) in text.lines().enumerate() {
-                let l = line.trim();
-                if l.is_empty() {
-                    continue;
-                }
-                let dl = lineno + i + 1;
-                if points.len() == n {
-                    return malformed(format!(
-                        "the header declares {n} points but more data lines follow (line {dl})"
-                    ));
-                }
-                let toks: Vec<&str> = l.split_whitespace().collect();
-                if toks.len() < total {
-                    return malformed(format!(
-                        "line {dl}: expected {total} values, found {}",
-                        toks.len()
-                    ));
-                }
-                points.push([
-                    parse_coord(toks[col[xyz[0]]], dl)?,
-                    parse_coord(toks[col[xyz[1]]], dl)?,
-                    parse_coord(toks[col[xyz[2]]], dl)?,
-                ]);
-            }
-            if points.len() != n {
-                return malformed(format!(
-                    "truncated data: the header declares {n} points but only {} data lines follow",
-                    points.len()
-                ));
-            }
-            Ok(points)
-        }
-        "binary" => {
-            let mut off = vec![0usize; nf];
-            let mut rec = 0;
-            for k in 0..nf {
-                off[k] = rec;
-                rec += sizes[k] * counts[k];
-            }
-            let data = &bytes[pos..];
-            let needed = n as u128 * rec as u128;
-            if (data.len() as u128) < needed {
-                return malformed(format!(
-                    "truncated data: {n} points of {rec} bytes need {needed} bytes, {} follow the header",
-                    data.len()
-                ));
-            }
-            if data.len() - needed as usize >= rec {
-                return malformed(format!(
-                    "the header declares {n} points of {rec} bytes but {} bytes follow the header",
-                    data.len()
-                ));
-            }
-            Ok((0..n)
-                .map(|i| {
-                    let r = &data[i * rec..];
-                    let get = |k: usize| read_f(&r[off[k]..], sizes[k], true);
-                    [get(xyz[0]), get(xyz[1]), get(xyz[2])]
-                })
-                .collect())
-        }
-        "binary_compressed" => Err(Fail::Unsupported(
-            "DATA binary_compressed is not supported; save the cloud as binary or ascii PCD".into(),
-        )),
-        other => malformed(format!("unknown DATA kind '{}'", clip(other))),
+}
+
+/// `DATA ascii`: one line of values per point (`lineno`: the DATA line, for the messages).
+fn parse_ascii(data: &[u8], lineno: usize, header: &Header, xyz: [usize; 3]) -> Parsed {
+    let n = header.points;
+    let mut col = vec![0usize; header.fields.len()];
+    let mut total = 0;
+    for (k, c) in col.iter_mut().enumerate() {
+        *c = total;
+        total += header.counts[k];
     }
+    let text = as_text(data)?;
+    let mut points = Vec::with_capacity(n.min(1 << 20));
+    for (i, line) in text.lines().enumerate() {
+        let l = line.trim();
+        if l.is_empty() {
+            continue;
+        }
+        let dl = lineno + i + 1;
+        if points.len() == n {
+            return malformed(format!(
+                "the header declares {n} points but more data lines follow (line {dl})"
+            ));
+        }
+        let toks: Vec<&str> = l.split_whitespace().collect();
+        if toks.len() < total {
+            return malformed(format!(
+                "line {dl}: expected {total} values, found {}",
+                toks.len()
+            ));
+        }
+        points.push([
+            parse_coord(toks[col[xyz[0]]], dl)?,
+            parse_coord(toks[col[xyz[1]]], dl)?,
+            parse_coord(toks[col[xyz[2]]], dl)?,
+        ]);
+    }
+    if points.len() != n {
+        return malformed(format!(
+            "truncated data: the header declares {n} points but only {} data lines follow",
+            points.len()
+        ));
+    }
+    Ok(points)
+}
+
+/// `DATA binary`: fixed-size little-endian records, exactly as many as declared.
+fn parse_binary(data: &[u8], header: &Header, xyz: [usize; 3]) -> Parsed {
+    let n = header.points;
+    let mut off = vec![0usize; header.fields.len()];
+    let mut rec = 0;
+    for (k, o) in off.iter_mut().enumerate() {
+        *o = rec;
+        rec += header.sizes[k] * header.counts[k];
+    }
+    let needed = n as u128 * rec as u128;
+    if (data.len() as u128) < needed {
+        return malformed(format!(
+            "truncated data: {n} points of {rec} bytes need {needed} bytes, {} follow the header",
+            data.len()
+        ));
+    }
+    if data.len() - needed as usize >= rec {
+        return malformed(format!(
+            "the header declares {n} points of {rec} bytes but {} bytes follow the header",
+            data.len()
+        ));
+    }
+    let sizes = &header.sizes;
+    Ok((0..n)
+        .map(|i| {
+            let r = &data[i * rec..];
+            let get = |k: usize| read_f(&r[off[k]..], sizes[k], true);
+            [get(xyz[0]), get(xyz[1]), get(xyz[2])]
+        })
+        .collect())
 }
 
 #[cfg(test)]

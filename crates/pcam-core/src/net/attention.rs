@@ -418,7 +418,8 @@ fn row_lse(a_hat: &[f32], b_hat: &[f32], c: usize, packed: Option<&PackedTarget>
     lse
 }
 
-/// One soft match (see [`soft_match_body`](crate::net::kernels::soft_match::soft_match_body)), AVX-512 where the CPU has it.
+/// One soft match (see [`soft_match_body`](crate::net::kernels::soft_match::soft_match_body)),
+/// AVX-512 where the CPU has it.
 fn soft_match(scores: &[f32], lse: f32, tx: &[f32], ty: &[f32], tz: &[f32]) -> [f32; 3] {
     #[cfg(target_arch = "x86_64")]
     if crate::net::kernels::level() == crate::net::kernels::Level::Avx512 {

@@ -612,7 +612,8 @@ fn normalize_max_chunk_body(
 }
 crate::net::kernels::dispatch!(normalize_max_chunk, normalize_max_chunk_body, (hrows: &mut [f32], dw: &[f32], ms: &mut [[f32; J]], scale: &[f32; J], shift: &[f32; J], k: usize));
 
-/// [`mix::mix_features_body`] by the hand-written kernel of the CPU's level, else the portable code.
+/// [`mix::mix_features_body`] by the hand-written kernel of the CPU's level, else the portable
+/// code.
 fn mix_features(
     orows: &mut [f32],
     hrows: &[f32],

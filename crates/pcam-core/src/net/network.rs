@@ -6,7 +6,8 @@ use crate::net::fkaconv::{FkaConv, Neighborhood, Scratch, instance_norm};
 use crate::net::gemm::{PackedBf16, Precision, matmul_a_bt, matmul_a_bt_bf16};
 use crate::net::weights::Weights;
 
-/// The state-dict layout lives in [`crate::net::state_dict`]; re-exported here for existing callers.
+/// The state-dict layout lives in [`crate::net::state_dict`]; re-exported here for existing
+/// callers.
 pub use crate::net::state_dict::{CONFIDENCE_CHANNELS, MATCHER_CHANNELS, state_dict_spec};
 
 #[derive(Clone, Debug)]

@@ -256,6 +256,37 @@ fn constraint(
     )
 }
 
+/// The distances of the fine levels: halving from `start_distance` (at least `end_distance`)
+/// down to `end_distance`, at most [`MAX_LEVELS`] of them.
+fn level_distances(start_distance: f64, end_distance: f64) -> Vec<f64> {
+    let mut distances = Vec::new();
+    let mut d = start_distance.max(end_distance);
+    loop {
+        distances.push(d);
+        if d <= end_distance || distances.len() == MAX_LEVELS {
+            break;
+        }
+        d = (d / 2.0).max(end_distance);
+    }
+    distances
+}
+
+impl FineResult {
+    /// The fine stage declined: `init` kept, with the levels run so far and the reason.
+    fn refused(init: &Isometry3<f64>, levels: Vec<FineLevel>, reason: String) -> Self {
+        FineResult {
+            target_from_source: *init,
+            applied: false,
+            levels,
+            covariance: None,
+            residual_std: 0.0,
+            num_residuals: 0,
+            constraint_ratio: 0.0,
+            warnings: vec![reason],
+        }
+    }
+}
+
 /// The fine stage from `init`: point-to-plane ICP on `source` (already sampled) against the
 /// indexed `target`, at distances halving from `start_distance` to `end_distance`.
 pub(crate) fn fine_icp(
@@ -266,25 +297,8 @@ pub(crate) fn fine_icp(
     start_distance: f64,
     end_distance: f64,
 ) -> FineResult {
-    let mut distances = Vec::new();
-    let mut d = start_distance.max(end_distance);
-    loop {
-        distances.push(d);
-        if d <= end_distance || distances.len() == MAX_LEVELS {
-            break;
-        }
-        d = (d / 2.0).max(end_distance);
-    }
-    let refuse = |levels: Vec<FineLevel>, reason: String| FineResult {
-        target_from_source: *init,
-        applied: false,
-        levels,
-        covariance: None,
-        residual_std: 0.0,
-        num_residuals: 0,
-        constraint_ratio: 0.0,
-        warnings: vec![reason],
-    };
+    let distances = level_distances(start_distance, end_distance);
+    let refuse = |levels: Vec<FineLevel>, reason: String| FineResult::refused(init, levels, reason);
     let mut normals = LazyNormals::new(target.len());
     let mut pose = *init;
     let mut last = vec![u32::MAX; source.len()];

@@ -75,49 +75,8 @@ pub fn ransac_correspondences(
     matched: &[Point3],
     opts: &RansacOptions,
 ) -> Result<RansacResult> {
-    check_max_distance(opts.max_distance)?;
-    if source.len() != matched.len() {
-        return Err(PcamError::InvalidOption {
-            name: "matched",
-            reason: format!(
-                "{} source points but {} matched points",
-                source.len(),
-                matched.len()
-            ),
-        });
-    }
-    if opts.sample_size < 3 {
-        return Err(PcamError::InvalidOption {
-            name: "sample_size",
-            reason: format!(
-                "a rigid fit needs at least 3 pairs per sample, got {}",
-                opts.sample_size
-            ),
-        });
-    }
-    if let Some(r) = opts.edge_length_ratio
-        && !(r > 0.0 && r < 1.0)
-    {
-        return Err(PcamError::InvalidOption {
-            name: "edge_length_ratio",
-            reason: format!("must lie in (0, 1), got {r}"),
-        });
-    }
-    if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
-        return Err(PcamError::InvalidOption {
-            name: "confidence",
-            reason: format!("must lie in (0, 1), got {}", opts.confidence),
-        });
-    }
+    check_inputs(source, matched, opts)?;
     let n = source.len();
-    if n < opts.sample_size {
-        return Err(PcamError::DegenerateGeometry {
-            reason: format!(
-                "RANSAC needs at least {} correspondences, got {n}",
-                opts.sample_size
-            ),
-        });
-    }
     let max_d2 = opts.max_distance * opts.max_distance;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(opts.seed);
     let mut best: Option<(Isometry3<f64>, RegistrationQuality)> = None;
@@ -193,6 +152,54 @@ pub fn ransac_correspondences(
         inlier_rmse: q.inlier_rmse,
         iterations: done,
     })
+}
+
+/// The options in range and enough pairs for one sample.
+fn check_inputs(source: &[Point3], matched: &[Point3], opts: &RansacOptions) -> Result<()> {
+    check_max_distance(opts.max_distance)?;
+    if source.len() != matched.len() {
+        return Err(PcamError::InvalidOption {
+            name: "matched",
+            reason: format!(
+                "{} source points but {} matched points",
+                source.len(),
+                matched.len()
+            ),
+        });
+    }
+    if opts.sample_size < 3 {
+        return Err(PcamError::InvalidOption {
+            name: "sample_size",
+            reason: format!(
+                "a rigid fit needs at least 3 pairs per sample, got {}",
+                opts.sample_size
+            ),
+        });
+    }
+    if let Some(r) = opts.edge_length_ratio
+        && !(r > 0.0 && r < 1.0)
+    {
+        return Err(PcamError::InvalidOption {
+            name: "edge_length_ratio",
+            reason: format!("must lie in (0, 1), got {r}"),
+        });
+    }
+    if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
+        return Err(PcamError::InvalidOption {
+            name: "confidence",
+            reason: format!("must lie in (0, 1), got {}", opts.confidence),
+        });
+    }
+    if source.len() < opts.sample_size {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "RANSAC needs at least {} correspondences, got {}",
+                opts.sample_size,
+                source.len()
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Whether every pairwise distance of the sample is kept by the matches within `ratio`.

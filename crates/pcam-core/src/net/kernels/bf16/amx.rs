@@ -2,12 +2,12 @@
 //! accumulation (`tdpbf16ps`), written as inline assembly because Rust has no stable AMX
 //! intrinsics.
 //!
-//! Blocks of 32 rows × 32 columns: four 16×16 f32 accumulator tiles (tmm0–3), two tiles of `a`
-//! (16 rows × 32 bf16, tmm4–5) and two of `b` (16 k-pairs × 16 columns, tmm6–7) per step of 32
-//! along k. `b` comes packed by [`crate::net::gemm::PackedBf16`] (panels of 32 columns, k-pairs padded
-//! to a multiple of 16), so a `b` tile is 16 rows of a panel at a 128-byte stride. `a`'s 32 rows
-//! are converted to bf16 first ([`super::avx512bf16::to_bf16_pairs`]), zero-padded to 32 rows and
-//! to the packed k. Linux hands a process the AMX state only on request
+//! Blocks of 32 rows × 32 columns: four 16×16 f32 accumulator tiles (tmm0–3), two tiles of `a` (16
+//! rows × 32 bf16, tmm4–5) and two of `b` (16 k-pairs × 16 columns, tmm6–7) per step of 32 along k.
+//! `b` comes packed by [`crate::net::gemm::PackedBf16`] (panels of 32 columns, k-pairs padded to a
+//! multiple of 16), so a `b` tile is 16 rows of a panel at a 128-byte stride. `a`'s 32 rows are
+//! converted to bf16 first ([`super::avx512bf16::to_bf16_pairs`]), zero-padded to 32 rows and to
+//! the packed k. Linux hands a process the AMX state only on request
 //! (`arch_prctl(ARCH_REQ_XCOMP_PERM, XTILEDATA)`): [`available`] asks once.
 
 use std::arch::asm;

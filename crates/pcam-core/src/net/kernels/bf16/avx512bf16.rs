@@ -1,11 +1,11 @@
 //! AVX512-BF16 kernel: `dst (m×n) = a (m×k) · bᵀ` with both factors rounded to bfloat16 and
 //! f32 accumulation (`vdpbf16ps`: each f32 lane adds the products of one pair of bf16 values).
 //!
-//! `b` is packed once by [`crate::net::gemm::PackedBf16`] into panels of 32 columns: for every pair of
-//! the k dimension, the 32 columns' `(b[j][2p], b[j][2p+1])` as one u32 each (low half first), so
-//! one panel step is two 64-byte loads. `a`'s rows are converted to bf16 per block of
-//! [`ROWS`] rows (round to nearest even, as the packing does); each row's pair `p` is then
-//! broadcast as one u32.
+//! `b` is packed once by [`crate::net::gemm::PackedBf16`] into panels of 32 columns: for every pair
+//! of the k dimension, the 32 columns' `(b[j][2p], b[j][2p+1])` as one u32 each (low half first),
+//! so one panel step is two 64-byte loads. `a`'s rows are converted to bf16 per block of [`ROWS`]
+//! rows (round to nearest even, as the packing does); each row's pair `p` is then broadcast as one
+//! u32.
 
 use std::arch::x86_64::*;
 
@@ -133,9 +133,9 @@ pub(crate) fn pair_interleave() -> __m512i {
     )
 }
 
-/// The panels of [`crate::net::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n row-major):
-/// pair `p` of column `j` is `(bt[2p][j], bt[2p+1][j])`, so each step interleaves 16 columns of
-/// two rows of `bt`. `panels` must be zeroed beforehand (the padding stays zero).
+/// The panels of [`crate::net::gemm::PackedBf16`] for `b = btᵀ`, straight from `bt` (k×n
+/// row-major): pair `p` of column `j` is `(bt[2p][j], bt[2p+1][j])`, so each step interleaves 16
+/// columns of two rows of `bt`. `panels` must be zeroed beforehand (the padding stays zero).
 ///
 /// # Safety
 /// The CPU must support AVX-512F/BW and AVX512-BF16. `bt.len() == k·n`,

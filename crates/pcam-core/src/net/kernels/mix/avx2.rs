@@ -3,9 +3,9 @@
 use super::{assert_mix_sizes, mix_columns};
 use crate::net::state_dict::KERNEL_SIZE as J;
 
-/// [`mix_features_body`](super::mix_features_body) with the 16 output channels in two registers, four neighbours
-/// at a time (eight independent FMA chains hide the FMA latency; the 16×16 half of `fc` is read
-/// from L1, as sixteen registers would not fit beside them).
+/// [`mix_features_body`](super::mix_features_body) with the 16 output channels in two registers,
+/// four neighbours at a time (eight independent FMA chains hide the FMA latency; the 16×16 half of
+/// `fc` is read from L1, as sixteen registers would not fit beside them).
 #[target_feature(enable = "avx2,fma")]
 /// # Safety
 /// The CPU must support AVX2 and FMA. The pointer offsets stay inside the slices by the sizes

@@ -3,8 +3,8 @@
 use super::{assert_mix_sizes, mix_columns};
 use crate::net::state_dict::KERNEL_SIZE as J;
 
-/// [`mix_features_body`](super::mix_features_body) with the 16 output channels in one register and the 16×16 half
-/// of `fc` held in sixteen registers.
+/// [`mix_features_body`](super::mix_features_body) with the 16 output channels in one register and
+/// the 16×16 half of `fc` held in sixteen registers.
 #[target_feature(enable = "avx512f")]
 /// # Safety
 /// The CPU must support AVX-512F. The pointer offsets stay inside the slices by the sizes

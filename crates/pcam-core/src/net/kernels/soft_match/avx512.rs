@@ -3,9 +3,9 @@
 use super::{TEMPERATURE, max_16_lanes, soft_match_exact, soft_match_finish};
 use crate::net::kernels::exp::exp_avx512;
 
-/// [`soft_match_body`](super::soft_match_body) with AVX-512 intrinsics (the compiler does not vectorise the
-/// body's masked exp and four accumulators well): the same operations per lane, so the same
-/// result.
+/// [`soft_match_body`](super::soft_match_body) with AVX-512 intrinsics (the compiler does not
+/// vectorise the body's masked exp and four accumulators well): the same operations per lane, so
+/// the same result.
 #[target_feature(enable = "avx512f")]
 pub(crate) fn soft_match_avx512(
     scores: &[f32],
