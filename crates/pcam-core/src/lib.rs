@@ -22,6 +22,7 @@ pub mod net;
 
 #[doc(hidden)]
 pub use geometry::{knn, metrics, procrustes, refine, sampling};
+// The old private path of the kernels (`crate::simd::kernel_level`), until the pipeline is swept.
 use net::kernels as simd;
 #[cfg(feature = "onnx")]
 #[doc(hidden)]
