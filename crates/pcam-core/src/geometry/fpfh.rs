@@ -1,0 +1,349 @@
+//! Fast Point Feature Histograms (Rusu, Blodow, Beetz, ICRA 2009) and the poses they vote for:
+//! the rotation-invariant descriptors from which the search draws its first hypotheses.
+//!
+//! Per point: a 33-bin histogram (three angular features of each neighbour pair, 11 bins each)
+//! of its neighbours within a radius, plus its neighbours' own histograms weighted by inverse
+//! squared distance. Source points are matched to their nearest target descriptor, and RANSAC
+//! with an edge-length check on those matches gives a pose.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Isometry3, Vector3};
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::geometry::Point3;
+use crate::geometry::refine::{self, RansacOptions};
+use crate::geometry::sampling::{self, PointIndex};
+
+/// Bins per angular feature; a descriptor holds three of them.
+const BINS: usize = 11;
+/// Length of a descriptor.
+pub const FPFH_LEN: usize = 3 * BINS;
+/// Neighbours used for a normal (at most, within the normal radius).
+const NORMAL_MAX_NEIGHBORS: usize = 30;
+/// Neighbours used for a descriptor (at most, within the feature radius).
+const FEATURE_MAX_NEIGHBORS: usize = 100;
+
+/// One descriptor: three 11-bin histograms, each summing to 200 (100 for the point's own pairs,
+/// 100 for its neighbours').
+pub type Fpfh = [f32; FPFH_LEN];
+
+/// Unit normals from the neighbours within `radius` (at most 30; the 3 nearest when fewer lie
+/// within it), each turned to face the cloud's centroid: a rule that moves with the cloud, so
+/// that a turned copy gets turned normals.
+pub(crate) fn oriented_normals(
+    points: &[Point3],
+    index: &PointIndex,
+    radius: f64,
+) -> Vec<Vector3<f64>> {
+    let centre = Vector3::from(sampling::centroid(points));
+    let r2 = radius * radius;
+    points
+        .par_iter()
+        .map(|p| {
+            let mut nn = index.knn(p, NORMAL_MAX_NEIGHBORS);
+            let within = nn.iter().filter(|&&(_, d2)| d2 <= r2).count().max(3);
+            nn.truncate(within);
+            let n = Vector3::from(sampling::normal_from_neighbours(points, &nn));
+            if n.dot(&(centre - Vector3::from(*p))) < 0.0 {
+                -n
+            } else {
+                n
+            }
+        })
+        .collect()
+}
+
+/// The three angles of a point pair (Rusu's Darboux frame at whichever point sees the other at
+/// the smaller angle): `(atan2(w·n₂, u·n₂), v·n₂, u·d)`, or `None` for coincident points or a
+/// pair whose frame is undefined.
+fn pair_features(
+    p1: &Vector3<f64>,
+    n1: &Vector3<f64>,
+    p2: &Vector3<f64>,
+    n2: &Vector3<f64>,
+) -> Option<[f64; 3]> {
+    let mut d = p2 - p1;
+    let dist = d.norm();
+    if dist == 0.0 {
+        return None;
+    }
+    d /= dist;
+    let (a1, a2) = (n1.dot(&d), n2.dot(&d));
+    let (u, n_other, d, along) = if a1.abs().acos() > a2.abs().acos() {
+        (n2, n1, -d, -a2)
+    } else {
+        (n1, n2, d, a1)
+    };
+    let v = d.cross(u);
+    let v_norm = v.norm();
+    if v_norm == 0.0 {
+        return None;
+    }
+    let v = v / v_norm;
+    let w = u.cross(&v);
+    Some([w.dot(n_other).atan2(u.dot(n_other)), v.dot(n_other), along])
+}
+
+fn bin(value: f64, lo: f64, hi: f64) -> usize {
+    (((value - lo) / (hi - lo) * BINS as f64) as usize).min(BINS - 1)
+}
+
+/// The simplified histogram of one point over its neighbours (`nn`, itself included or not).
+fn spfh(
+    i: usize,
+    nn: &[(usize, f64)],
+    points: &[Point3],
+    normals: &[Vector3<f64>],
+) -> [f64; FPFH_LEN] {
+    let mut h = [0.0; FPFH_LEN];
+    let p = Vector3::from(points[i]);
+    let pairs: Vec<[f64; 3]> = nn
+        .iter()
+        .filter(|&&(j, _)| j != i)
+        .filter_map(|&(j, _)| {
+            pair_features(&p, &normals[i], &Vector3::from(points[j]), &normals[j])
+        })
+        .collect();
+    if pairs.is_empty() {
+        return h;
+    }
+    let unit = 100.0 / pairs.len() as f64;
+    let pi = std::f64::consts::PI;
+    for f in pairs {
+        h[bin(f[0], -pi, pi)] += unit;
+        h[BINS + bin(f[1], -1.0, 1.0)] += unit;
+        h[2 * BINS + bin(f[2], -1.0, 1.0)] += unit;
+    }
+    h
+}
+
+/// One descriptor per point, from the neighbours within `radius` (at most 100).
+pub(crate) fn fpfh(
+    points: &[Point3],
+    normals: &[Vector3<f64>],
+    index: &PointIndex,
+    radius: f64,
+) -> Vec<Fpfh> {
+    let r2 = radius * radius;
+    let neighbours: Vec<Vec<(usize, f64)>> = points
+        .par_iter()
+        .map(|p| {
+            let mut nn = index.knn(p, FEATURE_MAX_NEIGHBORS + 1);
+            nn.retain(|&(_, d2)| d2 <= r2);
+            nn
+        })
+        .collect();
+    let simple: Vec<[f64; FPFH_LEN]> = (0..points.len())
+        .into_par_iter()
+        .map(|i| spfh(i, &neighbours[i], points, normals))
+        .collect();
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut mixed = [0.0; FPFH_LEN];
+            for &(j, d2) in &neighbours[i] {
+                if j == i || d2 == 0.0 {
+                    continue;
+                }
+                for (m, s) in mixed.iter_mut().zip(&simple[j]) {
+                    *m += s / d2;
+                }
+            }
+            let mut out = [0.0f32; FPFH_LEN];
+            for part in 0..3 {
+                let range = part * BINS..(part + 1) * BINS;
+                let sum: f64 = mixed[range.clone()].iter().sum();
+                let scale = if sum > 0.0 { 100.0 / sum } else { 0.0 };
+                for k in range {
+                    out[k] = (mixed[k] * scale + simple[i][k]) as f32;
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// For each source descriptor, the index of the nearest target descriptor (Euclidean).
+pub(crate) fn nearest_descriptors(source: &[Fpfh], target: &[Fpfh]) -> Vec<usize> {
+    let Ok(tree) = ImmutableKdTree::<f32, FPFH_LEN>::new_from_slice(target) else {
+        return Vec::new();
+    };
+    source
+        .par_iter()
+        .map(|f| {
+            tree.query(f)
+                .nearest_one::<SquaredEuclidean<f32>>()
+                .execute()
+                .item as usize
+        })
+        .collect()
+}
+
+/// Settings of [`fpfh_pose`], in the clouds' units.
+#[derive(Clone, Copy, Debug)]
+pub struct FpfhOptions {
+    /// The spacing of the (voxelised) clouds: normals at 2×, descriptors at 5×, RANSAC's inlier
+    /// distance 1.5× (Open3D's global-registration recipe).
+    pub voxel: f64,
+    /// RANSAC samples at most.
+    pub max_iterations: usize,
+    /// Seed of RANSAC's samples and of the source sample.
+    pub seed: u64,
+    /// Source points matched at most (a seeded sample); every target point is a match candidate.
+    pub max_source_points: usize,
+}
+
+/// A pose from descriptor matches: FPFH on both voxelised clouds, each (sampled) source point
+/// matched to its nearest target descriptor, RANSAC over those matches. `None` when RANSAC finds
+/// no pose (too few matches, degenerate samples).
+pub fn fpfh_pose(
+    source: &[Point3],
+    target: &[Point3],
+    opts: &FpfhOptions,
+) -> Result<Option<Isometry3<f64>>> {
+    let index_s = PointIndex::new(source)?;
+    let index_t = PointIndex::new(target)?;
+    let (normals_s, normals_t) = rayon::join(
+        || oriented_normals(source, &index_s, 2.0 * opts.voxel),
+        || oriented_normals(target, &index_t, 2.0 * opts.voxel),
+    );
+    let (feat_s, feat_t) = rayon::join(
+        || fpfh(source, &normals_s, &index_s, 5.0 * opts.voxel),
+        || fpfh(target, &normals_t, &index_t, 5.0 * opts.voxel),
+    );
+    let chosen = sampling::random_sample_indices(source.len(), opts.max_source_points, opts.seed);
+    let chosen_feat: Vec<Fpfh> = chosen.iter().map(|&i| feat_s[i]).collect();
+    let nearest = nearest_descriptors(&chosen_feat, &feat_t);
+    let xs: Vec<Point3> = chosen.iter().map(|&i| source[i]).collect();
+    let ys: Vec<Point3> = nearest.iter().map(|&j| target[j]).collect();
+    if xs.len() < 3 || nearest.len() != xs.len() {
+        return Ok(None);
+    }
+    let found = refine::ransac_correspondences(
+        &xs,
+        &ys,
+        &RansacOptions {
+            max_distance: 1.5 * opts.voxel,
+            sample_size: 3,
+            max_iterations: opts.max_iterations,
+            edge_length_ratio: Some(0.9),
+            seed: opts.seed,
+            ..RansacOptions::default()
+        },
+    );
+    Ok(found.ok().map(|r| r.target_from_source))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Translation3, UnitQuaternion};
+    use rand::{Rng, SeedableRng};
+
+    /// A bumpy surface patch: enough curvature for distinctive descriptors.
+    fn surface(n: usize, seed: u64) -> Vec<Point3> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let (x, y): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                let z = 0.3 * (3.0 * x).sin() * (2.0 * y).cos() + 0.2 * x * y;
+                [x, y, z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn pair_features_are_symmetric_in_the_pair_and_bounded() {
+        let (p1, p2) = (Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.2, 0.1));
+        let (n1, n2) = (
+            Vector3::new(0.0, 0.1, 1.0).normalize(),
+            Vector3::new(0.3, 0.0, 1.0).normalize(),
+        );
+        let a = pair_features(&p1, &n1, &p2, &n2).unwrap();
+        let b = pair_features(&p2, &n2, &p1, &n1).unwrap();
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() < 1e-12, "feature {k}: {a:?} vs {b:?}");
+        }
+        assert!(a[1].abs() <= 1.0 && a[2].abs() <= 1.0);
+        assert!(pair_features(&p1, &n1, &p1, &n2).is_none());
+    }
+
+    #[test]
+    fn descriptors_do_not_change_when_the_cloud_moves() {
+        let points = surface(800, 1);
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.4, -2.0, 1.0),
+            UnitQuaternion::from_euler_angles(0.7, -0.4, 2.1),
+        );
+        let moved: Vec<Point3> = points
+            .iter()
+            .map(|p| (motion * nalgebra::Point3::from(*p)).coords.into())
+            .collect();
+        let describe = |pts: &[Point3]| {
+            let index = PointIndex::new(pts).unwrap();
+            let normals = oriented_normals(pts, &index, 0.15);
+            fpfh(pts, &normals, &index, 0.3)
+        };
+        let (a, b) = (describe(&points), describe(&moved));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| {
+                x.iter()
+                    .zip(y)
+                    .map(|(u, v)| (u - v).abs())
+                    .fold(0.0f32, f32::max)
+            })
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-2, "largest bin difference {worst}");
+        let sums: Vec<f32> = (0..3)
+            .map(|k| a[0][k * BINS..(k + 1) * BINS].iter().sum())
+            .collect();
+        for s in sums {
+            assert!((s - 200.0).abs() < 1e-2, "a histogram sums to {s}");
+        }
+    }
+
+    #[test]
+    fn matching_descriptors_recover_a_large_rotation() {
+        let target = surface(3000, 2);
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.3, 0.1, -0.2),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(0.2, 2.5, -1.0)),
+        );
+        // The source: a shifted sample of the same surface, moved by the inverse motion.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let source: Vec<Point3> = target
+            .iter()
+            .filter(|p| p[0] > -0.5)
+            .map(|p| {
+                let jitter = Vector3::new(rng.random_range(-1e-3..1e-3), 0.0, 0.0);
+                (truth.inverse() * nalgebra::Point3::from(Vector3::from(*p) + jitter))
+                    .coords
+                    .into()
+            })
+            .collect();
+        let pose = fpfh_pose(
+            &source,
+            &target,
+            &FpfhOptions {
+                voxel: 0.04,
+                max_iterations: 20_000,
+                seed: 5,
+                max_source_points: 1000,
+            },
+        )
+        .unwrap()
+        .expect("a pose");
+        let rotation_error = (pose.rotation.inverse() * truth.rotation)
+            .angle()
+            .to_degrees();
+        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+        assert!(rotation_error < 3.0, "rotation off by {rotation_error}°");
+        assert!(
+            translation_error < 0.05,
+            "translation off by {translation_error}"
+        );
+    }
+}
