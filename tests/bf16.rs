@@ -1,6 +1,7 @@
 //! `Precision::Bf16` (AMX or AVX512-BF16 products, f32 accumulation) against the f32 path: the
 //! encoder features on the parity vectors, and the pose on the demo pair with the bundled model.
-//! On a CPU without bf16 the option must be refused with an error naming it.
+//! On a CPU without bf16 the option must be refused with an error naming it, and the part is
+//! reported absent (`pcam_core::absent`: a failure in CI unless `PCAM_ABSENT` names bf16).
 
 use pcam_core::gemm::bf16_available;
 use pcam_core::network::Intermediates;
@@ -10,7 +11,10 @@ use pcam_suite::{ParityRun, max_scaled_error};
 #[test]
 fn bf16_features_follow_f32_within_the_rounding() {
     if !bf16_available() {
-        eprintln!("skipped: this CPU has no bf16 kernel");
+        pcam_core::absent::absent(
+            "bf16",
+            "this CPU has no bf16 kernel (AVX512-BF16 at AVX-512)",
+        );
         return;
     }
     for run in ParityRun::all() {
@@ -94,6 +98,10 @@ fn bf16_pose_matches_f32_on_the_demo_pair() {
             }
             other => panic!("bf16 on a CPU without it must be refused, got {other:?}"),
         }
+        pcam_core::absent::absent(
+            "bf16",
+            "the refusal checked; the bf16 pose needs a bf16 CPU",
+        );
         return;
     }
     let a = model.register(&source, &target, &f32_opts).unwrap();

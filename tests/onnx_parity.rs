@@ -5,8 +5,9 @@
 //!
 //! Needs `PCAM_ONNX_SYNTHETIC` (a graph exported with `python -m pcam_train.export_onnx
 //! --synthetic-seed 1234 --out …`) and `ORT_DYLIB_PATH` (ONNX Runtime's library); without them
-//! every test says so and passes. `scripts/test.sh` provides both, and sets
-//! `PCAM_ONNX_REQUIRED=1` so that a missing one fails there.
+//! every test reports the part `onnx` absent (`pcam_core::absent`: a skip, a failure in CI unless
+//! `PCAM_ABSENT` names it). `scripts/test.sh` provides both, and sets `PCAM_ONNX_REQUIRED=1` so
+//! that a missing one fails there in any case.
 #![cfg(feature = "onnx")]
 
 use std::path::PathBuf;
@@ -34,7 +35,7 @@ fn graph_path() -> Option<PathBuf> {
     match missing {
         Some(why) if required => panic!("ONNX tests required but {why}"),
         Some(why) => {
-            eprintln!("skipped: {why} (see docs/onnx.md)");
+            pcam_core::absent::absent("onnx", &format!("{why} (see docs/onnx.md)"));
             None
         }
         None => graph,

@@ -15,14 +15,19 @@ below, which each suite's conftest.py installs).  The parts:
   pcam-bin     the Rust command, target/release/pcam (cargo build --release -p pcam-cli)
   ray          Ray (pcam[ray])
   bf16         a CPU with AVX512-BF16 and AVX-512 (pcam's bf16 kernels; AMX too where present)
+  avx512       a CPU with AVX-512F, pcam's kernels not capped below it (PCAM_SIMD, PCAM_NO_SIMD)
+  amx          a CPU with AMX-BF16 and AMX-TILE (and AVX512-BF16, AVX512BW), PCAM_NO_AMX unset
   posix        named pipes and signals
   cpu-only     a machine without a CUDA GPU (the "no CUDA device" error path)
 
-.ci/run names the parts it finds absent (bf16 from the CPU flags in /proc/cpuinfo, cpu-only
-where a GPU is present, shared-data where ../shared/data is missing, open3d, which CI does not
-install) and prints them; scripts/test.sh adds the ones a stage lacks on purpose (the onnx wheel
-before its own pass).  PCAM_ONNX_REQUIRED=1 and PCAM_RAY_REQUIRED=1 still make those parts
-required outside CI as well.
+The Rust tests use the same names and rule through ``pcam_core::absent::absent(part, why)``
+(crates/pcam-core/src/absent.rs).
+
+.ci/run names the parts it finds absent (avx512, bf16 and amx from the CPU flags in /proc/cpuinfo
+and the SIMD caps in the environment, cpu-only where a GPU is present, shared-data where
+../shared/data is missing, open3d, which CI does not install) and prints them; scripts/test.sh
+adds the ones a stage lacks on purpose (the onnx wheel before its own pass).
+PCAM_ONNX_REQUIRED=1 and PCAM_RAY_REQUIRED=1 still make those parts required outside CI as well.
 """
 
 import os
@@ -30,6 +35,15 @@ import os
 import pytest
 
 ABSENT_TAG = "[absent: "
+
+# The parts above (crates/pcam-core/src/absent.rs has the same list): a name not here is a typo.
+PARTS = ("shared-data", "onnx", "open3d", "pcam-bin", "ray", "bf16", "avx512", "amx", "posix",
+         "cpu-only")
+
+
+def _known(part: str):
+    if part not in PARTS:
+        raise ValueError(f"unknown part {part!r} (absent_parts.PARTS: {', '.join(PARTS)})")
 
 
 def in_ci() -> bool:
@@ -42,6 +56,7 @@ def declared_absent() -> set:
 
 def absent(part: str, why: str, module_level: bool = False):
     """Skip (or, in CI, fail unless PCAM_ABSENT names ``part``): ``part`` is not here."""
+    _known(part)
     message = f"{ABSENT_TAG}{part}] {why}"
     if in_ci() and part not in declared_absent():
         pytest.fail(f"{message}; CI is set and PCAM_ABSENT={os.environ.get('PCAM_ABSENT', '')!r} "
@@ -61,6 +76,7 @@ def import_or_absent(module: str, part: str):
 def present_or_absent(part: str, present: bool, why: str) -> bool:
     """For an optional part inside a test that runs anyway: ``present``, failing in CI when the
     part is missing and not declared absent."""
+    _known(part)
     if not present and in_ci() and part not in declared_absent():
         pytest.fail(f"{ABSENT_TAG}{part}] {why}; CI is set and PCAM_ABSENT does not name {part!r}",
                     pytrace=False)

@@ -480,7 +480,7 @@ fn errors(est: &[[f64; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
 #[test]
 fn batch_rerun_and_eval_on_bunny_pairs() {
     let Some(shared) = shared_data() else {
-        eprintln!("note: ../shared/data is absent: skipping the bunny batch test");
+        pcam_core::absent::absent("shared-data", "../shared/data is missing: the bunny batch");
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -945,6 +945,10 @@ fn precision_bf16_runs_or_is_refused_clearly() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("precision") && err.contains("BF16"), "{err}");
         assert!(!bf16_out.exists());
+        pcam_core::absent::absent(
+            "bf16",
+            "the refusal checked; the bf16 record needs a bf16 CPU",
+        );
         return;
     }
     assert_ok(&o);

@@ -81,7 +81,10 @@ fn default_graph() -> Option<PathBuf> {
             panic!("ONNX tests required but PCAM_ONNX_DEFAULT or ORT_DYLIB_PATH is missing")
         }
         _ => {
-            eprintln!("skipped: PCAM_ONNX_DEFAULT / ORT_DYLIB_PATH not set (see docs/onnx.md)");
+            pcam_core::absent::absent(
+                "onnx",
+                "PCAM_ONNX_DEFAULT / ORT_DYLIB_PATH not set (see docs/onnx.md)",
+            );
             None
         }
     }

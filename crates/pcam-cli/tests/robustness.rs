@@ -668,8 +668,8 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
     );
 }
 
-/// Several real pairs: the bunny scans of ../shared/data when present, else the demo pair in
-/// both directions and with itself.
+/// Several real pairs: the bunny scans of ../shared/data when present, else (the part reported
+/// absent) the demo pair in both directions and with itself.
 fn batch_pairs(dir: &Path) -> Vec<String> {
     let shared = repo_root().join("../shared/data/stanford_bunny");
     let mut pairs: Vec<(String, PathBuf, PathBuf)> = Vec::new();
@@ -683,6 +683,10 @@ fn batch_pairs(dir: &Path) -> Vec<String> {
         }
     }
     if pairs.len() < 4 {
+        pcam_core::absent::absent(
+            "shared-data",
+            "../shared/data/stanford_bunny has fewer than 4 scan pairs: the demo pair instead",
+        );
         pairs.clear();
         let (a, b) = (demo("bun000.ply"), demo("bun045.ply"));
         for (k, (x, y)) in [(&a, &b), (&b, &a), (&a, &a), (&b, &b), (&a, &b)]

@@ -115,7 +115,7 @@ fn first_pair(tsv: &Path) -> Vec<String> {
 #[test]
 fn shared_data_files_and_manifest_figures() {
     let Some(data) = shared_data() else {
-        eprintln!("../shared/data not found: skipping");
+        pcam_core::absent::absent("shared-data", "../shared/data is missing");
         return;
     };
     // Meshes and scans of every kind shipped.
@@ -132,10 +132,9 @@ fn shared_data_files_and_manifest_figures() {
         let p = data.join("objects/common_3d_test_models").join(obj);
         assert!(read_point_cloud(&p).unwrap().len() > 100, "{obj}");
     }
+    // The manifest lists this ModelNet sample: it is part of the shared data.
     let off = data.join("objects/modelnet_samples/ModelNet10/sofa/train/sofa_0001.off");
-    if off.exists() {
-        assert!(read_point_cloud(&off).unwrap().len() > 100);
-    }
+    assert!(read_point_cloud(&off).unwrap().len() > 100);
 
     // 3DMatch: fraction of source points within 2.5 cm of the target after T.
     let row = first_pair(&data.join("3dmatch/pairs.tsv"));
