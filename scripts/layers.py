@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The layering of each crate under crates/: import circles between files, the longest functions.
 
-    python3 scripts/layers.py [--max-fn-lines N] [--no-cycles] [--top K] [--crate NAME]...
+    python3 scripts/layers.py [--check] [--max-fn-lines N] [--no-cycles] [--top K] [--crate NAME]...
 
 For each crate, the Rust sources under src/ are read (comments, strings and test code masked:
 ``#[cfg(test)]`` items, ``#[test]`` functions) and every module path is resolved to the file
@@ -19,7 +19,11 @@ to closing brace, nested functions counted inside their parent and on their own)
 with file:line and their length in lines.
 
 Only reports (exit 0), unless --max-fn-lines N (exit 1 when a non-test function is longer than N
-lines) or --no-cycles (exit 1 when a crate has an import circle) is given. Standard library only.
+lines) or --no-cycles (exit 1 when a crate has an import circle) is given. --check is the rule
+of issue #31 for the crates it names (pcam-core, pcam-cli, pcam-py, pcam-models, unless --crate
+says otherwise): --no-cycles --max-fn-lines 120 (a --max-fn-lines given wins). --root DIR reads
+DIR/crates/*/src instead of this repository's (scripts/test_layers.py uses it on a fake tree).
+Standard library only.
 """
 
 from __future__ import annotations
@@ -32,6 +36,11 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# What --check holds to (issue #31): no import circle and no non-test function over 120 lines in
+# these crates.
+CHECK_CRATES = ("pcam-core", "pcam-cli", "pcam-py", "pcam-models")
+CHECK_MAX_FN_LINES = 120
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,7 +186,7 @@ def module_of(rel: str) -> Optional[Tuple[str, ...]]:
     return tuple(parts)
 
 
-def crate_files(crate_dir: str) -> List[SourceFile]:
+def crate_files(crate_dir: str, root: str = ROOT) -> List[SourceFile]:
     src = os.path.join(crate_dir, "src")
     files = []
     for dirpath, _, names in os.walk(src):
@@ -191,7 +200,7 @@ def crate_files(crate_dir: str) -> List[SourceFile]:
             module = module_of(rel_src)
             if module is None:
                 continue
-            files.append(SourceFile(os.path.relpath(full, ROOT).replace(os.sep, "/"), module))
+            files.append(SourceFile(os.path.relpath(full, root).replace(os.sep, "/"), module))
     return sorted(files, key=lambda f: f.path)
 
 
@@ -257,9 +266,10 @@ _PATH = re.compile(r"(?<![\w:])(?:crate|super|self)(?:\s*::\s*(?:[A-Za-z_]\w*|\*
 
 
 class Crate:
-    def __init__(self, name: str, files: List[SourceFile]):
+    def __init__(self, name: str, files: List[SourceFile], root: str = ROOT):
         self.name = name
         self.files = files
+        self.root = root
         self.by_module: Dict[Tuple[str, ...], SourceFile] = {}
         for f in files:
             # a crate with lib.rs and main.rs: the library is the root of `crate::` paths
@@ -275,7 +285,7 @@ class Crate:
 
     def load(self):
         for f in self.files:
-            with open(os.path.join(ROOT, f.path), encoding="utf-8") as fh:
+            with open(os.path.join(self.root, f.path), encoding="utf-8") as fh:
                 raw = fh.read()
             f.text = mask_tests(mask_comments_and_strings(raw))
             for m in _INLINE_MOD.finditer(f.text):
@@ -456,8 +466,8 @@ def crate_name(crate_dir: str) -> str:
     return os.path.basename(crate_dir)
 
 
-def short(path: str, crate_dir: str) -> str:
-    prefix = os.path.relpath(os.path.join(crate_dir, "src"), ROOT).replace(os.sep, "/") + "/"
+def short(path: str, crate_dir: str, root: str = ROOT) -> str:
+    prefix = os.path.relpath(os.path.join(crate_dir, "src"), root).replace(os.sep, "/") + "/"
     return path[len(prefix):] if path.startswith(prefix) else path
 
 
@@ -469,18 +479,31 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--top", type=int, default=15, help="how many of the longest functions to list per crate")
     ap.add_argument("--crate", action="append", default=None,
                     help="only this crate (its folder name under crates/ or its package name; repeatable)")
+    ap.add_argument("--check", action="store_true",
+                    help=f"exit 1 on an import circle or a non-test function over {CHECK_MAX_FN_LINES} "
+                         f"lines in {', '.join(CHECK_CRATES)}")
+    ap.add_argument("--root", default=ROOT, help="the repository whose crates/ are read (default: this one)")
     args = ap.parse_args(argv)
+    if args.check:
+        args.no_cycles = True
+        if args.max_fn_lines is None:
+            args.max_fn_lines = CHECK_MAX_FN_LINES
+        if args.crate is None:
+            args.crate = list(CHECK_CRATES)
+    root = os.path.abspath(args.root)
 
-    crates_dir = os.path.join(ROOT, "crates")
+    crates_dir = os.path.join(root, "crates")
     dirs = sorted(os.path.join(crates_dir, d) for d in os.listdir(crates_dir)
                   if os.path.isdir(os.path.join(crates_dir, d, "src")))
     total_cycles = 0
     too_long: List[Tuple[int, str, int, str]] = []
+    unmatched = set(args.crate or ())
     for crate_dir in dirs:
         name = crate_name(crate_dir)
         if args.crate and name not in args.crate and os.path.basename(crate_dir) not in args.crate:
             continue
-        crate = Crate(name, crate_files(crate_dir))
+        unmatched -= {name, os.path.basename(crate_dir)}
+        crate = Crate(name, crate_files(crate_dir, root), root)
         crate.load()
         crate.build_graph()
         n_edges = sum(len(v) for v in crate.edges.values())
@@ -490,11 +513,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f"{len(cycles)} import circle(s) ==")
         for k, comp in enumerate(cycles, 1):
             members = set(comp)
-            print(f"  circle {k} ({len(comp)} files): " + ", ".join(short(p, crate_dir) for p in comp))
+            print(f"  circle {k} ({len(comp)} files): " + ", ".join(short(p, crate_dir, root) for p in comp))
             for p in comp:
                 inside = [(t, line) for t, line in sorted(crate.edges[p].items()) if t in members]
-                print(f"      {short(p, crate_dir)} -> "
-                      + ", ".join(f"{short(t, crate_dir)} (line {line})" for t, line in inside))
+                print(f"      {short(p, crate_dir, root)} -> "
+                      + ", ".join(f"{short(t, crate_dir, root)} (line {line})" for t, line in inside))
         funcs = sorted(crate.functions(), key=lambda x: (-x[0], x[1], x[2]))
         print(f"  longest non-test functions (of {len(funcs)}):")
         for length, path, line, fn in funcs[:args.top]:
@@ -503,6 +526,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             too_long += [f for f in funcs if f[0] > args.max_fn_lines]
 
     status = 0
+    if unmatched:
+        # a crate renamed or moved would otherwise pass unread
+        print(f"error: no crate named {', '.join(sorted(unmatched))} under {crates_dir}", file=sys.stderr)
+        status = 1
     if args.no_cycles and total_cycles:
         print(f"error: {total_cycles} import circle(s) (--no-cycles)", file=sys.stderr)
         status = 1

@@ -2,8 +2,10 @@
 # Runs every test of the project, in stages, each timed (`== stage NAME: N s ==`, a summary and
 # the total at the end, also when a stage fails):
 #   fmt+clippy  formatting (cargo fmt --check) and lints (clippy, warnings are errors);
-#   layers      scripts/layers.py: the import circles between files and the longest functions of
-#               each crate (a report: it fails nothing yet);
+#   layers      scripts/layers.py's own tests (scripts/test_layers.py), `layers.py --check` (no
+#               import circle between files, no non-test function over 120 lines in pcam-core,
+#               pcam-cli, pcam-py and pcam-models: a failure with PCAM_LAYERS_STRICT=1, else a
+#               report) and scripts/check_links.py (the documentation's relative links);
 #   rust        the Rust workspace: cargo test --workspace --release (the numeric tests are slow
 #               unoptimised);
 #   python      the Python package: scripts/test_python.sh builds the extension with maturin into
@@ -127,9 +129,18 @@ if want fmt+clippy; then
     cargo clippy --workspace --all-targets --release -- -D warnings
 fi
 
+# 1 once issue #31's import circles and long functions are gone: then layers.py --check fails CI.
+LAYERS_STRICT="${PCAM_LAYERS_STRICT:-0}"
 if want layers; then
-    stage layers "import circles and longest functions (scripts/layers.py, report only)"
-    "$BASE_PY" scripts/layers.py
+    stage layers "layers.py --check (strict: $LAYERS_STRICT), check_links.py"
+    "$BASE_PY" -m unittest discover -s scripts -p 'test_*.py'
+    if [ "$LAYERS_STRICT" = 1 ]; then
+        "$BASE_PY" scripts/layers.py --check --top 5
+    else
+        "$BASE_PY" scripts/layers.py --check --top 5 \
+            || echo "== layers: the above is a report (PCAM_LAYERS_STRICT=1 makes it fail) =="
+    fi
+    "$BASE_PY" scripts/check_links.py
 fi
 
 if want rust; then
