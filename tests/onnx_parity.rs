@@ -58,7 +58,9 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
         let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
         assert_eq!(
             onnx.metadata.get("pcam_synthetic_seed").map(String::as_str),
-            Some(seed.to_string().as_str())
+            Some(seed.to_string().as_str()),
+            "{}: the graph's synthetic seed",
+            case.name
         );
         let native = Model::from_weights(&Weights::synthetic(seed));
         let source = case.get("P").points();
@@ -92,7 +94,11 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
                     case.name
                 );
             } else {
-                assert!(theirs.argmax.is_none());
+                assert!(
+                    theirs.argmax.is_none(),
+                    "{} {map}: an argmax without a sparse map",
+                    case.name
+                );
             }
             let worst_match = theirs
                 .matched

@@ -33,7 +33,7 @@ fn knn_tables_equal_the_reference_as_sets() {
             for i in 0..pts.len() {
                 let mut a = ours.row(i).to_vec();
                 let mut b = theirs[i * 32..(i + 1) * 32].to_vec();
-                assert_eq!(a[0], i as u32, "{}: self first", case.name);
+                assert_eq!(a[0], i as u32, "{} {cloud} row {i}: self first", case.name);
                 a.sort();
                 b.sort();
                 assert_eq!(a, b, "{} {cloud} row {i}", case.name);

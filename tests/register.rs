@@ -45,9 +45,15 @@ fn demo_pair_gives_a_rigid_transform_and_consistent_outputs() {
         lo[d] = lo[d].min(0.0);
         hi[d] = hi[d].max(0.0);
     }
-    for p in &r.matched_points {
+    for (i, p) in r.matched_points.iter().enumerate() {
         for d in 0..3 {
-            assert!(p[d] >= lo[d] - 1e-6 && p[d] <= hi[d] + 1e-6);
+            assert!(
+                p[d] >= lo[d] - 1e-6 && p[d] <= hi[d] + 1e-6,
+                "matched point {i} coordinate {d}: {} outside [{}, {}]",
+                p[d],
+                lo[d],
+                hi[d]
+            );
         }
     }
     let mat = r.matrix();
@@ -85,7 +91,7 @@ fn same_seed_same_result_and_sparse_matches_are_target_points() {
         .unwrap();
     let idx = sparse.matched_indices.as_ref().unwrap();
     for (m, &j) in sparse.matched_points.iter().zip(idx) {
-        assert_eq!(*m, sparse.target_points[j as usize]);
+        assert_eq!(*m, sparse.target_points[j as usize], "target point {j}");
     }
 }
 

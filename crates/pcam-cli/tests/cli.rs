@@ -246,7 +246,7 @@ fn register_txt_format_npy_matches_and_xyz_output() {
     let mut m = [[0.0; 4]; 4];
     for (i, l) in lines.iter().enumerate() {
         let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
-        assert_eq!(v.len(), 4);
+        assert_eq!(v.len(), 4, "line {i}: {l:?}");
         m[i].copy_from_slice(&v);
     }
     assert_eq!(lines[3], "0 0 0 1");
@@ -512,10 +512,10 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     assert_eq!(pairs.len(), 5);
     for (p, (name, _)) in pairs.iter().zip(&rows) {
         assert_eq!(p["name"], name.as_str());
-        assert!(p["time_s"].as_f64().is_some());
-        assert_eq!(p["skipped"], false);
+        assert!(p["time_s"].as_f64().is_some(), "{name}: {p}");
+        assert_eq!(p["skipped"], false, "{name}");
         if name == "missing" || name == "corrupt" {
-            assert_eq!(p["status"], "failed");
+            assert_eq!(p["status"], "failed", "{name}");
             let msg = p["error"].as_str().unwrap();
             assert!(
                 msg.contains(if name == "missing" {
@@ -523,12 +523,15 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
                 } else {
                     "corrupt.ply"
                 }),
-                "{msg}"
+                "{name}: {msg}"
             );
-            assert!(!out.join(format!("{name}.json")).exists());
+            assert!(
+                !out.join(format!("{name}.json")).exists(),
+                "{name}: a failed pair's record"
+            );
         } else {
-            assert_eq!(p["status"], "ok", "{p}");
-            assert!(p["error"].is_null());
+            assert_eq!(p["status"], "ok", "{name}: {p}");
+            assert!(p["error"].is_null(), "{name}: {p}");
         }
     }
     // Each pair's JSON: the register schema plus name and gt.
@@ -537,10 +540,10 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
         let f = out.join(format!("{name}.json"));
         let v = read_json(&f);
         assert_eq!(v["name"], name.as_str());
-        assert_eq!(matrix(&v["gt"]), *gt);
+        assert_eq!(matrix(&v["gt"]), *gt, "{name}");
         assert_rigid(&matrix(&v["target_from_source"]));
-        assert_eq!(v["points"]["source"]["sampled"], 384);
-        assert!(v["model"]["sha256"].is_string());
+        assert_eq!(v["points"]["source"]["sampled"], 384, "{name}");
+        assert!(v["model"]["sha256"].is_string(), "{name}: {v}");
         mtimes.push(fs::metadata(&f).unwrap().modified().unwrap());
     }
 
@@ -553,7 +556,7 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     assert_eq!(summary["num_skipped"], 3);
     for p in &summary["pairs"].as_array().unwrap()[..3] {
         assert_eq!(p["skipped"], true, "{p}");
-        assert_eq!(p["status"], "ok");
+        assert_eq!(p["status"], "ok", "{p}");
     }
     for ((name, _), before) in rows[..3].iter().zip(&mtimes) {
         let after = fs::metadata(out.join(format!("{name}.json")))
@@ -613,9 +616,12 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
             (p["re_deg"].as_f64().unwrap() - re).abs() < 1e-9,
             "{name}: {p} vs {re}"
         );
-        assert!((p["te"].as_f64().unwrap() - te).abs() < 1e-12);
+        assert!(
+            (p["te"].as_f64().unwrap() - te).abs() < 1e-12,
+            "{name}: {p} vs {te}"
+        );
         let ok = re < rot && te < trans;
-        assert_eq!(p["success"], ok);
+        assert_eq!(p["success"], ok, "{name}: RE {re}, TE {te}");
         res.push(re);
         tes.push(te);
         if ok {
@@ -624,8 +630,8 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
         }
     }
     for k in 3..5 {
-        assert_eq!(ev["pairs"][k]["status"], "failed");
-        assert_eq!(ev["pairs"][k]["success"], false);
+        assert_eq!(ev["pairs"][k]["status"], "failed", "{}", ev["pairs"][k]);
+        assert_eq!(ev["pairs"][k]["success"], false, "{}", ev["pairs"][k]);
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     assert_eq!(ev["num_success"], succ_re.len());
@@ -722,7 +728,7 @@ fn gt_log_batch_and_eval() {
     let rgt = matrix(&rec["gt"]);
     for i in 0..4 {
         for j in 0..4 {
-            assert!((rgt[i][j] - gt[i][j]).abs() < 1e-9);
+            assert!((rgt[i][j] - gt[i][j]).abs() < 1e-9, "gt[{i}][{j}]");
         }
     }
     // eval from the records and from the gt.log agree.
@@ -1055,7 +1061,7 @@ fn kernels_at_every_level_give_the_same_pass() {
     for level in ["avx2", "generic"] {
         let v = run(level);
         if level == "generic" || kernels(&best) != "generic" {
-            assert_eq!(kernels(&v), level);
+            assert_eq!(kernels(&v), level, "PCAM_SIMD={level}");
         }
         let m = matrix(&v["target_from_source"]);
         let r = Matrix3::from_fn(|i, j| m[i][j]);

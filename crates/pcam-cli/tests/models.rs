@@ -56,7 +56,7 @@ fn fetched_and_converted_models_register_like_their_weights() {
     assert!(o.status.success());
     let listing = String::from_utf8_lossy(&o.stdout);
     for name in pcam_models::RELEASED.map(|m| m.name) {
-        assert!(listing.contains(name), "{listing}");
+        assert!(listing.contains(name), "{name} not listed: {listing}");
     }
 
     let weights = Weights::synthetic(31);

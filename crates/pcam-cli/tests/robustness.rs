@@ -633,7 +633,7 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
         let json = fs::read_to_string(&out).unwrap();
         let v = record(&out);
         let m = matrix(&v);
-        assert!(m.iter().flatten().all(|x| x.is_finite()));
+        assert!(m.iter().flatten().all(|x| x.is_finite()), "{label}: {m:?}");
         runs.push((
             label.to_string(),
             transform_text(&json),
@@ -801,11 +801,14 @@ fn a_batch_killed_midway_resumes_without_redoing_finished_pairs() {
     assert_eq!(pairs.len(), names.len());
     for (entry, name) in pairs.iter().zip(&names) {
         assert_eq!(entry["name"], name.as_str());
-        assert_eq!(entry["status"], "ok");
+        assert_eq!(entry["status"], "ok", "{name}: {entry}");
         let json = format!("{name}.json");
         assert_eq!(entry["skipped"], done_before.contains(&json), "{name}");
         let v = record(&out.join(&json));
-        assert!(matrix(&v).iter().flatten().all(|x| x.is_finite()));
+        assert!(
+            matrix(&v).iter().flatten().all(|x| x.is_finite()),
+            "{name}: {v}"
+        );
     }
     // Finished pairs were not redone: their files are byte-identical.
     for (f, bytes) in &kept {

@@ -76,9 +76,9 @@ fn writers_round_trip_through_the_dispatcher() {
     let ply = dir.path().join("c.ply");
     write_ply(&ply, &pts).unwrap();
     let back = read_point_cloud(&ply).unwrap();
-    for (a, b) in back.iter().zip(&pts) {
+    for (i, (a, b)) in back.iter().zip(&pts).enumerate() {
         for k in 0..3 {
-            assert!((a[k] - b[k]).abs() < 1e-6);
+            assert!((a[k] - b[k]).abs() < 1e-6, "point {i}: {a:?} vs {b:?}");
         }
     }
     let xyz = dir.path().join("c.XYZ");

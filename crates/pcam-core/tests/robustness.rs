@@ -488,7 +488,7 @@ fn weight_files_of_the_wrong_layout_or_truncated_are_refused() {
     for cut in [0, 7, 8, 100, good.len() / 2, good.len() - 1] {
         let e = Weights::from_bytes(&good[..cut], "cut.safetensors").unwrap_err();
         assert!(matches!(e, PcamError::Safetensors { .. }), "{cut}: {e}");
-        assert!(e.to_string().contains("cut.safetensors"));
+        assert!(e.to_string().contains("cut.safetensors"), "{cut}: {e}");
     }
     // A valid safetensors file of another network.
     let other = safetensors_with(&[("encoder.weight", vec![4, 4])]);

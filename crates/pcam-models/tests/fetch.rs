@@ -173,15 +173,24 @@ fn fetch_from_a_local_server_resumes_a_broken_transfer() {
     );
     let archive_sha = convert::sha256_hex(&archive);
     for (f, w) in got.iter().zip([&weights[1], &weights[0]]) {
-        assert_eq!(f.archive_sha256, archive_sha);
+        assert_eq!(f.archive_sha256, archive_sha, "{}", f.name);
         let path = cache.resolve(f.name).unwrap();
-        assert_eq!(path, f.path);
+        assert_eq!(path, f.path, "{}", f.name);
         let loaded = Weights::from_file(&path).unwrap();
         assert_same_tensors(w, &loaded);
-        assert_eq!(loaded.metadata["pcam_archive_sha256"], archive_sha);
+        assert_eq!(
+            loaded.metadata["pcam_archive_sha256"], archive_sha,
+            "{}",
+            f.name
+        );
         let conv =
             pcam_core::InputConvention::from_json(&loaded.metadata["pcam_convention"]).unwrap();
-        assert_eq!(conv, catalog::find(f.name).unwrap().convention());
+        assert_eq!(
+            conv,
+            catalog::find(f.name).unwrap().convention(),
+            "{}",
+            f.name
+        );
     }
     // The download is kept: a second model comes from it without the server.
     let kept = cache.downloads_dir().join("trained_models.zip");
@@ -281,9 +290,9 @@ fn failed_fetches_leave_no_model_behind() {
         .to_string();
         assert!(
             e.contains("Download the archive by hand") && e.contains("pcam models convert"),
-            "{e}"
+            "{url}: {e}"
         );
-        assert!(!e.contains('\n'));
+        assert!(!e.contains('\n'), "{url}: {e:?}");
         models_dir_is_clean(&cache);
     }
     // A model that was never fetched names the command that fetches it.
