@@ -195,7 +195,9 @@ export PCAM_ONNX_REQUIRED=1
 ONNX_FEATURES="onnx,pcam-core/onnx,pcam-cli/onnx"
 cargo test --release --workspace --features "$ONNX_FEATURES" --lib onnx
 cargo test --release --workspace --features "$ONNX_FEATURES" --test onnx_parity --test onnx_backend
-# The Python bindings with the onnx feature: a second wheel, into the torch venv (numpy, pytest).
+# The Python bindings with the onnx feature: a second wheel, into the torch venv (numpy, pytest),
+# on the artifacts of the two commands above (the same features: scripts/wheel_features.py).
+"$BASE_PY" scripts/wheel_features.py --wheel-features onnx --test-features "$ONNX_FEATURES"
 ONNX_WHEELS="$(mktemp -d)"
 "$PY_VENV/bin/maturin" build --release --quiet --features onnx \
     -o "$ONNX_WHEELS" --interpreter "$TRAIN_VENV/bin/python"

@@ -10,7 +10,9 @@
 #   .complete file) is reused as it is, so a second run installs nothing; --fresh recreates it.
 #   (--reuse, the old opt-in to reuse, is accepted and does nothing.)
 # * The extension is built with `maturin build --release` (it reuses the workspace's target/, so
-#   only pcam-py and what changed are recompiled) and the abi3 wheel is installed with pip.
+#   only pcam-py and what changed are recompiled) and the abi3 wheel is installed with pip. First
+#   scripts/wheel_features.py checks that the wheel resolves the shared dependencies' features as
+#   `cargo test --workspace` does (else the wheel compiles ~40 crates a second time).
 # * Env: PYTHON (the interpreter for the venv, default python3), PCAM_PY_VENV (another venv path:
 #   created if missing, brought up to date with pip every run).
 # * The default wheel has no onnx feature: its ONNX tests are declared absent here
@@ -63,6 +65,7 @@ PY="$VENV/bin/python"
 t1=$(date +%s)
 
 echo "== maturin build --release (abi3 wheel) =="
+"$PY" scripts/wheel_features.py
 WHEELS="$(mktemp -d)"
 trap 'rm -rf "$WHEELS"' EXIT
 "$VENV/bin/maturin" build --release --quiet -o "$WHEELS" --interpreter "$PY"
