@@ -10,7 +10,7 @@
 //! that a missing one fails there in any case.
 #![cfg(feature = "onnx")]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use pcam_core::knn::NeighborTable;
@@ -42,7 +42,7 @@ fn graph_path() -> Option<PathBuf> {
     }
 }
 
-fn load(graph: &PathBuf) -> Arc<OnnxNetwork> {
+fn load(graph: &Path) -> Arc<OnnxNetwork> {
     Arc::new(OnnxNetwork::load(graph, &OnnxOptions::default()).expect("open the ONNX graph"))
 }
 
