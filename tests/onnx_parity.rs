@@ -5,11 +5,12 @@
 //!
 //! Needs `PCAM_ONNX_SYNTHETIC` (a graph exported with `python -m pcam_train.export_onnx
 //! --synthetic-seed 1234 --out …`) and `ORT_DYLIB_PATH` (ONNX Runtime's library); without them
-//! every test says so and passes. `scripts/test.sh` provides both, and sets
-//! `PCAM_ONNX_REQUIRED=1` so that a missing one fails there.
+//! every test reports the part `onnx` absent (`pcam_core::absent`: a skip, a failure in CI unless
+//! `PCAM_ABSENT` names it). `scripts/test.sh` provides both, and sets `PCAM_ONNX_REQUIRED=1` so
+//! that a missing one fails there in any case.
 #![cfg(feature = "onnx")]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use pcam_core::knn::NeighborTable;
@@ -34,14 +35,14 @@ fn graph_path() -> Option<PathBuf> {
     match missing {
         Some(why) if required => panic!("ONNX tests required but {why}"),
         Some(why) => {
-            eprintln!("skipped: {why} (see docs/onnx.md)");
+            pcam_core::absent::absent("onnx", &format!("{why} (see docs/onnx.md)"));
             None
         }
         None => graph,
     }
 }
 
-fn load(graph: &PathBuf) -> Arc<OnnxNetwork> {
+fn load(graph: &Path) -> Arc<OnnxNetwork> {
     Arc::new(OnnxNetwork::load(graph, &OnnxOptions::default()).expect("open the ONNX graph"))
 }
 
@@ -57,7 +58,9 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
         let seed: u64 = case.metadata["weight_seed"].parse().unwrap();
         assert_eq!(
             onnx.metadata.get("pcam_synthetic_seed").map(String::as_str),
-            Some(seed.to_string().as_str())
+            Some(seed.to_string().as_str()),
+            "{}: the graph's synthetic seed",
+            case.name
         );
         let native = Model::from_weights(&Weights::synthetic(seed));
         let source = case.get("P").points();
@@ -91,7 +94,11 @@ fn onnx_network_matches_the_native_engine_on_the_parity_clouds() {
                     case.name
                 );
             } else {
-                assert!(theirs.argmax.is_none());
+                assert!(
+                    theirs.argmax.is_none(),
+                    "{} {map}: an argmax without a sparse map",
+                    case.name
+                );
             }
             let worst_match = theirs
                 .matched

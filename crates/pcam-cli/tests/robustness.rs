@@ -633,7 +633,7 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
         let json = fs::read_to_string(&out).unwrap();
         let v = record(&out);
         let m = matrix(&v);
-        assert!(m.iter().flatten().all(|x| x.is_finite()));
+        assert!(m.iter().flatten().all(|x| x.is_finite()), "{label}: {m:?}");
         runs.push((
             label.to_string(),
             transform_text(&json),
@@ -668,8 +668,8 @@ fn the_transform_is_bitwise_identical_across_processes_and_thread_counts() {
     );
 }
 
-/// Several real pairs: the bunny scans of ../shared/data when present, else the demo pair in
-/// both directions and with itself.
+/// Several real pairs: the bunny scans of ../shared/data when present, else (the part reported
+/// absent) the demo pair in both directions and with itself.
 fn batch_pairs(dir: &Path) -> Vec<String> {
     let shared = repo_root().join("../shared/data/stanford_bunny");
     let mut pairs: Vec<(String, PathBuf, PathBuf)> = Vec::new();
@@ -683,6 +683,10 @@ fn batch_pairs(dir: &Path) -> Vec<String> {
         }
     }
     if pairs.len() < 4 {
+        pcam_core::absent::absent(
+            "shared-data",
+            "../shared/data/stanford_bunny has fewer than 4 scan pairs: the demo pair instead",
+        );
         pairs.clear();
         let (a, b) = (demo("bun000.ply"), demo("bun045.ply"));
         for (k, (x, y)) in [(&a, &b), (&b, &a), (&a, &a), (&b, &b), (&a, &b)]
@@ -797,11 +801,14 @@ fn a_batch_killed_midway_resumes_without_redoing_finished_pairs() {
     assert_eq!(pairs.len(), names.len());
     for (entry, name) in pairs.iter().zip(&names) {
         assert_eq!(entry["name"], name.as_str());
-        assert_eq!(entry["status"], "ok");
+        assert_eq!(entry["status"], "ok", "{name}: {entry}");
         let json = format!("{name}.json");
         assert_eq!(entry["skipped"], done_before.contains(&json), "{name}");
         let v = record(&out.join(&json));
-        assert!(matrix(&v).iter().flatten().all(|x| x.is_finite()));
+        assert!(
+            matrix(&v).iter().flatten().all(|x| x.is_finite()),
+            "{name}: {v}"
+        );
     }
     // Finished pairs were not redone: their files are byte-identical.
     for (f, bytes) in &kept {
