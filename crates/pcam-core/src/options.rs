@@ -2,251 +2,19 @@
 //! the Python package): validated here once, then turned into [`RegisterOptions`] against the
 //! target cloud (the default ICP distance depends on it).
 
-use std::str::FromStr;
-
 use crate::Point3;
 use crate::attention::MatchMap;
-use crate::convention::{self, InputConvention, Units};
 use crate::error::{PcamError, Result};
 use crate::gemm::Precision;
 use crate::knn::NUM_NEIGHBORS;
+use crate::pipeline::convention::{InputConvention, RobustRadii};
+use crate::pipeline::rotations::RotationSearch;
+use crate::pipeline::search::score::ICP_SPACINGS;
+use crate::pipeline::types::{Refinement, RegisterOptions, Units, default_icp_distance};
 use crate::refine::IcpMethod;
-use crate::register::{Refinement, RegisterOptions, default_icp_distance};
-use crate::search::{ICP_SPACINGS, RotationSearch};
 
-/// Refinement as users name it: `none`, `icp`, `icp-plane` or `opt`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum RefineMethod {
-    /// No refinement: the network's pose as is.
-    #[default]
-    None,
-    /// Point-to-point ICP.
-    Icp,
-    /// Point-to-plane ICP.
-    IcpPlane,
-    /// DGR's pose optimisation on the weighted pairs.
-    Opt,
-}
-
-impl RefineMethod {
-    /// The name users give: `none`, `icp`, `icp-plane` or `opt`.
-    pub fn name(self) -> &'static str {
-        match self {
-            RefineMethod::None => "none",
-            RefineMethod::Icp => "icp",
-            RefineMethod::IcpPlane => "icp-plane",
-            RefineMethod::Opt => "opt",
-        }
-    }
-
-    /// Whether this refinement runs ICP (point-to-point or point-to-plane).
-    pub fn runs_icp(self) -> bool {
-        matches!(self, RefineMethod::Icp | RefineMethod::IcpPlane)
-    }
-}
-
-impl FromStr for RefineMethod {
-    type Err = PcamError;
-
-    /// Case-insensitive; `icp_plane` is accepted for `icp-plane`.
-    fn from_str(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "none" => Ok(RefineMethod::None),
-            "icp" => Ok(RefineMethod::Icp),
-            "icp-plane" | "icp_plane" => Ok(RefineMethod::IcpPlane),
-            "opt" => Ok(RefineMethod::Opt),
-            other => Err(PcamError::InvalidOption {
-                name: "refine",
-                reason: format!(
-                    "unknown method '{other}' (expected 'none', 'icp', 'icp-plane' or 'opt')"
-                ),
-            }),
-        }
-    }
-}
-
-/// The released configurations (spec §13), by the names of the authors' config files.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Preset {
-    /// `3dmatch-soft`: 3DMatch, 4096 points, voxel 0.05, soft map, centring.
-    ThreeDMatchSoft,
-    /// `3dmatch-soft-filter`: `3dmatch-soft` with φ 0.6.
-    ThreeDMatchSoftFilter,
-    /// `3dmatch-soft-refinement`: `3dmatch-soft` with φ 0.6 and `opt`.
-    ThreeDMatchSoftRefinement,
-    /// `3dmatch-soft-safeguard`: `3dmatch-soft` with φ 0.6, `opt` and safeguard 930.
-    ThreeDMatchSoftSafeguard,
-    /// `3dmatch-sparse`: 3DMatch, 4096 points, voxel 0.05, sparse map, centring.
-    ThreeDMatchSparse,
-    /// `3dmatch-sparse-filter`: `3dmatch-sparse` with φ 0.5.
-    ThreeDMatchSparseFilter,
-    /// `3dmatch-sparse-refinement`: `3dmatch-sparse` with φ 0.5 and `opt`.
-    ThreeDMatchSparseRefinement,
-    /// `3dmatch-sparse-safeguard`: `3dmatch-sparse` with φ 0.5, `opt` and safeguard 930.
-    ThreeDMatchSparseSafeguard,
-    /// `kitti-soft`: KITTI, 2048 points, voxel 0.3, soft map.
-    KittiSoft,
-    /// `kitti-sparse`: KITTI, 2048 points, voxel 0.3, sparse map.
-    KittiSparse,
-    /// `kitti-soft-icp`: `kitti-soft` with point-to-point ICP at 0.6.
-    KittiSoftIcp,
-    /// `kitti-sparse-icp`: `kitti-sparse` with point-to-point ICP at 0.6.
-    KittiSparseIcp,
-    /// `modelnet-soft`: ModelNet40 crops, all points, soft map.
-    ModelnetSoft,
-    /// `modelnet-sparse`: ModelNet40 crops, all points, sparse map.
-    ModelnetSparse,
-}
-
-/// What a preset sets; `None` (and `center: false`) leaves the front end's default.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct PresetValues {
-    /// Soft or sparse map.
-    pub map: Option<MatchMap>,
-    /// Confidence threshold φ.
-    pub threshold: Option<f64>,
-    /// Voxel size, input units.
-    pub voxel: Option<f64>,
-    /// Sample size per cloud; 0 keeps every point.
-    pub num_points: Option<usize>,
-    /// Centre each cloud on its own mean.
-    pub center: bool,
-    /// Refinement after the network's pose.
-    pub refine: Option<RefineMethod>,
-    /// ICP's maximum correspondence distance, input units.
-    pub icp_distance: Option<f64>,
-    /// Safeguard threshold on the confidence mass Σw.
-    pub safeguard: Option<f64>,
-}
-
-impl Preset {
-    /// Every released configuration, in the order of [`Preset::name`]'s list.
-    pub const ALL: [Preset; 14] = [
-        Preset::ThreeDMatchSoft,
-        Preset::ThreeDMatchSoftFilter,
-        Preset::ThreeDMatchSoftRefinement,
-        Preset::ThreeDMatchSoftSafeguard,
-        Preset::ThreeDMatchSparse,
-        Preset::ThreeDMatchSparseFilter,
-        Preset::ThreeDMatchSparseRefinement,
-        Preset::ThreeDMatchSparseSafeguard,
-        Preset::KittiSoft,
-        Preset::KittiSparse,
-        Preset::KittiSoftIcp,
-        Preset::KittiSparseIcp,
-        Preset::ModelnetSoft,
-        Preset::ModelnetSparse,
-    ];
-
-    /// The configuration's name, as given to `--config`.
-    pub fn name(self) -> &'static str {
-        use Preset::*;
-        match self {
-            ThreeDMatchSoft => "3dmatch-soft",
-            ThreeDMatchSoftFilter => "3dmatch-soft-filter",
-            ThreeDMatchSoftRefinement => "3dmatch-soft-refinement",
-            ThreeDMatchSoftSafeguard => "3dmatch-soft-safeguard",
-            ThreeDMatchSparse => "3dmatch-sparse",
-            ThreeDMatchSparseFilter => "3dmatch-sparse-filter",
-            ThreeDMatchSparseRefinement => "3dmatch-sparse-refinement",
-            ThreeDMatchSparseSafeguard => "3dmatch-sparse-safeguard",
-            KittiSoft => "kitti-soft",
-            KittiSparse => "kitti-sparse",
-            KittiSoftIcp => "kitti-soft-icp",
-            KittiSparseIcp => "kitti-sparse-icp",
-            ModelnetSoft => "modelnet-soft",
-            ModelnetSparse => "modelnet-sparse",
-        }
-    }
-
-    /// One line for help texts.
-    pub fn description(self) -> &'static str {
-        use Preset::*;
-        match self {
-            ThreeDMatchSoft => "3DMatch: 4096 points, voxel 0.05, soft map, centring",
-            ThreeDMatchSoftFilter => "3dmatch-soft + φ 0.6",
-            ThreeDMatchSoftRefinement => "3dmatch-soft + φ 0.6, opt",
-            ThreeDMatchSoftSafeguard => "3dmatch-soft + φ 0.6, opt, safeguard 930",
-            ThreeDMatchSparse => "3DMatch: 4096 points, voxel 0.05, sparse map, centring",
-            ThreeDMatchSparseFilter => "3dmatch-sparse + φ 0.5",
-            ThreeDMatchSparseRefinement => "3dmatch-sparse + φ 0.5, opt",
-            ThreeDMatchSparseSafeguard => "3dmatch-sparse + φ 0.5, opt, safeguard 930",
-            KittiSoft => "KITTI: 2048 points, voxel 0.3, soft map",
-            KittiSparse => "KITTI: 2048 points, voxel 0.3, sparse map",
-            KittiSoftIcp => "kitti-soft + point-to-point ICP at 0.6",
-            KittiSparseIcp => "kitti-sparse + point-to-point ICP at 0.6",
-            ModelnetSoft => "ModelNet40 crops: all points, soft map",
-            ModelnetSparse => "ModelNet40 crops: all points, sparse map",
-        }
-    }
-
-    /// The values this configuration sets.
-    pub fn values(self) -> PresetValues {
-        use MatchMap::{Soft, Sparse};
-        use Preset::*;
-        let threedmatch =
-            |map: MatchMap, threshold: Option<f64>, opt: bool, safeguard: Option<f64>| {
-                PresetValues {
-                    map: Some(map),
-                    threshold,
-                    voxel: Some(0.05),
-                    num_points: Some(4096),
-                    center: true,
-                    refine: opt.then_some(RefineMethod::Opt),
-                    icp_distance: None,
-                    safeguard,
-                }
-            };
-        let kitti = |map: MatchMap, icp: bool| PresetValues {
-            map: Some(map),
-            voxel: Some(0.3),
-            num_points: Some(2048),
-            refine: icp.then_some(RefineMethod::Icp),
-            icp_distance: icp.then_some(0.6),
-            ..PresetValues::default()
-        };
-        let modelnet = |map: MatchMap| PresetValues {
-            map: Some(map),
-            num_points: Some(0),
-            ..PresetValues::default()
-        };
-        match self {
-            ThreeDMatchSoft => threedmatch(Soft, None, false, None),
-            ThreeDMatchSoftFilter => threedmatch(Soft, Some(0.6), false, None),
-            ThreeDMatchSoftRefinement => threedmatch(Soft, Some(0.6), true, None),
-            ThreeDMatchSoftSafeguard => threedmatch(Soft, Some(0.6), true, Some(930.0)),
-            ThreeDMatchSparse => threedmatch(Sparse, None, false, None),
-            ThreeDMatchSparseFilter => threedmatch(Sparse, Some(0.5), false, None),
-            ThreeDMatchSparseRefinement => threedmatch(Sparse, Some(0.5), true, None),
-            ThreeDMatchSparseSafeguard => threedmatch(Sparse, Some(0.5), true, Some(930.0)),
-            KittiSoft => kitti(Soft, false),
-            KittiSparse => kitti(Sparse, false),
-            KittiSoftIcp => kitti(Soft, true),
-            KittiSparseIcp => kitti(Sparse, true),
-            ModelnetSoft => modelnet(Soft),
-            ModelnetSparse => modelnet(Sparse),
-        }
-    }
-}
-
-impl FromStr for Preset {
-    type Err = PcamError;
-
-    fn from_str(s: &str) -> Result<Self> {
-        let key = s.trim().to_ascii_lowercase();
-        Preset::ALL
-            .into_iter()
-            .find(|p| p.name() == key)
-            .ok_or_else(|| PcamError::InvalidOption {
-                name: "config",
-                reason: format!(
-                    "unknown configuration '{}' (expected one of: {})",
-                    s.trim(),
-                    Preset::ALL.map(Preset::name).join(", ")
-                ),
-            })
-    }
-}
+pub use crate::pipeline::released::{Preset, PresetValues};
+pub use crate::pipeline::types::{DEFAULT_NUM_POINTS, RefineMethod};
 
 /// Where a resolved setting came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -317,9 +85,6 @@ pub struct PipelineSettings {
     /// uncertainty); `None`: on. It runs on the search path with ICP only.
     pub fine: Option<bool>,
 }
-
-/// The default sample size when neither a preset nor the model says.
-pub const DEFAULT_NUM_POINTS: usize = 4096;
 
 impl Default for PipelineSettings {
     fn default() -> Self {
@@ -401,7 +166,7 @@ impl std::fmt::Display for Warning {
 /// the record says about it.
 #[derive(Clone, Debug)]
 pub struct Resolved {
-    /// The options [`crate::register::Model::register`] runs with.
+    /// The options [`crate::Model::register`] runs with.
     pub options: RegisterOptions,
     /// The refinement as the user named it.
     pub refine: RefineMethod,
@@ -533,7 +298,7 @@ impl PipelineSettings {
             warnings.push(Warning::NoConvention);
         }
         // Both clouds' robust radii, once: the size check and the scale-free ICP distance.
-        let radii = convention::RobustRadii::of(source, target);
+        let radii = RobustRadii::of(source, target);
         if let Some(w) = size_mismatch(&radii) {
             warnings.push(w);
         }
@@ -681,7 +446,7 @@ impl PipelineSettings {
 
 /// [`Warning::SizeMismatch`] when the clouds' robust radii differ by [`SIZE_MISMATCH_RATIO`] or
 /// more (none when either has no extent: the run reports that itself).
-fn size_mismatch(radii: &convention::RobustRadii) -> Option<Warning> {
+fn size_mismatch(radii: &RobustRadii) -> Option<Warning> {
     let (rs, rt) = (radii.source, radii.target);
     if !(rs > 0.0 && rt > 0.0 && rs.is_finite() && rt.is_finite()) {
         return None;
@@ -774,7 +539,7 @@ mod tests {
 
     fn scan_convention() -> InputConvention {
         InputConvention {
-            format_version: convention::FORMAT_VERSION,
+            format_version: crate::pipeline::convention::FORMAT_VERSION,
             units: Units::ScaleFree,
             voxel: Some(0.025),
             num_points: 768,
@@ -810,7 +575,7 @@ mod tests {
                 (Origin::Explicit, &serde_json::Value::Null)
             );
         }
-        let c = convention::released("3dmatch", MatchMap::Soft).unwrap();
+        let c = crate::pipeline::released::released("3dmatch", MatchMap::Soft).unwrap();
         let s = PipelineSettings {
             threshold: Some(None),
             ..PipelineSettings::default()
@@ -873,7 +638,7 @@ mod tests {
     #[test]
     fn a_released_convention_runs_the_papers_best_row() {
         let s = PipelineSettings::default();
-        let c = convention::released("3dmatch", MatchMap::Sparse).unwrap();
+        let c = crate::pipeline::released::released("3dmatch", MatchMap::Sparse).unwrap();
         let r = resolve(&s, Some(&c));
         assert_eq!(r.refine, RefineMethod::Opt);
         assert_eq!(r.options.threshold, Some(0.5));
@@ -883,7 +648,7 @@ mod tests {
         assert!(r.options.center);
         assert_eq!(r.options.rotation_search, RotationSearch::None);
         assert_eq!(r.get("safeguard").unwrap().origin, Origin::Model);
-        let c = convention::released("kitti", MatchMap::Soft).unwrap();
+        let c = crate::pipeline::released::released("kitti", MatchMap::Soft).unwrap();
         let r = resolve(&s, Some(&c));
         assert_eq!(r.refine, RefineMethod::Icp);
         assert_eq!(r.icp.as_ref().unwrap().0, 0.6);

@@ -10,10 +10,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::types::RefineMethod;
+pub use super::types::Units;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
 use crate::geometry::{Point3, squared_distance};
-use crate::options::RefineMethod;
 use crate::sampling;
 
 /// Metadata key of the convention.
@@ -24,26 +25,6 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const RADIUS_QUANTILE: f64 = 0.95;
 /// Points farther than this many robust radii from their cloud's centroid are left out.
 pub const CLIP_FACTOR: f64 = 2.0;
-
-/// Units of the convention's sizes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Units {
-    /// Sizes are fractions of the robust radius; the input's units do not matter.
-    ScaleFree,
-    /// Sizes are in the input's units (metres for the released 3DMatch and KITTI models).
-    Metric,
-}
-
-impl Units {
-    /// The name as written in the metadata: `scale-free` or `metric`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Units::ScaleFree => "scale-free",
-            Units::Metric => "metric",
-        }
-    }
-}
 
 /// How a model expects its input (written by `pcam_train.export` / `pcam_train.convert`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -215,56 +196,13 @@ pub fn clip_outliers(points: &[Point3], radius: f64) -> Vec<Point3> {
         .collect()
 }
 
-/// The released configurations, as conventions: the input protocol of each data set and the
-/// post-processing of the paper's best row for it (Tables 1 and 2; spec §13). 3DMatch: 5 cm voxel,
-/// 4096 points, centring, φ = 0.6 (soft) or 0.5 (sparse), DGR's optimisation and its safeguard
-/// (Σw < 930); KITTI: 0.3 m voxel, 2048 points, ICP at 0.6 m; ModelNet: unit sphere, every point,
-/// no post-processing.
-pub fn released(dataset: &str, map: MatchMap) -> Option<InputConvention> {
-    let base = |units, voxel, num_points, center, max_rotation_deg| InputConvention {
-        format_version: FORMAT_VERSION,
-        units,
-        voxel,
-        num_points,
-        center,
-        map: map.to_string(),
-        threshold: None,
-        top_n: None,
-        max_rotation_deg,
-        refine: Some(RefineMethod::None.name().to_string()),
-        icp_distance: None,
-        safeguard: None,
-    };
-    match dataset {
-        // Trained on rotations of any size (spec §11.1).
-        "3dmatch" => Some(InputConvention {
-            threshold: Some(match map {
-                MatchMap::Soft => 0.6,
-                MatchMap::Sparse => 0.5,
-            }),
-            refine: Some(RefineMethod::Opt.name().to_string()),
-            safeguard: Some(930.0),
-            ..base(Units::Metric, Some(0.05), 4096, true, 180.0)
-        }),
-        // Small relative rotations between sweeps.
-        "kitti" => Some(InputConvention {
-            refine: Some(RefineMethod::Icp.name().to_string()),
-            icp_distance: Some(0.6),
-            ..base(Units::Metric, Some(0.3), 2048, false, 10.0)
-        }),
-        // Rotations up to 45° per axis.
-        "modelnet" => Some(base(Units::ScaleFree, None, 0, false, 45.0)),
-        _ => None,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn json_round_trip_and_errors() {
-        let c = released("3dmatch", MatchMap::Soft).unwrap();
+        let c = crate::pipeline::released::released("3dmatch", MatchMap::Soft).unwrap();
         assert_eq!(InputConvention::from_json(&c.to_json()).unwrap(), c);
         let bad = c
             .to_json()

@@ -1,0 +1,162 @@
+//! The finalists: the best-scoring distinct candidates, each refined by the full ICP between
+//! the input-frame clouds; the one that fits closest at the data's scale wins (the short ICP of
+//! the score can stop short of a basin that the full one reaches).
+
+use nalgebra::Isometry3;
+use rayon::prelude::*;
+
+use super::candidates::Candidate;
+use super::prepare::SearchInput;
+use super::score::{distinct, truncated_quadratic_score};
+use crate::error::Result;
+use crate::metrics::quality_with_index;
+use crate::refine::{self, IcpMethod, IcpOptions};
+use crate::sampling;
+
+/// Distinct candidates refined by the full ICP.
+const FINALISTS: usize = 4;
+
+/// A candidate after the full ICP.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Finalist {
+    /// Index of its candidate.
+    pub candidate: usize,
+    /// The pose after the full ICP (after the fine stage, for the winner when it ran).
+    pub pose: Isometry3<f64>,
+    /// Fitness of the voxelised clouds at the fitness distance.
+    pub fitness: f64,
+    /// Inlier RMSE at the fitness distance, input units.
+    pub rmse: f64,
+}
+
+/// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
+/// distinct from those before it.
+pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..candidates.len()).collect();
+    order.sort_by(|&a, &b| {
+        candidates[b]
+            .score
+            .total_cmp(&candidates[a].score)
+            .then(a.cmp(&b))
+    });
+    let mut finalists: Vec<usize> = Vec::new();
+    for i in order {
+        if finalists
+            .iter()
+            .all(|&f| distinct(&candidates[f].refined, &candidates[i].refined, spacing))
+        {
+            finalists.push(i);
+            if finalists.len() == FINALISTS {
+                break;
+            }
+        }
+    }
+    finalists
+}
+
+/// The full ICP (`method`, `max_distance`) from each finalist's short-ICP pose, and its fit at
+/// `fitness_distance`; the closest fit first.
+pub(crate) fn refine_finalists(
+    input: &SearchInput,
+    candidates: &[Candidate],
+    finalists: &[usize],
+    (method, max_distance): (IcpMethod, f64),
+    fitness_distance: f64,
+) -> Result<Vec<Finalist>> {
+    let normals = (method == IcpMethod::PointToPlane)
+        .then(|| sampling::estimate_normals(&input.full_t, refine::ICP_NORMAL_NEIGHBORS));
+    let icp_opts = IcpOptions {
+        max_distance,
+        method,
+        ..IcpOptions::default()
+    };
+    let mut finals = finalists
+        .par_iter()
+        .map(|&i| -> Result<Finalist> {
+            let r = refine::icp_with_index(
+                &input.full_s,
+                &input.full_t,
+                &input.index_t,
+                normals.as_deref(),
+                &candidates[i].refined,
+                &icp_opts,
+            )?;
+            let q = quality_with_index(
+                &input.full_s,
+                &input.index_t,
+                &r.target_from_source,
+                fitness_distance,
+            );
+            Ok(Finalist {
+                candidate: i,
+                pose: r.target_from_source,
+                fitness: q.fitness,
+                rmse: q.inlier_rmse,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let top = closest_fit(&finals, fitness_distance).expect("at least one finalist");
+    finals.swap(0, top);
+    Ok(finals)
+}
+
+/// The finalist that fits closest, not the one with most points merely within the distance: a
+/// pose slid along a wall can gain a few inliers at twice the residual (BENCHMARKS.md, "The
+/// final choice and RANSAC"). The truncated quadratic score, then the lower rmse, then the first.
+pub(crate) fn closest_fit(finals: &[Finalist], fitness_distance: f64) -> Option<usize> {
+    let key = |f: &Finalist| truncated_quadratic_score(f.fitness, f.rmse, fitness_distance);
+    (0..finals.len()).reduce(|a, b| {
+        let (fa, fb) = (&finals[a], &finals[b]);
+        if key(fb) > key(fa) || (key(fb) == key(fa) && fb.rmse < fa.rmse) {
+            b
+        } else {
+            a
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::search::candidates::tests::candidate;
+    use nalgebra::{Translation3, Vector3};
+
+    fn at(x: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(Vector3::new(x, 0.0, 0.0)),
+            Default::default(),
+        )
+    }
+
+    #[test]
+    fn finalists_are_the_best_distinct_candidates() {
+        // Spacing 0.1: poses 0.5 apart or less are the same pose.
+        let c = vec![
+            candidate(0, 0.4, 0.1, at(0.0)),
+            candidate(1, 0.9, 0.1, at(0.0)),
+            candidate(2, 0.8, 0.1, at(0.3)),
+            candidate(3, 0.7, 0.1, at(2.0)),
+            candidate(4, 0.7, 0.1, at(4.0)),
+            candidate(5, 0.6, 0.1, at(6.0)),
+            candidate(6, 0.5, 0.1, at(8.0)),
+        ];
+        assert_eq!(distinct_best(&c, 0.1), [1, 3, 4, 5]);
+        assert_eq!(distinct_best(&c[..3], 0.1), [1]);
+        assert!(distinct_best(&[], 0.1).is_empty());
+    }
+
+    #[test]
+    fn the_closest_fit_wins_over_more_inliers() {
+        let f = |candidate, fitness, rmse| Finalist {
+            candidate,
+            pose: at(0.0),
+            fitness,
+            rmse,
+        };
+        // 0.507 at 0.52 scores below 0.483 at 0.42 (distance 1).
+        let finals = [f(0, 0.507, 0.52), f(1, 0.483, 0.42), f(2, 0.483, 0.42)];
+        assert_eq!(closest_fit(&finals, 1.0), Some(1));
+        assert_eq!(closest_fit(&finals[..1], 1.0), Some(0));
+        assert_eq!(closest_fit(&[], 1.0), None);
+    }
+}

@@ -1,0 +1,281 @@
+//! The real-scan pipeline, as named stages: [`prepare`](self) the clouds by the model's
+//! convention, run the network `passes` (one per rotation hypothesis), turn each pass's
+//! matches into scored `candidates`, refine the distinct best `finalists` by ICP, the `fine`
+//! stage at the input's own resolution, and the reliability `verdict`. The hypotheses are the
+//! passes' input ([`Hypothesis`]): a new source of them plugs in without touching the stages
+//! after.
+
+pub(crate) mod candidates;
+pub(crate) mod finalists;
+pub(crate) mod fine;
+pub(crate) mod passes;
+pub(crate) mod prepare;
+pub mod report;
+pub(crate) mod score;
+pub(crate) mod verdict;
+
+use nalgebra::Isometry3;
+
+use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
+use self::finalists::{Finalist, distinct_best, refine_finalists};
+use self::passes::{Pass, PassSettings, SECOND_STAGE_HYPOTHESES, plan, run_passes, tables};
+use self::prepare::{SearchInput, prepare};
+use self::report::{FineReport, HypothesisScore, SearchReport};
+use self::score::{FITNESS_SPACINGS, SCORE_SPACINGS};
+use crate::Point3;
+use crate::attention::MatchMap;
+use crate::error::{PcamError, Result};
+use crate::metrics::{matrix_from_isometry, quality_with_index};
+use crate::pipeline::laps::Laps;
+use crate::pipeline::matcher::Matcher;
+use crate::pipeline::rotations::{Hypothesis, RotationSearch};
+use crate::pipeline::types::{Refinement, RegisterOptions, Registration};
+use crate::procrustes::WeightFilter;
+use crate::refine::{self, DgrOptions};
+
+pub use self::candidates::Estimator;
+
+/// The search on checked inputs and options: `mode`'s hypotheses, `default_map` the model's.
+pub(crate) fn register_search(
+    matcher: Matcher<'_>,
+    default_map: MatchMap,
+    source: &[Point3],
+    target: &[Point3],
+    opts: &RegisterOptions,
+    mode: RotationSearch,
+) -> Result<Registration> {
+    let mut laps = Laps::new();
+    let input = prepare(source, target, opts)?;
+    laps.lap("preprocess");
+    let hypotheses = mode.hypotheses();
+    let map = opts.map.unwrap_or(default_map);
+    let (passes, candidates) = search(matcher, &input, &hypotheses, map, opts, &mut laps)?;
+    let mut best = best_candidate(&candidates).ok_or(PcamError::NoConfidentMatches {
+        threshold: opts.threshold.map(|v| v as f32),
+        top_n: opts.top_n,
+    })?;
+    laps.lap("score");
+
+    let fitness_distance = opts
+        .fitness_distance
+        .unwrap_or(FITNESS_SPACINGS * input.spacing);
+    let mut finals: Vec<Finalist> = Vec::new();
+    let mut fine: Option<FineReport> = None;
+    if let Refinement::Icp {
+        method,
+        max_distance,
+    } = opts.refinement
+    {
+        let chosen = distinct_best(&candidates, input.spacing);
+        finals = refine_finalists(
+            &input,
+            &candidates,
+            &chosen,
+            (method, max_distance),
+            fitness_distance,
+        )?;
+        laps.lap("icp");
+        if opts.fine {
+            let report = fine::fine_stage(
+                &mut finals,
+                (source, target),
+                opts.seed,
+                max_distance,
+                input.spacing,
+            )?;
+            fine = Some(report);
+            laps.lap("fine");
+        }
+        best = finals[0].candidate;
+    }
+    let chosen = &candidates[best];
+    let pass = &passes[chosen.pass];
+    let rotation = &hypotheses[chosen.hypothesis];
+    let pose = match opts.refinement {
+        Refinement::None => chosen.pose,
+        Refinement::Opt => {
+            let pose = dgr_pose(&input, pass, rotation, &chosen.pose)?;
+            laps.lap("opt");
+            pose
+        }
+        Refinement::Icp { .. } => finals[0].pose,
+    };
+    // Fitness at the data's own scale, and the verdict.
+    let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
+    let rival = verdict::rival(
+        &candidates,
+        &finals,
+        best,
+        (&pose, quality.fitness),
+        input.spacing,
+    );
+    let reliability = verdict::verdict(
+        quality.fitness,
+        quality.inlier_rmse,
+        fitness_distance,
+        rival,
+    );
+    laps.lap("evaluate");
+    let report = search_report(mode, &input, &hypotheses, &passes, &candidates, best);
+    let network_pose = candidates
+        .iter()
+        .find(|c| c.pass == chosen.pass && c.estimator == Estimator::Network)
+        .map(|c| c.pose)
+        .unwrap_or(chosen.pose);
+    // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
+    let planar_warning = pass.network_fit.as_ref().is_some_and(|fit| fit.planar);
+    Ok(Registration {
+        target_from_source: pose,
+        network_target_from_source: network_pose,
+        source_points: input.unnormalise(&pass.rotated, &input.mu_s, Some(&rotation.rotation)),
+        matched_points: input.unnormalise(&pass.output.matched, &input.mu_t, None),
+        matched_indices: pass.output.argmax.clone(),
+        weights_raw: pass.output.weights.clone(),
+        weights: pass.filtered.normalized.clone(),
+        confidence_mass: pass.filtered.mass,
+        num_confident: pass.filtered.num_kept,
+        map,
+        safeguard_fired: false,
+        refinement: opts.refinement,
+        planar_warning,
+        source_counts: input.source_counts,
+        target_counts: input.target_counts,
+        fitness: quality.fitness,
+        inlier_rmse: quality.inlier_rmse,
+        fitness_distance,
+        timings: laps.timings,
+        matcher_timings: Vec::new(),
+        search: Some(report),
+        reliability: Some(reliability),
+        fine,
+        target_points: input.sample_t,
+    })
+}
+
+/// The kNN tables, the passes and their candidates: one stage, or with many hypotheses a first
+/// stage on half the samples and a second on the whole for the [`SECOND_STAGE_HYPOTHESES`]
+/// best (the candidates of both kept).
+fn search(
+    matcher: Matcher<'_>,
+    input: &SearchInput,
+    hypotheses: &[Hypothesis],
+    map: MatchMap,
+    opts: &RegisterOptions,
+    laps: &mut Laps,
+) -> Result<(Vec<Pass>, Vec<Candidate>)> {
+    let stages = plan(hypotheses.len(), input.src32.len(), input.tgt32.len());
+    let tables = tables(input, &stages)?;
+    laps.lap("knn");
+    let settings = PassSettings {
+        map,
+        precision: opts.precision,
+        filter: WeightFilter {
+            top_n: opts.top_n,
+            threshold: opts.threshold,
+        },
+    };
+    let all: Vec<usize> = (0..hypotheses.len()).collect();
+    let first_sizes = (stages.first_source, stages.first_target);
+    let full_tables = (&tables.full.0, &tables.full.1);
+    let Some((cs, ct)) = &tables.first else {
+        let passes = run_passes(
+            matcher,
+            input,
+            hypotheses,
+            &all,
+            first_sizes,
+            full_tables,
+            &settings,
+        )?;
+        laps.lap("network");
+        let found = candidates(&passes, 0, input, hypotheses, opts.seed);
+        return Ok((passes, found));
+    };
+    let mut passes = run_passes(
+        matcher,
+        input,
+        hypotheses,
+        &all,
+        first_sizes,
+        (cs, ct),
+        &settings,
+    )?;
+    laps.lap("network (first stage)");
+    let mut found = candidates(&passes, 0, input, hypotheses, opts.seed);
+    laps.lap("score (first stage)");
+    let order = best_hypotheses(&found, hypotheses.len(), SECOND_STAGE_HYPOTHESES);
+    let full_sizes = (input.src32.len(), input.tgt32.len());
+    let second = run_passes(
+        matcher,
+        input,
+        hypotheses,
+        &order,
+        full_sizes,
+        full_tables,
+        &settings,
+    )?;
+    laps.lap("network");
+    found.extend(candidates(
+        &second,
+        passes.len(),
+        input,
+        hypotheses,
+        opts.seed,
+    ));
+    passes.extend(second);
+    Ok((passes, found))
+}
+
+/// DGR's optimisation from `pose`, in the network coordinates of the chosen pass.
+fn dgr_pose(
+    input: &SearchInput,
+    pass: &Pass,
+    hypothesis: &Hypothesis,
+    pose: &Isometry3<f64>,
+) -> Result<Isometry3<f64>> {
+    let start = input.to_network(pose, &hypothesis.rotation);
+    let opt = refine::dgr_optimize(
+        &pass.rotated64,
+        &pass.matched64,
+        &pass.filtered.normalized,
+        &start,
+        input
+            .voxel
+            .map(|v| v * input.scale)
+            .unwrap_or(input.spacing * input.scale),
+        &DgrOptions::default(),
+    )?;
+    Ok(input.to_input(&opt, &hypothesis.rotation))
+}
+
+/// What the record says of the search.
+fn search_report(
+    mode: RotationSearch,
+    input: &SearchInput,
+    hypotheses: &[Hypothesis],
+    passes: &[Pass],
+    candidates: &[Candidate],
+    best: usize,
+) -> SearchReport {
+    SearchReport {
+        mode,
+        hypotheses: hypotheses.len(),
+        best,
+        candidates: candidates
+            .iter()
+            .map(|c| HypothesisScore {
+                hypothesis: c.hypothesis,
+                estimator: c.estimator.name(),
+                score: c.score,
+                rmse: c.rmse,
+                confidence_mass: passes[c.pass].filtered.mass,
+                target_from_source: matrix_from_isometry(&c.refined),
+            })
+            .collect(),
+        radius: input.radius,
+        scale: input.scale,
+        voxel: input.voxel,
+        spacing: input.spacing,
+        score_distance: SCORE_SPACINGS * input.spacing,
+    }
+}

@@ -1,0 +1,98 @@
+//! What the search reports in the JSON record: its candidates, the fine stage and the verdict.
+
+use serde::Serialize;
+
+use crate::pipeline::rotations::RotationSearch;
+use crate::refine::FineLevel;
+
+/// How one candidate pose scored.
+#[derive(Clone, Debug, Serialize)]
+pub struct HypothesisScore {
+    /// Index of the rotation hypothesis.
+    pub hypothesis: usize,
+    /// `network` (weighted Procrustes), `ransac` (RANSAC on the confident matches), and each
+    /// with `+vote` (its rotation, the translation most matches agree on).
+    pub estimator: &'static str,
+    /// Share of the scoring points within the score distance after a short ICP.
+    pub score: f64,
+    /// Inlier RMSE of the scoring points after the short ICP, input units.
+    pub rmse: f64,
+    /// Σ of the thresholded confidences of that pass.
+    pub confidence_mass: f64,
+    /// The candidate after the short ICP (row-major 4×4 `target_from_source`).
+    pub target_from_source: [[f64; 4]; 4],
+}
+
+/// What the search did (recorded in the JSON record).
+#[derive(Clone, Debug, Serialize)]
+pub struct SearchReport {
+    /// The rotation search that ran.
+    pub mode: RotationSearch,
+    /// Number of rotation hypotheses tried.
+    pub hypotheses: usize,
+    /// The winning candidate, an index into `candidates`.
+    pub best: usize,
+    /// Every candidate pose and its score.
+    pub candidates: Vec<HypothesisScore>,
+    /// The robust radius of the inputs (scale-free convention), input units.
+    pub radius: Option<f64>,
+    /// Network coordinates = (input − mean) · scale.
+    pub scale: f64,
+    /// The voxel in input units (`None`: no voxelisation).
+    pub voxel: Option<f64>,
+    /// Sampling density of the (voxelised) target, input units: the voxel, else the median
+    /// nearest-neighbour spacing. Score, ICP and fitness distances are multiples of it.
+    pub spacing: f64,
+    /// Score distance, input units ([`super::score::SCORE_SPACINGS`] spacings).
+    pub score_distance: f64,
+}
+
+/// The fine stage at the input's own resolution (recorded in the JSON record).
+#[derive(Clone, Debug, Serialize)]
+pub struct FineReport {
+    /// Whether the refined pose was kept (else the coarse pose is, and `warnings` says why).
+    pub applied: bool,
+    /// The input's point spacing: the larger of the two clouds' [`super::fine::FINE_SPACING_QUANTILE`]
+    /// quantiles of the nearest-neighbour distances, input units.
+    pub input_spacing: f64,
+    /// Source points that took part (a seeded sample of the input).
+    pub source_points: usize,
+    /// The ICP levels run, coarse to fine.
+    pub levels: Vec<FineLevel>,
+    /// Open3D's `evaluate_registration` of the input clouds at `fitness_distance`
+    /// ([`super::score::FITNESS_SPACINGS`] input spacings).
+    pub fitness_distance: f64,
+    /// Fitness of the input clouds at `fitness_distance`.
+    pub fitness: f64,
+    /// Inlier RMSE of the input clouds at `fitness_distance`, input units.
+    pub inlier_rmse: f64,
+    /// Open3D's `get_information_matrix_from_point_clouds` of the input clouds at
+    /// `fitness_distance`: order (ωx, ωy, ωz, tx, ty, tz), rotation first.
+    pub information_matrix: [[f64; 6]; 6],
+    /// `σ² (JᵀJ)⁻¹` of the last level's point-to-plane residuals, same order (`null`: refused or
+    /// singular). It measures the noise of the residuals only; it says nothing of a wrong basin.
+    pub covariance: Option<[[f64; 6]; 6]>,
+    /// Standard deviations from `covariance`: the rotation about x, y, z (degrees), and the
+    /// translation vector of `target_from_source`.
+    pub rotation_std_deg: Option<[f64; 3]>,
+    /// Standard deviations of the translation along x, y, z, input units.
+    pub translation_std: Option<[f64; 3]>,
+    /// σ of the last level's point-to-plane residuals, and their number.
+    pub residual_std: f64,
+    /// Number of point-to-plane residuals behind `residual_std`.
+    pub num_residuals: usize,
+    /// The smallest over the largest eigenvalue of the normalised point-to-plane Hessian: near 0
+    /// when a direction is free (a plane, a corridor).
+    pub constraint_ratio: f64,
+    /// Why the refined pose was not kept, or what to be careful of.
+    pub warnings: Vec<String>,
+}
+
+/// Whether the result can be trusted, and why not.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Reliability {
+    /// Whether the pose can be trusted.
+    pub reliable: bool,
+    /// Why not, when `reliable` is false.
+    pub reasons: Vec<String>,
+}

@@ -1,0 +1,142 @@
+//! The verdict: whether the final pose can be trusted (its fitness and inlier RMSE at the data's
+//! scale, and a rival at a different pose that fits almost as well), and why not.
+
+use nalgebra::Isometry3;
+
+use super::candidates::Candidate;
+use super::finalists::Finalist;
+use super::report::Reliability;
+use super::score::distinct;
+
+/// Fitness (at the data-derived distance) below which a pose is flagged.
+pub const MIN_RELIABLE_FITNESS: f64 = 0.35;
+/// Inlier RMSE above this share of the fitness distance: the points that fit lie spread through
+/// the distance band (surfaces near each other, not on each other) rather than on the surface.
+/// Residuals spread evenly over the band give 1/√3 ≈ 0.58; right poses measured 0.32–0.51 on the
+/// real sets of the accuracy report, wrong ones 0.43–0.61 (BENCHMARKS.md, "Reliability flag").
+pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
+/// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
+pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.92;
+
+/// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
+/// and the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own).
+pub fn verdict(
+    fitness: f64,
+    inlier_rmse: f64,
+    fitness_distance: f64,
+    rival: Option<(usize, f64, f64)>,
+) -> Reliability {
+    let mut reasons = Vec::new();
+    if fitness < MIN_RELIABLE_FITNESS {
+        reasons.push(format!(
+            "low fitness: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {MIN_RELIABLE_FITNESS})"
+        ));
+    }
+    if inlier_rmse > MAX_RELIABLE_RMSE_RATIO * fitness_distance {
+        reasons.push(format!(
+            "loose fit: the inlier RMSE {inlier_rmse:.3} is {:.2} of the fitness distance (above {MAX_RELIABLE_RMSE_RATIO}): the surfaces lie near each other, not on each other",
+            inlier_rmse / fitness_distance
+        ));
+    }
+    if let Some((h, rival_fitness, own)) = rival
+        && own > 0.0
+        && rival_fitness >= AMBIGUOUS_SCORE_RATIO * own
+    {
+        reasons.push(format!(
+            "ambiguous: hypothesis {h} fits {rival_fitness:.2} against the best's {own:.2} at a different pose"
+        ));
+    }
+    Reliability {
+        reliable: reasons.is_empty(),
+        reasons,
+    }
+}
+
+/// The best rival of the final `pose` (fitness `fitness`) at a different pose, as (hypothesis,
+/// its fit, the pose's own): among the finalists after the full ICP when it ran, else among the
+/// scored candidates against the chosen one. The verdict's rival stays the search's: judged at
+/// the input's resolution instead, a rival that lost was dismissed on too many wrong poses
+/// (BENCHMARKS.md, "Precision: the fine stage").
+pub(crate) fn rival(
+    candidates: &[Candidate],
+    finals: &[Finalist],
+    chosen: usize,
+    (pose, fitness): (&Isometry3<f64>, f64),
+    spacing: f64,
+) -> Option<(usize, f64, f64)> {
+    if finals.is_empty() {
+        let chosen = &candidates[chosen];
+        candidates
+            .iter()
+            .filter(|c| distinct(&c.refined, &chosen.refined, spacing))
+            .map(|c| (c.hypothesis, c.score))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(h, sc)| (h, sc, chosen.score))
+    } else {
+        finals[1..]
+            .iter()
+            .filter(|f| distinct(&f.pose, pose, spacing))
+            .map(|f| (candidates[f.candidate].hypothesis, f.fitness))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(h, fit)| (h, fit, fitness))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::search::candidates::tests::candidate;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn verdict_flags_low_fitness_loose_fits_and_rivals() {
+        let d = 0.06;
+        assert!(verdict(0.6, 0.4 * d, d, None).reliable);
+        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.5, 0.6))).reliable);
+        let low = verdict(0.2, 0.4 * d, d, None);
+        assert!(!low.reliable && low.reasons[0].starts_with("low fitness"));
+        let loose = verdict(0.6, 0.55 * d, d, None);
+        assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
+        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.58, 0.6)));
+        assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
+        assert_eq!(
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1))).reasons.len(),
+            3
+        );
+    }
+
+    fn at(x: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(Translation3::new(x, 0.0, 0.0), UnitQuaternion::identity())
+    }
+
+    #[test]
+    fn the_rival_comes_from_the_finalists_else_the_candidates() {
+        let c = vec![
+            candidate(0, 0.8, 0.1, at(0.0)),
+            candidate(5, 0.7, 0.1, at(0.1)),
+            candidate(7, 0.6, 0.1, at(3.0)),
+            candidate(9, 0.5, 0.1, at(6.0)),
+        ];
+        // Without finalists: the best-scoring candidate at another pose than the chosen.
+        assert_eq!(rival(&c, &[], 0, (&at(0.0), 0.9), 0.1), Some((7, 0.6, 0.8)));
+        let f = |candidate, x, fitness| Finalist {
+            candidate,
+            pose: at(x),
+            fitness,
+            rmse: 0.01,
+        };
+        // With finalists: their fits against the final pose's own fitness; the first finalist
+        // is the winner and never its own rival.
+        let finals = [
+            f(0, 0.0, 0.9),
+            f(3, 6.0, 0.4),
+            f(2, 3.0, 0.55),
+            f(1, 0.1, 0.85),
+        ];
+        assert_eq!(
+            rival(&c, &finals, 0, (&at(0.0), 0.62), 0.1),
+            Some((7, 0.55, 0.62))
+        );
+        assert_eq!(rival(&c, &finals[..1], 0, (&at(0.0), 0.62), 0.1), None);
+    }
+}
