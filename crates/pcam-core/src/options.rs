@@ -279,15 +279,7 @@ impl PipelineSettings {
         explicit_icp_rule: &str,
     ) -> Resolved {
         let p = self.preset.map(Preset::values).unwrap_or_default();
-        let mut applied = Vec::new();
-        let mut warnings = Vec::new();
-        let mut note = |name: &'static str, value: serde_json::Value, origin: Origin| {
-            applied.push(Applied {
-                name,
-                value,
-                origin,
-            })
-        };
+        let mut notes = Notes::default();
         // A preset is a metric configuration: the model's convention steps aside for it.
         let conv = if self.preset.is_some() {
             None
@@ -295,79 +287,24 @@ impl PipelineSettings {
             convention
         };
         if convention.is_none() && self.preset.is_none() {
-            warnings.push(Warning::NoConvention);
+            notes.warnings.push(Warning::NoConvention);
         }
         // Both clouds' robust radii, once: the size check and the scale-free ICP distance.
         let radii = RobustRadii::of(source, target);
         if let Some(w) = size_mismatch(&radii) {
-            warnings.push(w);
+            notes.warnings.push(w);
         }
-        let (units, o) = pick(
-            self.units,
-            self.preset.map(|_| Units::Metric),
-            conv.map(|c| c.units),
-            Units::Metric,
-        );
-        note("units", units.name().into(), o);
+        let inputs = self.resolve_inputs(&p, conv, &mut notes);
         // The convention's sizes only mean something in its own units.
-        let conv_sizes = conv.filter(|c| c.units == units);
-        let (voxel, o) = pick(
-            self.voxel,
-            p.voxel.map(Some),
-            conv_sizes.map(|c| c.voxel),
-            None,
-        );
-        note("voxel", serde_json::json!(voxel), o);
-        let (num_points, o) = pick(
-            self.num_points,
-            p.num_points,
-            conv_sizes.map(|c| c.num_points),
-            DEFAULT_NUM_POINTS,
-        );
-        note("num_points", num_points.into(), o);
-        let (center, o) = pick(
-            self.center,
-            p.center.then_some(true),
-            conv_sizes.map(|c| c.center || c.units == Units::ScaleFree),
-            false,
-        );
-        note("center", center.into(), o);
-        let (map, o) = pick(
-            self.map.map(Some),
-            p.map.map(Some),
-            conv.map(|c| Some(c.match_map())),
-            None,
-        );
-        note("map", serde_json::json!(map.map(|m| m.to_string())), o);
-        let (threshold, o) = pick(
-            self.threshold,
-            p.threshold.map(Some),
-            conv.map(|c| c.threshold),
-            None,
-        );
-        note("threshold", serde_json::json!(threshold), o);
-        let (top_n, o) = pick(self.top_n.map(Some), None, conv.map(|c| c.top_n), None);
-        note("top_n", serde_json::json!(top_n), o);
-        let (search, o) = pick(
-            self.rotation_search,
-            self.preset.map(|_| RotationSearch::None),
-            conv.map(|c| RotationSearch::Auto.resolve(Some(c.max_rotation_deg))),
-            RotationSearch::None,
-        );
-        let search = search.resolve(conv.map(|c| c.max_rotation_deg));
-        note("rotation_search", search.name().into(), o);
-        let (precision, o) = pick(self.precision, None, None, Precision::F32);
-        note("precision", precision.name().into(), o);
-        let (fine, o) = pick(self.fine, None, None, true);
-        note("fine", fine.into(), o);
-        // With a convention the default pipeline ends with point-to-plane ICP.
+        let conv_sizes = conv.filter(|c| c.units == inputs.units);
         let (refine, o) = pick(
             self.refine,
             p.refine,
+            // With a convention the default pipeline ends with point-to-plane ICP.
             conv.map(|c| c.refine_method().unwrap_or(RefineMethod::IcpPlane)),
             RefineMethod::None,
         );
-        note("refine", refine.name().into(), o);
+        notes.note("refine", refine.name().into(), o);
         let icp = refine.runs_icp().then(|| {
             match (
                 self.icp_distance,
@@ -378,17 +315,17 @@ impl PipelineSettings {
                 (None, Some(d), _) => (d, "preset".to_string(), Origin::Preset),
                 (None, None, Some(d)) => (d, "model".to_string(), Origin::Model),
                 (None, None, None) => {
-                    let (d, rule) = data_icp_distance(units, voxel, radii.shared(), target);
+                    let (d, rule) =
+                        data_icp_distance(inputs.units, inputs.voxel, radii.shared(), target);
                     (d, rule, Origin::Data)
                 }
             }
         });
-        if let Some((d, rule, o)) = &icp {
-            note("icp_distance", (*d).into(), *o);
-            let _ = rule;
+        if let Some((d, _, o)) = &icp {
+            notes.note("icp_distance", (*d).into(), *o);
         }
         if self.unused_icp_distance() {
-            warnings.push(Warning::UnusedIcpDistance { refine });
+            notes.warnings.push(Warning::UnusedIcpDistance { refine });
         }
         let (safeguard, o) = pick(
             self.safeguard,
@@ -396,51 +333,168 @@ impl PipelineSettings {
             conv.and_then(|c| c.safeguard).map(Some),
             None,
         );
-        note("safeguard", serde_json::json!(safeguard), o);
+        notes.note("safeguard", serde_json::json!(safeguard), o);
         // The search path (as `Model::register` chooses it) has RANSAC on every pass's matches
         // among its candidates; the safeguard is a step of the exact path only.
-        if safeguard.is_some() && (search != RotationSearch::None || units == Units::ScaleFree) {
-            warnings.push(Warning::UnusedSafeguard);
+        if safeguard.is_some()
+            && (inputs.search != RotationSearch::None || inputs.units == Units::ScaleFree)
+        {
+            notes.warnings.push(Warning::UnusedSafeguard);
         }
         if let Some(d) = self.fitness_distance {
-            note("fitness_distance", d.into(), Origin::Explicit);
+            notes.note("fitness_distance", d.into(), Origin::Explicit);
         }
-        let refinement = match refine {
-            RefineMethod::None => Refinement::None,
-            RefineMethod::Opt => Refinement::Opt,
-            RefineMethod::Icp | RefineMethod::IcpPlane => Refinement::Icp {
-                method: if refine == RefineMethod::Icp {
-                    IcpMethod::PointToPoint
-                } else {
-                    IcpMethod::PointToPlane
-                },
-                max_distance: icp.as_ref().map(|x| x.0).unwrap_or(1.0),
-            },
-        };
+        let refinement = refinement(refine, icp.as_ref().map(|x| x.0));
         let options = RegisterOptions {
-            map,
-            threshold,
-            top_n,
-            voxel,
-            num_points,
-            center,
+            map: inputs.map,
+            threshold: inputs.threshold,
+            top_n: inputs.top_n,
+            voxel: inputs.voxel,
+            num_points: inputs.num_points,
+            center: inputs.center,
             seed: self.seed,
             refinement,
             safeguard,
             fitness_distance: self.fitness_distance,
             max_input_points: self.max_points,
-            units,
-            rotation_search: search,
-            precision,
-            fine,
+            units: inputs.units,
+            rotation_search: inputs.search,
+            precision: inputs.precision,
+            fine: inputs.fine,
         };
         Resolved {
             options,
             refine,
             icp: icp.map(|(d, rule, _)| (d, rule)),
-            applied,
-            warnings,
+            applied: notes.applied,
+            warnings: notes.warnings,
         }
+    }
+
+    /// The settings of the clouds and the network, each noted with its origin.
+    fn resolve_inputs(
+        &self,
+        p: &PresetValues,
+        conv: Option<&InputConvention>,
+        notes: &mut Notes,
+    ) -> Inputs {
+        let (units, o) = pick(
+            self.units,
+            self.preset.map(|_| Units::Metric),
+            conv.map(|c| c.units),
+            Units::Metric,
+        );
+        notes.note("units", units.name().into(), o);
+        // The convention's sizes only mean something in its own units.
+        let conv_sizes = conv.filter(|c| c.units == units);
+        let (voxel, o) = pick(
+            self.voxel,
+            p.voxel.map(Some),
+            conv_sizes.map(|c| c.voxel),
+            None,
+        );
+        notes.note("voxel", serde_json::json!(voxel), o);
+        let (num_points, o) = pick(
+            self.num_points,
+            p.num_points,
+            conv_sizes.map(|c| c.num_points),
+            DEFAULT_NUM_POINTS,
+        );
+        notes.note("num_points", num_points.into(), o);
+        let (center, o) = pick(
+            self.center,
+            p.center.then_some(true),
+            conv_sizes.map(|c| c.center || c.units == Units::ScaleFree),
+            false,
+        );
+        notes.note("center", center.into(), o);
+        let (map, o) = pick(
+            self.map.map(Some),
+            p.map.map(Some),
+            conv.map(|c| Some(c.match_map())),
+            None,
+        );
+        notes.note("map", serde_json::json!(map.map(|m| m.to_string())), o);
+        let (threshold, o) = pick(
+            self.threshold,
+            p.threshold.map(Some),
+            conv.map(|c| c.threshold),
+            None,
+        );
+        notes.note("threshold", serde_json::json!(threshold), o);
+        let (top_n, o) = pick(self.top_n.map(Some), None, conv.map(|c| c.top_n), None);
+        notes.note("top_n", serde_json::json!(top_n), o);
+        let (search, o) = pick(
+            self.rotation_search,
+            self.preset.map(|_| RotationSearch::None),
+            conv.map(|c| RotationSearch::Auto.resolve(Some(c.max_rotation_deg))),
+            RotationSearch::None,
+        );
+        let search = search.resolve(conv.map(|c| c.max_rotation_deg));
+        notes.note("rotation_search", search.name().into(), o);
+        let (precision, o) = pick(self.precision, None, None, Precision::F32);
+        notes.note("precision", precision.name().into(), o);
+        let (fine, o) = pick(self.fine, None, None, true);
+        notes.note("fine", fine.into(), o);
+        Inputs {
+            units,
+            voxel,
+            num_points,
+            center,
+            map,
+            threshold,
+            top_n,
+            search,
+            precision,
+            fine,
+        }
+    }
+}
+
+/// What the record says of a resolution, as it goes: every value applied, and the warnings.
+#[derive(Default)]
+struct Notes {
+    applied: Vec<Applied>,
+    warnings: Vec<Warning>,
+}
+
+impl Notes {
+    fn note(&mut self, name: &'static str, value: serde_json::Value, origin: Origin) {
+        self.applied.push(Applied {
+            name,
+            value,
+            origin,
+        });
+    }
+}
+
+/// The resolved settings of the clouds and the network.
+struct Inputs {
+    units: Units,
+    voxel: Option<f64>,
+    num_points: usize,
+    center: bool,
+    map: Option<MatchMap>,
+    threshold: Option<f64>,
+    top_n: Option<usize>,
+    search: RotationSearch,
+    precision: Precision,
+    fine: bool,
+}
+
+/// The refinement the engine runs for the one users named (ICP at `icp_distance`).
+fn refinement(refine: RefineMethod, icp_distance: Option<f64>) -> Refinement {
+    match refine {
+        RefineMethod::None => Refinement::None,
+        RefineMethod::Opt => Refinement::Opt,
+        RefineMethod::Icp | RefineMethod::IcpPlane => Refinement::Icp {
+            method: if refine == RefineMethod::Icp {
+                IcpMethod::PointToPoint
+            } else {
+                IcpMethod::PointToPlane
+            },
+            max_distance: icp_distance.unwrap_or(1.0),
+        },
     }
 }
 

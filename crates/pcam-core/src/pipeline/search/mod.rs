@@ -1,4 +1,4 @@
-//! The real-scan pipeline, as named stages: [`prepare`](self) the clouds by the model's
+//! The real-scan pipeline, as named stages: `prepare` the clouds by the model's
 //! convention, run the network `passes` (one per rotation hypothesis), turn each pass's
 //! matches into scored `candidates`, refine the distinct best `finalists` by ICP, the `fine`
 //! stage at the input's own resolution, and the reliability `verdict`. The hypotheses are the
@@ -59,34 +59,16 @@ pub(crate) fn register_search(
     let fitness_distance = opts
         .fitness_distance
         .unwrap_or(FITNESS_SPACINGS * input.spacing);
-    let mut finals: Vec<Finalist> = Vec::new();
-    let mut fine: Option<FineReport> = None;
-    if let Refinement::Icp {
-        method,
-        max_distance,
-    } = opts.refinement
-    {
-        let chosen = distinct_best(&candidates, input.spacing);
-        finals = refine_finalists(
-            &input,
-            &candidates,
-            &chosen,
-            (method, max_distance),
-            fitness_distance,
-        )?;
-        laps.lap("icp");
-        if opts.fine {
-            let report = fine::fine_stage(
-                &mut finals,
-                (source, target),
-                opts.seed,
-                max_distance,
-                input.spacing,
-            )?;
-            fine = Some(report);
-            laps.lap("fine");
-        }
-        best = finals[0].candidate;
+    let (finals, fine) = finalists_and_fine(
+        &input,
+        &candidates,
+        opts,
+        fitness_distance,
+        (source, target),
+        &mut laps,
+    )?;
+    if let Some(winner) = finals.first() {
+        best = winner.candidate;
     }
     let chosen = &candidates[best];
     let pass = &passes[chosen.pass];
@@ -224,6 +206,46 @@ fn search(
     ));
     passes.extend(second);
     Ok((passes, found))
+}
+
+/// With ICP, the finalists refined (the closest fit first) and, when asked for, the fine stage
+/// on the winner; none without ICP.
+fn finalists_and_fine(
+    input: &SearchInput,
+    candidates: &[Candidate],
+    opts: &RegisterOptions,
+    fitness_distance: f64,
+    clouds: (&[Point3], &[Point3]),
+    laps: &mut Laps,
+) -> Result<(Vec<Finalist>, Option<FineReport>)> {
+    let Refinement::Icp {
+        method,
+        max_distance,
+    } = opts.refinement
+    else {
+        return Ok((Vec::new(), None));
+    };
+    let chosen = distinct_best(candidates, input.spacing);
+    let mut finals = refine_finalists(
+        input,
+        candidates,
+        &chosen,
+        (method, max_distance),
+        fitness_distance,
+    )?;
+    laps.lap("icp");
+    let mut fine = None;
+    if opts.fine {
+        fine = Some(fine::fine_stage(
+            &mut finals,
+            clouds,
+            opts.seed,
+            max_distance,
+            input.spacing,
+        )?);
+        laps.lap("fine");
+    }
+    Ok((finals, fine))
 }
 
 /// DGR's optimisation from `pose`, in the network coordinates of the chosen pass.

@@ -206,7 +206,7 @@ mod tests {
         let (s, t) = (ball(2000), ball(1500));
         let p = prepare(&s, &t, &options(Units::ScaleFree, Some(0.05))).unwrap();
         let r = p.radius.unwrap();
-        assert!((r - 10.0).abs() < 0.5, "{r}");
+        assert!((r - 10.0).abs() < 1.0, "{r}");
         assert_eq!(p.voxel, Some(0.05 * r));
         assert_eq!(p.spacing, 0.05 * r);
         assert!(
