@@ -396,3 +396,55 @@ fn finish(
         fine: None,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn helix(n: usize, at: [f64; 3]) -> Vec<Point3> {
+        (0..n)
+            .map(|i| {
+                let a = i as f64 * 0.3;
+                [at[0] + a.cos(), at[1] + a.sin(), at[2] + 0.05 * i as f64]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn prepare_centres_or_moves_far_clouds_near_the_origin() {
+        let opts = RegisterOptions {
+            num_points: 64,
+            ..RegisterOptions::default()
+        };
+        // Near the origin nothing moves.
+        let near = prepare(&helix(100, [0.0; 3]), &helix(90, [0.5, 0.0, 0.0]), &opts).unwrap();
+        assert!(!near.shifted && near.mu_s == [0.0; 3]);
+        assert_eq!((near.src32.len(), near.tgt32.len()), (64, 64));
+        assert_eq!(near.target_counts.input, 90);
+        // Far from it, one common offset for both clouds (a multiple of a power of two).
+        let far = prepare(&helix(100, [1e7; 3]), &helix(90, [1e7; 3]), &opts).unwrap();
+        assert!(far.shifted && far.mu_s == far.mu_t);
+        assert!(far.full_s.iter().all(|p| p.iter().all(|v| v.abs() < 100.0)));
+        // Centring: each cloud on its own mean.
+        let centred = RegisterOptions {
+            center: true,
+            ..opts.clone()
+        };
+        let c = prepare(&helix(100, [3.0; 3]), &helix(90, [1.0; 3]), &centred).unwrap();
+        assert!(c.shifted && c.mu_s != c.mu_t);
+        let mean_x: f64 = c.full_s.iter().map(|p| p[0]).sum::<f64>() / c.full_s.len() as f64;
+        assert!(mean_x.abs() < 1e-9, "{mean_x}");
+        // Too few points for the network's neighbourhood.
+        let few = RegisterOptions {
+            num_points: 0,
+            ..opts
+        };
+        assert!(matches!(
+            prepare(&helix(20, [0.0; 3]), &helix(90, [0.0; 3]), &few),
+            Err(PcamError::TooFewPoints {
+                which: "source",
+                ..
+            })
+        ));
+    }
+}

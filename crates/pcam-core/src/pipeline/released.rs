@@ -452,7 +452,10 @@ mod tests {
     fn every_preset_has_its_own_row() {
         for (k, p) in Preset::ALL.into_iter().enumerate() {
             assert_eq!(RELEASED[k].preset, p);
-            assert!(std::ptr::eq(p.row(), &RELEASED[k]), "{}", p.name());
+            assert_eq!(p.name(), RELEASED[k].name);
+            assert_eq!(p.values(), RELEASED[k].values, "{}", p.name());
+            let same_name = RELEASED.iter().filter(|r| r.name == p.name()).count();
+            assert_eq!(same_name, 1, "{}", p.name());
         }
     }
 }

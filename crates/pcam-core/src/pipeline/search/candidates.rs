@@ -239,7 +239,7 @@ pub(crate) mod tests {
     use super::*;
     use crate::network::NetworkOutput;
     use crate::procrustes::{WeightFilter, filter_weights, weighted_procrustes};
-    use nalgebra::{Rotation3, UnitQuaternion};
+    use nalgebra::UnitQuaternion;
 
     /// A candidate of `hypothesis` scoring `score` at `rmse`, at `pose`.
     pub(crate) fn candidate(
@@ -348,7 +348,6 @@ pub(crate) mod tests {
             let d = (pose.to_homogeneous() - truth.to_homogeneous()).norm();
             assert!(d < 1e-6, "{e:?} {d}");
         }
-        let _ = Rotation3::<f64>::identity();
     }
 
     #[test]

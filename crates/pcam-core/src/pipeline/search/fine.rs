@@ -176,7 +176,7 @@ pub(crate) fn fine_stage(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+    use nalgebra::{Translation3, UnitQuaternion};
 
     fn at(x: f64) -> Isometry3<f64> {
         Isometry3::from_parts(Translation3::new(x, 0.0, 0.0), UnitQuaternion::identity())
@@ -234,6 +234,5 @@ mod tests {
         let moved = finals[0].pose.translation.vector - truth.translation.vector;
         assert!(moved.norm() < 2e-3, "{moved:?} {:?}", report.warnings);
         assert!(fine_score(&report) > 0.5, "{}", fine_score(&report));
-        let _ = Vector3::<f64>::zeros();
     }
 }
