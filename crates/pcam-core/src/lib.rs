@@ -35,6 +35,7 @@ pub mod options;
 pub mod record;
 pub mod register;
 pub mod search;
+pub mod session;
 mod simd;
 pub mod state_dict;
 pub mod weights;

@@ -19,6 +19,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
 
+pub mod atomic;
 mod kitti;
 mod npy;
 mod obj;
