@@ -17,7 +17,7 @@ use pcam_core::batch::{
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
 use crate::output::write_text;
-use crate::pipeline::{ModelRecord, PairInput, Settings, run_pair};
+use crate::pipeline::{PairInput, Settings, run_pair};
 use pcam_pairs::{PairSpec, read_pairs};
 
 /// summary.json's entries and file name: the core's batch rules.
@@ -82,11 +82,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         out_dir: out_dir.display().to_string(),
         jobs,
         threads_per_job: per_job,
-        model: ModelRecord {
-            name: model.name.clone(),
-            sha256: model.sha256.clone(),
-            origin: model.origin.clone(),
-        },
+        model: model.record.clone(),
         settings: SettingsRecord::new(&settings),
         executor: None,
     };
@@ -213,7 +209,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
 }
 
 /// Removes the temporary files that an earlier batch killed while writing left in DIR
-/// (`.<name>.json.<random>.tmp`, `.summary.json.<random>.tmp`, see `output::temp_beside`): they
+/// (`.<name>.json.<random>.tmp`, `.summary.json.<random>.tmp`, see `pcam_core::io::atomic`): they
 /// were never renamed into place, so no result is lost. One batch at a time per folder.
 fn remove_stale_temporaries(out_dir: &Path, pairs: &[PairSpec]) {
     let Ok(dir) = std::fs::read_dir(out_dir) else {

@@ -6,19 +6,10 @@ use std::str::FromStr;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pcam_core::Preset;
 
-#[cfg(bundled_model)]
-const LONG_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (with an embedded model)");
-#[cfg(not(bundled_model))]
-const LONG_VERSION: &str = concat!(
-    env!("CARGO_PKG_VERSION"),
-    " (no embedded model: --model or PCAM_MODEL required)"
-);
-
 #[derive(Parser, Debug)]
 #[command(
     name = "pcam",
     version,
-    long_version = LONG_VERSION,
     about = "PCAM rigid point-cloud registration (Cao, Puy, Boulch, Marlet, ICCV 2021)",
     long_about = "PCAM rigid point-cloud registration (Cao, Puy, Boulch, Marlet, ICCV 2021).\n\n\
         Every transform is target_from_source: p_target = R p_source + t, written as a row-major \

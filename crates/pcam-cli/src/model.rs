@@ -1,36 +1,49 @@
 //! Loading the model: `--model`, env `PCAM_MODEL`, or the model embedded at build time.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use anyhow::{Context, Result, bail};
 use pcam_core::Model;
+use pcam_core::record::ModelRecord;
 use sha2::{Digest, Sha256};
 
 use crate::cli::{BackendArg, PipelineArgs};
 
-/// The embedded default model (repo `models/pcam-default.safetensors` at build time).
-#[cfg(bundled_model)]
-static BUNDLED_MODEL: Option<&[u8]> = Some(include_bytes!(env!("PCAM_BUNDLED_MODEL_PATH")));
-#[cfg(not(bundled_model))]
-static BUNDLED_MODEL: Option<&[u8]> = None;
+/// The embedded default model: the bytes the program that runs the command embeds (the `pcam`
+/// binary, or the Python extension), given to [`crate::run`].
+static BUNDLED_MODEL: OnceLock<Option<&'static [u8]>> = OnceLock::new();
 
-/// Whether this binary embeds a default model.
+/// Sets the embedded model (once per process; later calls keep the first).
+pub fn set_bundled_model(bytes: Option<&'static [u8]>) {
+    let _ = BUNDLED_MODEL.set(bytes);
+}
+
+fn bundled_model() -> Option<&'static [u8]> {
+    BUNDLED_MODEL.get().copied().flatten()
+}
+
+/// Whether this program embeds a default model.
 pub fn has_bundled_model() -> bool {
-    BUNDLED_MODEL.is_some()
+    bundled_model().is_some()
 }
 
 /// Name under which the embedded model is reported.
 pub const BUNDLED_NAME: &str = "pcam-default.safetensors (embedded)";
 
-/// A loaded model and where it came from.
-pub struct LoadedModel {
-    pub model: Model,
-    /// The model's name (metadata `pcam_name`, else the file name).
-    pub name: String,
-    /// SHA-256 of the model file's bytes, lower-case hex.
-    pub sha256: String,
-    /// The file it was read from, or `embedded`.
-    pub origin: String,
+/// A loaded model and where it came from (its record: the name from metadata `pcam_name`, else
+/// the file name; the SHA-256 of the file's bytes; the file it was read from, or `embedded`).
+pub use pcam_core::session::LoadedModel;
+
+fn loaded(model: Model, bytes: &[u8], origin: String) -> LoadedModel {
+    LoadedModel {
+        record: ModelRecord {
+            name: model.name.clone(),
+            sha256: sha256_hex(bytes),
+            origin,
+        },
+        model,
+    }
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -87,10 +100,10 @@ fn with_onnx(
         threads,
     };
     let network = OnnxNetwork::load(&graph, &options)?;
-    network.check_weights(&loaded.sha256)?;
-    loaded.origin = format!(
+    network.check_weights(&loaded.record.sha256)?;
+    loaded.record.origin = format!(
         "{}; network: ONNX Runtime ({provider}, {} thread{}) on {}",
-        loaded.origin,
+        loaded.record.origin,
         network.threads,
         if network.threads == 1 { "" } else { "s" },
         graph.display()
@@ -118,16 +131,11 @@ pub fn load_weights(explicit: Option<&Path>) -> Result<LoadedModel> {
         }
         return load_file(&path);
     }
-    match BUNDLED_MODEL {
+    match bundled_model() {
         Some(bytes) => {
             let model =
                 Model::from_bytes(bytes, BUNDLED_NAME).context("the embedded model is invalid")?;
-            Ok(LoadedModel {
-                name: model.name.clone(),
-                sha256: sha256_hex(bytes),
-                origin: "embedded".into(),
-                model,
-            })
+            Ok(loaded(model, bytes, "embedded".into()))
         }
         None => bail!(
             "no model: this pcam was built without an embedded model \
@@ -154,10 +162,5 @@ fn load_file(path: &Path) -> Result<LoadedModel> {
         .unwrap_or_else(|| path.display().to_string());
     let model = Model::from_bytes(&bytes, &file_name)
         .with_context(|| format!("cannot load model {}", path.display()))?;
-    Ok(LoadedModel {
-        name: model.name.clone(),
-        sha256: sha256_hex(&bytes),
-        origin: path.display().to_string(),
-        model,
-    })
+    Ok(loaded(model, &bytes, path.display().to_string()))
 }

@@ -1,6 +1,6 @@
-//! Output files, all written whole: a temporary file in the destination's folder, then a rename.
+//! Output files, all written whole by the core's atomic writer (`pcam_core::io::atomic`).
 
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -8,34 +8,10 @@ use pcam_core::Point3;
 use pcam_core::Registration;
 
 /// The folder a file will be written into (`.` for a bare file name).
-pub fn parent_dir(path: &Path) -> PathBuf {
-    match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    }
-}
+pub use pcam_core::io::atomic::parent_dir;
 
-/// A temporary file beside `path` (hidden, ending in `suffix`), removed on drop unless persisted.
-pub fn temp_beside(path: &Path, suffix: &str) -> Result<tempfile::NamedTempFile> {
-    let dir = parent_dir(path);
-    let name = path
-        .file_name()
-        .with_context(|| format!("cannot write {}: the path has no file name", path.display()))?;
-    let prefix = format!(".{}.", name.to_string_lossy());
-    let mut builder = tempfile::Builder::new();
-    builder.prefix(&prefix).suffix(suffix);
-    // Like any new file (0666 less the umask), not tempfile's private 0600.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        builder.permissions(std::fs::Permissions::from_mode(0o666));
-    }
-    builder
-        .tempfile_in(&dir)
-        .with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// Writes through `write` into a temporary file, then renames it onto `path`.
+/// Writes `path` whole through `write`: the core's atomic writer (temporary file beside it,
+/// fsync, mode 0644, rename).
 pub fn write_atomic(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
@@ -43,16 +19,8 @@ pub fn write_atomic(
     if path.is_dir() {
         bail!("cannot write {}: is a directory", path.display());
     }
-    let tmp = temp_beside(path, ".tmp")?;
-    let ctx = || format!("cannot write {}", path.display());
-    {
-        let mut w = BufWriter::new(tmp.as_file());
-        write(&mut w).with_context(ctx)?;
-        w.flush().with_context(ctx)?;
-    }
-    tmp.as_file().sync_all().with_context(ctx)?;
-    tmp.persist(path).map_err(|e| e.error).with_context(ctx)?;
-    Ok(())
+    pcam_core::io::atomic::write_file_with(path, write)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 pub fn write_text(path: &Path, text: &str) -> Result<()> {

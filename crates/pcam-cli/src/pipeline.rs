@@ -1,11 +1,10 @@
 //! From command-line options to a registration, and from a registration to its JSON record.
 
 use std::path::Path;
-use std::time::Instant;
 
-use anyhow::{Result, bail};
-use pcam_core::{MatchMap, Point3, Registration};
-use pcam_core::{PcamError, PipelineSettings};
+use anyhow::Result;
+use pcam_core::session::{self, Cloud, Pair, PairFailure, PairOutcome, RunContext, Step};
+use pcam_core::{MatchMap, PcamError, PipelineSettings};
 
 use crate::cli::{MapArg, PipelineArgs, RefineArg};
 use crate::model::LoadedModel;
@@ -13,7 +12,7 @@ use crate::model::LoadedModel;
 /// The ICP-distance rule recorded when the user gave the distance.
 const ICP_DISTANCE_RULE: &str = "--icp-distance";
 
-pub use pcam_core::record::{ModelRecord, Record, to_json_text};
+pub use pcam_core::record::to_json_text;
 
 /// The resolved pipeline settings (explicit options over the --config preset over defaults):
 /// the core's [`PipelineSettings`], whose `preset` is the one they came from.
@@ -82,32 +81,16 @@ impl Settings {
         Ok(Settings { pipeline })
     }
 
-    /// The one resolution step (core).
+    /// The one resolution step (core), as the pair's run does it.
+    #[cfg(test)]
     pub fn resolve(
         &self,
         convention: Option<&pcam_core::InputConvention>,
-        source: &[Point3],
-        target: &[Point3],
+        source: &[pcam_core::Point3],
+        target: &[pcam_core::Point3],
     ) -> pcam_core::Resolved {
         self.pipeline
             .resolve(convention, source, target, ICP_DISTANCE_RULE)
-    }
-}
-
-/// Reads a cloud, with a clearer message for an empty file; a file that declares more than
-/// `max_points` points is refused before its points are parsed (the memory guard).
-pub fn read_cloud(path: &Path, max_points: usize) -> Result<Vec<Point3>> {
-    if let Ok(meta) = std::fs::metadata(path)
-        && meta.is_file()
-        && meta.len() == 0
-    {
-        bail!("cannot read {}: the file is empty", path.display());
-    }
-    match pcam_core::io::read_point_cloud_limited(path, max_points) {
-        Err(e @ pcam_core::PcamError::TooManyPoints { .. }) => Err(anyhow::Error::new(e).context(
-            format!("{} is larger than --max-points allows", path.display()),
-        )),
-        r => Ok(r?),
     }
 }
 
@@ -119,61 +102,26 @@ pub struct PairInput<'a> {
     pub gt: Option<[[f64; 4]; 4]>,
 }
 
-/// A finished registration with everything the outputs need.
-pub struct PairOutcome {
-    pub registration: Registration,
-    pub source_points: Vec<Point3>,
-    pub target_points: Vec<Point3>,
-    pub record: Record,
-}
-
-/// Reads both clouds and registers them.
-pub fn run_pair(
+/// The core's run of one pair, its failures worded for the command, and its warnings printed.
+pub fn run_pair<'a>(
     model: &LoadedModel,
     settings: &Settings,
-    input: &PairInput<'_>,
+    input: &PairInput<'a>,
     threads: usize,
-) -> Result<PairOutcome> {
-    let mut timings: Vec<(String, f64)> = Vec::new();
-    let clock = Instant::now();
-    let source_points = read_cloud(input.source, settings.max_points)?;
-    timings.push(("read_source".into(), clock.elapsed().as_secs_f64()));
-    let clock = Instant::now();
-    let target_points = read_cloud(input.target, settings.max_points)?;
-    timings.push(("read_target".into(), clock.elapsed().as_secs_f64()));
-
-    let convention = model
-        .model
-        .convention()
-        .map_err(|e| anyhow::Error::new(e).context("the model file"))?;
-    let resolved = settings.resolve(convention.as_ref(), &source_points, &target_points);
-    let opts = &resolved.options;
-    let registration = match model.model.register(&source_points, &target_points, opts) {
-        Ok(r) => r,
-        Err(pcam_core::PcamError::NoConfidentMatches { threshold, top_n }) => {
-            let mut why = Vec::new();
-            if let Some(t) = threshold {
-                why.push(format!("every confidence is at most φ = {t}"));
-            }
-            if let Some(n) = top_n {
-                why.push(format!("top-N = {n}"));
-            }
-            bail!(
-                "registration failed: no match keeps a positive weight ({}); lower --threshold, or give --safeguard W to fall back to RANSAC",
-                if why.is_empty() {
-                    "all confidences are zero".to_string()
-                } else {
-                    why.join(", ")
-                }
-            );
-        }
-        Err(e) => return Err(anyhow::Error::new(e).context("registration failed")),
+) -> Result<PairOutcome<'a>> {
+    let pair = Pair {
+        name: input.name,
+        source: Cloud::Path(input.source),
+        target: Cloud::Path(input.target),
+        gt: input.gt,
     };
-    for (stage, t) in &registration.timings {
-        timings.push(((*stage).to_string(), *t));
-    }
+    let run = RunContext {
+        threads,
+        icp_distance_rule: ICP_DISTANCE_RULE,
+    };
+    let out = session::run_pair(model, &settings.pipeline, &pair, run).map_err(|f| failure(f, input))?;
     // Said after a successful registration only: a failure prints its one error line.
-    for w in &resolved.warnings {
+    for w in &out.resolved.warnings {
         match w {
             // A named model is the user's choice; the ICP distance was reported when the
             // options were checked.
@@ -182,7 +130,7 @@ pub fn run_pair(
             w => crate::warn(&w.to_string()),
         }
     }
-    if let Some(rel) = &registration.reliability
+    if let Some(rel) = &out.registration.reliability
         && !rel.reliable
     {
         crate::warn(&format!(
@@ -190,30 +138,60 @@ pub fn run_pair(
             rel.reasons.join("; ")
         ));
     }
-    let record = Record::new(
-        pcam_core::record::RecordContext {
-            name: input.name,
-            source: Some(input.source.display().to_string()),
-            target: Some(input.target.display().to_string()),
-            gt: input.gt,
-            model: ModelRecord {
-                name: model.name.clone(),
-                sha256: model.sha256.clone(),
-                origin: model.origin.clone(),
-            },
-            settings,
-            threads,
-            timings,
+    Ok(out)
+}
+
+/// The command's words for a failed pair.
+fn failure(f: PairFailure, input: &PairInput<'_>) -> anyhow::Error {
+    match f.step {
+        Step::ReadSource | Step::ReadTarget => {
+            let path = if f.step == Step::ReadSource {
+                input.source
+            } else {
+                input.target
+            };
+            read_failure(path, f.error)
+        }
+        Step::Convention => anyhow::Error::new(f.error).context("the model file"),
+        Step::Register => match f.error {
+            PcamError::NoConfidentMatches { threshold, top_n } => {
+                let mut why = Vec::new();
+                if let Some(t) = threshold {
+                    why.push(format!("every confidence is at most φ = {t}"));
+                }
+                if let Some(n) = top_n {
+                    why.push(format!("top-N = {n}"));
+                }
+                anyhow::anyhow!(
+                    "registration failed: no match keeps a positive weight ({}); lower --threshold, or give --safeguard W to fall back to RANSAC",
+                    if why.is_empty() {
+                        "all confidences are zero".to_string()
+                    } else {
+                        why.join(", ")
+                    }
+                )
+            }
+            e => anyhow::Error::new(e).context("registration failed"),
         },
-        &resolved,
-        &registration,
-    );
-    Ok(PairOutcome {
-        registration,
-        source_points,
-        target_points,
-        record,
-    })
+    }
+}
+
+/// A cloud that could not be read: a clearer message for an empty file, and the option to
+/// change for one over the memory guard.
+fn read_failure(path: &Path, error: PcamError) -> anyhow::Error {
+    if let Ok(meta) = std::fs::metadata(path)
+        && meta.is_file()
+        && meta.len() == 0
+    {
+        return anyhow::anyhow!("cannot read {}: the file is empty", path.display());
+    }
+    match error {
+        e @ PcamError::TooManyPoints { .. } => anyhow::Error::new(e).context(format!(
+            "{} is larger than --max-points allows",
+            path.display()
+        )),
+        e => anyhow::Error::new(e),
+    }
 }
 
 /// The 4×4 text of a transform: four lines of four numbers, shortest exact decimal form.

@@ -17,7 +17,6 @@ use pcam_core::metrics::transform_points;
 use pcam_core::{Point3, Registration};
 use plotters::prelude::*;
 
-use crate::output::temp_beside;
 
 const PANEL: u32 = 520;
 /// Room above each panel for its title.
@@ -266,9 +265,9 @@ pub fn plot_registration(
         root.present().map_err(|e| err(&e))?;
     }
     draw_text(&mut pixels, width, height, &footer_text, order.len());
-    let tmp = temp_beside(path, ".tmp.png")?;
-    image::save_buffer_with_format(
-        tmp.path(),
+    let mut png = Vec::new();
+    image::write_buffer_with_format(
+        &mut std::io::Cursor::new(&mut png),
         &pixels,
         width,
         height,
@@ -276,9 +275,8 @@ pub fn plot_registration(
         image::ImageFormat::Png,
     )
     .map_err(|e| err(&e))?;
-    tmp.persist(path)
-        .map_err(|e| anyhow!("cannot write the plot {}: {}", path.display(), e.error))?;
-    Ok(())
+    pcam_core::io::atomic::write_file(path, &png)
+        .map_err(|e| anyhow!("cannot write the plot {}: {e}", path.display()))
 }
 
 /// The footer's lines: the fitness, and the verdict with its reasons, each wrapped to the

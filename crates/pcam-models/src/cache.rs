@@ -3,7 +3,6 @@
 //! Files appear there only whole: each is written to a temporary file in the same folder and
 //! renamed into place.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::catalog::{self, Released};
@@ -67,29 +66,10 @@ pub fn looks_like_name(spec: &str) -> bool {
     !spec.is_empty() && !spec.contains(['/', '\\', '.'])
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, synced, renamed.
+/// Writes `bytes` to `path` atomically (the core's writer: a temporary file in the same folder,
+/// synced, mode 0644, renamed), creating the folder first.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    std::fs::create_dir_all(dir).map_err(|e| ModelsError::io(dir, e))?;
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".partial-")
-        .tempfile_in(dir)
-        .map_err(|e| ModelsError::io(dir, e))?;
-    tmp.write_all(bytes)
-        .and_then(|_| tmp.as_file().sync_all())
-        .map_err(|e| ModelsError::io(tmp.path(), e))?;
-    // Temporary files are private (0600); the result is an ordinary file.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let _ = tmp
-            .as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644));
-    }
-    tmp.persist(path)
-        .map_err(|e| ModelsError::io(path, e.error))?;
-    Ok(())
+    let dir = pcam_core::io::atomic::parent_dir(path);
+    std::fs::create_dir_all(&dir).map_err(|e| ModelsError::io(&dir, e))?;
+    pcam_core::io::atomic::write_file(path, bytes).map_err(|e| ModelsError::io(path, e))
 }
