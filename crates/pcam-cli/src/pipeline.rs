@@ -119,7 +119,8 @@ pub fn run_pair<'a>(
         threads,
         icp_distance_rule: ICP_DISTANCE_RULE,
     };
-    let out = session::run_pair(model, &settings.pipeline, &pair, run).map_err(|f| failure(f, input))?;
+    let out =
+        session::run_pair(model, &settings.pipeline, &pair, run).map_err(|f| failure(f, input))?;
     // Said after a successful registration only: a failure prints its one error line.
     for w in &out.resolved.warnings {
         match w {

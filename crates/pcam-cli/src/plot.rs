@@ -17,7 +17,6 @@ use pcam_core::metrics::transform_points;
 use pcam_core::{Point3, Registration};
 use plotters::prelude::*;
 
-
 const PANEL: u32 = 520;
 /// Room above each panel for its title.
 const TITLE: u32 = 22;

@@ -147,10 +147,7 @@ pub fn run_pair<'a>(
         read(pair.source, max, "read_source", &mut timings).map_err(fail(Step::ReadSource))?;
     let target_points =
         read(pair.target, max, "read_target", &mut timings).map_err(fail(Step::ReadTarget))?;
-    let convention = model
-        .model
-        .convention()
-        .map_err(fail(Step::Convention))?;
+    let convention = model.model.convention().map_err(fail(Step::Convention))?;
     let resolved = settings.resolve(
         convention.as_ref(),
         &source_points,
@@ -239,7 +236,13 @@ mod tests {
         assert_eq!(out.record.options.threads, 2);
         assert_eq!(out.record.model.name, "synthetic");
         assert_eq!(out.record.points.matches, 64);
-        let stages: Vec<&str> = out.record.timings_s.0.iter().map(|x| x.0.as_str()).collect();
+        let stages: Vec<&str> = out
+            .record
+            .timings_s
+            .0
+            .iter()
+            .map(|x| x.0.as_str())
+            .collect();
         assert!(!stages.contains(&"read_source"), "{stages:?}");
         assert_eq!(
             out.record.target_from_source,

@@ -7,6 +7,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use crate::archive::entry_names;
 use crate::cache::{self, Cache};
 use crate::catalog::{RELEASE_URL, Released};
 use crate::convert::{self, Config};
@@ -157,13 +158,6 @@ pub fn fetch(
         });
     }
     Ok(done)
-}
-
-/// The names of the archive's entries.
-pub(crate) fn entry_names<R: Read + std::io::Seek>(zip: &zip::ZipArchive<R>) -> Vec<String> {
-    zip.file_names()
-        .filter_map(|n| n.ok().map(|c| c.into_owned()))
-        .collect()
 }
 
 fn sha256_of_file(path: &Path) -> Result<String> {

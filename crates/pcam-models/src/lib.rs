@@ -5,6 +5,7 @@
 //! torch checkpoint without running it, [`convert`] writes it as safetensors with its input
 //! convention, and [`cache`] keeps the results (`PCAM_HOME`, else the platform's cache folder).
 
+mod archive;
 pub mod cache;
 pub mod catalog;
 pub mod convert;

@@ -146,7 +146,7 @@ pub fn check_globals(path: &Path) -> Result<()> {
     let pickles: Vec<Vec<u8>> = if zip_container {
         let mut archive = zip::ZipArchive::new(std::io::Cursor::new(&bytes))
             .map_err(|e| fail(format!("corrupt zip container: {e}")))?;
-        let names: Vec<String> = crate::fetch::entry_names(&archive)
+        let names: Vec<String> = crate::archive::entry_names(&archive)
             .into_iter()
             .filter(|n| n.ends_with("data.pkl"))
             .collect();

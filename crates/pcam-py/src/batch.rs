@@ -8,7 +8,6 @@
 use std::path::PathBuf;
 
 use pcam_core::batch::{BatchInfo, ExtendedEntry, Fields, SettingsRecord, Summary};
-use pcam_core::record::ModelRecord;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
@@ -152,11 +151,7 @@ pub fn _batch_summary<'py>(
         out_dir,
         jobs,
         threads_per_job,
-        model: ModelRecord {
-            name: m.model.name.clone(),
-            sha256: m.sha256.clone(),
-            origin: m.origin.clone(),
-        },
+        model: m.record.clone(),
         settings: from_dict(settings, "settings")?,
         executor: executor.map(fields).transpose()?,
     };

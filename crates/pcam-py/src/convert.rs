@@ -16,11 +16,11 @@ pub enum Cloud {
 }
 
 impl Cloud {
-    /// The path, for the JSON record (`None` for an array).
-    pub fn describe(&self) -> Option<String> {
+    /// The core's view of this cloud.
+    pub fn as_core(&self) -> pcam_core::session::Cloud<'_> {
         match self {
-            Cloud::Points(_) => None,
-            Cloud::Path(p) => Some(p.display().to_string()),
+            Cloud::Points(p) => pcam_core::session::Cloud::Points(p),
+            Cloud::Path(p) => pcam_core::session::Cloud::Path(p),
         }
     }
 }

@@ -6,15 +6,16 @@
 //! `catch_unwind`: a Rust panic becomes `pcam.InternalError`, never an unwinding into Python.
 
 mod batch;
+mod command;
 mod convert;
 mod errors;
 mod eval;
 mod model;
 mod registration;
+mod run;
 mod settings;
 
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -27,57 +28,11 @@ use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 
 use crate::convert::{Cloud, cloud_arg, pair_items, type_name};
-use crate::errors::{Failure, guarded, to_pyerr, user_warning};
+use crate::errors::{Failure, guarded, to_pyerr};
 use crate::model::{ModelInner, PyModel, resolve_model};
 use crate::registration::{Outcome, PyRegistration, run_pair};
-use crate::settings::{RawOptions, Settings, settings_from_raw};
-
-/// Validates the options (InvalidOptionError) and warns about an unused icp_distance.
-fn settings_from(py: Python<'_>, raw: &RawOptions) -> PyResult<Settings> {
-    let s = settings_from_raw(raw).map_err(|e| to_pyerr(py, &e))?;
-    if s.unused_icp_distance() {
-        user_warning(
-            py,
-            &format!(
-                "icp_distance has no effect with refine={:?}",
-                s.refine.map(|r| r.name()).unwrap_or("none")
-            ),
-        )?;
-    }
-    Ok(s)
-}
-
-/// `register` with a resolved model.
-pub(crate) fn register_with(
-    py: Python<'_>,
-    source: &Bound<'_, PyAny>,
-    target: &Bound<'_, PyAny>,
-    raw: &RawOptions,
-    model: Arc<ModelInner>,
-) -> PyResult<PyRegistration> {
-    let settings = settings_from(py, raw)?;
-    let src = cloud_arg(source, "source")?;
-    let tgt = cloud_arg(target, "target")?;
-    let threads = rayon::current_num_threads();
-    // `rayon::scope` from this (Python) thread runs the pair on a worker of the pool, as the
-    // command does: parallel regions started from outside the pool block and wake the caller
-    // each time (a 768-point exact pass on one thread: 0.39 s outside, 0.34 s inside).
-    let outcome = py
-        .detach(|| {
-            rayon::scope(|_| guarded(|| Ok(run_pair(&model, &settings, &src, &tgt, threads)?)))
-        })
-        .map_err(|f| f.to_pyerr(py))?;
-    for w in &outcome.context.resolved.warnings {
-        match w {
-            // The ICP distance was raised when the options were checked (before the run, so a
-            // failed run raises it too). A model without an input convention is a property of
-            // the model, not of this call: the record's `applied` settings show their origins.
-            pcam_core::Warning::UnusedIcpDistance { .. } | pcam_core::Warning::NoConvention => {}
-            w => user_warning(py, &w.to_string())?,
-        }
-    }
-    Ok(PyRegistration::from(outcome))
-}
+use crate::run::settings_from;
+use crate::settings::{RawOptions, Settings};
 
 /// Register ``source`` onto ``target``: estimate ``target_from_source`` (``p_target = R p_source + t``).
 ///
@@ -132,7 +87,7 @@ fn register(
     // Options first: a bad option fails before any model is loaded.
     settings_from(py, &raw)?;
     let model = resolve_model(py, model)?;
-    register_with(py, source, target, &raw, model)
+    run::register_with(py, source, target, &raw, model)
 }
 
 /// How often `register_many` looks for Ctrl-C.
@@ -455,6 +410,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(batch::_batch_settings_record, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_existing_result, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_batch_summary, m)?)?;
+    m.add_function(wrap_pyfunction!(command::cli_main, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
     m.add("_EXCEPTION_NAMES", errors::names())?;

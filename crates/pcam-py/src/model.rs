@@ -4,12 +4,14 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
 use pcam_core::PcamError;
+use pcam_core::record::ModelRecord;
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
 use crate::convert::{is_path_like, type_name};
 use crate::errors::{Failure, base_err, guarded, user_warning};
+use crate::registration::PyRegistration;
 
 /// The model embedded at build time (repo `models/pcam-default.safetensors`, see build.rs).
 #[cfg(bundled_model)]
@@ -23,14 +25,10 @@ pub const BUNDLED_NAME: &str = "pcam-default.safetensors (embedded)";
 
 static DEFAULT_MODEL: OnceLock<Arc<ModelInner>> = OnceLock::new();
 
-/// A loaded model and where it came from.
-pub struct ModelInner {
-    pub model: pcam_core::Model,
-    /// SHA-256 of the safetensors bytes, lower-case hex.
-    pub sha256: String,
-    /// The file it was read from, `embedded`, or `bytes`.
-    pub origin: String,
-}
+/// A loaded model and where it came from: the core's, whose record holds the SHA-256 of the
+/// safetensors bytes (lower-case hex) and the origin (the file it was read from, `embedded`, or
+/// `bytes`).
+pub type ModelInner = pcam_core::session::LoadedModel;
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
@@ -40,34 +38,44 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
-impl ModelInner {
-    fn from_bytes(bytes: &[u8], source_name: &str, origin: String) -> Result<Self, PcamError> {
-        Ok(ModelInner {
-            model: pcam_core::Model::from_bytes(bytes, source_name)?,
+fn from_bytes(bytes: &[u8], source_name: &str, origin: String) -> Result<ModelInner, PcamError> {
+    let model = pcam_core::Model::from_bytes(bytes, source_name)?;
+    Ok(ModelInner {
+        record: ModelRecord {
+            name: model.name.clone(),
             sha256: sha256_hex(bytes),
             origin,
-        })
-    }
+        },
+        model,
+    })
+}
 
-    /// Reads a safetensors file (the model is named after the file, as in the Rust command).
-    pub fn load(path: &Path) -> Result<Self, PcamError> {
-        let io_err = |source: std::io::Error| PcamError::Io {
-            path: path.to_path_buf(),
-            source,
-        };
-        let meta = std::fs::metadata(path).map_err(io_err)?;
-        if meta.is_dir() {
-            return Err(io_err(std::io::Error::new(
-                std::io::ErrorKind::IsADirectory,
-                "is a directory",
-            )));
-        }
-        let bytes = std::fs::read(path).map_err(io_err)?;
-        let file_name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| path.display().to_string());
-        Self::from_bytes(&bytes, &file_name, path.display().to_string())
+/// Reads a safetensors file (the model is named after the file, as in the Rust command).
+pub fn load_file(path: &Path) -> Result<ModelInner, PcamError> {
+    let io_err = |source: std::io::Error| PcamError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(io_err)?;
+    if meta.is_dir() {
+        return Err(io_err(std::io::Error::new(
+            std::io::ErrorKind::IsADirectory,
+            "is a directory",
+        )));
+    }
+    let bytes = std::fs::read(path).map_err(io_err)?;
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string());
+    from_bytes(&bytes, &file_name, path.display().to_string())
+}
+
+/// `inner` with its network run by `backend`.
+fn with_backend(inner: &ModelInner, backend: pcam_core::Backend) -> ModelInner {
+    ModelInner {
+        model: inner.model.clone().with_backend(backend),
+        record: inner.record.clone(),
     }
 }
 
@@ -76,7 +84,7 @@ impl ModelInner {
 /// the bundled one has a convention). Raised at load, once per model, not at every call.
 fn warn_without_convention(py: Python<'_>, inner: &ModelInner) -> PyResult<()> {
     if matches!(inner.model.convention(), Ok(None)) {
-        let what = match inner.origin.as_str() {
+        let what = match inner.record.origin.as_str() {
             "bytes" => inner.model.name.as_str(),
             path => path,
         };
@@ -99,15 +107,7 @@ fn default_model(py: Python<'_>) -> PyResult<Arc<ModelInner>> {
         ));
     };
     let loaded = py
-        .detach(|| {
-            guarded(|| {
-                Ok(ModelInner::from_bytes(
-                    bytes,
-                    BUNDLED_NAME,
-                    "embedded".into(),
-                )?)
-            })
-        })
+        .detach(|| guarded(|| Ok(from_bytes(bytes, BUNDLED_NAME, "embedded".into())?)))
         .map_err(|f| f.to_pyerr(py))?;
     Ok(DEFAULT_MODEL.get_or_init(|| Arc::new(loaded)).clone())
 }
@@ -159,9 +159,9 @@ impl PyModel {
                         && !path.exists()
                     {
                         let file = pcam_models::cache::Cache::from_env()?.resolve(name)?;
-                        return Ok((ModelInner::load(&file)?, true));
+                        return Ok((load_file(&file)?, true));
                     }
-                    Ok((ModelInner::load(&path)?, false))
+                    Ok((load_file(&path)?, false))
                 })
             })
             .map_err(|f| f.to_pyerr(py))?;
@@ -210,7 +210,7 @@ impl PyModel {
     fn from_bytes(py: Python<'_>, data: Vec<u8>, name: &str) -> PyResult<Self> {
         let name = name.to_string();
         let inner = py
-            .detach(|| guarded(|| Ok(ModelInner::from_bytes(&data, &name, "bytes".into())?)))
+            .detach(|| guarded(|| Ok(from_bytes(&data, &name, "bytes".into())?)))
             .map_err(|f| f.to_pyerr(py))?;
         warn_without_convention(py, &inner)?;
         Ok(PyModel {
@@ -266,13 +266,13 @@ impl PyModel {
     /// SHA-256 of the weight bytes (hex), as in the Rust command's JSON.
     #[getter]
     fn sha256(&self) -> &str {
-        &self.inner.sha256
+        &self.inner.record.sha256
     }
 
     /// Where the model came from: the file path, 'embedded' or 'bytes'.
     #[getter]
     fn origin(&self) -> &str {
-        &self.inner.origin
+        &self.inner.record.origin
     }
 
     /// Register ``source`` onto ``target`` with this model; returns a :class:`Registration`.
@@ -288,9 +288,9 @@ impl PyModel {
         source: &Bound<'_, PyAny>,
         target: &Bound<'_, PyAny>,
         options: Option<&Bound<'_, PyDict>>,
-    ) -> PyResult<crate::registration::PyRegistration> {
+    ) -> PyResult<PyRegistration> {
         let raw = crate::settings::RawOptions::from_kwargs(options, "Model.register", &[])?;
-        crate::register_with(py, source, target, &raw, self.inner.clone())
+        crate::run::register_with(py, source, target, &raw, self.inner.clone())
     }
 
     fn __repr__(&self) -> String {
@@ -298,7 +298,7 @@ impl PyModel {
             "Model(name={:?}, default_map='{}', origin={:?}, backend='{}')",
             self.inner.model.name,
             self.inner.model.default_map,
-            self.inner.origin,
+            self.inner.record.origin,
             self.inner.model.backend().name()
         )
     }
@@ -366,11 +366,7 @@ impl BackendChoice {
                 Ok(PyModel { inner })
             }
             BackendChoice::Native => Ok(PyModel {
-                inner: Arc::new(ModelInner {
-                    model: inner.model.clone().with_backend(pcam_core::Backend::Native),
-                    sha256: inner.sha256.clone(),
-                    origin: inner.origin.clone(),
-                }),
+                inner: Arc::new(with_backend(&inner, pcam_core::Backend::Native)),
             }),
             #[cfg(feature = "onnx")]
             BackendChoice::Onnx {
@@ -395,15 +391,9 @@ impl BackendChoice {
                                 threads: None,
                             };
                             let network = OnnxNetwork::load(&graph, &options)?;
-                            network.check_weights(&inner.sha256)?;
-                            Ok(ModelInner {
-                                model: inner
-                                    .model
-                                    .clone()
-                                    .with_backend(pcam_core::Backend::Onnx(Arc::new(network))),
-                                sha256: inner.sha256.clone(),
-                                origin: inner.origin.clone(),
-                            })
+                            network.check_weights(&inner.record.sha256)?;
+                            let backend = pcam_core::Backend::Onnx(Arc::new(network));
+                            Ok(with_backend(&inner, backend))
                         })
                     })
                     .map_err(|f| f.to_pyerr(py))?;
@@ -435,7 +425,7 @@ pub fn resolve_model(
             if is_path_like(m) {
                 let path: PathBuf = m.extract()?;
                 let inner = py
-                    .detach(|| guarded(|| Ok(ModelInner::load(&path)?)))
+                    .detach(|| guarded(|| Ok(load_file(&path)?)))
                     .map_err(|f: Failure| f.to_pyerr(py))?;
                 warn_without_convention(py, &inner)?;
                 return Ok(Arc::new(inner));
@@ -453,6 +443,11 @@ pub fn resolve_model(
 #[pyfunction]
 pub fn has_bundled_model() -> bool {
     BUNDLED_MODEL.is_some()
+}
+
+/// The embedded model's bytes (the command of ``python -m pcam`` embeds the same model).
+pub fn bundled_model_bytes() -> Option<&'static [u8]> {
+    BUNDLED_MODEL
 }
 
 /// Safetensors bytes of deterministic synthetic weights (for tests: no trained model needed).

@@ -1,92 +1,56 @@
 //! One registration run without the GIL, and `pcam.Registration`, its result.
 
-use std::borrow::Cow;
 use std::time::Instant;
 
 use nalgebra::Isometry3;
 use numpy::{IntoPyArray, PyArray1, PyArray2};
 use pcam_core::metrics::matrix_from_isometry;
+use pcam_core::record::Record;
 use pcam_core::register::PointCounts;
+use pcam_core::session::{self, LoadedModel, Pair, RunContext};
 use pcam_core::{PcamError, Point3, Registration};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 
 use crate::convert::Cloud;
-use crate::model::ModelInner;
 use crate::settings::{ICP_DISTANCE_RULE, Settings};
 
 /// The convention string of the JSON record (the core's, as the Rust command writes it).
 pub use pcam_core::record::CONVENTION;
 
-/// What the JSON record needs besides the core result.
-pub struct RecordContext {
-    pub source: Option<String>,
-    pub target: Option<String>,
-    pub settings: Settings,
-    pub resolved: pcam_core::Resolved,
-    pub threads: usize,
-    pub timings: Vec<(String, f64)>,
-    pub model_name: String,
-    pub model_sha256: String,
-    pub model_origin: String,
-}
-
-/// A finished registration.
+/// A finished registration: the core's result, its record, and the settings' warnings.
 pub struct Outcome {
     pub registration: Registration,
-    pub context: RecordContext,
+    pub record: Record,
+    pub warnings: Vec<pcam_core::Warning>,
 }
 
-fn read<'a>(
-    cloud: &'a Cloud,
-    max_points: usize,
-    stage: &str,
-    timings: &mut Vec<(String, f64)>,
-) -> Result<Cow<'a, [Point3]>, PcamError> {
-    match cloud {
-        Cloud::Points(p) => Ok(Cow::Borrowed(p.as_slice())),
-        Cloud::Path(path) => {
-            let clock = Instant::now();
-            // The memory guard applies from the file's header, before any point is parsed.
-            let pts = pcam_core::io::read_point_cloud_limited(path, max_points)?;
-            timings.push((stage.to_string(), clock.elapsed().as_secs_f64()));
-            Ok(Cow::Owned(pts))
-        }
-    }
-}
-
-/// Reads the clouds that are files, then registers (no Python involved).
+/// The core's run of one pair (no Python involved), with the total time recorded last.
 pub fn run_pair(
-    model: &ModelInner,
+    model: &LoadedModel,
     settings: &Settings,
     source: &Cloud,
     target: &Cloud,
     threads: usize,
 ) -> Result<Outcome, PcamError> {
     let started = Instant::now();
-    let mut timings = Vec::new();
-    let src = read(source, settings.max_points, "read_source", &mut timings)?;
-    let tgt = read(target, settings.max_points, "read_target", &mut timings)?;
-    let convention = model.model.convention()?;
-    let resolved = settings.resolve(convention.as_ref(), &src, &tgt, ICP_DISTANCE_RULE);
-    let registration = model.model.register(&src, &tgt, &resolved.options)?;
-    for (stage, t) in &registration.timings {
-        timings.push(((*stage).to_string(), *t));
-    }
-    timings.push(("total".to_string(), started.elapsed().as_secs_f64()));
+    let pair = Pair {
+        name: None,
+        source: source.as_core(),
+        target: target.as_core(),
+        gt: None,
+    };
+    let run = RunContext {
+        threads,
+        icp_distance_rule: ICP_DISTANCE_RULE,
+    };
+    let mut out = session::run_pair(model, settings, &pair, run)?;
+    out.record
+        .push_timing("total", started.elapsed().as_secs_f64());
     Ok(Outcome {
-        context: RecordContext {
-            source: source.describe(),
-            target: target.describe(),
-            settings: settings.clone(),
-            resolved,
-            threads,
-            timings,
-            model_name: model.model.name.clone(),
-            model_sha256: model.sha256.clone(),
-            model_origin: model.origin.clone(),
-        },
-        registration,
+        registration: out.registration,
+        record: out.record,
+        warnings: out.resolved.warnings,
     })
 }
 
@@ -97,14 +61,14 @@ pub fn run_pair(
 #[pyclass(frozen, module = "pcam", name = "Registration")]
 pub struct PyRegistration {
     pub r: Registration,
-    pub ctx: RecordContext,
+    pub record: Record,
 }
 
 impl From<Outcome> for PyRegistration {
     fn from(o: Outcome) -> Self {
         PyRegistration {
             r: o.registration,
-            ctx: o.context,
+            record: o.record,
         }
     }
 }
@@ -138,25 +102,7 @@ impl PyRegistration {
 
     /// The core's record of this registration (the `pcam register` JSON), as compact JSON.
     fn record_json(&self) -> String {
-        let record = pcam_core::record::Record::new(
-            pcam_core::record::RecordContext {
-                name: None,
-                source: self.ctx.source.clone(),
-                target: self.ctx.target.clone(),
-                gt: None,
-                model: pcam_core::record::ModelRecord {
-                    name: self.ctx.model_name.clone(),
-                    sha256: self.ctx.model_sha256.clone(),
-                    origin: self.ctx.model_origin.clone(),
-                },
-                settings: &self.ctx.settings,
-                threads: self.ctx.threads,
-                timings: self.ctx.timings.clone(),
-            },
-            &self.ctx.resolved,
-            &self.r,
-        );
-        serde_json::to_string(&record).expect("records serialise")
+        serde_json::to_string(&self.record).expect("records serialise")
     }
 }
 
@@ -250,7 +196,7 @@ impl PyRegistration {
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (k, v) in &self.ctx.timings {
+        for (k, v) in &self.record.timings_s.0 {
             d.set_item(k, v)?;
         }
         Ok(d)
@@ -307,7 +253,7 @@ impl PyRegistration {
     /// The refinement requested: 'none', 'icp', 'icp-plane' or 'opt'.
     #[getter]
     fn refinement(&self) -> &'static str {
-        self.ctx.resolved.refine.name()
+        self.record.refinement.method
     }
 
     /// Whether the pose can be trusted (None: not assessed, the exact PCAM path). The verdict
@@ -348,13 +294,13 @@ impl PyRegistration {
     /// The name of the model that produced this result.
     #[getter]
     fn model_name(&self) -> &str {
-        &self.ctx.model_name
+        &self.record.model.name
     }
 
     /// The seed of the sampling and of RANSAC.
     #[getter]
     fn seed(&self) -> u64 {
-        self.ctx.settings.seed
+        self.record.seed
     }
 
     /// The JSON record of the Rust command (``pcam register``), as a dict with the same keys:

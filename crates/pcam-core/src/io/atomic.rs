@@ -25,9 +25,9 @@ pub fn parent_dir(path: &Path) -> PathBuf {
 
 /// A new hidden file beside `path`: `.NAME.PID-N.tmp`, created exclusively.
 fn create_temporary(path: &Path) -> io::Result<(PathBuf, File)> {
-    let name = path.file_name().ok_or_else(|| {
-        io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name")
-    })?;
+    let name = path
+        .file_name()
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name"))?;
     let dir = parent_dir(path);
     loop {
         let tmp = dir.join(format!(

@@ -1,29 +1,22 @@
-"""``python -m pcam register SOURCE TARGET ...``: the Rust command's ``register``, in Python.
+"""``python -m pcam ...``: the Rust command ``pcam`` itself (``register``, ``eval``, ``models``,
+``--help``, ``--version``), run inside the extension (:func:`pcam._pcam.cli_main`): the same
+flags, records, files, messages and exit codes as ``pcam``.
 
-``python -m pcam batch PAIRS --out-dir DIR [--ray ADDRESS]``: the Rust command's ``batch``, in this
-process or on a Ray cluster (:mod:`pcam.distributed`).
-
-Prints the JSON record (the same keys as ``pcam register``) on stdout and, with ``-o FILE``,
-writes it there atomically. ``--format txt`` gives the 4x4 matrix alone, one row per line.
+``python -m pcam batch PAIRS --out-dir DIR [--ray ADDRESS]`` registers a pair list in this
+process or on a Ray cluster (:mod:`pcam.distributed`), into the layout of the Rust ``pcam batch``.
 """
 
 from __future__ import annotations
 
 import argparse
-import decimal
-import json
-import math
 import os
+import signal
 import sys
-import tempfile
 import warnings
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional
 
-import numpy as np
-
-from . import PcamError, read_point_cloud, register, register_many, write_point_cloud
-from ._pcam import _presets
-from ._files import write_text_atomic
+from . import PcamError
+from ._pcam import _presets, cli_main
 
 # The released configurations (spec §13): the core's preset table, the one `pcam --config` reads.
 PRESETS: Dict[str, Dict[str, Any]] = _presets()
@@ -91,8 +84,8 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``python -m pcam``: the ``register`` and ``batch`` subcommands, with
-    the options of the Rust command of the same name."""
+    """The argument parser of ``python -m pcam batch`` (every other subcommand is the Rust
+    command's own parser)."""
     parser = argparse.ArgumentParser(
         prog="python -m pcam",
         description=(
@@ -101,25 +94,6 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    r = sub.add_parser(
-        "register",
-        help="register SOURCE onto TARGET: print (and with -o write) target_from_source",
-        description="Register SOURCE onto TARGET and print the JSON record.",
-    )
-    r.add_argument("source", help="the cloud that is moved")
-    r.add_argument("target", help="the cloud that stays fixed")
-    r.add_argument("-o", "--output", metavar="FILE", help="write the result here, atomically")
-    r.add_argument("--format", choices=["json", "txt"], default="json",
-                   help="json: the full record; txt: the 4x4 matrix alone")
-    r.add_argument("--transformed", metavar="OUT",
-                   help="write the full source moved into the target frame (.ply, .xyz/.txt or .npy)")
-    r.add_argument("--save-matches", metavar="FILE",
-                   help="write the matches: source xyz, matched xyz, raw weight, normalised weight "
-                   "(.npy: N x 8 float64; anything else: TSV with a header)")
-    _add_pipeline_options(r)
-    r.add_argument("--threads", type=int, metavar="T", help="worker threads (default: all cores)")
-    r.add_argument("-q", "--quiet", action="store_true",
-                   help="with -o, do not print the result on stdout")
     b = sub.add_parser(
         "batch",
         help="register every pair of a list into DIR, in this process or on a Ray cluster",
@@ -182,91 +156,6 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
     return opts
 
 
-def format_number(v: float) -> str:
-    """``v`` in the Rust command's number format: the shortest text that reads back as the same
-    float, in scientific notation below 1e-4 or from 1e15 on."""
-    if math.isnan(v):
-        return "NaN"
-    if math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    if v == 0:
-        return "0"
-    if 1e-4 <= abs(v) < 1e15:
-        text = repr(float(v))
-        return text[:-2] if text.endswith(".0") else text
-    sign, digits, exp = decimal.Decimal(repr(float(v))).as_tuple()
-    mantissa = "".join(map(str, digits)).rstrip("0") or "0"
-    e = int(exp) + len(digits) - 1
-    body = mantissa[0] + ("." + mantissa[1:] if len(mantissa) > 1 else "")
-    return f"{'-' if sign else ''}{body}e{e}"
-
-
-def matrix_text(m: Sequence[Sequence[float]]) -> str:
-    """The 4x4 matrix ``m`` as ``--format txt`` writes it: four lines of four numbers."""
-    return "".join(" ".join(format_number(float(x)) for x in row) + "\n" for row in m)
-
-
-def _check_output(path: str, what: str = "result") -> None:
-    if os.path.isdir(path):
-        raise SystemExit(f"error: cannot write the {what} to {path}: is a directory")
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise SystemExit(f"error: cannot write the {what} to {path}: the folder {folder} does not exist")
-
-
-def _write_matches(path: str, reg: Any) -> None:
-    src, matched = reg.matches
-    table = np.column_stack([src, matched, reg.weights_raw.astype(np.float64), reg.weights])
-    if path.lower().endswith(".npy"):
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, table)
-        os.replace(tmp, path)
-    else:
-        header = "source_x\tsource_y\tsource_z\tmatched_x\tmatched_y\tmatched_z\tweight_raw\tweight\n"
-        rows = "".join("\t".join(repr(float(x)) for x in row) + "\n" for row in table)
-        write_text_atomic(path, header + rows)
-
-
-def run_register(args: argparse.Namespace) -> int:
-    """``python -m pcam register``: registers ``args.source`` onto ``args.target`` with the parsed
-    options ``args``, prints the record (or the matrix with ``--format txt``) and writes the
-    requested files. Returns the exit code (0)."""
-    if args.output:
-        _check_output(args.output)
-    if args.transformed:
-        _check_output(args.transformed, "transformed cloud")
-        ext = os.path.splitext(args.transformed)[1].lower()
-        if ext not in (".ply", ".xyz", ".txt", ".npy"):
-            raise SystemExit(f"error: cannot write the transformed cloud to {args.transformed}: "
-                             f"unsupported extension '{ext}' (use .ply, .xyz, .txt or .npy)")
-    if args.save_matches:
-        _check_output(args.save_matches, "matches")
-    opts = _options(args)
-    model: Optional[str] = args.model or os.environ.get("PCAM_MODEL") or None
-    if args.threads is not None:
-        (reg,) = register_many([(args.source, args.target)], threads=args.threads, model=model, **opts)
-    else:
-        reg = register(args.source, args.target, model=model, **opts)
-    record = reg.to_dict()
-    record["options"]["config"] = args.config
-    if args.format == "json":
-        text = json.dumps(record, indent=2, ensure_ascii=False) + "\n"
-    else:
-        text = matrix_text(record["target_from_source"])
-    if args.output:
-        write_text_atomic(args.output, text)
-    if args.transformed:
-        points = read_point_cloud(args.source)
-        write_point_cloud(args.transformed, points @ reg.rotation.T + reg.translation)
-    if args.save_matches:
-        _write_matches(args.save_matches, reg)
-    if not (args.output and args.quiet):
-        sys.stdout.write(text)
-    return 0
-
-
 def run_batch(args: argparse.Namespace) -> int:
     """``python -m pcam batch``: runs :func:`pcam.distributed.run_batch` with the parsed options
     ``args``. Returns the exit code: 0 when every pair succeeded, else 1."""
@@ -289,22 +178,33 @@ def _show_warning(message: Any, category: Any, filename: str, lineno: int, file:
     print(f"warning: {message}", file=sys.stderr)
 
 
+def run_command(argv: List[str]) -> int:
+    """The Rust command on ``argv`` (without the program name); returns its exit code."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # Ctrl-C stops the command as it stops `pcam` (Python's handler would wait for it to return).
+    previous = signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        return cli_main(["python -m pcam", *argv])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
-    """The entry point of ``python -m pcam``: parses ``argv`` (default: ``sys.argv[1:]``), runs the
-    subcommand and returns the exit code (1 with one ``error:`` line for a PcamError, 130 on
-    Ctrl-C)."""
+    """The entry point of ``python -m pcam``: runs ``argv`` (default: ``sys.argv[1:]``) and returns
+    the exit code. ``batch`` runs here (1 with one ``error:`` line for a PcamError, 130 on
+    Ctrl-C); everything else is the Rust command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "batch":
+        return run_command(argv)
     args = build_parser().parse_args(argv)
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
-            if args.command == "register":
-                return run_register(args)
-            if args.command == "batch":
-                return run_batch(args)
+            return run_batch(args)
     except PcamError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    return 2
