@@ -11,7 +11,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pcam_core::batch::{
-    BatchInfo, FAILED, OK, SettingsRecord, Summary, existing_result, result_file_name,
+    BatchInfo, FAILED, OK, SettingsRecord, Summary, existing_result, remove_stale_temporaries,
+    result_file_name,
 };
 
 use crate::cli::BatchArgs;
@@ -47,7 +48,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             .unwrap_or(1)
     });
     let model = load_model(&args.pipeline, Some(total_threads))?;
-    remove_stale_temporaries(&out_dir, &pairs);
+    remove_stale_temporaries(&out_dir, pairs.iter().map(|p| p.name.as_str()));
     let jobs = args.jobs.min(pairs.len()).max(1);
     let per_job = if jobs == 1 {
         total_threads
@@ -55,28 +56,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         (total_threads / jobs).max(1)
     };
 
-    let mut entries: Vec<Entry> = pairs
-        .iter()
-        .map(|p| {
-            let source = p.source.display().to_string();
-            Entry::pending(&p.name, &source, &p.target.display().to_string(), p.gt)
-        })
-        .collect();
-    let mut todo = Vec::new();
-    for (k, p) in pairs.iter().enumerate() {
-        let json = result_file_name(&p.name);
-        let e = &mut entries[k];
-        if !args.force
-            && let Some(t) = existing_result(&out_dir.join(&json), &e.source, &e.target)
-        {
-            e.status = OK.into();
-            e.skipped = true;
-            e.time_s = Some(t);
-            e.json = Some(json);
-            continue;
-        }
-        todo.push(k);
-    }
+    let (entries, todo) = plan(&pairs, &out_dir, args.force);
     let info = BatchInfo {
         pairs_file: args.pairs.display().to_string(),
         out_dir: out_dir.display().to_string(),
@@ -109,19 +89,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         }
     }
 
-    let hidden = crate::quiet() || !std::io::stderr().is_terminal();
-    let bar = if hidden {
-        ProgressBar::with_draw_target(Some(todo.len() as u64), ProgressDrawTarget::hidden())
-    } else {
-        let b = ProgressBar::new(todo.len() as u64);
-        b.set_style(
-            ProgressStyle::with_template(
-                "{bar:40.cyan/blue} {pos}/{len} pairs  {elapsed_precise} (eta {eta})  {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        b
-    };
+    let bar = progress_bar(todo.len());
 
     let next = AtomicUsize::new(0);
     let failures = AtomicUsize::new(0);
@@ -145,27 +113,12 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             });
             let elapsed = clock.elapsed().as_secs_f64();
             let mut st = state.lock().unwrap();
-            let e = &mut st.entries[idx];
-            e.time_s = Some(elapsed);
-            match outcome {
-                Ok((json, reliable)) => {
-                    e.status = OK.into();
-                    e.json = Some(json);
-                    e.reliable = reliable;
-                    e.error = None;
-                }
-                Err(err) => {
-                    let msg = crate::error_line(&err);
-                    e.status = FAILED.into();
-                    e.error = Some(msg.clone());
-                    e.json = None;
-                    e.reliable = None;
-                    failures.fetch_add(1, Ordering::Relaxed);
-                    // A leftover file from an earlier run does not belong to this result.
-                    let _ = std::fs::remove_file(out_dir.join(result_file_name(&pair.name)));
-                    if !crate::quiet() {
-                        bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
-                    }
+            if let Err(msg) = settle(&mut st.entries[idx], outcome, elapsed) {
+                failures.fetch_add(1, Ordering::Relaxed);
+                // A leftover file from an earlier run does not belong to this result.
+                let _ = std::fs::remove_file(out_dir.join(result_file_name(&pair.name)));
+                if !crate::quiet() {
+                    bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
                 }
             }
             bar.set_message(pair.name.clone());
@@ -208,26 +161,69 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-/// Removes the temporary files that an earlier batch killed while writing left in DIR
-/// (`.<name>.json.<random>.tmp`, `.summary.json.<random>.tmp`, see `pcam_core::io::atomic`): they
-/// were never renamed into place, so no result is lost. One batch at a time per folder.
-fn remove_stale_temporaries(out_dir: &Path, pairs: &[PairSpec]) {
-    let Ok(dir) = std::fs::read_dir(out_dir) else {
-        return;
-    };
-    let prefixes: Vec<String> = pairs
+/// One entry per pair, and the pairs to run: all of them with `force`, else those without an
+/// earlier result that a rerun may keep (kept ones are `ok` and `skipped` already).
+fn plan(pairs: &[PairSpec], out_dir: &Path, force: bool) -> (Vec<Entry>, Vec<usize>) {
+    let mut entries: Vec<Entry> = pairs
         .iter()
-        .map(|p| format!(".{}.json.", p.name))
-        .chain([format!(".{SUMMARY}.")])
+        .map(|p| {
+            let source = p.source.display().to_string();
+            Entry::pending(&p.name, &source, &p.target.display().to_string(), p.gt)
+        })
         .collect();
-    for entry in dir.flatten() {
-        let name = entry.file_name();
-        let name = name.to_string_lossy();
-        if name.ends_with(".tmp")
-            && prefixes.iter().any(|p| name.starts_with(p.as_str()))
-            && entry.file_type().is_ok_and(|t| t.is_file())
-        {
-            let _ = std::fs::remove_file(entry.path());
+    let mut todo = Vec::new();
+    for (k, p) in pairs.iter().enumerate() {
+        let json = result_file_name(&p.name);
+        let e = &mut entries[k];
+        if !force && let Some(t) = existing_result(&out_dir.join(&json), &e.source, &e.target) {
+            e.status = OK.into();
+            e.skipped = true;
+            e.time_s = Some(t);
+            e.json = Some(json);
+            continue;
+        }
+        todo.push(k);
+    }
+    (entries, todo)
+}
+
+/// The progress bar on a terminal (hidden with --quiet or when stderr is not one).
+fn progress_bar(len: usize) -> ProgressBar {
+    if crate::quiet() || !std::io::stderr().is_terminal() {
+        return ProgressBar::with_draw_target(Some(len as u64), ProgressDrawTarget::hidden());
+    }
+    let b = ProgressBar::new(len as u64);
+    b.set_style(
+        ProgressStyle::with_template(
+            "{bar:40.cyan/blue} {pos}/{len} pairs  {elapsed_precise} (eta {eta})  {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+/// Records a finished pair in its entry; a failure's one-line message comes back as the error.
+fn settle(
+    e: &mut Entry,
+    outcome: Result<(String, Option<bool>)>,
+    elapsed: f64,
+) -> std::result::Result<(), String> {
+    e.time_s = Some(elapsed);
+    match outcome {
+        Ok((json, reliable)) => {
+            e.status = OK.into();
+            e.json = Some(json);
+            e.reliable = reliable;
+            e.error = None;
+            Ok(())
+        }
+        Err(err) => {
+            let msg = crate::error_line(&err);
+            e.status = FAILED.into();
+            e.error = Some(msg.clone());
+            e.json = None;
+            e.reliable = None;
+            Err(msg)
         }
     }
 }

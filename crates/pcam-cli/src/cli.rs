@@ -142,14 +142,14 @@ pub struct PipelineArgs {
     #[arg(long, value_enum)]
     pub map: Option<MapArg>,
     /// Confidence threshold φ (strict >); "none" disables it. Default: none.
-    #[arg(long, value_name = "PHI")]
+    #[arg(long, value_name = "PHI", allow_negative_numbers = true)]
     pub threshold: Option<Maybe<f64>>,
     /// Keep only the N most confident matches; "none" keeps all. Default: none.
     #[arg(long, value_name = "N")]
     pub top: Option<Maybe<usize>>,
     /// Voxel size: one point kept per occupied voxel before sampling; "none" disables it.
     /// Default: none.
-    #[arg(long, value_name = "V")]
+    #[arg(long, value_name = "V", allow_negative_numbers = true)]
     pub voxel: Option<Maybe<f64>>,
     /// Seeded random sample size after voxelisation; 0 keeps all points. Default: the model's
     /// convention, else 4096.
@@ -191,18 +191,18 @@ pub struct PipelineArgs {
     pub refine: Option<RefineArg>,
     /// Maximum ICP correspondence distance. Default: from the sampling density (2 × the voxel in
     /// input units), else 2 % of the target's bounding-box diagonal.
-    #[arg(long, value_name = "D")]
+    #[arg(long, value_name = "D", allow_negative_numbers = true)]
     pub icp_distance: Option<f64>,
     /// Distance for the reported fitness / inlier RMSE (Open3D definitions). Default: 1.5 × the
     /// sampling spacing with a convention or a rotation search; else the ICP distance, else
     /// 2·voxel, else 1 % of the target's bounding-box diagonal.
-    #[arg(long, value_name = "D")]
+    #[arg(long, value_name = "D", allow_negative_numbers = true)]
     pub fitness_distance: Option<f64>,
     /// Fall back to RANSAC on the matched pairs when the confidence mass (Σ of the thresholded
     /// weights BEFORE L1 normalisation) is below W; "none" disables it. The released code
     /// compares the normalised sum (≤ 1), so with its W = 930 it always fell back (spec §14.7);
     /// pcam implements the intent. Default: none.
-    #[arg(long, value_name = "W")]
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
     pub safeguard: Option<Maybe<f64>>,
     /// Seed of the random sampling and of RANSAC.
     #[arg(long, value_name = "S", default_value_t = 0)]

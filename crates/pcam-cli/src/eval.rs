@@ -424,39 +424,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let mut pairs = Vec::new();
     let mut without_gt = Vec::new();
     for e in &entries {
-        let mut estimate = None;
-        let mut record_gt = None;
-        let mut reliable = None;
-        let mut error = e.error.clone();
-        if e.status == "ok" {
-            let file = args
-                .dir
-                .join(e.json.clone().unwrap_or_else(|| format!("{}.json", e.name)));
-            let parsed = std::fs::read_to_string(&file)
-                .with_context(|| format!("cannot read {}", file.display()))
-                .and_then(|t| {
-                    serde_json::from_str::<serde_json::Value>(&t)
-                        .with_context(|| format!("malformed {}", file.display()))
-                })
-                .and_then(|v| {
-                    let est = matrix_field(&v, "target_from_source")
-                        .and_then(|m| m.with_context(|| "no 'target_from_source'"))
-                        .with_context(|| format!("malformed {}", file.display()))?;
-                    let gt = matrix_field(&v, "gt")
-                        .with_context(|| format!("malformed {}", file.display()))?;
-                    Ok((est, gt, v.get("reliable").and_then(|r| r.as_bool())))
-                });
-            match parsed {
-                Ok((est, gt, rel)) => {
-                    estimate = Some(est);
-                    record_gt = gt;
-                    reliable = rel;
-                }
-                Err(err) => error = Some(crate::error_line(&err)),
-            }
-        } else if e.status == "pending" {
-            error = Some("not run (the batch was interrupted)".into());
-        }
+        let read = read_entry(&args.dir, e);
+        let (estimate, record_gt, reliable) = match &read {
+            Ok((est, gt, rel)) => (Some(*est), *gt, *rel),
+            Err(_) => (None, None, None),
+        };
+        let error = read.err().flatten();
         // A failed registration is a failure whatever the ground truth: only estimates need it.
         let gt = gt_source.lookup(&e.name, &e.source, &e.target, record_gt.or(e.gt))?;
         let (re, te, success) = match (&estimate, gt) {
@@ -505,6 +478,51 @@ pub fn run(args: EvalArgs) -> Result<()> {
             without_gt.join(", ")
         ));
     }
+    let report = report(&args, &gt_source, pairs, without_gt);
+    let text = crate::pipeline::to_json_text(&report);
+    write_text(&args.dir.join(EVAL), &text)?;
+    if !crate::quiet() {
+        print!("{}", table(&report));
+    }
+    Ok(())
+}
+
+/// What an entry of the summary says: its estimate, the ground truth and verdict its record
+/// holds, or (Err) why there is no estimate (`None`: the summary's own error, if any).
+type EntryRead = std::result::Result<(Mat4, Option<Mat4>, Option<bool>), Option<String>>;
+
+fn read_entry(dir: &Path, e: &Entry) -> EntryRead {
+    if e.status == "pending" {
+        return Err(Some("not run (the batch was interrupted)".into()));
+    }
+    if e.status != "ok" {
+        return Err(e.error.clone());
+    }
+    let file = dir.join(e.json.clone().unwrap_or_else(|| format!("{}.json", e.name)));
+    std::fs::read_to_string(&file)
+        .with_context(|| format!("cannot read {}", file.display()))
+        .and_then(|t| {
+            serde_json::from_str::<serde_json::Value>(&t)
+                .with_context(|| format!("malformed {}", file.display()))
+        })
+        .and_then(|v| {
+            let est = matrix_field(&v, "target_from_source")
+                .and_then(|m| m.with_context(|| "no 'target_from_source'"))
+                .with_context(|| format!("malformed {}", file.display()))?;
+            let gt =
+                matrix_field(&v, "gt").with_context(|| format!("malformed {}", file.display()))?;
+            Ok((est, gt, v.get("reliable").and_then(|r| r.as_bool())))
+        })
+        .map_err(|err| Some(crate::error_line(&err)))
+}
+
+/// The report of the scored pairs.
+fn report(
+    args: &EvalArgs,
+    gt_source: &GtSource,
+    pairs: Vec<PairEval>,
+    without_gt: Vec<String>,
+) -> EvalReport {
     let est: Vec<&PairEval> = pairs.iter().filter(|p| p.status == "ok").collect();
     let succ: Vec<&PairEval> = pairs.iter().filter(|p| p.success).collect();
     let re_all: Vec<f64> = est.iter().filter_map(|p| p.re_deg).collect();
@@ -512,10 +530,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let re_s: Vec<f64> = succ.iter().filter_map(|p| p.re_deg).collect();
     let te_s: Vec<f64> = succ.iter().filter_map(|p| p.te).collect();
     let times: Vec<f64> = est.iter().filter_map(|p| p.time_s).collect();
-    let report = EvalReport {
+    EvalReport {
         version: env!("CARGO_PKG_VERSION"),
         dir: args.dir.display().to_string(),
-        gt_source: gt_source.describe(&args),
+        gt_source: gt_source.describe(args),
         rot_threshold_deg: args.rot,
         trans_threshold: args.trans,
         success_rule: "RE < rot_threshold_deg and TE < trans_threshold",
@@ -538,13 +556,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         time_mean_s: mean(&times),
         pairs,
         without_gt,
-    };
-    let text = crate::pipeline::to_json_text(&report);
-    write_text(&args.dir.join(EVAL), &text)?;
-    if !crate::quiet() {
-        print!("{}", table(&report));
     }
-    Ok(())
 }
 
 fn fmt_opt(v: Option<f64>, digits: usize) -> String {

@@ -138,18 +138,7 @@ pub fn plot_registration(
         },
     ];
 
-    // The most confident matches.
-    let mut order: Vec<usize> = (0..r.weights_raw.len()).collect();
-    order.sort_by(|&a, &b| r.weights_raw[b].total_cmp(&r.weights_raw[a]));
-    order.truncate(NUM_MATCHES);
-    let (wmin, wmax) = order
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
-            let w = r.weights_raw[i] as f64;
-            (lo.min(w), hi.max(w))
-        });
-    // Draw the weakest first so that the strongest lie on top.
-    order.reverse();
+    let (order, wmin, wmax) = strongest_matches(r);
     // Source shown beside the target in the matches panel: shifted along the main axis.
     let extent = |pts: &[Point3]| {
         let (lo, hi) = pts
@@ -218,64 +207,101 @@ pub fn plot_registration(
                 ],
             ];
             for (col, layers) in contents.iter().enumerate() {
-                let area = &panels[row * 3 + col];
-                let mut all: Vec<(f64, f64)> =
-                    layers.iter().flat_map(|(p, _)| p.iter().copied()).collect();
-                if col == 2 {
-                    all.extend(&m_src);
-                    all.extend(&m_tgt);
-                }
-                let (xr, yr) = square_range(&all);
-                let mut chart = ChartBuilder::on(area)
-                    .margin(6)
-                    .margin_top(TITLE as i32 + 4)
-                    .build_cartesian_2d(xr.clone(), yr.clone())
-                    .map_err(|e| err(&e))?;
-                chart
-                    .plotting_area()
-                    .draw(&Rectangle::new(
-                        [(xr.start, yr.start), (xr.end, yr.end)],
-                        BLACK.stroke_width(1),
-                    ))
-                    .map_err(|e| err(&e))?;
-                for (pts, color) in layers {
-                    chart
-                        .draw_series(pts.iter().map(|&p| Circle::new(p, 1, color.filled())))
-                        .map_err(|e| err(&e))?;
-                }
-                if col == 2 {
-                    chart
-                        .draw_series(order.iter().enumerate().map(|(k, &i)| {
-                            let w = r.weights_raw[i] as f64;
-                            let t = if wmax > wmin {
-                                (w - wmin) / (wmax - wmin)
-                            } else {
-                                1.0
-                            };
-                            PathElement::new(
-                                vec![m_src[k], m_tgt[k]],
-                                weight_color(t).stroke_width(1),
-                            )
-                        }))
-                        .map_err(|e| err(&e))?;
-                }
+                let matches = (col == 2).then_some(MatchLines {
+                    from: &m_src,
+                    to: &m_tgt,
+                    order: &order,
+                    range: (wmin, wmax),
+                    weights: &r.weights_raw,
+                });
+                draw_panel(&panels[row * 3 + col], layers, matches).map_err(|e| err(&e))?;
             }
         }
         root.present().map_err(|e| err(&e))?;
     }
     draw_text(&mut pixels, width, height, &footer_text, order.len());
+    let png = encode_png(&pixels, width, height).map_err(|e| err(&e))?;
+    pcam_core::io::atomic::write_file(path, &png)
+        .map_err(|e| anyhow!("cannot write the plot {}: {e}", path.display()))
+}
+
+/// The `NUM_MATCHES` most confident matches, weakest first (so that the strongest are drawn on
+/// top), and the range of their raw weights.
+fn strongest_matches(r: &Registration) -> (Vec<usize>, f64, f64) {
+    let mut order: Vec<usize> = (0..r.weights_raw.len()).collect();
+    order.sort_by(|&a, &b| r.weights_raw[b].total_cmp(&r.weights_raw[a]));
+    order.truncate(NUM_MATCHES);
+    let (wmin, wmax) = order
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
+            let w = r.weights_raw[i] as f64;
+            (lo.min(w), hi.max(w))
+        });
+    order.reverse();
+    (order, wmin, wmax)
+}
+
+/// The match lines of the matches panel: from each shown source point to its match, coloured
+/// by its raw weight within `range`.
+struct MatchLines<'a> {
+    from: &'a [(f64, f64)],
+    to: &'a [(f64, f64)],
+    order: &'a [usize],
+    range: (f64, f64),
+    weights: &'a [f32],
+}
+
+/// One panel: its frame, its point layers and (the matches panel) its match lines, on axes that
+/// fit everything drawn.
+fn draw_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    layers: &[Layer<'_>],
+    matches: Option<MatchLines<'_>>,
+) -> std::result::Result<(), Box<dyn std::error::Error>> {
+    let mut all: Vec<(f64, f64)> = layers.iter().flat_map(|(p, _)| p.iter().copied()).collect();
+    if let Some(m) = &matches {
+        all.extend(m.from);
+        all.extend(m.to);
+    }
+    let (xr, yr) = square_range(&all);
+    let mut chart = ChartBuilder::on(area)
+        .margin(6)
+        .margin_top(TITLE as i32 + 4)
+        .build_cartesian_2d(xr.clone(), yr.clone())?;
+    chart.plotting_area().draw(&Rectangle::new(
+        [(xr.start, yr.start), (xr.end, yr.end)],
+        BLACK.stroke_width(1),
+    ))?;
+    for (pts, color) in layers {
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 1, color.filled())))?;
+    }
+    if let Some(m) = matches {
+        let (wmin, wmax) = m.range;
+        chart.draw_series(m.order.iter().enumerate().map(|(k, &i)| {
+            let w = m.weights[i] as f64;
+            let t = if wmax > wmin {
+                (w - wmin) / (wmax - wmin)
+            } else {
+                1.0
+            };
+            PathElement::new(vec![m.from[k], m.to[k]], weight_color(t).stroke_width(1))
+        }))?;
+    }
+    Ok(())
+}
+
+/// The RGB picture as PNG bytes.
+fn encode_png(pixels: &[u8], width: u32, height: u32) -> image::ImageResult<Vec<u8>> {
     let mut png = Vec::new();
     image::write_buffer_with_format(
         &mut std::io::Cursor::new(&mut png),
-        &pixels,
+        pixels,
         width,
         height,
         image::ColorType::Rgb8,
         image::ImageFormat::Png,
-    )
-    .map_err(|e| err(&e))?;
-    pcam_core::io::atomic::write_file(path, &png)
-        .map_err(|e| anyhow!("cannot write the plot {}: {e}", path.display()))
+    )?;
+    Ok(png)
 }
 
 /// The footer's lines: the fitness, and the verdict with its reasons, each wrapped to the

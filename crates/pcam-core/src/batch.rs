@@ -323,6 +323,31 @@ pub fn existing_result(path: &Path, source: &str, target: &str) -> Option<f64> {
     kept_result(&serde_json::from_str(&text).ok()?, source, target)
 }
 
+/// Removes the temporary files that an earlier batch killed while writing left in `out_dir`
+/// (`.<name>.json.<…>.tmp` of the pairs named, and `.summary.json.<…>.tmp`, as
+/// [`crate::io::atomic`] names them): they were never renamed into place, so no result is lost.
+/// One batch at a time per folder. Every batch runner calls this before it starts.
+pub fn remove_stale_temporaries<'a>(out_dir: &Path, pair_names: impl IntoIterator<Item = &'a str>) {
+    let Ok(dir) = std::fs::read_dir(out_dir) else {
+        return;
+    };
+    let prefixes: Vec<String> = pair_names
+        .into_iter()
+        .map(|name| format!(".{}.", result_file_name(name)))
+        .chain([format!(".{SUMMARY_FILE}.")])
+        .collect();
+    for entry in dir.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.ends_with(".tmp")
+            && prefixes.iter().any(|p| name.starts_with(p.as_str()))
+            && entry.file_type().is_ok_and(|t| t.is_file())
+        {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -483,5 +508,38 @@ mod tests {
         assert_eq!(existing_result(&p, "s", "t"), Some(2.5));
         std::fs::write(&p, "{\"target_from_source\": ").unwrap();
         assert_eq!(existing_result(&p, "s", "t"), None);
+    }
+
+    #[test]
+    fn stale_temporaries_of_the_batch_go_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let files = [
+            ".a.json.123-0.tmp",
+            ".summary.json.9-1.tmp",
+            ".b.json.1-1.tmp",
+            "a.json",
+            ".a.json.keep",
+            ".other.json.1-1.tmp",
+        ];
+        for f in files {
+            std::fs::write(dir.path().join(f), "x").unwrap();
+        }
+        std::fs::create_dir(dir.path().join(".a.json.dir.tmp")).unwrap();
+        remove_stale_temporaries(dir.path(), ["a", "b"]);
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                ".a.json.dir.tmp",
+                ".a.json.keep",
+                ".other.json.1-1.tmp",
+                "a.json"
+            ]
+        );
+        remove_stale_temporaries(&dir.path().join("missing"), ["a"]);
     }
 }

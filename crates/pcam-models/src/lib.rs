@@ -11,6 +11,7 @@ pub mod catalog;
 pub mod convert;
 pub mod error;
 pub mod fetch;
+mod pickle;
 pub mod torch;
 
 pub use catalog::{RELEASE_URL, RELEASED, Released};

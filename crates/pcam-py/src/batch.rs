@@ -157,3 +157,40 @@ pub fn _batch_summary<'py>(
     };
     to_python(py, &Summary::new(&info, &pairs, complete, elapsed_s))
 }
+
+/// Removes the temporary files that an earlier batch killed while writing left in ``out_dir``
+/// (those of the pairs ``names`` and of the summary): the core's rule, shared with ``pcam batch``.
+#[pyfunction]
+pub fn _remove_stale_temporaries(out_dir: PathBuf, names: Vec<String>) {
+    pcam_core::batch::remove_stale_temporaries(&out_dir, names.iter().map(String::as_str));
+}
+
+/// Writes ``text`` to ``path`` whole: the core's atomic writer (a temporary file beside it,
+/// fsync, mode 0644, rename), as every file of ``pcam`` is written. ``before_rename`` (a test
+/// hook) is called once the temporary file is complete.
+#[pyfunction]
+#[pyo3(signature = (path, text, before_rename=None))]
+pub fn _write_text_atomic(
+    path: PathBuf,
+    text: &str,
+    before_rename: Option<Bound<'_, PyAny>>,
+) -> PyResult<()> {
+    let mut hook_error = None;
+    let result = pcam_core::io::atomic::write_file_before_rename(
+        &path,
+        |w| w.write_all(text.as_bytes()),
+        || match &before_rename {
+            Some(f) => f.call0().map(drop).map_err(|e| {
+                hook_error = Some(e);
+                std::io::Error::other("before_rename failed")
+            }),
+            None => Ok(()),
+        },
+    );
+    match (result, hook_error) {
+        (_, Some(e)) => Err(e),
+        (r, None) => r.map_err(|e| {
+            pyo3::exceptions::PyOSError::new_err(format!("cannot write {}: {e}", path.display()))
+        }),
+    }
+}

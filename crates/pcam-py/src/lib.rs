@@ -410,6 +410,8 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(batch::_batch_settings_record, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_existing_result, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_batch_summary, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::_remove_stale_temporaries, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::_write_text_atomic, m)?)?;
     m.add_function(wrap_pyfunction!(command::cli_main, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;

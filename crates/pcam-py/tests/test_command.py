@@ -2,6 +2,7 @@
 exit codes of ``python -m pcam register`` are those of ``target/release/pcam register``."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -27,6 +28,11 @@ def python_command():
 
 def run(cmd, *args):
     return subprocess.run([*cmd, *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+def as_pcam(text):
+    """``text`` with the program named ``pcam`` (usage lines name it as it was called)."""
+    return re.sub(r"python -m pcam\b", "pcam", text)
 
 
 def without_timings(record):
@@ -63,11 +69,11 @@ def test_python_m_pcam_has_the_commands_help_and_exit_codes(tmp_path):
         a, b = run(rust, *args), run(py, *args)
         assert (a.returncode, b.returncode) == (0, 0), args
         # The usage lines name the program as it was called.
-        assert b.stdout.replace("python -m pcam", "pcam") == a.stdout, args
+        assert as_pcam(b.stdout) == a.stdout, args
     # A usage error (clap's 2) and a failed run (1, one error line) alike.
     for args in (["register", SOURCE], ["register", SOURCE, tmp_path / "missing.ply"],
-                 ["register", SOURCE, TARGET, "--voxel", "-1"]):
+                 ["register", SOURCE, TARGET, "--voxel", "-1"], ["register", SOURCE, TARGET, "--top", "x"]):
         a, b = run(rust, *args), run(py, *args)
         assert a.returncode in (1, 2) and b.returncode == a.returncode, (args, a.stderr, b.stderr)
-        assert b.stderr.replace("python -m pcam", "pcam") == a.stderr, args
+        assert as_pcam(b.stderr) == a.stderr, args
         assert not (tmp_path / "missing.ply").exists()

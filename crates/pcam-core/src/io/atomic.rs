@@ -62,6 +62,16 @@ pub fn write_file_with(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> io::Result<()>,
 ) -> io::Result<()> {
+    write_file_before_rename(path, write, || Ok(()))
+}
+
+/// [`write_file_with`], running `before_rename` once the temporary file is complete and synced
+/// (a test's hook to stop a writer at the worst moment); its error fails the write.
+pub fn write_file_before_rename(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+    before_rename: impl FnOnce() -> io::Result<()>,
+) -> io::Result<()> {
     let (tmp, file) = create_temporary(path)?;
     let result = (|| {
         let mut w = BufWriter::new(file);
@@ -70,6 +80,7 @@ pub fn write_file_with(
         set_mode(&file)?;
         file.sync_all()?;
         drop(file);
+        before_rename()?;
         fs::rename(&tmp, path)
     })();
     if result.is_err() {
@@ -131,6 +142,21 @@ mod tests {
         assert!(write_file(&sub, b"x").is_err());
         assert_eq!(names(dir.path()), ["a.json", "sub"]);
         assert!(write_file(&dir.path().join("no/such/x"), b"x").is_err());
+        let hook = write_file_before_rename(
+            &p,
+            |w| w.write_all(b"new\n"),
+            || {
+                assert_eq!(
+                    names(dir.path()).len(),
+                    3,
+                    "the temporary is there before the rename"
+                );
+                Err(io::Error::other("stopped"))
+            },
+        );
+        assert_eq!(hook.unwrap_err().to_string(), "stopped");
+        assert_eq!(fs::read_to_string(&p).unwrap(), "old\n");
+        assert_eq!(names(dir.path()), ["a.json", "sub"]);
         assert!(write_file(Path::new("/"), b"x").is_err());
     }
 }

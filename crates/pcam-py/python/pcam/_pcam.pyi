@@ -1,7 +1,7 @@
 """Type stubs of the extension module ``pcam._pcam`` (re-exported by ``pcam``)."""
 
 import os
-from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union, final, overload
+from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union, final, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +44,9 @@ __all__ = [
     "_batch_settings_record",
     "_existing_result",
     "_batch_summary",
+    "_remove_stale_temporaries",
+    "_write_text_atomic",
+    "cli_main",
     "_EXCEPTION_NAMES",
     "_CORE_VARIANTS",
     "_OPTION_DEFAULTS",
@@ -385,6 +388,10 @@ def _batch_settings_record(
     fine: Optional[bool] = None,
 ) -> Dict[str, Any]: ...
 def _existing_result(path: _PathLike, source: str, target: str) -> Optional[float]: ...
+def _remove_stale_temporaries(out_dir: _PathLike, names: Sequence[str]) -> None: ...
+def _write_text_atomic(
+    path: _PathLike, text: str, before_rename: Optional[Callable[[], None]] = None
+) -> None: ...
 def _batch_summary(
     entries: Sequence[Dict[str, Any]],
     *,

@@ -40,7 +40,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from . import Model, PcamError, register_many
 from ._files import write_text_atomic
-from ._pcam import _batch_settings_record, _batch_summary, _existing_result, _read_pairs
+from ._pcam import (_batch_settings_record, _batch_summary, _existing_result, _read_pairs,
+                    _remove_stale_temporaries)
 
 SUMMARY = "summary.json"
 #: Attempts per pair: the first, plus one resubmission of a pair whose registration failed.
@@ -494,23 +495,12 @@ def run_batch(
         write_summary(False)
         raise
     executor.close()
-    _remove_leftover_temporaries(out_abs, pairs)
+    _remove_stale_temporaries(out_abs, [p.name for p in pairs])
     summary = write_summary(True)
     kept = summary["num_skipped"]
     say(f"{len(pairs)} pairs: {summary['num_ok']} ok ({kept} kept from an earlier run), "
         f"{summary['num_failed']} failed; summary in {os.path.join(os.fspath(out_dir), SUMMARY)}")
     return summary
-
-
-def _remove_leftover_temporaries(out_dir: str, pairs: Sequence[Pair]) -> None:
-    """Temporary files of attempts whose worker died before the rename."""
-    prefixes = tuple("." + p.name + ".json." for p in pairs)
-    for entry in os.listdir(out_dir):
-        if entry.startswith(prefixes) and entry.endswith(".tmp"):
-            try:
-                os.unlink(os.path.join(out_dir, entry))
-            except OSError:
-                pass
 
 
 def stderr_progress(line: str) -> None:
