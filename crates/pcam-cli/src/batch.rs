@@ -102,15 +102,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             };
             let pair = &pairs[idx];
             let clock = Instant::now();
-            let outcome = catch_unwind(AssertUnwindSafe(|| {
-                pool.install(|| run_one(&model, &settings, pair, &out_dir, per_job))
-            }))
-            .unwrap_or_else(|p| {
-                Err(anyhow::anyhow!(
-                    "internal error (panic): {}",
-                    crate::panic_message(p.as_ref())
-                ))
-            });
+            let outcome = run_guarded(&pool, &model, &settings, pair, &out_dir, per_job);
             let elapsed = clock.elapsed().as_secs_f64();
             let mut st = state.lock().unwrap();
             if let Err(msg) = settle(&mut st.entries[idx], outcome, elapsed) {
@@ -147,18 +139,43 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         return Err(e.context("cannot write the batch summary"));
     }
     if !crate::quiet() {
-        let ok = st.entries.iter().filter(|e| e.status == OK).count();
-        let skipped = st.entries.iter().filter(|e| e.skipped).count();
-        eprintln!(
-            "{} pairs: {} ok ({} kept from an earlier run), {} failed; summary in {}",
-            st.entries.len(),
-            ok,
-            skipped,
-            failures.load(Ordering::Relaxed),
-            out_dir.join(SUMMARY).display()
-        );
+        say_done(&st.entries, failures.load(Ordering::Relaxed), &out_dir);
     }
     Ok(())
+}
+
+/// [`run_one`] on the pair's pool, a panic turned into the pair's error.
+fn run_guarded(
+    pool: &rayon::ThreadPool,
+    model: &LoadedModel,
+    settings: &Settings,
+    pair: &PairSpec,
+    out_dir: &Path,
+    threads: usize,
+) -> Result<(String, Option<bool>)> {
+    catch_unwind(AssertUnwindSafe(|| {
+        pool.install(|| run_one(model, settings, pair, out_dir, threads))
+    }))
+    .unwrap_or_else(|p| {
+        Err(anyhow::anyhow!(
+            "internal error (panic): {}",
+            crate::panic_message(p.as_ref())
+        ))
+    })
+}
+
+/// The closing line on stderr: the counts and where the summary is.
+fn say_done(entries: &[Entry], failures: usize, out_dir: &Path) {
+    let ok = entries.iter().filter(|e| e.status == OK).count();
+    let skipped = entries.iter().filter(|e| e.skipped).count();
+    eprintln!(
+        "{} pairs: {} ok ({} kept from an earlier run), {} failed; summary in {}",
+        entries.len(),
+        ok,
+        skipped,
+        failures,
+        out_dir.join(SUMMARY).display()
+    );
 }
 
 /// One entry per pair, and the pairs to run: all of them with `force`, else those without an
