@@ -37,6 +37,7 @@ pub mod batch;
 pub mod options;
 pub mod pipeline;
 pub mod record;
+pub mod session;
 pub use attention::MatchMap;
 pub use gemm::Precision;
 pub use options::{

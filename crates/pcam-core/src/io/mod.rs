@@ -19,6 +19,7 @@ use std::path::Path;
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
 
+pub mod atomic;
 mod kitti;
 mod npy;
 mod obj;
