@@ -130,7 +130,7 @@ if want fmt+clippy; then
 fi
 
 # 1 once issue #31's import circles and long functions are gone: then layers.py --check fails CI.
-LAYERS_STRICT="${PCAM_LAYERS_STRICT:-0}"
+LAYERS_STRICT="${PCAM_LAYERS_STRICT:-1}"
 if want layers; then
     stage layers "layers.py --check (strict: $LAYERS_STRICT), check_links.py"
     "$BASE_PY" -m unittest discover -s scripts -p 'test_*.py'
