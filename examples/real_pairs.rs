@@ -4,7 +4,7 @@
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
 //! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
-//! `yaw`, `full` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
+//! `yaw`, `full`, `data` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -172,7 +172,7 @@ fn main() {
     let rotation_search: Option<pcam_core::RotationSearch> = args
         .next()
         .filter(|s| s != "-")
-        .map(|s| s.parse().expect("none, yaw, full or auto"));
+        .map(|s| s.parse().expect("none, yaw, full, data or auto"));
     let fine: Option<bool> = args.next().filter(|s| s != "-").map(|s| match s.as_str() {
         "on" => true,
         "off" => false,
@@ -231,7 +231,7 @@ fn main() {
                 let (re, te) = errors(&m, &p.gt);
                 success(re, te)
             });
-            match right {
+            let text = match right {
                 Some(k) => format!(
                     "right candidate rank {k}/{} score {:.3} (best {:.3})",
                     order.len(),
@@ -239,7 +239,16 @@ fn main() {
                     s.candidates[order[0]].score
                 ),
                 None => format!("no right candidate of {}", order.len()),
-            }
+            };
+            format!(
+                "{text}; {} hypotheses{}",
+                s.hypotheses,
+                if s.stopped_early {
+                    " (stopped early)"
+                } else {
+                    ""
+                }
+            )
         });
         let reliable = r.reliability.as_ref().is_none_or(|v| v.reliable);
         entry.0 += ok as usize;

@@ -4,7 +4,7 @@
 #   fmt+clippy  formatting (cargo fmt --check) and lints (clippy, warnings are errors);
 #   layers      scripts/layers.py's own tests (scripts/test_layers.py), `layers.py --check` (no
 #               import circle between files, no non-test function over 120 lines in pcam-core,
-#               pcam-cli, pcam-py and pcam-models: a failure with PCAM_LAYERS_STRICT=1, else a
+#               pcam-cli, pcam-py and pcam-models: a failure (PCAM_LAYERS_STRICT=0 makes it a
 #               report) and scripts/check_links.py (the documentation's relative links);
 #   rust        the Rust workspace: cargo test --workspace --release (the numeric tests are slow
 #               unoptimised);

@@ -128,7 +128,7 @@ fn the_default_pipeline_registers_the_demo_pair_reliably_even_turned_far() {
     let model = bundled();
     let (s, t, gt) = demo();
     let opts = default_pipeline(&model, &s, &t);
-    assert_eq!(opts.rotation_search, pcam_core::RotationSearch::Full);
+    assert_eq!(opts.rotation_search, pcam_core::RotationSearch::Data);
     let r = model.register(&s, &t, &opts).unwrap();
     let (re, te) = errors(&r, &gt);
     eprintln!(
@@ -158,6 +158,26 @@ fn the_default_pipeline_registers_the_demo_pair_reliably_even_turned_far() {
         re < 2.0 && te < 0.005,
         "turned 150°: RE {re:.2}°, TE {te:.4} m"
     );
+    let report = r2.search.as_ref().expect("a search report");
+    eprintln!(
+        "turned 150°: {} hypotheses, stopped early {}",
+        report.hypotheses, report.stopped_early
+    );
+    // the fixed 24 stay one flag away, and find it too
+    let full = model
+        .register(
+            &s2,
+            &t,
+            &RegisterOptions {
+                rotation_search: pcam_core::RotationSearch::Full,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+    let (re, te) = errors(&full, &gt2);
+    assert!(re < 2.0 && te < 0.005, "full: RE {re:.2}°, TE {te:.4} m");
+    let report = full.search.as_ref().expect("a search report");
+    assert_eq!((report.hypotheses, report.stopped_early), (24, false));
     // without the search the network alone cannot undo 150°
     let alone = model
         .register(

@@ -1,5 +1,5 @@
 //! The registration record's layout (`pcam_core::record`, version 2) against the committed
-//! example `tests/data/record-v2.json`: the same keys at every level and the same JSON types.
+//! example `tests/data/record-v3.json`: the same keys at every level and the same JSON types.
 //! The record comes from a real registration (the bundled model on the demo pair, the default
 //! pipeline: rotation search and reliability verdict included). After a deliberate change of the
 //! layout, raise `RECORD_VERSION` and regenerate the example with `PCAM_WRITE_RECORD_EXAMPLE=1`.

@@ -162,8 +162,10 @@ pub struct PipelineArgs {
     pub units: Option<UnitsArg>,
     /// Rotation hypotheses, one network pass each, the best kept by a score that needs no ground
     /// truth. none: the source as given (the exact PCAM path); yaw: 8 turns about z (gravity-aligned
-    /// data such as LiDAR); full: the 24 rotations of the cube; auto: full when the model was
-    /// trained on a limited rotation range, else none. Default: auto.
+    /// data such as LiDAR); full: the 24 rotations of the cube; data: first the rotation that FPFH
+    /// descriptor matches vote for, kept when the reliability verdict passes its pose, else the
+    /// 24 of full as well; auto: data when the model was trained on a limited rotation range,
+    /// else none. Default: auto.
     #[arg(long, value_enum, value_name = "MODE")]
     pub rotation_search: Option<RotationSearchArg>,
     /// Arithmetic of the network's large products (FKAConv kernels and projections, attention
@@ -248,6 +250,7 @@ pub enum RotationSearchArg {
     None,
     Yaw,
     Full,
+    Data,
     Auto,
 }
 
@@ -258,6 +261,7 @@ impl RotationSearchArg {
             RotationSearchArg::None => R::None,
             RotationSearchArg::Yaw => R::Yaw,
             RotationSearchArg::Full => R::Full,
+            RotationSearchArg::Data => R::Data,
             RotationSearchArg::Auto => R::Auto,
         }
     }

@@ -121,7 +121,7 @@ fn register_demo_pair_json_transformed_matches_plot() {
     }
     // The core's record, the layout of the committed example (less the batch-only name and gt).
     let example: Value = serde_json::from_str(
-        &fs::read_to_string(common::repo_root().join("tests/data/record-v2.json")).unwrap(),
+        &fs::read_to_string(common::repo_root().join("tests/data/record-v3.json")).unwrap(),
     )
     .unwrap();
     let keys = |v: &Value| -> Vec<String> {
@@ -871,8 +871,11 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     assert!(te < 0.005, "TE {te}");
     assert_eq!(v["reliable"], true);
     assert_eq!(v["refinement"]["method"], "icp-plane");
-    assert_eq!(v["search"]["mode"], "full");
-    assert_eq!(v["search"]["hypotheses"], 24);
+    // hypotheses from the data: the descriptors' rotation passed the verdict, so it alone ran
+    assert_eq!(v["search"]["mode"], "data");
+    assert_eq!(v["search"]["stopped_early"], true);
+    assert_eq!(v["search"]["hypotheses"], 1);
+    assert_eq!(v["search"]["hypothesis_labels"][24], "fpfh descriptors");
     assert_eq!(v["points"]["source"]["sampled"], 768);
     let applied = v["applied"].as_array().unwrap();
     let origin = |name: &str| {

@@ -772,7 +772,7 @@ mod tests {
             (o.units, o.voxel, o.num_points, o.center),
             (Units::ScaleFree, Some(0.025), 768, true)
         );
-        assert_eq!(o.rotation_search, RotationSearch::Full);
+        assert_eq!(o.rotation_search, RotationSearch::Data);
         assert_eq!(r.refine, RefineMethod::IcpPlane);
         assert_eq!(r.get("voxel").unwrap().origin, Origin::Model);
         // the ICP distance from the data: 2 × 0.025 × robust radius (2.5 for TARGET)

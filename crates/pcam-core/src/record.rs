@@ -1,7 +1,7 @@
 //! The JSON record of one registration, defined once: `pcam register` writes it, each pair of
 //! `pcam batch` is one, and Python's `Registration.to_dict()` is the same object. Its layout is
 //! versioned by [`RECORD_VERSION`] and checked against a committed example
-//! (`crates/pcam-core/tests/data/record-v2.json`).
+//! (`crates/pcam-core/tests/data/record-v3.json`).
 
 use serde::Serialize;
 use serde::ser::SerializeMap;
@@ -12,7 +12,7 @@ use crate::register::{PointCounts, Registration};
 use crate::search::{FineReport, SearchReport};
 
 /// The record layout's version: raised when a field changes meaning or goes away.
-pub const RECORD_VERSION: u32 = 2;
+pub const RECORD_VERSION: u32 = 3;
 
 /// The transform convention, written into every record.
 pub const CONVENTION: &str =

@@ -415,7 +415,7 @@ def test_registration_attributes(base):
 
 # The record is the core's (pcam_core::record), the same object `pcam register` writes: its keys
 # are those of the committed example, less the batch-only ones (name, gt).
-RECORD_EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "record-v2.json")
+RECORD_EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "record-v3.json")
 with open(RECORD_EXAMPLE) as _f:
     RECORD_KEYS = [k for k in json.load(_f) if k not in ("name", "gt")]
 
@@ -423,7 +423,7 @@ with open(RECORD_EXAMPLE) as _f:
 def test_to_dict_schema(base, model):
     d = base.to_dict()
     assert list(d) == RECORD_KEYS
-    assert d["record_version"] == 2
+    assert d["record_version"] == 3
     json.loads(json.dumps(d))  # plain JSON types only
     assert json.loads(base.to_json()) == json.loads(json.dumps(d))
     assert d["version"] == pcam.__version__

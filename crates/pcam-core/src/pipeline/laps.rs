@@ -3,6 +3,7 @@
 use std::time::Instant;
 
 /// A clock that records the time since the last lap under each stage's name.
+#[derive(Clone)]
 pub(crate) struct Laps {
     clock: Instant,
     /// Seconds per stage, in order.

@@ -19,7 +19,10 @@ pub enum RotationSearch {
     Yaw,
     /// The 24 rotations of the cube, covering SO(3).
     Full,
-    /// `full` when the model was trained on a limited rotation range, else `none`.
+    /// Hypotheses from the data first: the rotation FPFH descriptors vote for, kept when the
+    /// reliability verdict passes its pose; otherwise the 24 of `full` as well.
+    Data,
+    /// `data` when the model was trained on a limited rotation range, else `none`.
     #[default]
     Auto,
 }
@@ -28,12 +31,13 @@ pub enum RotationSearch {
 pub const YAW_HYPOTHESES: usize = 8;
 
 impl RotationSearch {
-    /// The name users give: `none`, `yaw`, `full` or `auto`.
+    /// The name users give: `none`, `yaw`, `full`, `data` or `auto`.
     pub fn name(self) -> &'static str {
         match self {
             RotationSearch::None => "none",
             RotationSearch::Yaw => "yaw",
             RotationSearch::Full => "full",
+            RotationSearch::Data => "data",
             RotationSearch::Auto => "auto",
         }
     }
@@ -42,14 +46,14 @@ impl RotationSearch {
     pub fn resolve(self, max_rotation_deg: Option<f64>) -> RotationSearch {
         match self {
             RotationSearch::Auto => match max_rotation_deg {
-                Some(a) if a < 180.0 => RotationSearch::Full,
+                Some(a) if a < 180.0 => RotationSearch::Data,
                 _ => RotationSearch::None,
             },
             other => other,
         }
     }
 
-    /// The hypotheses, identity first.
+    /// The fixed hypotheses, identity first (`data`: those of `full`, its fallback).
     pub fn rotations(self) -> Vec<Rotation3<f64>> {
         match self {
             RotationSearch::None | RotationSearch::Auto => vec![Rotation3::identity()],
@@ -59,7 +63,7 @@ impl RotationSearch {
                     Rotation3::from_axis_angle(&Vector3::z_axis(), a)
                 })
                 .collect(),
-            RotationSearch::Full => cube_rotations(),
+            RotationSearch::Full | RotationSearch::Data => cube_rotations(),
         }
     }
 }
@@ -71,11 +75,12 @@ impl FromStr for RotationSearch {
             "none" => Ok(RotationSearch::None),
             "yaw" => Ok(RotationSearch::Yaw),
             "full" => Ok(RotationSearch::Full),
+            "data" => Ok(RotationSearch::Data),
             "auto" => Ok(RotationSearch::Auto),
             other => Err(PcamError::InvalidOption {
                 name: "rotation_search",
                 reason: format!(
-                    "unknown mode '{other}' (expected 'none', 'yaw', 'full' or 'auto')"
+                    "unknown mode '{other}' (expected 'none', 'yaw', 'full', 'data' or 'auto')"
                 ),
             }),
         }
@@ -113,7 +118,8 @@ pub fn cube_rotations() -> Vec<Rotation3<f64>> {
 pub struct Hypothesis {
     /// The rotation applied to the normalised source about its centre.
     pub rotation: Rotation3<f64>,
-    /// Why it was tried (`as given`, `yaw 45°`, `cube rotation 3`, ...); not in the record.
+    /// Why it was tried (`as given`, `yaw 45°`, `cube rotation 3`, `fpfh descriptors`): the
+    /// record's `search.hypothesis_labels`.
     pub label: String,
 }
 
@@ -131,7 +137,7 @@ impl RotationSearch {
                     RotationSearch::Yaw => {
                         format!("yaw {}°", k * 360 / YAW_HYPOTHESES)
                     }
-                    RotationSearch::Full => format!("cube rotation {k}"),
+                    RotationSearch::Full | RotationSearch::Data => format!("cube rotation {k}"),
                 },
             })
             .collect()
@@ -180,6 +186,7 @@ mod tests {
             RotationSearch::None,
             RotationSearch::Yaw,
             RotationSearch::Full,
+            RotationSearch::Data,
             RotationSearch::Auto,
         ] {
             assert_eq!(m.name().parse::<RotationSearch>().unwrap(), m);
@@ -187,7 +194,7 @@ mod tests {
         assert!(" x ".parse::<RotationSearch>().is_err());
         assert_eq!(
             RotationSearch::Auto.resolve(Some(45.0)),
-            RotationSearch::Full
+            RotationSearch::Data
         );
         assert_eq!(
             RotationSearch::Auto.resolve(Some(180.0)),

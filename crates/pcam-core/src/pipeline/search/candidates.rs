@@ -36,16 +36,19 @@ pub enum Estimator {
     Ransac,
     /// RANSAC's rotation, with the translation most matches agree on.
     RansacVote,
+    /// The pose FPFH descriptor matches vote for (RANSAC on them), before any network pass.
+    Fpfh,
 }
 
 impl Estimator {
-    /// The name in the record: `network`, `network+vote`, `ransac` or `ransac+vote`.
+    /// The name in the record: `network`, `network+vote`, `ransac`, `ransac+vote` or `fpfh`.
     pub fn name(self) -> &'static str {
         match self {
             Estimator::Network => "network",
             Estimator::NetworkVote => "network+vote",
             Estimator::Ransac => "ransac",
             Estimator::RansacVote => "ransac+vote",
+            Estimator::Fpfh => "fpfh",
         }
     }
 }
@@ -146,23 +149,18 @@ pub(crate) fn pass_estimates(
 }
 
 /// The scored candidates of `passes` (whose first is pass number `first_pass`), in pass order
-/// then estimator order. RANSAC of hypothesis `h` is seeded by `seed + h`.
+/// then estimator order, then `extra` (input-frame poses credited to the first of `passes`).
+/// RANSAC of hypothesis `h` is seeded by `seed + h`.
 pub(crate) fn candidates(
     passes: &[Pass],
     first_pass: usize,
     input: &SearchInput,
     hypotheses: &[Hypothesis],
     seed: u64,
+    extra: &[(Estimator, Isometry3<f64>)],
 ) -> Vec<Candidate> {
-    let score_distance = SCORE_SPACINGS * input.spacing;
     let ransac_distance = 2.0 * input.spacing * input.scale;
-    let short_icp = IcpOptions {
-        max_distance: 2.0 * score_distance,
-        max_iterations: SCORE_ICP_ITERATIONS,
-        method: IcpMethod::PointToPoint,
-        ..IcpOptions::default()
-    };
-    let estimates: Vec<(usize, Estimator, Isometry3<f64>)> = passes
+    let mut estimates: Vec<(usize, Estimator, Isometry3<f64>)> = passes
         .par_iter()
         .enumerate()
         .map(|(k, pass)| {
@@ -177,31 +175,48 @@ pub(crate) fn candidates(
         })
         .flatten()
         .collect();
+    if !passes.is_empty() {
+        estimates.extend(extra.iter().map(|&(e, pose)| (first_pass, e, pose)));
+    }
     estimates
         .into_par_iter()
         .map(|(pass, estimator, pose)| {
-            let refined = refine::icp_with_index(
-                &input.score_s,
-                &input.full_t,
-                &input.index_t,
-                None,
-                &pose,
-                &short_icp,
-            )
-            .map(|r| r.target_from_source)
-            .unwrap_or(pose);
-            let q = quality_with_index(&input.score_s, &input.index_t, &refined, score_distance);
+            let (refined, score, rmse) = score_pose(input, &pose);
             Candidate {
                 hypothesis: passes[pass - first_pass].hypothesis,
                 pass,
                 estimator,
                 pose,
                 refined,
-                score: q.fitness,
-                rmse: q.inlier_rmse,
+                score,
+                rmse,
             }
         })
         .collect()
+}
+
+/// A pose polished by the short ICP and scored: (polished pose, share of the scoring points
+/// within the score distance, their inlier RMSE).
+fn score_pose(input: &SearchInput, pose: &Isometry3<f64>) -> (Isometry3<f64>, f64, f64) {
+    let score_distance = SCORE_SPACINGS * input.spacing;
+    let short_icp = IcpOptions {
+        max_distance: 2.0 * score_distance,
+        max_iterations: SCORE_ICP_ITERATIONS,
+        method: IcpMethod::PointToPoint,
+        ..IcpOptions::default()
+    };
+    let refined = refine::icp_with_index(
+        &input.score_s,
+        &input.full_t,
+        &input.index_t,
+        None,
+        pose,
+        &short_icp,
+    )
+    .map(|r| r.target_from_source)
+    .unwrap_or(*pose);
+    let q = quality_with_index(&input.score_s, &input.index_t, &refined, score_distance);
+    (refined, q.fitness, q.inlier_rmse)
 }
 
 /// The candidate with the highest score, then the lowest rmse, then the first: the same at any

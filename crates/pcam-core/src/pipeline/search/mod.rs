@@ -6,6 +6,7 @@
 //! after.
 
 pub(crate) mod candidates;
+pub(crate) mod descriptors;
 pub(crate) mod finalists;
 pub(crate) mod fine;
 pub(crate) mod passes;
@@ -17,8 +18,11 @@ pub(crate) mod verdict;
 use nalgebra::Isometry3;
 
 use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
+use self::descriptors::descriptor_pose;
 use self::finalists::{Finalist, distinct_best, refine_finalists};
-use self::passes::{Pass, PassSettings, SECOND_STAGE_HYPOTHESES, plan, run_passes, tables};
+use self::passes::{
+    Pass, PassSettings, SECOND_STAGE_HYPOTHESES, StagePlan, Tables, plan, run_passes, tables,
+};
 use self::prepare::{SearchInput, prepare};
 use self::report::{FineReport, HypothesisScore, SearchReport};
 use self::score::{FITNESS_SPACINGS, SCORE_SPACINGS};
@@ -36,6 +40,9 @@ use crate::refine::{self, DgrOptions};
 pub use self::candidates::Estimator;
 
 /// The search on checked inputs and options: `mode`'s hypotheses, `default_map` the model's.
+/// With `data`, the hypothesis from FPFH descriptors runs first, and its pose is kept when the
+/// verdict passes it; otherwise (and with `full`, `yaw`) the fixed hypotheses run, and the
+/// conclusion weighs every candidate.
 pub(crate) fn register_search(
     matcher: Matcher<'_>,
     default_map: MatchMap,
@@ -47,106 +54,11 @@ pub(crate) fn register_search(
     let mut laps = Laps::new();
     let input = prepare(source, target, opts)?;
     laps.lap("preprocess");
-    let hypotheses = mode.hypotheses();
+    let mut hypotheses = mode.hypotheses();
+    let fixed = hypotheses.len();
     let map = opts.map.unwrap_or(default_map);
-    let (passes, candidates) = search(matcher, &input, &hypotheses, map, opts, &mut laps)?;
-    let mut best = best_candidate(&candidates).ok_or(PcamError::NoConfidentMatches {
-        threshold: opts.threshold.map(|v| v as f32),
-        top_n: opts.top_n,
-    })?;
-    laps.lap("score");
-
-    let fitness_distance = opts
-        .fitness_distance
-        .unwrap_or(FITNESS_SPACINGS * input.spacing);
-    let (finals, fine) = finalists_and_fine(
-        &input,
-        &candidates,
-        opts,
-        fitness_distance,
-        (source, target),
-        &mut laps,
-    )?;
-    if let Some(winner) = finals.first() {
-        best = winner.candidate;
-    }
-    let chosen = &candidates[best];
-    let pass = &passes[chosen.pass];
-    let rotation = &hypotheses[chosen.hypothesis];
-    let pose = match opts.refinement {
-        Refinement::None => chosen.pose,
-        Refinement::Opt => {
-            let pose = dgr_pose(&input, pass, rotation, &chosen.pose)?;
-            laps.lap("opt");
-            pose
-        }
-        Refinement::Icp { .. } => finals[0].pose,
-    };
-    // Fitness at the data's own scale, and the verdict.
-    let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
-    let rival = verdict::rival(
-        &candidates,
-        &finals,
-        best,
-        (&pose, quality.fitness),
-        input.spacing,
-    );
-    let reliability = verdict::verdict(
-        quality.fitness,
-        quality.inlier_rmse,
-        fitness_distance,
-        rival,
-    );
-    laps.lap("evaluate");
-    let report = search_report(mode, &input, &hypotheses, &passes, &candidates, best);
-    let network_pose = candidates
-        .iter()
-        .find(|c| c.pass == chosen.pass && c.estimator == Estimator::Network)
-        .map(|c| c.pose)
-        .unwrap_or(chosen.pose);
-    // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
-    let planar_warning = pass.network_fit.as_ref().is_some_and(|fit| fit.planar);
-    Ok(Registration {
-        target_from_source: pose,
-        network_target_from_source: network_pose,
-        source_points: input.unnormalise(&pass.rotated, &input.mu_s, Some(&rotation.rotation)),
-        matched_points: input.unnormalise(&pass.output.matched, &input.mu_t, None),
-        matched_indices: pass.output.argmax.clone(),
-        weights_raw: pass.output.weights.clone(),
-        weights: pass.filtered.normalized.clone(),
-        confidence_mass: pass.filtered.mass,
-        num_confident: pass.filtered.num_kept,
-        map,
-        safeguard_fired: false,
-        refinement: opts.refinement,
-        planar_warning,
-        source_counts: input.source_counts,
-        target_counts: input.target_counts,
-        fitness: quality.fitness,
-        inlier_rmse: quality.inlier_rmse,
-        fitness_distance,
-        timings: laps.timings,
-        matcher_timings: Vec::new(),
-        search: Some(report),
-        reliability: Some(reliability),
-        fine,
-        target_points: input.sample_t,
-    })
-}
-
-/// The kNN tables, the passes and their candidates: one stage, or with many hypotheses a first
-/// stage on half the samples and a second on the whole for the [`SECOND_STAGE_HYPOTHESES`]
-/// best (the candidates of both kept).
-fn search(
-    matcher: Matcher<'_>,
-    input: &SearchInput,
-    hypotheses: &[Hypothesis],
-    map: MatchMap,
-    opts: &RegisterOptions,
-    laps: &mut Laps,
-) -> Result<(Vec<Pass>, Vec<Candidate>)> {
-    let stages = plan(hypotheses.len(), input.src32.len(), input.tgt32.len());
-    let tables = tables(input, &stages)?;
+    let stages = plan(fixed, input.src32.len(), input.tgt32.len());
+    let tables = tables(&input, &stages)?;
     laps.lap("knn");
     let settings = PassSettings {
         map,
@@ -156,7 +68,194 @@ fn search(
             threshold: opts.threshold,
         },
     };
-    let all: Vec<usize> = (0..hypotheses.len()).collect();
+    let context = Conclusion {
+        input: &input,
+        mode,
+        map,
+        opts,
+        clouds: (source, target),
+    };
+    let mut from_data: Option<(Vec<Pass>, Vec<Candidate>)> = None;
+    if mode == RotationSearch::Data
+        && let Some(pose) = descriptor_pose(&input, opts.seed)?
+    {
+        laps.lap("descriptors");
+        hypotheses.push(Hypothesis {
+            rotation: pose.rotation.to_rotation_matrix(),
+            label: "fpfh descriptors".into(),
+        });
+        // At the first stage's size: its conclusion is verified at the data's resolution.
+        let (sizes, pass_tables) = match &tables.first {
+            Some((cs, ct)) => ((stages.first_source, stages.first_target), (cs, ct)),
+            None => (
+                (input.src32.len(), input.tgt32.len()),
+                (&tables.full.0, &tables.full.1),
+            ),
+        };
+        let passes = run_passes(
+            matcher,
+            &input,
+            &hypotheses,
+            &[fixed],
+            sizes,
+            pass_tables,
+            &settings,
+        )?;
+        laps.lap("network (data)");
+        let found = candidates(
+            &passes,
+            0,
+            &input,
+            &hypotheses,
+            opts.seed,
+            &[(Estimator::Fpfh, pose)],
+        );
+        laps.lap("score (data)");
+        let mut trial = laps.clone();
+        if let Ok(registration) = context.conclude(&passes, &found, &hypotheses, &mut trial, true)
+            && registration
+                .reliability
+                .as_ref()
+                .is_some_and(|v| v.reliable)
+        {
+            return Ok(registration);
+        }
+        laps.lap("verify (data)");
+        from_data = Some((passes, found));
+    }
+    let (mut passes, mut found) = search(
+        matcher,
+        &input,
+        (&hypotheses, fixed),
+        (&stages, &tables),
+        &settings,
+        opts.seed,
+        &mut laps,
+    )?;
+    if let Some((data_passes, data_candidates)) = from_data {
+        let offset = passes.len();
+        passes.extend(data_passes);
+        found.extend(data_candidates.into_iter().map(|mut c| {
+            c.pass += offset;
+            c
+        }));
+    }
+    context.conclude(&passes, &found, &hypotheses, &mut laps, false)
+}
+
+/// What the conclusion of a search needs besides its passes and candidates.
+struct Conclusion<'a> {
+    input: &'a SearchInput,
+    mode: RotationSearch,
+    map: MatchMap,
+    opts: &'a RegisterOptions,
+    clouds: (&'a [Point3], &'a [Point3]),
+}
+
+impl Conclusion<'_> {
+    /// The best candidate, the finalists' ICP and the fine stage, the chosen refinement, the
+    /// fitness at the data's scale and the verdict: the registration.
+    fn conclude(
+        &self,
+        passes: &[Pass],
+        candidates: &[Candidate],
+        hypotheses: &[Hypothesis],
+        laps: &mut Laps,
+        stopped_early: bool,
+    ) -> Result<Registration> {
+        let (input, opts) = (self.input, self.opts);
+        let mut best = best_candidate(candidates).ok_or(PcamError::NoConfidentMatches {
+            threshold: opts.threshold.map(|v| v as f32),
+            top_n: opts.top_n,
+        })?;
+        laps.lap("score");
+        let fitness_distance = opts
+            .fitness_distance
+            .unwrap_or(FITNESS_SPACINGS * input.spacing);
+        let (finals, fine) =
+            finalists_and_fine(input, candidates, opts, fitness_distance, self.clouds, laps)?;
+        if let Some(winner) = finals.first() {
+            best = winner.candidate;
+        }
+        let chosen = &candidates[best];
+        let pass = &passes[chosen.pass];
+        let rotation = &hypotheses[chosen.hypothesis];
+        let pose = match opts.refinement {
+            Refinement::None => chosen.pose,
+            Refinement::Opt => {
+                let pose = dgr_pose(input, pass, rotation, &chosen.pose)?;
+                laps.lap("opt");
+                pose
+            }
+            Refinement::Icp { .. } => finals[0].pose,
+        };
+        // Fitness at the data's own scale, and the verdict.
+        let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
+        let rival = verdict::rival(
+            candidates,
+            &finals,
+            best,
+            (&pose, quality.fitness),
+            input.spacing,
+        );
+        let reliability = verdict::verdict(
+            quality.fitness,
+            quality.inlier_rmse,
+            fitness_distance,
+            rival,
+        );
+        laps.lap("evaluate");
+        let mut report = search_report(self.mode, input, hypotheses, passes, candidates, best);
+        report.stopped_early = stopped_early;
+        let network_pose = candidates
+            .iter()
+            .find(|c| c.pass == chosen.pass && c.estimator == Estimator::Network)
+            .map(|c| c.pose)
+            .unwrap_or(chosen.pose);
+        // As on the exact path: the chosen pass's weighted matches are (nearly) planar.
+        let planar_warning = pass.network_fit.as_ref().is_some_and(|fit| fit.planar);
+        Ok(Registration {
+            target_from_source: pose,
+            network_target_from_source: network_pose,
+            source_points: input.unnormalise(&pass.rotated, &input.mu_s, Some(&rotation.rotation)),
+            matched_points: input.unnormalise(&pass.output.matched, &input.mu_t, None),
+            matched_indices: pass.output.argmax.clone(),
+            weights_raw: pass.output.weights.clone(),
+            weights: pass.filtered.normalized.clone(),
+            confidence_mass: pass.filtered.mass,
+            num_confident: pass.filtered.num_kept,
+            map: self.map,
+            safeguard_fired: false,
+            refinement: opts.refinement,
+            planar_warning,
+            source_counts: input.source_counts,
+            target_counts: input.target_counts,
+            fitness: quality.fitness,
+            inlier_rmse: quality.inlier_rmse,
+            fitness_distance,
+            timings: laps.timings.clone(),
+            matcher_timings: Vec::new(),
+            search: Some(report),
+            reliability: Some(reliability),
+            fine,
+            target_points: input.sample_t.clone(),
+        })
+    }
+}
+
+/// The passes and their candidates over the first `count` of `hypotheses` (the fixed ones): one
+/// stage, or with many hypotheses a first stage on half the samples and a second on the whole
+/// for the [`SECOND_STAGE_HYPOTHESES`] best (the candidates of both kept).
+fn search(
+    matcher: Matcher<'_>,
+    input: &SearchInput,
+    (hypotheses, count): (&[Hypothesis], usize),
+    (stages, tables): (&StagePlan, &Tables),
+    settings: &PassSettings,
+    seed: u64,
+    laps: &mut Laps,
+) -> Result<(Vec<Pass>, Vec<Candidate>)> {
+    let all: Vec<usize> = (0..count).collect();
     let first_sizes = (stages.first_source, stages.first_target);
     let full_tables = (&tables.full.0, &tables.full.1);
     let Some((cs, ct)) = &tables.first else {
@@ -167,10 +266,10 @@ fn search(
             &all,
             first_sizes,
             full_tables,
-            &settings,
+            settings,
         )?;
         laps.lap("network");
-        let found = candidates(&passes, 0, input, hypotheses, opts.seed);
+        let found = candidates(&passes, 0, input, hypotheses, seed, &[]);
         return Ok((passes, found));
     };
     let mut passes = run_passes(
@@ -180,12 +279,12 @@ fn search(
         &all,
         first_sizes,
         (cs, ct),
-        &settings,
+        settings,
     )?;
     laps.lap("network (first stage)");
-    let mut found = candidates(&passes, 0, input, hypotheses, opts.seed);
+    let mut found = candidates(&passes, 0, input, hypotheses, seed, &[]);
     laps.lap("score (first stage)");
-    let order = best_hypotheses(&found, hypotheses.len(), SECOND_STAGE_HYPOTHESES);
+    let order = best_hypotheses(&found, count, SECOND_STAGE_HYPOTHESES);
     let full_sizes = (input.src32.len(), input.tgt32.len());
     let second = run_passes(
         matcher,
@@ -194,7 +293,7 @@ fn search(
         &order,
         full_sizes,
         full_tables,
-        &settings,
+        settings,
     )?;
     laps.lap("network");
     found.extend(candidates(
@@ -202,7 +301,8 @@ fn search(
         passes.len(),
         input,
         hypotheses,
-        opts.seed,
+        seed,
+        &[],
     ));
     passes.extend(second);
     Ok((passes, found))
@@ -279,9 +379,14 @@ fn search_report(
     candidates: &[Candidate],
     best: usize,
 ) -> SearchReport {
+    let mut tried: Vec<usize> = passes.iter().map(|p| p.hypothesis).collect();
+    tried.sort_unstable();
+    tried.dedup();
     SearchReport {
         mode,
-        hypotheses: hypotheses.len(),
+        hypotheses: tried.len(),
+        hypothesis_labels: hypotheses.iter().map(|h| h.label.clone()).collect(),
+        stopped_early: false,
         best,
         candidates: candidates
             .iter()

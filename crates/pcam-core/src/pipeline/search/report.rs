@@ -11,7 +11,8 @@ pub struct HypothesisScore {
     /// Index of the rotation hypothesis.
     pub hypothesis: usize,
     /// `network` (weighted Procrustes), `ransac` (RANSAC on the confident matches), and each
-    /// with `+vote` (its rotation, the translation most matches agree on).
+    /// with `+vote` (its rotation, the translation most matches agree on); `fpfh` (the pose FPFH
+    /// descriptor matches vote for).
     pub estimator: &'static str,
     /// Share of the scoring points within the score distance after a short ICP.
     pub score: f64,
@@ -28,8 +29,14 @@ pub struct HypothesisScore {
 pub struct SearchReport {
     /// The rotation search that ran.
     pub mode: RotationSearch,
-    /// Number of rotation hypotheses tried.
+    /// Number of rotation hypotheses tried (that ran a network pass).
     pub hypotheses: usize,
+    /// Why each hypothesis was tried, by index (`candidates[].hypothesis`): `cube rotation 3`,
+    /// `yaw 45°`, `as given`, `fpfh descriptors` (the rotation FPFH descriptor matches vote for).
+    pub hypothesis_labels: Vec<String>,
+    /// With `data`: the descriptors' hypothesis passed the verdict, so the fixed hypotheses did
+    /// not run.
+    pub stopped_early: bool,
     /// The winning candidate, an index into `candidates`.
     pub best: usize,
     /// Every candidate pose and its score.

@@ -1,0 +1,90 @@
+//! Hypotheses from the data: the pose that FPFH descriptor matches vote for, on the search's
+//! clouds voxelised a little coarser. Its rotation becomes the first hypothesis the network
+//! tries, and the pose itself a candidate.
+
+use nalgebra::Isometry3;
+
+use super::prepare::SearchInput;
+use crate::error::Result;
+use crate::geometry::fpfh::{FpfhOptions, fpfh_pose};
+use crate::sampling;
+
+/// The descriptors' voxel, in search spacings: at 1.4 the real pairs of `shared/data` gave 38 of
+/// 53 right poses from FPFH alone, at 2.0 33 (BENCHMARKS.md, "Hypotheses from the data").
+pub(crate) const DESCRIPTOR_VOXEL_SPACINGS: f64 = 1.4;
+/// RANSAC samples over the descriptor matches.
+const DESCRIPTOR_RANSAC_ITERATIONS: usize = 20_000;
+/// Source points matched by descriptor (a seeded sample).
+const DESCRIPTOR_SOURCE_POINTS: usize = 2000;
+
+/// The pose FPFH matches vote for, in input frames; `None` when RANSAC finds none.
+pub(crate) fn descriptor_pose(input: &SearchInput, seed: u64) -> Result<Option<Isometry3<f64>>> {
+    let voxel = DESCRIPTOR_VOXEL_SPACINGS * input.spacing;
+    let source = sampling::voxel_downsample(&input.full_s, voxel)?;
+    let target = sampling::voxel_downsample(&input.full_t, voxel)?;
+    fpfh_pose(
+        &source,
+        &target,
+        &FpfhOptions {
+            voxel,
+            max_iterations: DESCRIPTOR_RANSAC_ITERATIONS,
+            seed,
+            max_source_points: DESCRIPTOR_SOURCE_POINTS,
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Point3;
+    use crate::pipeline::search::prepare::prepare;
+    use crate::pipeline::types::{RegisterOptions, Units};
+    use nalgebra::{Rotation3, Translation3, UnitQuaternion};
+
+    /// A bumpy patch of 4000 seeded random points, 2 units across, with no symmetry.
+    fn surface() -> Vec<Point3> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(2);
+        (0..4000)
+            .map(|_| {
+                let (x, y): (f64, f64) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                [
+                    x,
+                    y,
+                    0.3 * (3.0 * x).sin() * (2.0 * y).cos() + 0.2 * x * y + 0.1 * x * x,
+                ]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_descriptor_pose_of_a_turned_copy_is_the_turn() {
+        let target = surface();
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.2, -0.1, 0.3),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(2.0, -0.6, 1.1)),
+        );
+        let source: Vec<Point3> = target
+            .iter()
+            .filter(|p| p[0] > -0.6)
+            .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords.into())
+            .collect();
+        let opts = RegisterOptions {
+            units: Units::ScaleFree,
+            voxel: Some(0.025),
+            ..RegisterOptions::default()
+        };
+        let input = prepare(&source, &target, &opts).unwrap();
+        let pose = descriptor_pose(&input, 3).unwrap().expect("a pose");
+        let rotation_error = (pose.rotation.inverse() * truth.rotation)
+            .angle()
+            .to_degrees();
+        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+        assert!(rotation_error < 5.0, "rotation off by {rotation_error}°");
+        assert!(
+            translation_error < 0.1,
+            "translation off by {translation_error}"
+        );
+    }
+}
