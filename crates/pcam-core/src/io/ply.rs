@@ -3,7 +3,7 @@
 //! with the declared sizes checked against the file before anything is read; and the binary
 //! little-endian writer (`float x y z`, optionally `uchar red green blue`).
 
-use std::io::{self, Cursor, Write};
+use std::io::{self, Cursor};
 use std::path::Path;
 
 use ply_rs_bw::parser::{ParseError, Parser, Reader};

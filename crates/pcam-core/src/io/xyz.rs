@@ -3,7 +3,6 @@
 //! of column names, and checks a `.pts` leading point count; the writer prints one `x y z` line per
 //! point in the shortest decimal form that reads back exactly.
 
-use std::io::Write;
 use std::path::Path;
 
 use super::parse::{Parsed, as_text, check_count, clip, malformed, parse_coord, too_many_lines};
