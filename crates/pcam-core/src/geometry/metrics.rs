@@ -244,9 +244,9 @@ mod tests {
         ] {
             let r = rx(ax.to_radians()) * ry(ay.to_radians()) * rz(az.to_radians());
             let e = euler_zyx_deg(&r);
-            assert!((e[0] - az).abs() < 1e-6, "{e:?}");
-            assert!((e[1] - ay).abs() < 1e-6, "{e:?}");
-            assert!((e[2] - ax).abs() < 1e-6, "{e:?}");
+            assert!((e[0] - az).abs() < 1e-6, "case ({ax}, {ay}, {az}): {e:?}");
+            assert!((e[1] - ay).abs() < 1e-6, "case ({ax}, {ay}, {az}): {e:?}");
+            assert!((e[2] - ax).abs() < 1e-6, "case ({ax}, {ay}, {az}): {e:?}");
         }
         // Gimbal lock: the angles must still reproduce the matrix.
         let r = rx(0.3) * ry(std::f64::consts::FRAC_PI_2) * rz(0.5);

@@ -313,8 +313,16 @@ mod tests {
                 res.iterations,
                 res.inlier_rmse
             );
-            assert!((res.fitness - 1.0).abs() < 1e-12);
-            assert!(res.inlier_rmse < 1e-5);
+            assert!(
+                (res.fitness - 1.0).abs() < 1e-12,
+                "{method:?}: fitness {}",
+                res.fitness
+            );
+            assert!(
+                res.inlier_rmse < 1e-5,
+                "{method:?}: rmse {}",
+                res.inlier_rmse
+            );
             // Different sampling of the same surface: close, not exact.
             let target: Vec<Point3> = surface(2500, 2)
                 .iter()

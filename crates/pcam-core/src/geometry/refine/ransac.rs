@@ -291,9 +291,9 @@ mod tests {
             },
         )
         .unwrap();
-        for res in [&plain, &checked] {
+        for (name, res) in [("plain", &plain), ("edge-checked", &checked)] {
             let (re, te) = pose_errors(&res.target_from_source, &gt);
-            assert!(re < 0.5 && te < 0.01, "{re} deg, {te}");
+            assert!(re < 0.5 && te < 0.01, "{name}: {re} deg, {te}");
         }
         // A rigid motion keeps distances, a scaled copy does not: every sample fails the check.
         let scaled: Vec<Point3> = src.iter().map(|p| p.map(|v| 2.0 * v)).collect();
