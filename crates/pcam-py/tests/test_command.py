@@ -41,8 +41,9 @@ def without_timings(record):
     return record
 
 
-@pytest.mark.skipif(not pcam.has_bundled_model(), reason="needs the bundled model")
 def test_python_m_pcam_register_writes_the_commands_record_and_files(tmp_path):
+    # The wheel built from this repository always carries models/pcam-default.safetensors.
+    assert pcam.has_bundled_model(), "the wheel lacks its bundled model"
     outputs = {}
     for label, cmd in (("rust", rust_command()), ("python", python_command())):
         out = tmp_path / label
