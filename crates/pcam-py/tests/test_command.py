@@ -6,7 +6,6 @@ import re
 import subprocess
 import sys
 
-import pytest
 
 import pcam
 from conftest import SOURCE, TARGET, absent, cli_binary
