@@ -932,7 +932,7 @@ mod tests {
             RefineMethod::IcpPlane,
             RefineMethod::Opt,
         ] {
-            assert_eq!(m.name().parse::<RefineMethod>().unwrap(), m);
+            assert_eq!(m.name().parse::<RefineMethod>().unwrap(), m, "{}", m.name());
         }
         assert_eq!(
             " ICP_plane ".parse::<RefineMethod>().unwrap(),

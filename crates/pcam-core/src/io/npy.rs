@@ -296,12 +296,19 @@ mod tests {
         for (rows, cols) in [(0, 3), (1234, 8), (usize::MAX / 16, 3)] {
             let mut b = Vec::new();
             write_npy_header(&mut b, rows, cols).unwrap();
-            assert_eq!(b.len() % 64, 0);
+            assert_eq!(b.len() % 64, 0, "({rows}, {cols})");
             let Ok(h) = parse_npy_header(&b) else {
                 panic!("unreadable header for ({rows}, {cols})")
             };
-            assert_eq!((h.rows, h.cols, h.item), (rows, cols, 8));
-            assert!(h.little_endian && !h.fortran && h.data_start == b.len());
+            assert_eq!(
+                (h.rows, h.cols, h.item),
+                (rows, cols, 8),
+                "({rows}, {cols})"
+            );
+            assert!(
+                h.little_endian && !h.fortran && h.data_start == b.len(),
+                "({rows}, {cols})"
+            );
             assert!(String::from_utf8_lossy(&b).contains(&format!("({rows}, {cols})")));
         }
     }

@@ -154,9 +154,12 @@ mod tests {
         assert_eq!(g.len(), 24);
         assert!(g[0].angle().abs() < 1e-12);
         for (i, a) in g.iter().enumerate() {
-            assert!((a.matrix().determinant() - 1.0).abs() < 1e-12);
-            for b in &g[i + 1..] {
-                assert!(a.angle_to(b) > 1.0);
+            assert!(
+                (a.matrix().determinant() - 1.0).abs() < 1e-12,
+                "rotation {i}"
+            );
+            for (j, b) in g.iter().enumerate().skip(i + 1) {
+                assert!(a.angle_to(b) > 1.0, "rotations {i} and {j}");
             }
         }
         // covering radius: random rotations are within 62.8° of the group

@@ -82,7 +82,7 @@ mod tests {
         for x in [-88.0f32, -95.0, -100.0, -103.0] {
             let a = exp(x);
             let b = x.exp();
-            assert!(a > 0.0 && a < f32::MIN_POSITIVE);
+            assert!(a > 0.0 && a < f32::MIN_POSITIVE, "exp({x}) = {a:e}");
             // Denormals have absolute resolution 2^-149.
             assert!(
                 ((a - b).abs() as f64) <= 2.0 * 1.4e-45 + 1e-6 * b as f64,
