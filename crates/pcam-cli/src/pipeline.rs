@@ -237,7 +237,7 @@ mod tests {
             .collect();
         assert_eq!(back.len(), 16);
         for (k, v) in back.iter().enumerate() {
-            assert_eq!(*v, m[k / 4][k % 4]);
+            assert_eq!(*v, m[k / 4][k % 4], "entry {k}");
         }
         assert_eq!(text.lines().count(), 4);
         assert!(text.lines().nth(3).unwrap() == "0 0 0 1");

@@ -511,7 +511,7 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     let pairs = summary["pairs"].as_array().unwrap();
     assert_eq!(pairs.len(), 5);
     for (p, (name, _)) in pairs.iter().zip(&rows) {
-        assert_eq!(p["name"], name.as_str());
+        assert_eq!(p["name"], name.as_str(), "{name}");
         assert!(p["time_s"].as_f64().is_some(), "{name}: {p}");
         assert_eq!(p["skipped"], false, "{name}");
         if name == "missing" || name == "corrupt" {
@@ -539,7 +539,7 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     for (name, gt) in &rows[..3] {
         let f = out.join(format!("{name}.json"));
         let v = read_json(&f);
-        assert_eq!(v["name"], name.as_str());
+        assert_eq!(v["name"], name.as_str(), "{name}");
         assert_eq!(matrix(&v["gt"]), *gt, "{name}");
         assert_rigid(&matrix(&v["target_from_source"]));
         assert_eq!(v["points"]["source"]["sampled"], 384, "{name}");
@@ -611,7 +611,7 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
         let est = matrix(&read_json(&out.join(format!("{name}.json")))["target_from_source"]);
         let (re, te) = errors(&est, gt);
         let p = &ev["pairs"][k];
-        assert_eq!(p["name"], name.as_str());
+        assert_eq!(p["name"], name.as_str(), "{name}");
         assert!(
             (p["re_deg"].as_f64().unwrap() - re).abs() < 1e-9,
             "{name}: {p} vs {re}"

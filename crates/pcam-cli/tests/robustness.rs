@@ -800,7 +800,7 @@ fn a_batch_killed_midway_resumes_without_redoing_finished_pairs() {
     let pairs = summary["pairs"].as_array().unwrap();
     assert_eq!(pairs.len(), names.len());
     for (entry, name) in pairs.iter().zip(&names) {
-        assert_eq!(entry["name"], name.as_str());
+        assert_eq!(entry["name"], name.as_str(), "{name}");
         assert_eq!(entry["status"], "ok", "{name}: {entry}");
         let json = format!("{name}.json");
         assert_eq!(entry["skipped"], done_before.contains(&json), "{name}");

@@ -554,8 +554,8 @@ mod tests {
     #[test]
     fn preset_names_round_trip_and_values() {
         for p in Preset::ALL {
-            assert_eq!(p.name().parse::<Preset>().unwrap(), p);
-            assert!(!p.description().is_empty());
+            assert_eq!(p.name().parse::<Preset>().unwrap(), p, "{}", p.name());
+            assert!(!p.description().is_empty(), "{}", p.name());
         }
         assert_eq!(
             " KITTI-Soft-ICP ".parse::<Preset>().unwrap(),
@@ -626,7 +626,8 @@ mod tests {
             let a = r.get(name).unwrap();
             assert_eq!(
                 (a.origin, &a.value),
-                (Origin::Explicit, &serde_json::Value::Null)
+                (Origin::Explicit, &serde_json::Value::Null),
+                "{name}"
             );
         }
         let c = crate::pipeline::released::released("3dmatch", MatchMap::Soft).unwrap();
@@ -876,7 +877,8 @@ mod tests {
                     num_points: Some(n),
                     ..d()
                 }),
-                "num_points"
+                "num_points",
+                "num_points {n}"
             );
         }
         for n in [0, 32] {

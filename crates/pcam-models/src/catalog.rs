@@ -208,8 +208,14 @@ mod tests {
         // Names and entries are distinct.
         for (i, a) in RELEASED.iter().enumerate() {
             for b in &RELEASED[i + 1..] {
-                assert_ne!(a.name, b.name);
-                assert_ne!(a.checkpoint_entry(), b.checkpoint_entry());
+                assert_ne!(a.name, b.name, "{} and {}", a.name, b.name);
+                assert_ne!(
+                    a.checkpoint_entry(),
+                    b.checkpoint_entry(),
+                    "{} and {}",
+                    a.name,
+                    b.name
+                );
             }
         }
         assert_eq!(

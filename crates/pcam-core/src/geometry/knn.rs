@@ -155,7 +155,7 @@ mod tests {
         let table = neighbor_table(&pts, 32).unwrap();
         let bf = brute_force(&pts, 32);
         for i in 0..pts.len() {
-            assert_eq!(table.row(i)[0], i as u32);
+            assert_eq!(table.row(i)[0], i as u32, "row {i}");
             let mut s = table.row(i).to_vec();
             s.sort();
             assert_eq!(s, bf[i], "row {i}");
@@ -177,7 +177,7 @@ mod tests {
         pts.extend((0..40).map(|i| [i as f32, 0.0, 1.0]));
         let table = neighbor_table(&pts, 32).unwrap();
         for i in 0..pts.len() {
-            assert!(table.row(i).contains(&(i as u32)));
+            assert!(table.row(i).contains(&(i as u32)), "row {i}");
         }
     }
 }

@@ -203,7 +203,7 @@ mod tests {
     #[test]
     fn recovers_random_rigid_motions_exactly() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        for _ in 0..200 {
+        for trial in 0..200 {
             let r = random_rotation(&mut rng);
             let t = Vector3::new(rng.random(), rng.random(), rng.random()) * 10.0;
             let x: Vec<[f64; 3]> = (0..50)
@@ -215,8 +215,8 @@ mod tests {
                 .collect();
             let w: Vec<f64> = (0..50).map(|_| rng.random::<f64>() + 0.1).collect();
             let fit = weighted_procrustes(&x, &y, &w).unwrap();
-            assert!((fit.rotation - r).abs().max() < 1e-9);
-            assert!((fit.translation - t).abs().max() < 1e-9);
+            assert!((fit.rotation - r).abs().max() < 1e-9, "trial {trial}");
+            assert!((fit.translation - t).abs().max() < 1e-9, "trial {trial}");
         }
     }
 

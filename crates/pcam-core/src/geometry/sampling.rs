@@ -264,10 +264,13 @@ mod tests {
     #[test]
     fn voxel_rejects_bad_sizes() {
         for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                voxel_downsample(&[[0.0; 3]], v),
-                Err(PcamError::InvalidOption { .. })
-            ));
+            assert!(
+                matches!(
+                    voxel_downsample(&[[0.0; 3]], v),
+                    Err(PcamError::InvalidOption { .. })
+                ),
+                "voxel {v}"
+            );
         }
         assert!(voxel_downsample(&[], 0.1).unwrap().is_empty());
     }
@@ -316,7 +319,7 @@ mod tests {
         assert_eq!(normals.len(), pts.len());
         for m in &normals {
             let m = Vector3::from(*m);
-            assert!((m.norm() - 1.0).abs() < 1e-12);
+            assert!((m.norm() - 1.0).abs() < 1e-12, "{m:?}");
             assert!(m.dot(&n) > 1.0 - 1e-9, "{m:?}");
         }
         assert_eq!(estimate_normals(&pts[..2], 30), vec![[0.0, 0.0, 1.0]; 2]);
@@ -329,22 +332,22 @@ mod tests {
             .map(|_| [rng.random(), rng.random(), rng.random()])
             .collect();
         let idx = PointIndex::new(&pts).unwrap();
-        for _ in 0..50 {
+        for trial in 0..50 {
             let q: Point3 = [rng.random(), rng.random(), rng.random()];
             let d2 = |p: &Point3| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>();
             let best = (0..pts.len())
                 .min_by(|&a, &b| d2(&pts[a]).total_cmp(&d2(&pts[b])))
                 .unwrap();
             let (i, d) = idx.knn(&q, 1)[0];
-            assert_eq!(i, best);
-            assert!((d - d2(&pts[best])).abs() < 1e-15);
+            assert_eq!(i, best, "query {trial}");
+            assert!((d - d2(&pts[best])).abs() < 1e-15, "query {trial}");
             let r2 = d2(&pts[best]);
-            assert_eq!(idx.nearest_within(&q, r2), Some((best, d)));
-            assert_eq!(idx.nearest_within(&q, r2 * 0.999), None);
+            assert_eq!(idx.nearest_within(&q, r2), Some((best, d)), "query {trial}");
+            assert_eq!(idx.nearest_within(&q, r2 * 0.999), None, "query {trial}");
             let k = idx.knn(&q, 5);
-            assert_eq!(k.len(), 5);
-            assert_eq!(k[0].0, best);
-            assert!(k.windows(2).all(|w| w[0].1 <= w[1].1));
+            assert_eq!(k.len(), 5, "query {trial}");
+            assert_eq!(k[0].0, best, "query {trial}");
+            assert!(k.windows(2).all(|w| w[0].1 <= w[1].1), "query {trial}");
         }
         assert!(PointIndex::new(&[]).is_err());
     }
@@ -358,7 +361,7 @@ mod tests {
         let idx = PointIndex::new(&pts).unwrap();
         let max_d2 = 0.01;
         let (mut near_hints, mut far_hints) = (0, 0);
-        for _ in 0..300 {
+        for trial in 0..300 {
             let q: Point3 = [rng.random(), rng.random(), rng.random()];
             let expected = idx.nearest_within(&q, max_d2);
             // Any point as the hint: the nearest itself, a neighbour, or one out of range.
@@ -374,7 +377,11 @@ mod tests {
             } else {
                 far_hints += 1;
             }
-            assert_eq!(idx.nearest_within_hinted(&q, max_d2, hint_d2), expected);
+            assert_eq!(
+                idx.nearest_within_hinted(&q, max_d2, hint_d2),
+                expected,
+                "query {trial}"
+            );
         }
         assert!(
             near_hints > 30 && far_hints > 30,

@@ -309,7 +309,10 @@ mod tests {
                 h.little_endian && !h.fortran && h.data_start == b.len(),
                 "({rows}, {cols})"
             );
-            assert!(String::from_utf8_lossy(&b).contains(&format!("({rows}, {cols})")));
+            assert!(
+                String::from_utf8_lossy(&b).contains(&format!("({rows}, {cols})")),
+                "({rows}, {cols})"
+            );
         }
     }
 

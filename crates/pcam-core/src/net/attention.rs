@@ -611,7 +611,7 @@ mod tests {
                 );
             }
             if i == 1 {
-                assert!(sum < 1e-12);
+                assert!(sum < 1e-12, "row {i}");
             }
         }
         let (_, argmax) = comb.matches(&target, MatchMap::Sparse);
@@ -644,7 +644,10 @@ mod tests {
                 dispatched.map(f32::to_bits),
                 "m = {m}, lse = {lse}"
             );
-            assert!(generic.iter().all(|v| v.is_finite()));
+            assert!(
+                generic.iter().all(|v| v.is_finite()),
+                "m = {m}, lse = {lse}"
+            );
         }
     }
 

@@ -534,7 +534,7 @@ mod tests {
             f32::INFINITY,
             f32::NEG_INFINITY,
         ] {
-            assert_eq!(round_bf16(v).to_bits() >> 16, bf16_bits(v) as u32);
+            assert_eq!(round_bf16(v).to_bits() >> 16, bf16_bits(v) as u32, "{v}");
             if v == 0.0 || v.is_infinite() || v.abs() == 1.0 || v == -3.5 || v == 0.15625 {
                 assert_eq!(round_bf16(v).to_bits(), v.to_bits(), "{v} is exact in bf16");
             }
@@ -636,7 +636,8 @@ mod tests {
             let transposed = PackedBf16::from_transposed(&bt, n, k);
             assert_eq!(
                 (plain.n, plain.k, plain.kp),
-                (transposed.n, transposed.k, transposed.kp)
+                (transposed.n, transposed.k, transposed.kp),
+                "n {n}, k {k}"
             );
             assert!(plain.panels == transposed.panels, "n {n}, k {k}");
         }

@@ -430,7 +430,11 @@ mod tests {
                     written_out(dataset, map).as_ref(),
                     "{dataset} {map}"
                 );
-                assert_eq!(c.to_json(), written_out(dataset, map).unwrap().to_json());
+                assert_eq!(
+                    c.to_json(),
+                    written_out(dataset, map).unwrap().to_json(),
+                    "{dataset} {map}"
+                );
             }
         }
         assert!(released("scannet", MatchMap::Soft).is_none());
@@ -451,8 +455,8 @@ mod tests {
     #[test]
     fn every_preset_has_its_own_row() {
         for (k, p) in Preset::ALL.into_iter().enumerate() {
-            assert_eq!(RELEASED[k].preset, p);
-            assert_eq!(p.name(), RELEASED[k].name);
+            assert_eq!(RELEASED[k].preset, p, "{}", p.name());
+            assert_eq!(p.name(), RELEASED[k].name, "row {k}");
             assert_eq!(p.values(), RELEASED[k].values, "{}", p.name());
             let same_name = RELEASED.iter().filter(|r| r.name == p.name()).count();
             assert_eq!(same_name, 1, "{}", p.name());

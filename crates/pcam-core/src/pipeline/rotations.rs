@@ -192,7 +192,12 @@ mod tests {
             RotationSearch::Data,
             RotationSearch::Auto,
         ] {
-            assert_eq!(m.name().parse::<RotationSearch>().unwrap(), m);
+            assert_eq!(
+                m.name().parse::<RotationSearch>().unwrap(),
+                m,
+                "{}",
+                m.name()
+            );
         }
         assert!(" x ".parse::<RotationSearch>().is_err());
         assert_eq!(

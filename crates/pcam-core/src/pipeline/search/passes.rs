@@ -258,12 +258,24 @@ mod tests {
                 &settings,
             )
             .unwrap();
-            assert_eq!(alone[0].output.matched, pass.output.matched);
-            assert_eq!(alone[0].output.weights, pass.output.weights);
+            assert_eq!(
+                alone[0].output.matched, pass.output.matched,
+                "hypothesis {}",
+                pass.hypothesis
+            );
+            assert_eq!(
+                alone[0].output.weights, pass.output.weights,
+                "hypothesis {}",
+                pass.hypothesis
+            );
             let turned = hypotheses[pass.hypothesis].rotation * Vector3::from(input.net_s[3]);
-            assert!((Vector3::from(pass.rotated64[3]) - turned).norm() < 1e-6);
-            assert_eq!(pass.filtered.num_kept, 10);
-            assert!(pass.network_fit.is_some());
+            assert!(
+                (Vector3::from(pass.rotated64[3]) - turned).norm() < 1e-6,
+                "hypothesis {}",
+                pass.hypothesis
+            );
+            assert_eq!(pass.filtered.num_kept, 10, "hypothesis {}", pass.hypothesis);
+            assert!(pass.network_fit.is_some(), "hypothesis {}", pass.hypothesis);
         }
         assert_ne!(passes[0].rotated, passes[1].rotated);
     }

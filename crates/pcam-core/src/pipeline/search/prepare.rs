@@ -238,8 +238,11 @@ mod tests {
         let back = p.to_network(&p.to_input(&net, &rh), &rh);
         assert!((back.to_homogeneous() - net.to_homogeneous()).norm() < 1e-9);
         let target_back = p.unnormalise(&p.tgt32, &p.mu_t, None);
-        for (a, b) in target_back.iter().zip(&p.sample_t) {
-            assert!((Vector3::from(*a) - Vector3::from(*b)).norm() < 1e-4);
+        for (i, (a, b)) in target_back.iter().zip(&p.sample_t).enumerate() {
+            assert!(
+                (Vector3::from(*a) - Vector3::from(*b)).norm() < 1e-4,
+                "point {i}"
+            );
         }
         // Metric units keep the scale at 1.
         let m = prepare(&s, &t, &options(Units::Metric, Some(0.5))).unwrap();
