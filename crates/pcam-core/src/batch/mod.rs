@@ -2,9 +2,9 @@
 //! `summary.json` and of its per-pair entries, the settings record it carries, how its counts are
 //! made, and when an earlier `<name>.json` may be kept on a rerun.
 //!
-//! A runner keeps one [`Entry`] per pair (or an [`ExtendedEntry`], when it records more about
-//! each pair), and writes [`Summary::new`] of them whole after every finished pair. How the text is
-//! written (and where) is the runner's business.
+//! A runner plans its batch with a [`Plan`] (one entry per pair, the pairs to run, how a finished
+//! pair is recorded) and writes [`Plan::summary`] whole after every finished pair. How the pairs
+//! are run, and how the text is written (and where), is the runner's business.
 
 use std::path::Path;
 
@@ -15,6 +15,10 @@ use serde_json::Value;
 
 use crate::options::{PipelineSettings, Preset};
 use crate::record::ModelRecord;
+
+mod plan;
+
+pub use plan::{BatchPair, Plan, PlanError, is_pair_name};
 
 /// The summary's file name in the output folder.
 pub const SUMMARY_FILE: &str = "summary.json";
@@ -80,6 +84,11 @@ impl Entry {
     }
 }
 
+/// The keys of an [`Entry`] in summary.json, in their order (a runner's own fields take others).
+pub const ENTRY_FIELDS: [&str; 10] = [
+    "name", "source", "target", "status", "skipped", "error", "time_s", "json", "gt", "reliable",
+];
+
 impl AsRef<Entry> for Entry {
     fn as_ref(&self) -> &Entry {
         self
@@ -118,6 +127,16 @@ impl<'de> Deserialize<'de> for Fields {
             }
         }
         d.deserialize_map(Ordered)
+    }
+}
+
+impl Fields {
+    /// Sets `key` to `value`: in its place when it is there, else after the others.
+    pub fn set(&mut self, key: &str, value: Value) {
+        match self.0.iter_mut().find(|(k, _)| k == key) {
+            Some((_, v)) => *v = value,
+            None => self.0.push((key.to_string(), value)),
+        }
     }
 }
 
@@ -265,22 +284,55 @@ pub struct Summary<'a, E> {
     pub pairs: &'a [E],
 }
 
-impl<'a, E: AsRef<Entry>> Summary<'a, E> {
-    /// The summary of `entries` (counted here), `elapsed_s` after the batch started.
-    pub fn new(info: &'a BatchInfo, entries: &'a [E], complete: bool, elapsed_s: f64) -> Self {
+/// The counts of a batch's entries, as summary.json gives them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counts {
+    /// Pairs in the list.
+    pub pairs: usize,
+    /// Pairs registered (now or kept from an earlier run).
+    pub ok: usize,
+    /// Pairs that failed.
+    pub failed: usize,
+    /// Pairs not attempted yet.
+    pub pending: usize,
+    /// Ok pairs kept from an earlier run.
+    pub skipped: usize,
+    /// Ok pairs whose registration was flagged unreliable.
+    pub unreliable: usize,
+}
+
+impl Counts {
+    /// The counts of `entries`.
+    pub fn of<E: AsRef<Entry>>(entries: &[E]) -> Self {
         let count =
             |keep: &dyn Fn(&Entry) -> bool| entries.iter().filter(|e| keep(e.as_ref())).count();
+        Counts {
+            pairs: entries.len(),
+            ok: count(&|e| e.status == OK),
+            failed: count(&|e| e.status == FAILED),
+            pending: count(&|e| e.status == PENDING),
+            skipped: count(&|e| e.skipped),
+            unreliable: count(&|e| e.status == OK && e.reliable == Some(false)),
+        }
+    }
+}
+
+impl<'a, E: AsRef<Entry>> Summary<'a, E> {
+    /// The summary of `entries` (counted here: [`Counts::of`]), `elapsed_s` after the batch
+    /// started.
+    pub fn new(info: &'a BatchInfo, entries: &'a [E], complete: bool, elapsed_s: f64) -> Self {
+        let c = Counts::of(entries);
         Summary {
             version: env!("CARGO_PKG_VERSION"),
             pairs_file: &info.pairs_file,
             out_dir: &info.out_dir,
             complete,
-            num_pairs: entries.len(),
-            num_ok: count(&|e| e.status == OK),
-            num_failed: count(&|e| e.status == FAILED),
-            num_pending: count(&|e| e.status == PENDING),
-            num_skipped: count(&|e| e.skipped),
-            num_unreliable: count(&|e| e.status == OK && e.reliable == Some(false)),
+            num_pairs: c.pairs,
+            num_ok: c.ok,
+            num_failed: c.failed,
+            num_pending: c.pending,
+            num_skipped: c.skipped,
+            num_unreliable: c.unreliable,
             jobs: info.jobs,
             threads_per_job: info.threads_per_job,
             elapsed_s,
@@ -353,7 +405,7 @@ mod tests {
     use super::*;
     use serde_json::json;
 
-    fn info(executor: Option<Fields>) -> BatchInfo {
+    pub(super) fn info(executor: Option<Fields>) -> BatchInfo {
         BatchInfo {
             pairs_file: "pairs.tsv".into(),
             out_dir: "out".into(),
@@ -422,6 +474,27 @@ mod tests {
             serde_json::from_value(serde_json::from_str::<Value>(&text).unwrap()["pairs"].clone())
                 .unwrap();
         assert_eq!(back, e);
+    }
+
+    #[test]
+    fn entry_fields_are_the_keys_of_an_entry() {
+        let v = serde_json::to_value(Entry::pending("a", "s", "t", None)).unwrap();
+        let text = serde_json::to_string(&Entry::pending("a", "s", "t", None)).unwrap();
+        let mut keys: Vec<&String> = v.as_object().unwrap().keys().collect();
+        keys.sort_by_key(|k| text.find(&format!("\"{k}\":")).unwrap());
+        assert_eq!(keys, ENTRY_FIELDS);
+    }
+
+    #[test]
+    fn fields_set_in_place_or_after() {
+        let mut f = Fields::default();
+        f.set("a", json!(1));
+        f.set("b", json!(2));
+        f.set("a", json!(3));
+        assert_eq!(
+            f,
+            Fields(vec![("a".into(), json!(3)), ("b".into(), json!(2))])
+        );
     }
 
     #[test]
