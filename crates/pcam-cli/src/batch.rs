@@ -10,10 +10,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use pcam_core::batch::{
-    BatchInfo, FAILED, OK, SettingsRecord, Summary, existing_result, remove_stale_temporaries,
-    result_file_name,
-};
+use pcam_core::batch::plan::{BatchPair, Plan};
+use pcam_core::batch::{BatchInfo, Counts, SettingsRecord, result_file_name};
 
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
@@ -25,7 +23,7 @@ use pcam_pairs::{PairSpec, read_pairs};
 pub use pcam_core::batch::{Entry, SUMMARY_FILE as SUMMARY};
 
 struct State {
-    entries: Vec<Entry>,
+    plan: Plan,
     write_error: Option<anyhow::Error>,
 }
 
@@ -48,7 +46,9 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             .unwrap_or(1)
     });
     let model = load_model(&args.pipeline, Some(total_threads))?;
-    remove_stale_temporaries(&out_dir, pairs.iter().map(|p| p.name.as_str()));
+    let plan = Plan::new(pairs.iter().map(batch_pair), &out_dir, args.force)?;
+    plan.remove_stale_temporaries();
+    let todo = plan.todo().to_vec();
     let jobs = args.jobs.min(pairs.len()).max(1);
     let per_job = if jobs == 1 {
         total_threads
@@ -56,7 +56,6 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         (total_threads / jobs).max(1)
     };
 
-    let (entries, todo) = plan(&pairs, &out_dir, args.force);
     let info = BatchInfo {
         pairs_file: args.pairs.display().to_string(),
         out_dir: out_dir.display().to_string(),
@@ -68,12 +67,12 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     };
 
     let state = Mutex::new(State {
-        entries,
+        plan,
         write_error: None,
     });
     let write_summary = |st: &mut State, complete: bool| {
         let elapsed = started.elapsed().as_secs_f64();
-        let summary = Summary::new(&info, &st.entries, complete, elapsed);
+        let summary = st.plan.summary(&info, complete, elapsed);
         let text = crate::pipeline::to_json_text(&summary);
         if let Err(e) = write_text(&out_dir.join(SUMMARY), &text)
             && st.write_error.is_none()
@@ -92,7 +91,6 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
     let bar = progress_bar(todo.len());
 
     let next = AtomicUsize::new(0);
-    let failures = AtomicUsize::new(0);
     let worker = || -> Result<()> {
         let pool = crate::thread_pool(Some(per_job))?;
         loop {
@@ -105,13 +103,10 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
             let outcome = run_guarded(&pool, &model, &settings, pair, &out_dir, per_job);
             let elapsed = clock.elapsed().as_secs_f64();
             let mut st = state.lock().unwrap();
-            if let Err(msg) = settle(&mut st.entries[idx], outcome, elapsed) {
-                failures.fetch_add(1, Ordering::Relaxed);
-                // A leftover file from an earlier run does not belong to this result.
-                let _ = std::fs::remove_file(out_dir.join(result_file_name(&pair.name)));
-                if !crate::quiet() {
-                    bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
-                }
+            if let Some(msg) = settle(&mut st.plan, idx, outcome, elapsed)?
+                && !crate::quiet()
+            {
+                bar.suspend(|| eprintln!("warning: pair {} failed: {msg}", pair.name));
             }
             bar.set_message(pair.name.clone());
             write_summary(&mut st, false);
@@ -139,7 +134,7 @@ pub fn run(args: BatchArgs, threads: Option<usize>) -> Result<()> {
         return Err(e.context("cannot write the batch summary"));
     }
     if !crate::quiet() {
-        say_done(&st.entries, failures.load(Ordering::Relaxed), &out_dir);
+        say_done(st.plan.counts(), &out_dir);
     }
     Ok(())
 }
@@ -152,7 +147,7 @@ fn run_guarded(
     pair: &PairSpec,
     out_dir: &Path,
     threads: usize,
-) -> Result<(String, Option<bool>)> {
+) -> Result<Option<bool>> {
     catch_unwind(AssertUnwindSafe(|| {
         pool.install(|| run_one(model, settings, pair, out_dir, threads))
     }))
@@ -165,43 +160,42 @@ fn run_guarded(
 }
 
 /// The closing line on stderr: the counts and where the summary is.
-fn say_done(entries: &[Entry], failures: usize, out_dir: &Path) {
-    let ok = entries.iter().filter(|e| e.status == OK).count();
-    let skipped = entries.iter().filter(|e| e.skipped).count();
+fn say_done(c: Counts, out_dir: &Path) {
     eprintln!(
         "{} pairs: {} ok ({} kept from an earlier run), {} failed; summary in {}",
-        entries.len(),
-        ok,
-        skipped,
-        failures,
+        c.pairs,
+        c.ok,
+        c.skipped,
+        c.failed,
         out_dir.join(SUMMARY).display()
     );
 }
 
-/// One entry per pair, and the pairs to run: all of them with `force`, else those without an
-/// earlier result that a rerun may keep (kept ones are `ok` and `skipped` already).
-fn plan(pairs: &[PairSpec], out_dir: &Path, force: bool) -> (Vec<Entry>, Vec<usize>) {
-    let mut entries: Vec<Entry> = pairs
-        .iter()
-        .map(|p| {
-            let source = p.source.display().to_string();
-            Entry::pending(&p.name, &source, &p.target.display().to_string(), p.gt)
-        })
-        .collect();
-    let mut todo = Vec::new();
-    for (k, p) in pairs.iter().enumerate() {
-        let json = result_file_name(&p.name);
-        let e = &mut entries[k];
-        if !force && let Some(t) = existing_result(&out_dir.join(&json), &e.source, &e.target) {
-            e.status = OK.into();
-            e.skipped = true;
-            e.time_s = Some(t);
-            e.json = Some(json);
-            continue;
+/// Records a finished pair in the plan; a failure's one-line message comes back.
+fn settle(
+    plan: &mut Plan,
+    idx: usize,
+    outcome: Result<Option<bool>>,
+    elapsed: f64,
+) -> Result<Option<String>> {
+    Ok(match outcome {
+        Ok(reliable) => {
+            plan.record_ok(idx, reliable, elapsed)?;
+            None
         }
-        todo.push(k);
+        // The plan also removes a leftover file of an earlier run.
+        Err(err) => Some(plan.record_failed(idx, &crate::error_line(&err), Some(elapsed))?),
+    })
+}
+
+/// A pair of the list as the batch plan takes it.
+fn batch_pair(p: &PairSpec) -> BatchPair {
+    BatchPair {
+        name: p.name.clone(),
+        source: p.source.display().to_string(),
+        target: p.target.display().to_string(),
+        gt: p.gt,
     }
-    (entries, todo)
 }
 
 /// The progress bar on a terminal (hidden with --quiet or when stderr is not one).
@@ -219,40 +213,14 @@ fn progress_bar(len: usize) -> ProgressBar {
     b
 }
 
-/// Records a finished pair in its entry; a failure's one-line message comes back as the error.
-fn settle(
-    e: &mut Entry,
-    outcome: Result<(String, Option<bool>)>,
-    elapsed: f64,
-) -> std::result::Result<(), String> {
-    e.time_s = Some(elapsed);
-    match outcome {
-        Ok((json, reliable)) => {
-            e.status = OK.into();
-            e.json = Some(json);
-            e.reliable = reliable;
-            e.error = None;
-            Ok(())
-        }
-        Err(err) => {
-            let msg = crate::error_line(&err);
-            e.status = FAILED.into();
-            e.error = Some(msg.clone());
-            e.json = None;
-            e.reliable = None;
-            Err(msg)
-        }
-    }
-}
-
-/// Registers one pair and writes DIR/<name>.json; returns the JSON's file name.
+/// Registers one pair and writes DIR/<name>.json; returns the reliability verdict.
 fn run_one(
     model: &LoadedModel,
     settings: &Settings,
     pair: &PairSpec,
     out_dir: &Path,
     threads: usize,
-) -> Result<(String, Option<bool>)> {
+) -> Result<Option<bool>> {
     let started = Instant::now();
     let input = PairInput {
         name: Some(&pair.name),
@@ -263,8 +231,7 @@ fn run_one(
     let mut out = run_pair(model, settings, &input, threads)?;
     out.record
         .push_timing("total", started.elapsed().as_secs_f64());
-    let json = result_file_name(&pair.name);
-    let path: PathBuf = out_dir.join(&json);
+    let path: PathBuf = out_dir.join(result_file_name(&pair.name));
     write_text(&path, &out.record.to_json())?;
-    Ok((json, out.record.reliable))
+    Ok(out.record.reliable)
 }

@@ -2,9 +2,9 @@
 //! `summary.json` and of its per-pair entries, the settings record it carries, how its counts are
 //! made, and when an earlier `<name>.json` may be kept on a rerun.
 //!
-//! A runner plans its batch with a [`Plan`] (one entry per pair, the pairs to run, how a finished
-//! pair is recorded) and writes [`Plan::summary`] whole after every finished pair. How the pairs
-//! are run, and how the text is written (and where), is the runner's business.
+//! A runner plans its batch with a [`plan::Plan`] (one entry per pair, the pairs to run, how a
+//! finished pair is recorded) and writes [`plan::Plan::summary`] whole after every finished
+//! pair. How the pairs are run, and how the text is written (and where), is the runner's business.
 
 use std::path::Path;
 
@@ -16,9 +16,8 @@ use serde_json::Value;
 use crate::options::{PipelineSettings, Preset};
 use crate::record::ModelRecord;
 
-mod plan;
-
-pub use plan::{BatchPair, Plan, PlanError, is_pair_name};
+/// The batch plan ([`plan::Plan`]): its own module, which uses this one's rules.
+pub mod plan;
 
 /// The summary's file name in the output folder.
 pub const SUMMARY_FILE: &str = "summary.json";
