@@ -1,5 +1,6 @@
-//! The core's batch rules (`pcam_core::batch`) for `pcam.distributed`: the settings record, the
-//! rule that keeps an earlier result on a rerun, and the summary (its layout and counts), so that
+//! The core's batch rules (`pcam_core::batch`) for `pcam.distributed`: the settings record and
+//! the batch plan (`BatchPlan`: the entries, the pairs to run, the rule that keeps an earlier
+//! result on a rerun, how a finished pair is recorded, the summary's layout and counts), so that
 //! the Python batch writes the summary.json of `pcam batch` without a rule of its own.
 //!
 //! Values cross as JSON: Python objects become serde_json values here, and the core's types come
@@ -7,8 +8,9 @@
 
 use std::path::PathBuf;
 
-use pcam_core::batch::{BatchInfo, ExtendedEntry, Fields, SettingsRecord, Summary};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pcam_core::batch::plan::{BatchPair, Plan, PlanError};
+use pcam_core::batch::{BatchInfo, Fields, SettingsRecord};
+use pyo3::exceptions::{PyKeyError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use serde::Serialize;
@@ -78,7 +80,8 @@ fn from_dict<T: serde::de::DeserializeOwned>(d: &Bound<'_, PyAny>, what: &str) -
 
 /// The core's value as Python objects, keys in the core's order.
 fn to_python<'py, T: Serialize>(py: Python<'py>, value: &T) -> PyResult<Bound<'py, PyAny>> {
-    let text = serde_json::to_string(value).expect("batch records serialise");
+    let text = serde_json::to_string(value)
+        .map_err(|e| PyRuntimeError::new_err(format!("cannot write a batch record: {e}")))?;
     py.import("json")?.call_method1("loads", (text,))
 }
 
@@ -100,69 +103,206 @@ pub fn _batch_settings_record<'py>(
     to_python(py, &record)
 }
 
-/// The total time of an earlier result of the pair ``source`` → ``target`` at ``path``, if a
-/// rerun may keep it (as ``pcam batch`` decides: the JSON parses, holds a finite 4x4
-/// ``target_from_source`` and names the same source and target); else None.
-#[pyfunction]
-pub fn _existing_result(py: Python<'_>, path: PathBuf, source: &str, target: &str) -> Option<f64> {
-    py.detach(|| pcam_core::batch::existing_result(&path, source, target))
+/// A pair of ``pairs`` (a ``(name, source, target, gt)`` tuple) as the plan takes it.
+fn batch_pair(i: usize, item: &Bound<'_, PyAny>) -> PyResult<BatchPair> {
+    type Row = (String, String, String, Option<[[f64; 4]; 4]>);
+    let (name, source, target, gt): Row = item.extract().map_err(|e: PyErr| {
+        PyTypeError::new_err(format!(
+            "pairs[{i}]: expected a (name, source, target, gt) tuple of three str and a 4x4 \
+             nested list of numbers or None, got {}: {}",
+            type_name(item),
+            e.value(item.py())
+        ))
+    })?;
+    Ok(BatchPair {
+        name,
+        source,
+        target,
+        gt,
+    })
 }
 
-/// summary.json as ``pcam batch`` writes it, as a dict: ``entries`` are the pairs (dicts with the
-/// keys of the command's entries, then any of the runner's own, kept in order), counted here;
-/// ``settings`` is :func:`_batch_settings_record`'s; ``executor`` (a dict), when given, is
-/// written after the settings.
-#[pyfunction]
-#[pyo3(signature = (entries, *, pairs_file, out_dir, complete, jobs, threads_per_job, elapsed_s,
-                    model, settings, executor=None))]
-#[allow(clippy::too_many_arguments)]
-pub fn _batch_summary<'py>(
-    py: Python<'py>,
-    entries: &Bound<'py, PyAny>,
-    pairs_file: String,
-    out_dir: String,
-    complete: bool,
-    jobs: usize,
-    threads_per_job: usize,
-    elapsed_s: f64,
-    model: &Bound<'py, PyModel>,
-    settings: &Bound<'py, PyAny>,
-    executor: Option<&Bound<'py, PyDict>>,
-) -> PyResult<Bound<'py, PyAny>> {
-    let mut pairs = Vec::new();
-    for (i, item) in entries.try_iter()?.enumerate() {
-        let item = item?;
-        let mut e: ExtendedEntry = from_dict(&item, &format!("entries[{i}]"))?;
-        // serde_json's map sorted the runner's fields: back to the dict's order.
-        let order: Vec<String> = item
-            .cast::<PyDict>()?
-            .keys()
-            .iter()
-            .map(|k| k.extract())
-            .collect::<PyResult<_>>()?;
-        e.extra
-            .0
-            .sort_by_key(|(k, _)| order.iter().position(|o| o == k));
-        pairs.push(e);
+/// The plan's refusal as a ValueError.
+fn plan_error(e: PlanError) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// The plan of a batch (``pcam_core::batch::plan::Plan``, the plan of ``pcam batch``): one entry
+/// per pair, in the order of ``pairs`` (``(name, source, target, gt)`` tuples), and the pairs to
+/// run (``todo``): all of them with ``force``, else those without an earlier result in
+/// ``out_dir`` that a rerun may keep (a kept one is ok and skipped already). ``fields``: the
+/// runner's own fields of every entry with their first values (written after the common ones,
+/// in their order; see :meth:`set_fields`). ValueError for a name that is not a file-safe pair
+/// name or that two pairs share; TypeError for a malformed pair.
+#[pyclass(module = "pcam._pcam", name = "BatchPlan")]
+pub struct PyBatchPlan {
+    plan: Plan,
+}
+
+impl PyBatchPlan {
+    /// The index of the pair named `name`; KeyError when there is none.
+    fn index(&self, name: &str) -> PyResult<usize> {
+        self.plan
+            .index(name)
+            .ok_or_else(|| PyKeyError::new_err(format!("no pair named {name:?} in the batch")))
     }
-    let m = &model.get().inner;
-    let info = BatchInfo {
-        pairs_file,
-        out_dir,
-        jobs,
-        threads_per_job,
-        model: m.record.clone(),
-        settings: from_dict(settings, "settings")?,
-        executor: executor.map(fields).transpose()?,
-    };
-    to_python(py, &Summary::new(&info, &pairs, complete, elapsed_s))
+
+    /// Sets the runner's fields of pair `k`.
+    fn set(&mut self, k: usize, fields: &Bound<'_, PyDict>) -> PyResult<()> {
+        for (key, value) in self::fields(fields)?.0 {
+            self.plan.set_field(k, &key, value).map_err(plan_error)?;
+        }
+        Ok(())
+    }
 }
 
-/// Removes the temporary files that an earlier batch killed while writing left in ``out_dir``
-/// (those of the pairs ``names`` and of the summary): the core's rule, shared with ``pcam batch``.
-#[pyfunction]
-pub fn _remove_stale_temporaries(out_dir: PathBuf, names: Vec<String>) {
-    pcam_core::batch::remove_stale_temporaries(&out_dir, names.iter().map(String::as_str));
+#[pymethods]
+impl PyBatchPlan {
+    #[new]
+    #[pyo3(signature = (pairs, out_dir, *, force=false, fields=None))]
+    fn new(
+        py: Python<'_>,
+        pairs: &Bound<'_, PyAny>,
+        out_dir: PathBuf,
+        force: bool,
+        fields: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let pairs = pairs
+            .try_iter()?
+            .enumerate()
+            .map(|(i, item)| batch_pair(i, &item?))
+            .collect::<PyResult<Vec<_>>>()?;
+        let plan = py
+            .detach(|| Plan::new(pairs, &out_dir, force))
+            .map_err(plan_error)?;
+        let mut out = PyBatchPlan { plan };
+        if let Some(fields) = fields {
+            for k in 0..out.plan.len() {
+                out.set(k, fields)?;
+            }
+        }
+        Ok(out)
+    }
+
+    fn __len__(&self) -> usize {
+        self.plan.len()
+    }
+
+    /// The names of the pairs to run, in the order of the pairs.
+    #[getter]
+    fn todo(&self) -> Vec<String> {
+        let entries = self.plan.entries();
+        self.plan
+            .todo()
+            .iter()
+            .map(|&k| entries[k].entry.name.clone())
+            .collect()
+    }
+
+    /// The entry of the pair ``name`` as summary.json writes it (a dict); KeyError for none.
+    fn entry<'py>(&self, py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyAny>> {
+        to_python(py, &self.plan.entries()[self.index(name)?])
+    }
+
+    /// Sets the runner's own fields of the pair ``name`` (in place when set before, else after
+    /// the others); ValueError for a field that every entry has (``status``, ...).
+    #[pyo3(signature = (name, **fields))]
+    fn set_fields(&mut self, name: &str, fields: Option<&Bound<'_, PyDict>>) -> PyResult<()> {
+        let k = self.index(name)?;
+        match fields {
+            Some(f) => self.set(k, f),
+            None => Ok(()),
+        }
+    }
+
+    /// Records that the pair ``name`` registered in ``time_s`` seconds, its result in
+    /// ``out_dir/<name>.json``, with the verdict ``reliable``; ValueError for a kept pair.
+    #[pyo3(signature = (name, *, time_s, reliable))]
+    fn record_ok(&mut self, name: &str, time_s: f64, reliable: Option<bool>) -> PyResult<()> {
+        let k = self.index(name)?;
+        self.plan.record_ok(k, reliable, time_s).map_err(plan_error)
+    }
+
+    /// Records that the pair ``name`` failed with ``error`` after ``time_s`` seconds (None:
+    /// unknown), and removes a leftover ``out_dir/<name>.json``; returns the error as recorded
+    /// (one line). ValueError for a kept pair.
+    #[pyo3(signature = (name, *, error, time_s))]
+    fn record_failed(
+        &mut self,
+        py: Python<'_>,
+        name: &str,
+        error: &str,
+        time_s: Option<f64>,
+    ) -> PyResult<String> {
+        let k = self.index(name)?;
+        let plan = &mut self.plan;
+        py.detach(|| plan.record_failed(k, error, time_s))
+            .map_err(plan_error)
+    }
+
+    /// The time recorded in the pair's ``out_dir/<name>.json`` when that file is one a rerun
+    /// would keep (the result is readable here), else None.
+    fn valid_result(&self, py: Python<'_>, name: &str) -> PyResult<Option<f64>> {
+        let k = self.index(name)?;
+        let plan = &self.plan;
+        Ok(py.detach(|| plan.valid_result(k)))
+    }
+
+    /// Removes the temporary files that an earlier batch killed while writing left in
+    /// ``out_dir`` (those of these pairs and of the summary).
+    fn remove_stale_temporaries(&self, py: Python<'_>) {
+        let plan = &self.plan;
+        py.detach(|| plan.remove_stale_temporaries());
+    }
+
+    /// The counts of summary.json (``num_pairs``, ``num_ok``, ``num_failed``, ``num_pending``,
+    /// ``num_skipped``, ``num_unreliable``).
+    fn counts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let c = self.plan.counts();
+        let d = PyDict::new(py);
+        for (key, n) in [
+            ("num_pairs", c.pairs),
+            ("num_ok", c.ok),
+            ("num_failed", c.failed),
+            ("num_pending", c.pending),
+            ("num_skipped", c.skipped),
+            ("num_unreliable", c.unreliable),
+        ] {
+            d.set_item(key, n)?;
+        }
+        Ok(d)
+    }
+
+    /// summary.json as ``pcam batch`` writes it, as a dict: the entries, counted here;
+    /// ``settings`` is :func:`_batch_settings_record`'s; ``executor`` (a dict), when given, is
+    /// written after the settings.
+    #[pyo3(signature = (*, pairs_file, out_dir, complete, jobs, threads_per_job, elapsed_s,
+                        model, settings, executor=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn summary<'py>(
+        &self,
+        py: Python<'py>,
+        pairs_file: String,
+        out_dir: String,
+        complete: bool,
+        jobs: usize,
+        threads_per_job: usize,
+        elapsed_s: f64,
+        model: &Bound<'py, PyModel>,
+        settings: &Bound<'py, PyAny>,
+        executor: Option<&Bound<'py, PyDict>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let info = BatchInfo {
+            pairs_file,
+            out_dir,
+            jobs,
+            threads_per_job,
+            model: model.get().inner.record.clone(),
+            settings: from_dict(settings, "settings")?,
+            executor: executor.map(fields).transpose()?,
+        };
+        to_python(py, &self.plan.summary(&info, complete, elapsed_s))
+    }
 }
 
 /// Writes ``text`` to ``path`` whole: the core's atomic writer (a temporary file beside it,

@@ -399,6 +399,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
     m.add_class::<PyModel>()?;
     m.add_class::<PyRegistration>()?;
+    m.add_class::<batch::PyBatchPlan>()?;
     m.add_function(wrap_pyfunction!(register, m)?)?;
     m.add_function(wrap_pyfunction!(register_many, m)?)?;
     m.add_function(wrap_pyfunction!(read_point_cloud, m)?)?;
@@ -409,9 +410,6 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_read_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(_presets, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_batch_settings_record, m)?)?;
-    m.add_function(wrap_pyfunction!(batch::_existing_result, m)?)?;
-    m.add_function(wrap_pyfunction!(batch::_batch_summary, m)?)?;
-    m.add_function(wrap_pyfunction!(batch::_remove_stale_temporaries, m)?)?;
     m.add_function(wrap_pyfunction!(batch::_write_text_atomic, m)?)?;
     m.add_function(wrap_pyfunction!(command::cli_main, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_test, m)?)?;

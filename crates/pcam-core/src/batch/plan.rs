@@ -178,7 +178,7 @@ impl Plan {
     }
 
     /// The entry of pair `k`, to record its outcome: a pair to run only.
-    fn to_settle(&mut self, k: usize) -> Result<&mut Entry, PlanError> {
+    fn settling(&mut self, k: usize) -> Result<&mut Entry, PlanError> {
         let len = self.entries.len();
         let e = &mut self
             .entries
@@ -199,7 +199,7 @@ impl Plan {
         reliable: Option<bool>,
         time_s: f64,
     ) -> Result<(), PlanError> {
-        let e = self.to_settle(k)?;
+        let e = self.settling(k)?;
         e.status = OK.into();
         e.error = None;
         e.time_s = Some(time_s);
@@ -218,7 +218,7 @@ impl Plan {
         time_s: Option<f64>,
     ) -> Result<String, PlanError> {
         let message = one_line(error);
-        let e = self.to_settle(k)?;
+        let e = self.settling(k)?;
         e.status = FAILED.into();
         e.error = Some(message.clone());
         e.time_s = time_s;

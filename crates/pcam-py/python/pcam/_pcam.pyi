@@ -42,9 +42,7 @@ __all__ = [
     "_presets",
     "_core_error_for_test",
     "_batch_settings_record",
-    "_existing_result",
-    "_batch_summary",
-    "_remove_stale_temporaries",
+    "BatchPlan",
     "_write_text_atomic",
     "cli_main",
     "_EXCEPTION_NAMES",
@@ -387,21 +385,46 @@ def _batch_settings_record(
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
 ) -> Dict[str, Any]: ...
-def _existing_result(path: _PathLike, source: str, target: str) -> Optional[float]: ...
-def _remove_stale_temporaries(out_dir: _PathLike, names: Sequence[str]) -> None: ...
 def _write_text_atomic(
     path: _PathLike, text: str, before_rename: Optional[Callable[[], None]] = None
 ) -> None: ...
-def _batch_summary(
-    entries: Sequence[Dict[str, Any]],
-    *,
-    pairs_file: str,
-    out_dir: str,
-    complete: bool,
-    jobs: int,
-    threads_per_job: int,
-    elapsed_s: float,
-    model: Model,
-    settings: Dict[str, Any],
-    executor: Optional[Dict[str, Any]] = None,
-) -> Dict[str, Any]: ...
+#: A pair of a BatchPlan: (name, source, target, gt: a row-major 4x4 or None).
+_BatchPair = Tuple[str, str, str, Optional[Sequence[Sequence[float]]]]
+
+@final
+class BatchPlan:
+    """The plan of a batch (the core's, that of ``pcam batch``): one entry per pair, the pairs to
+    run (an earlier valid result is kept unless ``force``), how a finished pair is recorded, and
+    the summary. ``fields``: the runner's own fields of every entry, with their first values."""
+
+    def __new__(
+        cls,
+        pairs: Sequence[_BatchPair],
+        out_dir: _PathLike,
+        *,
+        force: bool = False,
+        fields: Optional[Dict[str, Any]] = None,
+    ) -> "BatchPlan": ...
+    def __len__(self) -> int: ...
+    @property
+    def todo(self) -> List[str]: ...
+    def entry(self, name: str) -> Dict[str, Any]: ...
+    def set_fields(self, name: str, **fields: Any) -> None: ...
+    def record_ok(self, name: str, *, time_s: float, reliable: Optional[bool]) -> None: ...
+    def record_failed(self, name: str, *, error: str, time_s: Optional[float]) -> str: ...
+    def valid_result(self, name: str) -> Optional[float]: ...
+    def remove_stale_temporaries(self) -> None: ...
+    def counts(self) -> Dict[str, int]: ...
+    def summary(
+        self,
+        *,
+        pairs_file: str,
+        out_dir: str,
+        complete: bool,
+        jobs: int,
+        threads_per_job: int,
+        elapsed_s: float,
+        model: Model,
+        settings: Dict[str, Any],
+        executor: Optional[Dict[str, Any]] = None,
+    ) -> Dict[str, Any]: ...

@@ -11,9 +11,10 @@ result whole (a temporary file beside it, then a rename), so every node must see
 model file and DIR at the same paths (shared storage). A task asks for as many CPUs as it runs
 threads. A worker that dies is retried by Ray (``max_retries=1``); a pair whose registration
 fails is submitted once more, then reported with its error, and the other pairs go on. A rerun
-keeps the pairs whose JSON is already there and valid, like ``pcam batch``: that rule, the
-summary's layout and counts and its settings record are the core's (``pcam_core::batch``, through
-the extension module), not this module's.
+keeps the pairs whose JSON is already there and valid, like ``pcam batch``: the batch's plan (its
+entries, the pairs to run, that rule, how a finished pair is recorded), the summary's layout and
+counts and its settings record are the core's (``pcam_core::batch``, through the extension
+module's ``BatchPlan``), not this module's.
 
 ``address``: ``"local"`` starts a Ray instance on this machine (on 127.0.0.1, without dashboard)
 for the duration of the batch; anything else is passed to ``ray.init(address=...)`` (``"auto"``,
@@ -40,8 +41,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from . import Model, PcamError, register_many
 from ._files import write_text_atomic
-from ._pcam import (_batch_settings_record, _batch_summary, _existing_result, _read_pairs,
-                    _remove_stale_temporaries)
+from ._pcam import BatchPlan, _batch_settings_record, _read_pairs
 
 SUMMARY = "summary.json"
 #: Attempts per pair: the first, plus one resubmission of a pair whose registration failed.
@@ -394,27 +394,21 @@ def run_batch(
     if threads is None:
         threads = 1 if address is not None else (os.cpu_count() or 1)
 
-    entries: List[Dict[str, Any]] = [
-        {"name": p.name, "source": p.source, "target": p.target, "status": "pending",
-         "skipped": False, "error": None, "time_s": None, "json": None, "gt": p.gt,
-         "reliable": None, "attempts": 0, "node": None}
-        for p in pairs
-    ]
-    todo: List[int] = []
-    for k, p in enumerate(pairs):
-        earlier = None if force else _existing_result(os.path.join(out_abs, p.name + ".json"),
-                                                      p.source, p.target)
-        if earlier is None:
-            todo.append(k)
-        else:
-            entries[k].update(status="ok", skipped=True, time_s=earlier, json=p.name + ".json")
+    # The batch's plan is the core's (that of `pcam batch`): the entries, the pairs to run (an
+    # earlier valid result is kept unless forced), how a finished pair is recorded. This runner
+    # adds its own fields to each entry: how often the pair was submitted, and where it ran.
+    plan = BatchPlan([(p.name, p.source, p.target, p.gt) for p in pairs], out_abs, force=force,
+                     fields={"attempts": 0, "node": None})
+    todo = plan.todo
+    by_name = {p.name: p for p in pairs}
+    attempts = {name: 0 for name in todo}
 
     summary_state = {"executor": {"kind": "ray" if address is not None else "local"}, "jobs": 1}
 
     def write_summary(complete: bool) -> Dict[str, Any]:
         """summary.json as ``pcam batch`` writes it (the core's layout and counts)."""
-        summary = _batch_summary(
-            entries, pairs_file=os.fspath(pairs_file), out_dir=os.fspath(out_dir),
+        summary = plan.summary(
+            pairs_file=os.fspath(pairs_file), out_dir=os.fspath(out_dir),
             complete=complete, jobs=summary_state["jobs"], threads_per_job=threads,
             elapsed_s=time.perf_counter() - started, model=loaded, settings=settings,
             executor=dict(summary_state["executor"], chunk_size=chunk_size, max_attempts=MAX_ATTEMPTS),
@@ -435,13 +429,12 @@ def run_batch(
         executor = _OnRay(address, threads, num_cpus, task_args)
     summary_state["executor"] = executor.description
     summary_state["jobs"] = executor.concurrency
-    index = {p.name: k for k, p in enumerate(pairs)}
     done = 0
     in_flight = 0
     try:
         # A few tasks per slot are in flight, the rest wait here (retries join the end), so a
         # list of many thousand pairs does not become as many queued Ray tasks at once.
-        queue = deque(_chunks([pairs[k] for k in todo], chunk_size))
+        queue = deque(_chunks([by_name[name] for name in todo], chunk_size))
         window = max(2, 4 * executor.concurrency)
 
         def top_up() -> int:
@@ -449,7 +442,8 @@ def run_batch(
             while queue and in_flight + submitted < window:
                 chunk = queue.popleft()
                 for p in chunk:
-                    entries[index[p.name]]["attempts"] += 1
+                    attempts[p.name] += 1
+                    plan.set_fields(p.name, attempts=attempts[p.name])
                 executor.submit(chunk)
                 submitted += 1
             return submitted
@@ -459,34 +453,28 @@ def run_batch(
             _, outcomes = executor.wait()
             in_flight -= 1
             for o in outcomes:
-                k = index[o["name"]]
-                e, p = entries[k], pairs[k]
+                p = by_name[o["name"]]
                 error = o["error"]
                 if o["status"] == "ok":
                     if o["model_sha256"] != loaded.sha256:
                         error = (f"the worker on {o['node']} ran model sha256 {o['model_sha256']}, "
                                  f"not {loaded.sha256}: every node needs the same pcam and model file")
-                    elif _existing_result(os.path.join(out_abs, o["json"]), p.source,
-                                          p.target) is None:
+                    elif plan.valid_result(p.name) is None:
                         error = (f"the result written on {o['node']} is not readable here: "
                                  "--out-dir must be on storage that every node shares")
-                if error is not None and e["attempts"] < MAX_ATTEMPTS:
-                    say(f"pair {p.name} failed (attempt {e['attempts']} of {MAX_ATTEMPTS}), retrying: {error}")
+                if error is not None and attempts[p.name] < MAX_ATTEMPTS:
+                    say(f"pair {p.name} failed (attempt {attempts[p.name]} of {MAX_ATTEMPTS}), retrying: {error}")
                     queue.append([p])
                     continue
                 done += 1
-                e.update(time_s=o["time_s"], node=o["node"])
+                plan.set_fields(p.name, node=o["node"])
                 if error is None:
-                    e.update(status="ok", error=None, json=o["json"], reliable=o.get("reliable"))
+                    plan.record_ok(p.name, time_s=o["time_s"], reliable=o.get("reliable"))
                     say(f"[{done}/{len(todo)}] {p.name}: ok in {o['time_s']:.2f} s on {o['node']}")
                 else:
-                    e.update(status="failed", error=error, json=None, reliable=None)
-                    # A leftover file from an earlier run does not belong to this result.
-                    try:
-                        os.unlink(os.path.join(out_abs, p.name + ".json"))
-                    except OSError:
-                        pass
-                    say(f"[{done}/{len(todo)}] {p.name}: failed after {e['attempts']} attempts: {error}")
+                    # The plan also removes a leftover file of an earlier run.
+                    error = plan.record_failed(p.name, error=error, time_s=o["time_s"])
+                    say(f"[{done}/{len(todo)}] {p.name}: failed after {attempts[p.name]} attempts: {error}")
                 write_summary(False)
             in_flight += top_up()
     except BaseException:
@@ -495,7 +483,7 @@ def run_batch(
         write_summary(False)
         raise
     executor.close()
-    _remove_stale_temporaries(out_abs, [p.name for p in pairs])
+    plan.remove_stale_temporaries()
     summary = write_summary(True)
     kept = summary["num_skipped"]
     say(f"{len(pairs)} pairs: {summary['num_ok']} ok ({kept} kept from an earlier run), "
