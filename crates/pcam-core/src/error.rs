@@ -129,6 +129,14 @@ pub enum PcamError {
     /// The computation was cancelled by the caller.
     #[error("cancelled")]
     Cancelled,
+
+    /// A batch's pair list or a runner's use of its plan is refused (a name that is not a
+    /// file-safe pair name or that two pairs share, an outcome for a pair that is not run).
+    #[error("invalid batch: {reason}")]
+    InvalidBatch {
+        /// Why.
+        reason: String,
+    },
 }
 
 fn too_few_message(

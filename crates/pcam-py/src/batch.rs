@@ -8,7 +8,8 @@
 
 use std::path::PathBuf;
 
-use pcam_core::batch::plan::{BatchPair, Plan, PlanError};
+use pcam_core::PcamError;
+use pcam_core::batch::plan::{BatchPair, Plan};
 use pcam_core::batch::{BatchInfo, Fields, SettingsRecord};
 use pyo3::exceptions::{PyKeyError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -122,9 +123,9 @@ fn batch_pair(i: usize, item: &Bound<'_, PyAny>) -> PyResult<BatchPair> {
     })
 }
 
-/// The plan's refusal as a ValueError.
-fn plan_error(e: PlanError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+/// The plan's refusal: ``InvalidBatchError`` (a ValueError).
+fn plan_error(e: PcamError) -> PyErr {
+    Python::attach(|py| to_pyerr(py, &e))
 }
 
 /// The plan of a batch (``pcam_core::batch::plan::Plan``, the plan of ``pcam batch``): one entry

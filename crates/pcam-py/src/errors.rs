@@ -32,6 +32,7 @@ pub enum Kind {
     TooManyPoints,
     Onnx,
     Cancelled,
+    InvalidBatch,
     ModelNotFound,
     Internal,
 }
@@ -53,7 +54,7 @@ struct Spec {
     doc: &'static str,
 }
 
-const SPECS: [Spec; 17] = [
+const SPECS: [Spec; 18] = [
     Spec {
         kind: Kind::Base,
         name: "PcamError",
@@ -151,6 +152,14 @@ const SPECS: [Spec; 17] = [
         mixin: Mixin::None,
         doc: "The computation was cancelled (register_many: a pair that was never started because \
               an earlier pair failed).",
+    },
+    Spec {
+        kind: Kind::InvalidBatch,
+        name: "InvalidBatchError",
+        mixin: Mixin::ValueError,
+        doc: "A batch's pair list, or a runner's use of its plan, is refused (a name that is not \
+              a file-safe pair name or that two pairs share, an outcome for a pair that is not \
+              run; also a ValueError). Attributes: reason.",
     },
     Spec {
         kind: Kind::ModelNotFound,
@@ -359,6 +368,9 @@ pub fn to_pyerr(py: Python<'_>, e: &PcamError) -> PyErr {
         ),
         PcamError::Onnx(_) => (Kind::Onnx, Vec::new()),
         PcamError::Cancelled => (Kind::Cancelled, Vec::new()),
+        PcamError::InvalidBatch { reason } => {
+            (Kind::InvalidBatch, vec![("reason", v!(reason.as_str()))])
+        }
     };
     new_err(py, kind, &msg, attrs)
 }
@@ -503,12 +515,15 @@ pub fn sample_core_error(variant: &str) -> Option<PcamError> {
         },
         "Onnx" => PcamError::Onnx("session failed".into()),
         "Cancelled" => PcamError::Cancelled,
+        "InvalidBatch" => PcamError::InvalidBatch {
+            reason: "two pairs are named \"a\"".into(),
+        },
         _ => return None,
     })
 }
 
 /// The variant names [`sample_core_error`] knows.
-pub const CORE_VARIANTS: [&str; 14] = [
+pub const CORE_VARIANTS: [&str; 15] = [
     "Io",
     "MalformedFile",
     "UnsupportedFormat",
@@ -523,6 +538,7 @@ pub const CORE_VARIANTS: [&str; 14] = [
     "TooManyPoints",
     "Onnx",
     "Cancelled",
+    "InvalidBatch",
 ];
 
 #[cfg(test)]

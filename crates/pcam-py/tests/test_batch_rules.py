@@ -92,7 +92,7 @@ def test_recording_ok_and_failed_pairs(tmp_path):
 
 
 def test_bad_pairs_are_refused_with_a_message(tmp_path):
-    with pytest.raises(ValueError, match="two pairs are named"):
+    with pytest.raises(pcam.InvalidBatchError, match="two pairs are named"):
         _pcam.BatchPlan(pairs("a", "a"), tmp_path)
     for bad in ["../a", "", "summary", ".hidden", "a/b"]:
         with pytest.raises(ValueError, match="not a pair name"):

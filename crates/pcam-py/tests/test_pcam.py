@@ -185,6 +185,7 @@ EXPECTED_CLASSES = {
     "TooManyPoints": ("TooManyPointsError", ValueError, {"which": "source", "num_points": 200, "limit": 100}),
     "Onnx": ("OnnxError", RuntimeError, {}),
     "Cancelled": ("CancelledError", None, {}),
+    "InvalidBatch": ("InvalidBatchError", ValueError, {"reason": 'two pairs are named "a"'}),
 }
 
 

@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
+use crate::error::{PcamError, Result};
+
 use super::{
     BatchInfo, Counts, ENTRY_FIELDS, Entry, ExtendedEntry, FAILED, Fields, OK, Summary,
     existing_result, remove_stale_temporaries, result_file_name,
@@ -26,36 +28,13 @@ pub struct BatchPair {
     pub gt: Option<[[f64; 4]; 4]>,
 }
 
-/// Why a plan cannot be made, or a pair recorded.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum PlanError {
-    /// A name that is not a file-safe pair name.
-    #[error(
-        "pair {index}: {name:?} is not a pair name (letters, digits, '.', '_' and '-', not starting with '.', not 'summary' or 'eval')"
-    )]
-    BadName {
-        /// The pair's place in the list (from 0).
-        index: usize,
-        /// The name given.
-        name: String,
-    },
-    /// Two pairs share a name (and would share a result file).
-    #[error("two pairs are named {0:?}")]
-    DuplicateName(String),
-    /// An index past the last pair.
-    #[error("no pair {index} in a batch of {len}")]
-    NoSuchPair {
-        /// The index given.
-        index: usize,
-        /// The pairs of the batch.
-        len: usize,
-    },
-    /// A pair whose earlier result is kept: it is not run, so no outcome is recorded for it.
-    #[error("pair {0} keeps its earlier result: it is not run")]
-    Kept(String),
-    /// A runner's field named like one of every entry's.
-    #[error("{0:?} is a field of every entry, not a runner's own")]
-    CommonField(String),
+/// The refusals of a plan, as [`PcamError::InvalidBatch`].
+fn refused(reason: String) -> PcamError {
+    PcamError::InvalidBatch { reason }
+}
+
+fn no_such_pair(index: usize, len: usize) -> PcamError {
+    refused(format!("no pair {index} in a batch of {len}"))
 }
 
 /// Whether `name` may name a pair: `[A-Za-z0-9._-]`, not empty, not starting with `.` (the
@@ -98,7 +77,7 @@ impl Plan {
         pairs: impl IntoIterator<Item = BatchPair>,
         out_dir: &Path,
         force: bool,
-    ) -> Result<Self, PlanError> {
+    ) -> Result<Self> {
         let mut plan = Plan {
             out_dir: out_dir.to_path_buf(),
             entries: Vec::new(),
@@ -107,13 +86,13 @@ impl Plan {
         };
         for (k, p) in pairs.into_iter().enumerate() {
             if !is_pair_name(&p.name) {
-                return Err(PlanError::BadName {
-                    index: k,
-                    name: p.name,
-                });
+                return Err(refused(format!(
+                    "pair {k}: {:?} is not a pair name (letters, digits, '.', '_' and '-', not starting with '.', not 'summary' or 'eval')",
+                    p.name
+                )));
             }
             if plan.index.insert(p.name.clone(), k).is_some() {
-                return Err(PlanError::DuplicateName(p.name));
+                return Err(refused(format!("two pairs are named {:?}", p.name)));
             }
             let mut e = Entry::pending(&p.name, &p.source, &p.target, p.gt);
             let json = result_file_name(&p.name);
@@ -178,27 +157,25 @@ impl Plan {
     }
 
     /// The entry of pair `k`, to record its outcome: a pair to run only.
-    fn settling(&mut self, k: usize) -> Result<&mut Entry, PlanError> {
+    fn settling(&mut self, k: usize) -> Result<&mut Entry> {
         let len = self.entries.len();
         let e = &mut self
             .entries
             .get_mut(k)
-            .ok_or(PlanError::NoSuchPair { index: k, len })?
+            .ok_or_else(|| no_such_pair(k, len))?
             .entry;
         if e.skipped {
-            return Err(PlanError::Kept(e.name.clone()));
+            return Err(refused(format!(
+                "pair {} keeps its earlier result: it is not run",
+                e.name
+            )));
         }
         Ok(e)
     }
 
     /// Records that pair `k` registered in `time_s` seconds, its result in
     /// `<out_dir>/<name>.json`, with the reliability verdict `reliable`.
-    pub fn record_ok(
-        &mut self,
-        k: usize,
-        reliable: Option<bool>,
-        time_s: f64,
-    ) -> Result<(), PlanError> {
+    pub fn record_ok(&mut self, k: usize, reliable: Option<bool>, time_s: f64) -> Result<()> {
         let e = self.settling(k)?;
         e.status = OK.into();
         e.error = None;
@@ -211,12 +188,7 @@ impl Plan {
     /// Records that pair `k` failed with `error` (made one line, which comes back) after
     /// `time_s` seconds (`None`: unknown), and removes its `<out_dir>/<name>.json` if there is
     /// one: a leftover of an earlier run is not this result.
-    pub fn record_failed(
-        &mut self,
-        k: usize,
-        error: &str,
-        time_s: Option<f64>,
-    ) -> Result<String, PlanError> {
+    pub fn record_failed(&mut self, k: usize, error: &str, time_s: Option<f64>) -> Result<String> {
         let message = one_line(error);
         let e = self.settling(k)?;
         e.status = FAILED.into();
@@ -231,15 +203,17 @@ impl Plan {
 
     /// Sets the runner's field `key` of pair `k` to `value` (kept in place when it was set
     /// before, else written after the others).
-    pub fn set_field(&mut self, k: usize, key: &str, value: Value) -> Result<(), PlanError> {
+    pub fn set_field(&mut self, k: usize, key: &str, value: Value) -> Result<()> {
         if ENTRY_FIELDS.contains(&key) {
-            return Err(PlanError::CommonField(key.to_string()));
+            return Err(refused(format!(
+                "{key:?} is a field of every entry, not a runner's own"
+            )));
         }
         let len = self.entries.len();
         let e = self
             .entries
             .get_mut(k)
-            .ok_or(PlanError::NoSuchPair { index: k, len })?;
+            .ok_or_else(|| no_such_pair(k, len))?;
         e.extra.set(key, value);
         Ok(())
     }
@@ -402,13 +376,13 @@ mod tests {
         write_result(dir.path(), "a", 1.0);
         let mut p = plan(dir.path(), false);
         assert_eq!(
-            p.record_failed(0, "x", None),
-            Err(PlanError::Kept("a".into()))
+            p.record_failed(0, "x", None).unwrap_err().to_string(),
+            "invalid batch: pair a keeps its earlier result: it is not run"
         );
         assert!(dir.path().join("a.json").is_file(), "a kept result stays");
         assert_eq!(
-            p.record_ok(3, None, 0.0),
-            Err(PlanError::NoSuchPair { index: 3, len: 3 })
+            p.record_ok(3, None, 0.0).unwrap_err().to_string(),
+            "invalid batch: no pair 3 in a batch of 3"
         );
         assert_eq!(p.entry(3), None);
         assert_eq!(p.valid_result(3), None);
@@ -419,20 +393,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         for bad in ["", ".a", "a/b", "../a", "summary", "eval", "a b", "é"] {
             let err = Plan::new([pair("ok"), pair(bad)], dir.path(), false).unwrap_err();
-            assert_eq!(
-                err,
-                PlanError::BadName {
-                    index: 1,
-                    name: bad.into()
-                }
+            assert!(
+                matches!(&err, PcamError::InvalidBatch { reason } if reason.starts_with(&format!("pair 1: {bad:?} is not a pair name"))),
+                "{bad:?}: {err}"
             );
-            assert!(err.to_string().starts_with("pair 1: "), "{err}");
         }
         for good in ["a", "a.b_c-2", "summary_pair", "cloud_bin_1__cloud_bin_0"] {
             assert!(is_pair_name(good), "{good}");
         }
         let err = Plan::new([pair("a"), pair("b"), pair("a")], dir.path(), false).unwrap_err();
-        assert_eq!(err.to_string(), "two pairs are named \"a\"");
+        assert_eq!(err.to_string(), "invalid batch: two pairs are named \"a\"");
         assert!(Plan::new([], dir.path(), false).unwrap().is_empty());
     }
 
@@ -446,8 +416,10 @@ mod tests {
         }
         p.set_field(1, "attempts", json!(2)).unwrap();
         assert_eq!(
-            p.set_field(0, "status", json!("ok")),
-            Err(PlanError::CommonField("status".into()))
+            p.set_field(0, "status", json!("ok"))
+                .unwrap_err()
+                .to_string(),
+            "invalid batch: \"status\" is a field of every entry, not a runner's own"
         );
         assert!(p.set_field(5, "node", Value::Null).is_err());
         assert_eq!(

@@ -26,6 +26,7 @@ __all__ = [
     "TooManyPointsError",
     "OnnxError",
     "CancelledError",
+    "InvalidBatchError",
     "InternalError",
     "ModelNotFoundError",
     "Model",
@@ -115,6 +116,10 @@ class TooManyPointsError(PcamError, ValueError):
 
 class OnnxError(PcamError, RuntimeError): ...
 class CancelledError(PcamError): ...
+
+class InvalidBatchError(PcamError, ValueError):
+    reason: str
+
 class InternalError(PcamError, RuntimeError): ...
 class ModelNotFoundError(PcamError, LookupError):
     name: str
