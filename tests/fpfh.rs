@@ -2,7 +2,7 @@
 //! rotation: the descriptors are rotation-invariant, so the pose must still be found.
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use pcam_core::Point3;
-use pcam_core::geometry::fpfh::{FpfhOptions, fpfh_pose};
+use pcam_core::geometry::fpfh::{FpfhOptions, fpfh_poses};
 
 #[test]
 fn fpfh_finds_the_demo_pair_turned_by_150_degrees() {
@@ -27,7 +27,7 @@ fn fpfh_finds_the_demo_pair_turned_by_150_degrees() {
     let truth = gt * turn.inverse();
     let voxel = 0.003;
     let down = |pts: &[Point3]| pcam_core::sampling::voxel_downsample(pts, voxel).unwrap();
-    let pose = fpfh_pose(
+    let poses = fpfh_poses(
         &down(&turned),
         &down(&target),
         &FpfhOptions {
@@ -35,10 +35,12 @@ fn fpfh_finds_the_demo_pair_turned_by_150_degrees() {
             max_iterations: 20_000,
             seed: 1,
             max_source_points: 2000,
+            num_poses: 1,
+            min_angle_deg: 0.0,
         },
     )
-    .unwrap()
-    .expect("a pose");
+    .unwrap();
+    let pose = poses.first().expect("a pose");
     let rotation_error = (pose.rotation.inverse() * truth.rotation)
         .angle()
         .to_degrees();

@@ -159,10 +159,29 @@ fn the_default_pipeline_registers_the_demo_pair_reliably_even_turned_far() {
         "turned 150°: RE {re:.2}°, TE {te:.4} m"
     );
     let report = r2.search.as_ref().expect("a search report");
-    eprintln!(
-        "turned 150°: {} hypotheses, stopped early {}",
-        report.hypotheses, report.stopped_early
+    assert_eq!(
+        (report.hypotheses, report.stopped_early),
+        (1, false),
+        "data: the descriptors' hypothesis alone"
     );
+    // data-then-full stops there too, the verdict having passed that pose
+    let then_full = model
+        .register(
+            &s2,
+            &t,
+            &RegisterOptions {
+                rotation_search: pcam_core::RotationSearch::DataThenFull,
+                ..opts.clone()
+            },
+        )
+        .unwrap();
+    let report = then_full.search.as_ref().expect("a search report");
+    assert_eq!(
+        (report.hypotheses, report.stopped_early),
+        (1, true),
+        "data-then-full"
+    );
+    assert_eq!(then_full.target_from_source, r2.target_from_source);
     // the fixed 24 stay one flag away, and find it too
     let full = model
         .register(

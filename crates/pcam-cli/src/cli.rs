@@ -160,14 +160,10 @@ pub struct PipelineArgs {
     /// Default: the model's convention, else metric.
     #[arg(long, value_enum, value_name = "UNITS")]
     pub units: Option<UnitsArg>,
-    /// Rotation hypotheses, one network pass each, the best kept by a score that needs no ground
-    /// truth. none: the source as given (the exact PCAM path); yaw: 8 turns about z (gravity-aligned
-    /// data such as LiDAR); full: the 24 rotations of the cube; data: first the rotation that FPFH
-    /// descriptor matches vote for, kept when the reliability verdict passes its pose, else the
-    /// 24 of full as well; auto: data when the model was trained on a limited rotation range,
-    /// else none. Default: auto.
-    #[arg(long, value_enum, value_name = "MODE")]
-    pub rotation_search: Option<RotationSearchArg>,
+    /// Rotation hypotheses, one network pass each, the best candidate kept by a score that needs
+    /// no ground truth. Default: auto.
+    #[arg(long, value_name = "MODE", value_parser = rotation_search_parser())]
+    pub rotation_search: Option<pcam_core::RotationSearch>,
     /// Arithmetic of the network's large products (FKAConv kernels and projections, attention
     /// score tiles and exchanges). f32: the reference; bf16: bfloat16 factors with f32
     /// accumulation on AMX tiles (or AVX512-BF16), an error on CPUs without them. Default: f32.
@@ -241,28 +237,6 @@ impl UnitsArg {
         match self {
             UnitsArg::ScaleFree => pcam_core::Units::ScaleFree,
             UnitsArg::Metric => pcam_core::Units::Metric,
-        }
-    }
-}
-
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum RotationSearchArg {
-    None,
-    Yaw,
-    Full,
-    Data,
-    Auto,
-}
-
-impl RotationSearchArg {
-    pub fn mode(self) -> pcam_core::RotationSearch {
-        use pcam_core::RotationSearch as R;
-        match self {
-            RotationSearchArg::None => R::None,
-            RotationSearchArg::Yaw => R::Yaw,
-            RotationSearchArg::Full => R::Full,
-            RotationSearchArg::Data => R::Data,
-            RotationSearchArg::Auto => R::Auto,
         }
     }
 }
@@ -389,6 +363,18 @@ fn preset_parser() -> impl clap::builder::TypedValueParser<Value = Preset> {
         Preset::ALL.map(|p| PossibleValue::new(p.name()).help(p.description())),
     )
     .try_map(|name| name.parse::<Preset>())
+}
+
+/// `--rotation-search`: the core's modes, their names and descriptions.
+fn rotation_search_parser()
+-> impl clap::builder::TypedValueParser<Value = pcam_core::RotationSearch> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    use pcam_core::RotationSearch;
+
+    PossibleValuesParser::new(
+        RotationSearch::ALL.map(|m| PossibleValue::new(m.name()).help(m.description())),
+    )
+    .try_map(|name| name.parse::<RotationSearch>())
 }
 
 /// A value that may also be given as `none` (or `off`) to switch a setting off.

@@ -54,7 +54,7 @@ impl Settings {
             safeguard: a.safeguard.map(|m| m.0),
             seed: a.seed,
             max_points: a.max_points,
-            rotation_search: a.rotation_search.map(|m| m.mode()),
+            rotation_search: a.rotation_search,
             units: a.units.map(|u| u.units()),
             precision: a.precision.map(|p| p.precision()),
             fine: a.fine.map(|f| f == crate::cli::OnOff::On),

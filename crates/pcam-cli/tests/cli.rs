@@ -871,11 +871,11 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     assert!(te < 0.005, "TE {te}");
     assert_eq!(v["reliable"], true);
     assert_eq!(v["refinement"]["method"], "icp-plane");
-    // hypotheses from the data: the descriptors' rotation passed the verdict, so it alone ran
+    // hypotheses from the data: the descriptors' rotation alone ran
     assert_eq!(v["search"]["mode"], "data");
-    assert_eq!(v["search"]["stopped_early"], true);
+    assert_eq!(v["search"]["stopped_early"], false);
     assert_eq!(v["search"]["hypotheses"], 1);
-    assert_eq!(v["search"]["hypothesis_labels"][24], "fpfh descriptors");
+    assert_eq!(v["search"]["hypothesis_labels"][0], "fpfh descriptors");
     assert_eq!(v["points"]["source"]["sampled"], 768);
     let applied = v["applied"].as_array().unwrap();
     let origin = |name: &str| {

@@ -48,9 +48,10 @@ use crate::settings::{RawOptions, Settings};
 ///   (default: the model's input convention, else 4096).
 /// * ``units``: 'scale-free' (sizes in units of the clouds' robust radius; ``voxel`` is then a
 ///   fraction of it) or 'metric' (the input's units); default: the model's convention.
-/// * ``rotation_search``: 'none', 'yaw', 'full', 'data' or 'auto' (default): one network pass
-///   per rotation hypothesis, the best kept by a score that needs no ground truth; 'data' tries
-///   the rotation FPFH descriptors vote for first and stops there when the verdict passes it.
+/// * ``rotation_search``: 'none', 'yaw', 'full', 'data', 'data-then-full' or 'auto' (default):
+///   one network pass per rotation hypothesis, the best candidate kept by a score that needs no
+///   ground truth; 'data' tries the poses FPFH descriptors vote for (one pass, on the best one's
+///   rotation), 'data-then-full' adds the 24 cube rotations when the verdict rejects that pose.
 /// * ``map``: 'soft' or 'sparse' (default: the model's own, soft otherwise).
 /// * ``threshold``: confidence threshold φ (strict >); ``top_n``: keep the N most confident.
 /// * ``refine``: 'none', 'icp', 'icp-plane' (ICP between the voxelised full clouds) or 'opt'

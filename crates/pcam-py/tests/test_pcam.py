@@ -881,9 +881,9 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     assert reg.reliable is True and reg.reliability_reasons == []
     d = reg.to_dict()
     search = d["search"]
-    assert search["mode"] == "data" and search["hypothesis_labels"][24] == "fpfh descriptors"
-    # the descriptors' hypothesis alone when it passed the verdict, else the 24 as well
-    assert search["hypotheses"] == (1 if search["stopped_early"] else 25)
+    assert search["mode"] == "data" and search["hypothesis_labels"] == ["fpfh descriptors"]
+    # the descriptors' hypothesis alone: the 24 run only with data-then-full
+    assert search["hypotheses"] == 1 and search["stopped_early"] is False
     origins = {a["name"]: a["origin"] for a in d["applied"]}
     assert origins["units"] == "model" and origins["rotation_search"] == "model"
     # the exact path, one set of keywords away

@@ -180,7 +180,7 @@ pub(crate) fn nearest_descriptors(source: &[Fpfh], target: &[Fpfh]) -> Vec<usize
         .collect()
 }
 
-/// Settings of [`fpfh_pose`], in the clouds' units.
+/// Settings of [`fpfh_poses`], in the clouds' units.
 #[derive(Clone, Copy, Debug)]
 pub struct FpfhOptions {
     /// The spacing of the (voxelised) clouds: normals at 2×, descriptors at 5×, RANSAC's inlier
@@ -192,16 +192,21 @@ pub struct FpfhOptions {
     pub seed: u64,
     /// Source points matched at most (a seeded sample); every target point is a match candidate.
     pub max_source_points: usize,
+    /// Poses returned at most: RANSAC's best ones whose rotations differ pairwise by more than
+    /// `min_angle_deg` (see [`refine::ransac_distinct_poses`]).
+    pub num_poses: usize,
+    /// The least angle, in degrees, between two returned poses' rotations.
+    pub min_angle_deg: f64,
 }
 
-/// A pose from descriptor matches: FPFH on both voxelised clouds, each (sampled) source point
-/// matched to its nearest target descriptor, RANSAC over those matches. `None` when RANSAC finds
-/// no pose (too few matches, degenerate samples).
-pub fn fpfh_pose(
+/// Poses from descriptor matches: FPFH on both voxelised clouds, each (sampled) source point
+/// matched to its nearest target descriptor, RANSAC over those matches; best first. Empty when
+/// RANSAC finds no pose (too few matches, degenerate samples).
+pub fn fpfh_poses(
     source: &[Point3],
     target: &[Point3],
     opts: &FpfhOptions,
-) -> Result<Option<Isometry3<f64>>> {
+) -> Result<Vec<Isometry3<f64>>> {
     let index_s = PointIndex::new(source)?;
     let index_t = PointIndex::new(target)?;
     let (normals_s, normals_t) = rayon::join(
@@ -215,12 +220,16 @@ pub fn fpfh_pose(
     let chosen = sampling::random_sample_indices(source.len(), opts.max_source_points, opts.seed);
     let chosen_feat: Vec<Fpfh> = chosen.iter().map(|&i| feat_s[i]).collect();
     let nearest = nearest_descriptors(&chosen_feat, &feat_t);
-    let xs: Vec<Point3> = chosen.iter().map(|&i| source[i]).collect();
-    let ys: Vec<Point3> = nearest.iter().map(|&j| target[j]).collect();
-    if xs.len() < 3 || nearest.len() != xs.len() {
-        return Ok(None);
+    if nearest.len() != chosen.len() {
+        return Ok(Vec::new());
     }
-    let found = refine::ransac_correspondences(
+    let pairs: Vec<(usize, usize)> = chosen.iter().copied().zip(nearest).collect();
+    let xs: Vec<Point3> = pairs.iter().map(|&(i, _)| source[i]).collect();
+    let ys: Vec<Point3> = pairs.iter().map(|&(_, j)| target[j]).collect();
+    if xs.len() < 3 {
+        return Ok(Vec::new());
+    }
+    let found = refine::ransac_distinct_poses(
         &xs,
         &ys,
         &RansacOptions {
@@ -231,8 +240,12 @@ pub fn fpfh_pose(
             seed: opts.seed,
             ..RansacOptions::default()
         },
+        opts.num_poses,
+        opts.min_angle_deg,
     );
-    Ok(found.ok().map(|r| r.target_from_source))
+    Ok(found
+        .map(|poses| poses.iter().map(|r| r.target_from_source).collect())
+        .unwrap_or_default())
 }
 
 #[cfg(test)]
@@ -324,7 +337,7 @@ mod tests {
                     .into()
             })
             .collect();
-        let pose = fpfh_pose(
+        let poses = fpfh_poses(
             &source,
             &target,
             &FpfhOptions {
@@ -332,10 +345,18 @@ mod tests {
                 max_iterations: 20_000,
                 seed: 5,
                 max_source_points: 1000,
+                num_poses: 3,
+                min_angle_deg: 15.0,
             },
         )
-        .unwrap()
-        .expect("a pose");
+        .unwrap();
+        let pose = poses.first().expect("a pose");
+        for (k, a) in poses.iter().enumerate() {
+            for b in &poses[..k] {
+                let apart = (a.rotation.inverse() * b.rotation).angle().to_degrees();
+                assert!(apart > 15.0, "poses {k} and an earlier one {apart}° apart");
+            }
+        }
         let rotation_error = (pose.rotation.inverse() * truth.rotation)
             .angle()
             .to_degrees();

@@ -19,9 +19,11 @@ pub enum RotationSearch {
     Yaw,
     /// The 24 rotations of the cube, covering SO(3).
     Full,
-    /// Hypotheses from the data first: the rotation FPFH descriptors vote for, kept when the
-    /// reliability verdict passes its pose; otherwise the 24 of `full` as well.
+    /// Hypotheses from the data: the poses FPFH descriptor matches vote for, the best one's
+    /// rotation refined by one network pass.
     Data,
+    /// `data`, then the 24 of `full` as well when the reliability verdict rejects its pose.
+    DataThenFull,
     /// `data` when the model was trained on a limited rotation range, else `none`.
     #[default]
     Auto,
@@ -31,14 +33,45 @@ pub enum RotationSearch {
 pub const YAW_HYPOTHESES: usize = 8;
 
 impl RotationSearch {
-    /// The name users give: `none`, `yaw`, `full`, `data` or `auto`.
+    /// Every mode, in the order of the help.
+    pub const ALL: [RotationSearch; 6] = [
+        RotationSearch::None,
+        RotationSearch::Yaw,
+        RotationSearch::Full,
+        RotationSearch::Data,
+        RotationSearch::DataThenFull,
+        RotationSearch::Auto,
+    ];
+
+    /// The name users give: `none`, `yaw`, `full`, `data`, `data-then-full` or `auto`.
     pub fn name(self) -> &'static str {
         match self {
             RotationSearch::None => "none",
             RotationSearch::Yaw => "yaw",
             RotationSearch::Full => "full",
             RotationSearch::Data => "data",
+            RotationSearch::DataThenFull => "data-then-full",
             RotationSearch::Auto => "auto",
+        }
+    }
+
+    /// What the mode tries, in a line (the command's help).
+    pub fn description(self) -> &'static str {
+        match self {
+            RotationSearch::None => "one pass, the source as given (the exact PCAM path)",
+            RotationSearch::Yaw => {
+                "8 turns about z, 45° apart (gravity-aligned data such as LiDAR)"
+            }
+            RotationSearch::Full => "the 24 rotations of the cube",
+            RotationSearch::Data => {
+                "the poses FPFH descriptor matches vote for, the best one's rotation refined by one network pass (the 24 of full when they find none)"
+            }
+            RotationSearch::DataThenFull => {
+                "data, then the 24 of full as well when the reliability verdict rejects its pose (slower, a few more right poses)"
+            }
+            RotationSearch::Auto => {
+                "data when the model was trained on a limited rotation range, else none"
+            }
         }
     }
 
@@ -53,9 +86,16 @@ impl RotationSearch {
         }
     }
 
-    /// The fixed hypotheses, identity first (`data`: those of `full`, its fallback).
+    /// Whether the poses of FPFH descriptors are tried.
+    pub fn uses_descriptors(self) -> bool {
+        matches!(self, RotationSearch::Data | RotationSearch::DataThenFull)
+    }
+
+    /// The fixed hypotheses, identity first (`data`: none; `data-then-full`: those of `full`,
+    /// its fallback).
     pub fn rotations(self) -> Vec<Rotation3<f64>> {
         match self {
+            RotationSearch::Data => Vec::new(),
             RotationSearch::None | RotationSearch::Auto => vec![Rotation3::identity()],
             RotationSearch::Yaw => (0..YAW_HYPOTHESES)
                 .map(|k| {
@@ -63,7 +103,7 @@ impl RotationSearch {
                     Rotation3::from_axis_angle(&Vector3::z_axis(), a)
                 })
                 .collect(),
-            RotationSearch::Full | RotationSearch::Data => cube_rotations(),
+            RotationSearch::Full | RotationSearch::DataThenFull => cube_rotations(),
         }
     }
 }
@@ -71,19 +111,19 @@ impl RotationSearch {
 impl FromStr for RotationSearch {
     type Err = PcamError;
     fn from_str(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "none" => Ok(RotationSearch::None),
-            "yaw" => Ok(RotationSearch::Yaw),
-            "full" => Ok(RotationSearch::Full),
-            "data" => Ok(RotationSearch::Data),
-            "auto" => Ok(RotationSearch::Auto),
-            other => Err(PcamError::InvalidOption {
+        let wanted = s.trim().to_ascii_lowercase();
+        RotationSearch::ALL
+            .into_iter()
+            .find(|m| m.name() == wanted)
+            .ok_or_else(|| PcamError::InvalidOption {
                 name: "rotation_search",
                 reason: format!(
-                    "unknown mode '{other}' (expected 'none', 'yaw', 'full', 'data' or 'auto')"
+                    "unknown mode '{wanted}' (expected {})",
+                    RotationSearch::ALL
+                        .map(|m| format!("'{}'", m.name()))
+                        .join(", ")
                 ),
-            }),
-        }
+            })
     }
 }
 
@@ -137,7 +177,9 @@ impl RotationSearch {
                     RotationSearch::Yaw => {
                         format!("yaw {}°", k * 360 / YAW_HYPOTHESES)
                     }
-                    RotationSearch::Full | RotationSearch::Data => format!("cube rotation {k}"),
+                    RotationSearch::Full | RotationSearch::Data | RotationSearch::DataThenFull => {
+                        format!("cube rotation {k}")
+                    }
                 },
             })
             .collect()

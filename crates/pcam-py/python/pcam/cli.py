@@ -63,7 +63,7 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                         help="do not centre (overrides a --config that centres)")
     p.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
                    metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
-    p.add_argument("--rotation-search", choices=["none", "yaw", "full", "data", "auto"], default=_UNSET,
+    p.add_argument("--rotation-search", choices=["none", "yaw", "full", "data", "data-then-full", "auto"], default=_UNSET,
                    metavar="MODE", help="rotation hypotheses: none, yaw, full or auto (default)")
     p.add_argument("--units", choices=["scale-free", "metric"], default=_UNSET,
                    help="units of the network's input sizes (default: the model's convention)")

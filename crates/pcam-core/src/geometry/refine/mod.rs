@@ -23,7 +23,7 @@ pub use fine::{
 pub(crate) use fine::{fine_icp, quality_and_information};
 pub(crate) use icp::icp_with_index;
 pub use icp::{ICP_NORMAL_NEIGHBORS, IcpMethod, IcpOptions, IcpResult, icp};
-pub use ransac::{RansacOptions, RansacResult, ransac_correspondences};
+pub use ransac::{RansacOptions, RansacResult, ransac_correspondences, ransac_distinct_poses};
 
 #[cfg(test)]
 mod tests {

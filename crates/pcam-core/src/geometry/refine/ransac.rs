@@ -75,39 +75,44 @@ pub fn ransac_correspondences(
     matched: &[Point3],
     opts: &RansacOptions,
 ) -> Result<RansacResult> {
+    let mut found = ransac_distinct_poses(source, matched, opts, 1, 0.0)?;
+    Ok(found.swap_remove(0))
+}
+
+/// [`ransac_correspondences`], keeping the `count` best samples whose rotations differ pairwise
+/// by more than `min_angle_deg` (a sample close to a kept one replaces it when better), best
+/// first, each refitted on its inliers. The early exit follows the best one. A pair list with
+/// a symmetric scene (a corridor, a street) votes for several poses: the runners-up are the
+/// hypotheses worth a second look.
+pub fn ransac_distinct_poses(
+    source: &[Point3],
+    matched: &[Point3],
+    opts: &RansacOptions,
+    count: usize,
+    min_angle_deg: f64,
+) -> Result<Vec<RansacResult>> {
     check_inputs(source, matched, opts)?;
-    let n = source.len();
+    let count = count.max(1);
+    let min_angle = min_angle_deg.to_radians();
     let max_d2 = opts.max_distance * opts.max_distance;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(opts.seed);
-    let mut best: Option<(Isometry3<f64>, RegistrationQuality)> = None;
+    let mut kept: Vec<(Isometry3<f64>, RegistrationQuality)> = Vec::new();
     let mut est_k = f64::INFINITY;
     let mut done = 0usize;
     let ln_fail = (1.0 - opts.confidence).ln();
     while done < opts.max_iterations && (done as f64) < est_k {
         let batch = RANSAC_BATCH.min(opts.max_iterations - done);
         let samples: Vec<Vec<usize>> = (0..batch)
-            .map(|_| rand::seq::index::sample(&mut rng, n, opts.sample_size).into_vec())
+            .map(|_| rand::seq::index::sample(&mut rng, source.len(), opts.sample_size).into_vec())
             .collect();
         let scored: Vec<Option<(Isometry3<f64>, RegistrationQuality)>> = samples
             .par_iter()
-            .map(|s| {
-                let x: Vec<Point3> = s.iter().map(|&i| source[i]).collect();
-                let y: Vec<Point3> = s.iter().map(|&i| matched[i]).collect();
-                if let Some(ratio) = opts.edge_length_ratio
-                    && !edges_agree(&x, &y, ratio)
-                {
-                    return None;
-                }
-                let fit = weighted_procrustes(&x, &y, &vec![1.0; s.len()]).ok()?;
-                let t = fit.isometry();
-                Some((t, score_pairs(source, matched, &t, max_d2)))
-            })
+            .map(|s| score_sample(s, source, matched, opts, max_d2))
             .collect();
         done += batch;
         for (t, q) in scored.into_iter().flatten() {
-            if is_better(&q, best.as_ref().map(|b| &b.1)) {
-                best = Some((t, q));
-                let w = q.fitness.powi(opts.sample_size as i32);
+            if keep(&mut kept, t, q, count, min_angle) {
+                let w = kept[0].1.fitness.powi(opts.sample_size as i32);
                 est_k = if w >= 1.0 {
                     0.0
                 } else if w > 0.0 {
@@ -118,7 +123,7 @@ pub fn ransac_correspondences(
             }
         }
     }
-    let Some((mut t, mut q)) = best else {
+    if kept.is_empty() {
         let why = match opts.edge_length_ratio {
             Some(_) => {
                 "degenerate (collinear or coincident points) or failed the edge-length check"
@@ -128,9 +133,80 @@ pub fn ransac_correspondences(
         return Err(PcamError::DegenerateGeometry {
             reason: format!("every one of the {done} RANSAC samples was {why}"),
         });
-    };
-    // Refit on the inliers.
-    let inliers: Vec<usize> = (0..n)
+    }
+    Ok(kept
+        .into_iter()
+        .map(|(t, q)| {
+            let (t, q) = refit_on_inliers(source, matched, t, q, max_d2);
+            RansacResult {
+                target_from_source: t,
+                num_inliers: q.num_inliers,
+                fitness: q.fitness,
+                inlier_rmse: q.inlier_rmse,
+                iterations: done,
+            }
+        })
+        .collect())
+}
+
+/// One minimal sample's fit and score; `None` when it fails the edge check or is degenerate.
+fn score_sample(
+    sample: &[usize],
+    source: &[Point3],
+    matched: &[Point3],
+    opts: &RansacOptions,
+    max_d2: f64,
+) -> Option<(Isometry3<f64>, RegistrationQuality)> {
+    let x: Vec<Point3> = sample.iter().map(|&i| source[i]).collect();
+    let y: Vec<Point3> = sample.iter().map(|&i| matched[i]).collect();
+    if let Some(ratio) = opts.edge_length_ratio
+        && !edges_agree(&x, &y, ratio)
+    {
+        return None;
+    }
+    let fit = weighted_procrustes(&x, &y, &vec![1.0; sample.len()]).ok()?;
+    let t = fit.isometry();
+    Some((t, score_pairs(source, matched, &t, max_d2)))
+}
+
+/// Puts a scored sample among the `count` best distinct ones (best first); whether the best
+/// one changed.
+fn keep(
+    kept: &mut Vec<(Isometry3<f64>, RegistrationQuality)>,
+    t: Isometry3<f64>,
+    q: RegistrationQuality,
+    count: usize,
+    min_angle: f64,
+) -> bool {
+    let near = kept
+        .iter()
+        .position(|(k, _)| (k.rotation.inverse() * t.rotation).angle() <= min_angle);
+    match near {
+        Some(i) if !is_better(&q, Some(&kept[i].1)) => return false,
+        Some(i) => {
+            kept.remove(i);
+        }
+        None if kept.len() >= count && !is_better(&q, kept.last().map(|k| &k.1)) => return false,
+        None => {}
+    }
+    let at = kept
+        .iter()
+        .position(|(_, k)| is_better(&q, Some(k)))
+        .unwrap_or(kept.len());
+    kept.insert(at, (t, q));
+    kept.truncate(count);
+    at == 0
+}
+
+/// The Kabsch refit on a pose's inliers, kept unless it loses inliers.
+fn refit_on_inliers(
+    source: &[Point3],
+    matched: &[Point3],
+    t: Isometry3<f64>,
+    q: RegistrationQuality,
+    max_d2: f64,
+) -> (Isometry3<f64>, RegistrationQuality) {
+    let inliers: Vec<usize> = (0..source.len())
         .filter(|&i| residual2(&t, &source[i], &matched[i]) < max_d2)
         .collect();
     if inliers.len() >= 3 {
@@ -140,18 +216,11 @@ pub fn ransac_correspondences(
             let t2 = fit.isometry();
             let q2 = score_pairs(source, matched, &t2, max_d2);
             if q2.num_inliers >= q.num_inliers {
-                t = t2;
-                q = q2;
+                return (t2, q2);
             }
         }
     }
-    Ok(RansacResult {
-        target_from_source: t,
-        num_inliers: q.num_inliers,
-        fitness: q.fitness,
-        inlier_rmse: q.inlier_rmse,
-        iterations: done,
-    })
+    (t, q)
 }
 
 /// The options in range and enough pairs for one sample.

@@ -6,23 +6,30 @@ use nalgebra::Isometry3;
 
 use super::prepare::SearchInput;
 use crate::error::Result;
-use crate::geometry::fpfh::{FpfhOptions, fpfh_pose};
+use crate::geometry::fpfh::{FpfhOptions, fpfh_poses};
 use crate::sampling;
 
 /// The descriptors' voxel, in search spacings: at 1.4 the real pairs of `shared/data` gave 38 of
 /// 53 right poses from FPFH alone, at 2.0 33 (BENCHMARKS.md, "Hypotheses from the data").
 pub(crate) const DESCRIPTOR_VOXEL_SPACINGS: f64 = 1.4;
-/// RANSAC samples over the descriptor matches.
-const DESCRIPTOR_RANSAC_ITERATIONS: usize = 20_000;
-/// Source points matched by descriptor (a seeded sample).
+/// RANSAC samples over the descriptor matches. Low-overlap pairs need many: at 20 000 the tuning
+/// pairs gave 0 of 13 3DLoMatch poses, at 100 000 3 (BENCHMARKS.md, "Hypotheses from the data,
+/// without the 24").
+const DESCRIPTOR_RANSAC_ITERATIONS: usize = 100_000;
+/// Source points matched by descriptor (a seeded sample; 8000 found fewer right poses).
 const DESCRIPTOR_SOURCE_POINTS: usize = 2000;
+/// RANSAC's best poses kept, with rotations at least [`DESCRIPTOR_MIN_ANGLE_DEG`] apart: the
+/// runners-up become candidates too (a symmetric room votes for two or more).
+const DESCRIPTOR_POSES: usize = 3;
+/// The least angle between two kept descriptor poses.
+const DESCRIPTOR_MIN_ANGLE_DEG: f64 = 15.0;
 
-/// The pose FPFH matches vote for, in input frames; `None` when RANSAC finds none.
-pub(crate) fn descriptor_pose(input: &SearchInput, seed: u64) -> Result<Option<Isometry3<f64>>> {
+/// The poses FPFH matches vote for, in input frames, best first; empty when RANSAC finds none.
+pub(crate) fn descriptor_poses(input: &SearchInput, seed: u64) -> Result<Vec<Isometry3<f64>>> {
     let voxel = DESCRIPTOR_VOXEL_SPACINGS * input.spacing;
     let source = sampling::voxel_downsample(&input.full_s, voxel)?;
     let target = sampling::voxel_downsample(&input.full_t, voxel)?;
-    fpfh_pose(
+    fpfh_poses(
         &source,
         &target,
         &FpfhOptions {
@@ -30,6 +37,8 @@ pub(crate) fn descriptor_pose(input: &SearchInput, seed: u64) -> Result<Option<I
             max_iterations: DESCRIPTOR_RANSAC_ITERATIONS,
             seed,
             max_source_points: DESCRIPTOR_SOURCE_POINTS,
+            num_poses: DESCRIPTOR_POSES,
+            min_angle_deg: DESCRIPTOR_MIN_ANGLE_DEG,
         },
     )
 }
@@ -76,7 +85,8 @@ mod tests {
             ..RegisterOptions::default()
         };
         let input = prepare(&source, &target, &opts).unwrap();
-        let pose = descriptor_pose(&input, 3).unwrap().expect("a pose");
+        let poses = descriptor_poses(&input, 3).unwrap();
+        let pose = poses.first().expect("a pose");
         let rotation_error = (pose.rotation.inverse() * truth.rotation)
             .angle()
             .to_degrees();

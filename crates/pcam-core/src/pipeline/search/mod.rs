@@ -18,7 +18,7 @@ pub(crate) mod verdict;
 use nalgebra::Isometry3;
 
 use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
-use self::descriptors::descriptor_pose;
+use self::descriptors::descriptor_poses;
 use self::finalists::{Finalist, distinct_best, refine_finalists};
 use self::passes::{
     Pass, PassSettings, SECOND_STAGE_HYPOTHESES, StagePlan, Tables, plan, run_passes, tables,
@@ -40,9 +40,10 @@ use crate::refine::{self, DgrOptions};
 pub use self::candidates::Estimator;
 
 /// The search on checked inputs and options: `mode`'s hypotheses, `default_map` the model's.
-/// With `data`, the hypothesis from FPFH descriptors runs first, and its pose is kept when the
-/// verdict passes it; otherwise (and with `full`, `yaw`) the fixed hypotheses run, and the
-/// conclusion weighs every candidate.
+/// With `data`, the poses FPFH descriptors vote for and one network pass on the best one's
+/// rotation give the candidates (the 24 of `full` only when the descriptors find no pose);
+/// `data-then-full` adds the 24 when the verdict rejects that conclusion; `full` and `yaw` run
+/// their fixed hypotheses. The conclusion weighs every candidate.
 pub(crate) fn register_search(
     matcher: Matcher<'_>,
     default_map: MatchMap,
@@ -55,9 +56,13 @@ pub(crate) fn register_search(
     let input = prepare(source, target, opts)?;
     laps.lap("preprocess");
     let mut hypotheses = mode.hypotheses();
-    let fixed = hypotheses.len();
     let map = opts.map.unwrap_or(default_map);
-    let stages = plan(fixed, input.src32.len(), input.tgt32.len());
+    // The descriptors' pass runs at the size of the 24's first stage: plan for the 24.
+    let planned = match mode.uses_descriptors() {
+        true => RotationSearch::Full.rotations().len(),
+        false => hypotheses.len(),
+    };
+    let stages = plan(planned, input.src32.len(), input.tgt32.len());
     let tables = tables(&input, &stages)?;
     laps.lap("knn");
     let settings = PassSettings {
@@ -76,53 +81,40 @@ pub(crate) fn register_search(
         clouds: (source, target),
     };
     let mut from_data: Option<(Vec<Pass>, Vec<Candidate>)> = None;
-    if mode == RotationSearch::Data
-        && let Some(pose) = descriptor_pose(&input, opts.seed)?
-    {
+    if mode.uses_descriptors() {
+        let poses = descriptor_poses(&input, opts.seed)?;
         laps.lap("descriptors");
-        hypotheses.push(Hypothesis {
-            rotation: pose.rotation.to_rotation_matrix(),
-            label: "fpfh descriptors".into(),
-        });
-        // At the first stage's size: its conclusion is verified at the data's resolution.
-        let (sizes, pass_tables) = match &tables.first {
-            Some((cs, ct)) => ((stages.first_source, stages.first_target), (cs, ct)),
-            None => (
-                (input.src32.len(), input.tgt32.len()),
-                (&tables.full.0, &tables.full.1),
-            ),
-        };
-        let passes = run_passes(
-            matcher,
-            &input,
-            &hypotheses,
-            &[fixed],
-            sizes,
-            pass_tables,
-            &settings,
-        )?;
-        laps.lap("network (data)");
-        let found = candidates(
-            &passes,
-            0,
-            &input,
-            &hypotheses,
-            opts.seed,
-            &[(Estimator::Fpfh, pose)],
-        );
-        laps.lap("score (data)");
-        let mut trial = laps.clone();
-        if let Ok(registration) = context.conclude(&passes, &found, &hypotheses, &mut trial, true)
-            && registration
-                .reliability
+        if let Some(&best) = poses.first() {
+            let fixed = hypotheses.len();
+            hypotheses.push(Hypothesis {
+                rotation: best.rotation.to_rotation_matrix(),
+                label: "fpfh descriptors".into(),
+            });
+            let stage = DataStage {
+                matcher,
+                stages: &stages,
+                tables: &tables,
+                settings: &settings,
+            };
+            let (passes, found) =
+                stage.run(&input, &hypotheses, fixed, &poses, opts.seed, &mut laps)?;
+            let mut trial = laps.clone();
+            // Stopped early: the 24 that `data-then-full` would add are skipped.
+            let early = mode == RotationSearch::DataThenFull;
+            let concluded = context.conclude(&passes, &found, &hypotheses, &mut trial, early);
+            let reliable = concluded
                 .as_ref()
-                .is_some_and(|v| v.reliable)
-        {
-            return Ok(registration);
+                .is_ok_and(|r| r.reliability.as_ref().is_some_and(|v| v.reliable));
+            if mode == RotationSearch::Data || reliable {
+                return concluded;
+            }
+            laps.lap("verify (data)");
+            from_data = Some((passes, found));
+        } else if mode == RotationSearch::Data {
+            hypotheses = RotationSearch::Full.hypotheses();
         }
-        laps.lap("verify (data)");
-        from_data = Some((passes, found));
     }
+    let fixed = hypotheses.len() - usize::from(from_data.is_some());
     let (mut passes, mut found) = search(
         matcher,
         &input,
@@ -141,6 +133,54 @@ pub(crate) fn register_search(
         }));
     }
     context.conclude(&passes, &found, &hypotheses, &mut laps, false)
+}
+
+/// The network pass of the descriptors' hypothesis, at the size of the first stage.
+struct DataStage<'a> {
+    matcher: Matcher<'a>,
+    stages: &'a StagePlan,
+    tables: &'a Tables,
+    settings: &'a PassSettings,
+}
+
+impl DataStage<'_> {
+    /// The pass of hypothesis `index` and its candidates, with every descriptor pose (`poses`,
+    /// input frames) a candidate of that pass too.
+    fn run(
+        &self,
+        input: &SearchInput,
+        hypotheses: &[Hypothesis],
+        index: usize,
+        poses: &[Isometry3<f64>],
+        seed: u64,
+        laps: &mut Laps,
+    ) -> Result<(Vec<Pass>, Vec<Candidate>)> {
+        let (sizes, pass_tables) = match &self.tables.first {
+            Some((cs, ct)) => (
+                (self.stages.first_source, self.stages.first_target),
+                (cs, ct),
+            ),
+            None => (
+                (input.src32.len(), input.tgt32.len()),
+                (&self.tables.full.0, &self.tables.full.1),
+            ),
+        };
+        let passes = run_passes(
+            self.matcher,
+            input,
+            hypotheses,
+            &[index],
+            sizes,
+            pass_tables,
+            self.settings,
+        )?;
+        laps.lap("network (data)");
+        let extra: Vec<(Estimator, Isometry3<f64>)> =
+            poses.iter().map(|&pose| (Estimator::Fpfh, pose)).collect();
+        let found = candidates(&passes, 0, input, hypotheses, seed, &extra);
+        laps.lap("score (data)");
+        Ok((passes, found))
+    }
 }
 
 /// What the conclusion of a search needs besides its passes and candidates.

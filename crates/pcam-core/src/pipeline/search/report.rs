@@ -34,8 +34,8 @@ pub struct SearchReport {
     /// Why each hypothesis was tried, by index (`candidates[].hypothesis`): `cube rotation 3`,
     /// `yaw 45°`, `as given`, `fpfh descriptors` (the rotation FPFH descriptor matches vote for).
     pub hypothesis_labels: Vec<String>,
-    /// With `data`: the descriptors' hypothesis passed the verdict, so the fixed hypotheses did
-    /// not run.
+    /// With `data-then-full`: the descriptors' hypothesis passed the verdict, so the 24 did not
+    /// run.
     pub stopped_early: bool,
     /// The winning candidate, an index into `candidates`.
     pub best: usize,
