@@ -4,7 +4,7 @@
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
 //! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
-//! `yaw`, `full`, `data` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
+//! `yaw`, `full`, `data`, `data-then-full` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -169,10 +169,11 @@ fn main() {
         .next()
         .filter(|s| s != "-")
         .map(|s| s.parse().expect("none, icp, icp-plane or opt"));
-    let rotation_search: Option<pcam_core::RotationSearch> = args
-        .next()
-        .filter(|s| s != "-")
-        .map(|s| s.parse().expect("none, yaw, full, data or auto"));
+    let rotation_search: Option<pcam_core::RotationSearch> =
+        args.next().filter(|s| s != "-").map(|s| {
+            s.parse()
+                .expect("none, yaw, full, data, data-then-full or auto")
+        });
     let fine: Option<bool> = args.next().filter(|s| s != "-").map(|s| match s.as_str() {
         "on" => true,
         "off" => false,

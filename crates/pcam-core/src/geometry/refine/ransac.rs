@@ -81,7 +81,8 @@ pub fn ransac_correspondences(
 
 /// [`ransac_correspondences`], keeping the `count` best samples whose rotations differ pairwise
 /// by more than `min_angle_deg` (a sample close to a kept one replaces it when better), best
-/// first, each refitted on its inliers. The early exit follows the best one. A pair list with
+/// first, each refitted on its inliers (a runner-up whose refit lands within `min_angle_deg` of
+/// a better pose is dropped). The early exit follows the best one. A pair list with
 /// a symmetric scene (a corridor, a street) votes for several poses: the runners-up are the
 /// hypotheses worth a second look.
 pub fn ransac_distinct_poses(
@@ -134,19 +135,24 @@ pub fn ransac_distinct_poses(
             reason: format!("every one of the {done} RANSAC samples was {why}"),
         });
     }
-    Ok(kept
-        .into_iter()
-        .map(|(t, q)| {
-            let (t, q) = refit_on_inliers(source, matched, t, q, max_d2);
-            RansacResult {
+    // A refit can bring a runner-up next to a better pose: then it is dropped.
+    let mut out: Vec<RansacResult> = Vec::with_capacity(kept.len());
+    for (t, q) in kept {
+        let (t, q) = refit_on_inliers(source, matched, t, q, max_d2);
+        let near_better = out
+            .iter()
+            .any(|r| (r.target_from_source.rotation.inverse() * t.rotation).angle() <= min_angle);
+        if !near_better {
+            out.push(RansacResult {
                 target_from_source: t,
                 num_inliers: q.num_inliers,
                 fitness: q.fitness,
                 inlier_rmse: q.inlier_rmse,
                 iterations: done,
-            }
-        })
-        .collect())
+            });
+        }
+    }
+    Ok(out)
 }
 
 /// One minimal sample's fit and score; `None` when it fails the edge check or is degenerate.
@@ -338,6 +344,37 @@ mod tests {
         let again = ransac_correspondences(&src, &matched, &opts).unwrap();
         assert_eq!(again.target_from_source, res.target_from_source);
         assert_eq!(again.iterations, res.iterations);
+    }
+
+    #[test]
+    fn distinct_poses_are_the_motions_the_pairs_vote_for() {
+        // 60 % of the pairs follow one motion, 30 % another turned 90° from it.
+        let first = motion(30.0, [0.2, 1.0, -0.3], [0.5, -0.2, 0.3]);
+        let second = motion(120.0, [0.2, 1.0, -0.3], [-0.4, 0.1, 0.2]);
+        let (src, a) = noisy_pairs(1000, 0.0, 0.005, &first, 21);
+        let (_, b) = noisy_pairs(1000, 0.0, 0.005, &second, 21);
+        let matched: Vec<Point3> = (0..src.len())
+            .map(|i| match i % 10 {
+                0..6 => a[i],
+                6..9 => b[i],
+                _ => [0.0, 0.0, 0.0],
+            })
+            .collect();
+        let opts = RansacOptions {
+            max_distance: 0.03,
+            sample_size: 3,
+            seed: 4,
+            ..RansacOptions::default()
+        };
+        let found = ransac_distinct_poses(&src, &matched, &opts, 3, 15.0).unwrap();
+        assert!(found.len() >= 2, "{} poses", found.len());
+        for (k, (res, gt)) in found.iter().zip([&first, &second]).enumerate() {
+            let (re, te) = pose_errors(&res.target_from_source, gt);
+            assert!(re < 0.5 && te < 0.01, "pose {k}: {re} deg, {te}");
+        }
+        assert!(found[0].num_inliers > found[1].num_inliers);
+        let single = ransac_correspondences(&src, &matched, &opts).unwrap();
+        assert_eq!(single.target_from_source, found[0].target_from_source);
     }
 
     #[test]
