@@ -4,7 +4,15 @@ use std::path::PathBuf;
 use std::str::FromStr;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use pcam_core::Preset;
+use pcam_core::{MatchMap, Precision, Preset, RefineMethod, RotationSearch, Units};
+
+/// `core_values!(T)`: the parser of a setting the core defines, from the core type `T`'s `ALL`,
+/// `name` and `description` (see [`value_parser`]).
+macro_rules! core_values {
+    ($t:ident) => {
+        value_parser($t::ALL, $t::name, $t::description)
+    };
+}
 
 #[derive(Parser, Debug)]
 #[command(
@@ -136,11 +144,12 @@ pub struct PipelineArgs {
     #[arg(long, value_name = "PATH|NAME")]
     pub model: Option<PathBuf>,
     /// Start from a released configuration (spec §13); explicit options override it.
-    #[arg(long, value_parser = preset_parser(), value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = core_values!(Preset))]
     pub config: Option<Preset>,
-    /// Soft or sparse map. Default: the model's own (its metadata), soft otherwise.
-    #[arg(long, value_enum)]
-    pub map: Option<MapArg>,
+    /// How the attention becomes one match per source point. Default: the model's own (its
+    /// metadata), soft otherwise.
+    #[arg(long, value_name = "MAP", value_parser = core_values!(MatchMap))]
+    pub map: Option<MatchMap>,
     /// Confidence threshold φ (strict >); "none" disables it. Default: none.
     #[arg(long, value_name = "PHI", allow_negative_numbers = true)]
     pub threshold: Option<Maybe<f64>>,
@@ -155,20 +164,18 @@ pub struct PipelineArgs {
     /// convention, else 4096.
     #[arg(long, value_name = "N")]
     pub num_points: Option<usize>,
-    /// Units of the sizes given to the network. scale-free: normalised by the clouds' robust
-    /// radius (--voxel is then a fraction of it); metric: the input's own units, as given.
-    /// Default: the model's convention, else metric.
-    #[arg(long, value_enum, value_name = "UNITS")]
-    pub units: Option<UnitsArg>,
+    /// Units of the sizes given to the network (--voxel among them). Default: the model's
+    /// convention, else metric.
+    #[arg(long, value_name = "UNITS", value_parser = core_values!(Units))]
+    pub units: Option<Units>,
     /// Rotation hypotheses, one network pass each, the best candidate kept by a score that needs
     /// no ground truth. Default: auto.
-    #[arg(long, value_name = "MODE", value_parser = rotation_search_parser())]
-    pub rotation_search: Option<pcam_core::RotationSearch>,
+    #[arg(long, value_name = "MODE", value_parser = core_values!(RotationSearch))]
+    pub rotation_search: Option<RotationSearch>,
     /// Arithmetic of the network's large products (FKAConv kernels and projections, attention
-    /// score tiles and exchanges). f32: the reference; bf16: bfloat16 factors with f32
-    /// accumulation on AMX tiles (or AVX512-BF16), an error on CPUs without them. Default: f32.
-    #[arg(long, value_enum, value_name = "PRECISION")]
-    pub precision: Option<PrecisionArg>,
+    /// score tiles and exchanges). Default: f32.
+    #[arg(long, value_name = "PRECISION", value_parser = core_values!(Precision))]
+    pub precision: Option<Precision>,
     /// The fine stage after the search's ICP: point-to-plane ICP on the input clouds at distances
     /// halving down to twice their own point spacing, then the pose's information matrix and
     /// standard deviations (the record's `fine`). It runs on the search path with ICP only.
@@ -181,12 +188,10 @@ pub struct PipelineArgs {
     /// Do not centre (overrides a --config that centres).
     #[arg(long, overrides_with = "center")]
     pub no_center: bool,
-    /// Refinement after the network pose. icp / icp-plane: point-to-point / point-to-plane ICP
-    /// between the voxelised full clouds; opt: DGR's robust pose optimisation on the weighted
-    /// matches (skipped when the safeguard fires). Default: icp-plane with a model that carries
-    /// an input convention, else none.
-    #[arg(long, value_enum, value_name = "METHOD")]
-    pub refine: Option<RefineArg>,
+    /// Refinement after the network pose. Default: icp-plane with a model that carries an input
+    /// convention, else none.
+    #[arg(long, value_name = "METHOD", value_parser = core_values!(RefineMethod))]
+    pub refine: Option<RefineMethod>,
     /// Maximum ICP correspondence distance. Default: from the sampling density (2 × the voxel in
     /// input units), else 2 % of the target's bounding-box diagonal.
     #[arg(long, value_name = "D", allow_negative_numbers = true)]
@@ -227,39 +232,9 @@ pub struct PipelineArgs {
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum UnitsArg {
-    ScaleFree,
-    Metric,
-}
-
-impl UnitsArg {
-    pub fn units(self) -> pcam_core::Units {
-        match self {
-            UnitsArg::ScaleFree => pcam_core::Units::ScaleFree,
-            UnitsArg::Metric => pcam_core::Units::Metric,
-        }
-    }
-}
-
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
 pub enum OnOff {
     On,
     Off,
-}
-
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum PrecisionArg {
-    F32,
-    Bf16,
-}
-
-impl PrecisionArg {
-    pub fn precision(self) -> pcam_core::Precision {
-        match self {
-            PrecisionArg::F32 => pcam_core::Precision::F32,
-            PrecisionArg::Bf16 => pcam_core::Precision::Bf16,
-        }
-    }
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -329,52 +304,24 @@ pub enum GtFormat {
     Kitti,
 }
 
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum MapArg {
-    Soft,
-    Sparse,
-}
-
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum RefineArg {
-    None,
-    Icp,
-    IcpPlane,
-    Opt,
-}
-
-impl RefineArg {
-    pub fn method(self) -> pcam_core::RefineMethod {
-        use pcam_core::RefineMethod;
-        match self {
-            RefineArg::None => RefineMethod::None,
-            RefineArg::Icp => RefineMethod::Icp,
-            RefineArg::IcpPlane => RefineMethod::IcpPlane,
-            RefineArg::Opt => RefineMethod::Opt,
-        }
-    }
-}
-
-/// `--config NAME`: the core's preset table, with each preset's description in `--help`.
-fn preset_parser() -> impl clap::builder::TypedValueParser<Value = Preset> {
+/// A setting the core defines: its values (`ALL`), each one's name and one-line description in
+/// `--help`, parsed by the core's `FromStr`. The CLI keeps no copy of the list.
+fn value_parser<T>(
+    all: impl IntoIterator<Item = T>,
+    name: fn(T) -> &'static str,
+    description: fn(T) -> &'static str,
+) -> impl clap::builder::TypedValueParser<Value = T>
+where
+    T: Copy + FromStr + Send + Sync + 'static,
+    T::Err: Into<Box<dyn std::error::Error + Send + Sync + 'static>>,
+{
     use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 
     PossibleValuesParser::new(
-        Preset::ALL.map(|p| PossibleValue::new(p.name()).help(p.description())),
+        all.into_iter()
+            .map(|v| PossibleValue::new(name(v)).help(description(v))),
     )
-    .try_map(|name| name.parse::<Preset>())
-}
-
-/// `--rotation-search`: the core's modes, their names and descriptions.
-fn rotation_search_parser()
--> impl clap::builder::TypedValueParser<Value = pcam_core::RotationSearch> {
-    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
-    use pcam_core::RotationSearch;
-
-    PossibleValuesParser::new(
-        RotationSearch::ALL.map(|m| PossibleValue::new(m.name()).help(m.description())),
-    )
-    .try_map(|name| name.parse::<RotationSearch>())
+    .try_map(|name| name.parse::<T>())
 }
 
 /// A value that may also be given as `none` (or `off`) to switch a setting off.

@@ -4,9 +4,9 @@ use std::path::Path;
 
 use anyhow::Result;
 use pcam_core::session::{self, Cloud, Pair, PairFailure, PairOutcome, RunContext, Step};
-use pcam_core::{MatchMap, PcamError, PipelineSettings};
+use pcam_core::{PcamError, PipelineSettings};
 
-use crate::cli::{MapArg, PipelineArgs, RefineArg};
+use crate::cli::PipelineArgs;
 use crate::model::LoadedModel;
 
 /// The ICP-distance rule recorded when the user gave the distance.
@@ -32,10 +32,7 @@ impl Settings {
     pub fn from_args(a: &PipelineArgs) -> Result<Self> {
         let pipeline = PipelineSettings {
             preset: a.config,
-            map: a.map.map(|m| match m {
-                MapArg::Soft => MatchMap::Soft,
-                MapArg::Sparse => MatchMap::Sparse,
-            }),
+            map: a.map,
             // "none" given explicitly is a value of its own: it overrides the preset.
             threshold: a.threshold.map(|m| m.0),
             top_n: a.top.map(|m| m.0).unwrap_or(None),
@@ -48,15 +45,15 @@ impl Settings {
             } else {
                 None
             },
-            refine: a.refine.map(RefineArg::method),
+            refine: a.refine,
             icp_distance: a.icp_distance,
             fitness_distance: a.fitness_distance,
             safeguard: a.safeguard.map(|m| m.0),
             seed: a.seed,
             max_points: a.max_points,
             rotation_search: a.rotation_search,
-            units: a.units.map(|u| u.units()),
-            precision: a.precision.map(|p| p.precision()),
+            units: a.units,
+            precision: a.precision,
             fine: a.fine.map(|f| f == crate::cli::OnOff::On),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
@@ -221,6 +218,7 @@ pub fn format_number(v: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pcam_core::MatchMap;
 
     #[test]
     fn matrix_text_round_trips() {

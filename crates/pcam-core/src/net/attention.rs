@@ -28,6 +28,31 @@ pub enum MatchMap {
     Sparse,
 }
 
+impl MatchMap {
+    /// Both maps, in the order of the help.
+    pub const ALL: [MatchMap; 2] = [MatchMap::Soft, MatchMap::Sparse];
+
+    /// The name users give (and the metadata's): `soft` or `sparse`.
+    pub fn name(self) -> &'static str {
+        match self {
+            MatchMap::Soft => "soft",
+            MatchMap::Sparse => "sparse",
+        }
+    }
+
+    /// What the map does, in a line (the command's help).
+    pub fn description(self) -> &'static str {
+        match self {
+            MatchMap::Soft => {
+                "each source point's match is the mean of the target points weighted by its attention row (the released semantics)"
+            }
+            MatchMap::Sparse => {
+                "each source point's match is the target point of its largest attention"
+            }
+        }
+    }
+}
+
 impl std::str::FromStr for MatchMap {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -41,10 +66,7 @@ impl std::str::FromStr for MatchMap {
 
 impl std::fmt::Display for MatchMap {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            MatchMap::Soft => "soft",
-            MatchMap::Sparse => "sparse",
-        })
+        f.write_str(self.name())
     }
 }
 

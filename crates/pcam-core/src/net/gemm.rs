@@ -26,11 +26,24 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// Both precisions, in the order of the help.
+    pub const ALL: [Precision; 2] = [Precision::F32, Precision::Bf16];
+
     /// The option's spelling: `"f32"` or `"bf16"`.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// The arithmetic, in a line (the command's help).
+    pub fn description(self) -> &'static str {
+        match self {
+            Precision::F32 => "float32 throughout (the reference)",
+            Precision::Bf16 => {
+                "bfloat16 factors with f32 accumulation on AMX tiles (or AVX512-BF16), an error on CPUs without them"
+            }
         }
     }
 

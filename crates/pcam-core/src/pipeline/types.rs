@@ -26,12 +26,41 @@ pub enum Units {
 }
 
 impl Units {
+    /// Both units, in the order of the help.
+    pub const ALL: [Units; 2] = [Units::ScaleFree, Units::Metric];
+
     /// The name as written in the metadata: `scale-free` or `metric`.
     pub fn name(self) -> &'static str {
         match self {
             Units::ScaleFree => "scale-free",
             Units::Metric => "metric",
         }
+    }
+
+    /// What the sizes given to the network are, in a line (the command's help).
+    pub fn description(self) -> &'static str {
+        match self {
+            Units::ScaleFree => {
+                "normalised by the clouds' robust radius (the voxel size is then a fraction of it)"
+            }
+            Units::Metric => "the input's own units, as given",
+        }
+    }
+}
+
+impl FromStr for Units {
+    type Err = PcamError;
+
+    /// Case-insensitive: `scale-free` or `metric`.
+    fn from_str(s: &str) -> Result<Self> {
+        let wanted = s.trim().to_ascii_lowercase();
+        Units::ALL
+            .into_iter()
+            .find(|u| u.name() == wanted)
+            .ok_or_else(|| PcamError::InvalidOption {
+                name: "units",
+                reason: format!("unknown units '{wanted}' (expected 'scale-free' or 'metric')"),
+            })
     }
 }
 
@@ -53,6 +82,14 @@ pub enum RefineMethod {
 }
 
 impl RefineMethod {
+    /// Every method, in the order of the help.
+    pub const ALL: [RefineMethod; 4] = [
+        RefineMethod::None,
+        RefineMethod::Icp,
+        RefineMethod::IcpPlane,
+        RefineMethod::Opt,
+    ];
+
     /// The name users give: `none`, `icp`, `icp-plane` or `opt`.
     pub fn name(self) -> &'static str {
         match self {
@@ -60,6 +97,18 @@ impl RefineMethod {
             RefineMethod::Icp => "icp",
             RefineMethod::IcpPlane => "icp-plane",
             RefineMethod::Opt => "opt",
+        }
+    }
+
+    /// What the method does, in a line (the command's help).
+    pub fn description(self) -> &'static str {
+        match self {
+            RefineMethod::None => "the network's pose as is",
+            RefineMethod::Icp => "point-to-point ICP between the voxelised full clouds",
+            RefineMethod::IcpPlane => "point-to-plane ICP between the voxelised full clouds",
+            RefineMethod::Opt => {
+                "DGR's robust pose optimisation on the weighted matches (skipped when the safeguard fires)"
+            }
         }
     }
 
@@ -327,4 +376,33 @@ pub fn isometry_from_parts(
         Translation3::from(*translation),
         UnitQuaternion::from_rotation_matrix(&r),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each setting's names, as the CLI offers them, parse back to the value they name.
+    #[test]
+    fn every_setting_name_parses_back() {
+        for u in Units::ALL {
+            assert_eq!(u.name().parse::<Units>().unwrap(), u);
+            assert!(!u.description().is_empty());
+        }
+        for r in RefineMethod::ALL {
+            assert_eq!(r.name().parse::<RefineMethod>().unwrap(), r);
+            assert!(!r.description().is_empty());
+        }
+        for p in Precision::ALL {
+            assert_eq!(p.name().parse::<Precision>().unwrap(), p);
+            assert!(!p.description().is_empty());
+        }
+        for m in MatchMap::ALL {
+            assert_eq!(m.name().parse::<MatchMap>().unwrap(), m);
+            assert_eq!(m.to_string(), m.name());
+            assert!(!m.description().is_empty());
+        }
+        assert!("furlongs".parse::<Units>().is_err());
+        assert_eq!("Scale-Free".parse::<Units>().unwrap(), Units::ScaleFree);
+    }
 }
