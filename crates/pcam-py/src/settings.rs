@@ -163,17 +163,11 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         .as_deref()
         .map(str::parse::<pcam_core::RotationSearch>)
         .transpose()?;
-    let units = match r.units.as_deref().map(|u| u.trim().to_ascii_lowercase()) {
-        None => None,
-        Some(u) if u == "scale-free" || u == "scale_free" => Some(pcam_core::Units::ScaleFree),
-        Some(u) if u == "metric" => Some(pcam_core::Units::Metric),
-        Some(u) => {
-            return Err(invalid(
-                "units",
-                format!("unknown units '{u}' (expected 'scale-free' or 'metric')"),
-            ));
-        }
-    };
+    let units = r
+        .units
+        .as_deref()
+        .map(str::parse::<pcam_core::Units>)
+        .transpose()?;
     let precision = r
         .precision
         .as_deref()

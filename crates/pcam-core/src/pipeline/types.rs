@@ -51,12 +51,12 @@ impl Units {
 impl FromStr for Units {
     type Err = PcamError;
 
-    /// Case-insensitive: `scale-free` or `metric`.
+    /// Case-insensitive; `scale_free` is accepted for `scale-free`.
     fn from_str(s: &str) -> Result<Self> {
         let wanted = s.trim().to_ascii_lowercase();
         Units::ALL
             .into_iter()
-            .find(|u| u.name() == wanted)
+            .find(|u| u.name() == wanted.replace('_', "-"))
             .ok_or_else(|| PcamError::InvalidOption {
                 name: "units",
                 reason: format!("unknown units '{wanted}' (expected 'scale-free' or 'metric')"),
@@ -404,5 +404,6 @@ mod tests {
         }
         assert!("furlongs".parse::<Units>().is_err());
         assert_eq!("Scale-Free".parse::<Units>().unwrap(), Units::ScaleFree);
+        assert_eq!("scale_free".parse::<Units>().unwrap(), Units::ScaleFree);
     }
 }
