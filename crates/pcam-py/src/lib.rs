@@ -312,6 +312,22 @@ fn write_point_cloud(py: Python<'_>, path: PathBuf, points: &Bound<'_, PyAny>) -
     .map_err(|f| f.to_pyerr(py))
 }
 
+/// The values of the settings that take a name, as the core lists them: {setting: [names]}
+/// (``python -m pcam``'s choices; the stubs' literals are tested against them).
+fn setting_values(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyDict>> {
+    use pcam_core::{MatchMap, Precision, RefineMethod, RotationSearch, Units};
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("map", MatchMap::ALL.map(|v| v.name()).to_vec())?;
+    d.set_item("refine", RefineMethod::ALL.map(|v| v.name()).to_vec())?;
+    d.set_item(
+        "rotation_search",
+        RotationSearch::ALL.map(|v| v.name()).to_vec(),
+    )?;
+    d.set_item("units", Units::ALL.map(|v| v.name()).to_vec())?;
+    d.set_item("precision", Precision::ALL.map(|v| v.name()).to_vec())?;
+    Ok(d)
+}
+
 /// Read a pair list as ``pcam batch`` does: a TSV (header naming ``source`` and ``target``,
 /// optionally ``name`` and ``gt``; relative paths resolved against the TSV's folder) or a 3DMatch
 /// ``gt.log`` (source = fragment j, target = fragment i, in ``fragments`` or the log's folder).
@@ -417,6 +433,7 @@ fn _pcam(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_core_error_for_test, m)?)?;
     m.add("_EXCEPTION_NAMES", errors::names())?;
     m.add("_CORE_VARIANTS", errors::CORE_VARIANTS.to_vec())?;
+    m.add("_SETTING_VALUES", setting_values(m.py())?)?;
     // The keyword options of register, register_many and Model.register: {name: default}.
     m.add("_OPTION_DEFAULTS", RawOptions::defaults_dict(m.py())?)?;
     Ok(())

@@ -149,3 +149,30 @@ def test_precision_bf16_follows_f32_or_is_refused(source, target):
     assert not np.array_equal(a.weights_raw, b.weights_raw)
     with pytest.raises(pcam.InvalidOptionError):
         pcam.register(source, target, precision="f16", **kw)
+
+
+def test_the_stubs_and_the_command_list_the_cores_setting_values():
+    """The names a setting takes come from the core (``_SETTING_VALUES``): every ``Literal`` of
+    the stubs for that setting, and ``python -m pcam``'s choices, list exactly those."""
+    import argparse
+    import re
+    from pcam import cli
+
+    values = _pcam._SETTING_VALUES
+    assert set(values) == {"map", "refine", "rotation_search", "units", "precision"}
+    text = STUB.read_text()
+    aliases = {"map": "_MapName", "refine": "_RefineName"}
+    for setting, names in values.items():
+        if setting in aliases:
+            literals = re.findall(rf"^{aliases[setting]} = Literal\[([^\]]*)\]", text, re.M)
+        else:
+            literals = re.findall(rf"\b{setting}: Optional\[Literal\[([^\]]*)\]\]", text)
+        assert literals, f"no Literal for {setting} in the stubs"
+        for lit in literals:
+            assert [s.strip().strip('"') for s in lit.split(",")] == names, (setting, lit)
+    batch = next(a for a in cli.build_parser()._actions
+                 if isinstance(a, argparse._SubParsersAction)).choices["batch"]
+    for setting, names in values.items():
+        flag = "--" + setting.replace("_", "-")
+        action = next(a for a in batch._actions if flag in a.option_strings)
+        assert list(action.choices) == names, setting

@@ -48,6 +48,7 @@ __all__ = [
     "cli_main",
     "_EXCEPTION_NAMES",
     "_CORE_VARIANTS",
+    "_SETTING_VALUES",
     "_OPTION_DEFAULTS",
 ]
 CONVENTION: str
@@ -364,6 +365,7 @@ def _presets() -> Dict[str, Dict[str, Any]]: ...
 
 _EXCEPTION_NAMES: List[str]
 _CORE_VARIANTS: List[str]
+_SETTING_VALUES: Dict[str, List[str]]
 
 def _core_error_for_test(variant: str) -> Tuple[PcamError, str]: ...
 

@@ -16,7 +16,7 @@ import warnings
 from typing import Any, Dict, List, Optional
 
 from . import PcamError
-from ._pcam import _presets, cli_main
+from ._pcam import _SETTING_VALUES, _presets, cli_main
 
 # The released configurations (spec §13): the core's preset table, the one `pcam --config` reads.
 PRESETS: Dict[str, Dict[str, Any]] = _presets()
@@ -45,7 +45,7 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", choices=sorted(PRESETS), metavar="NAME",
                    help="start from a released configuration; explicit options override it: "
                    + ", ".join(PRESETS))
-    p.add_argument("--map", choices=["soft", "sparse"], default=_UNSET,
+    p.add_argument("--map", choices=_SETTING_VALUES["map"], default=_UNSET,
                    help="soft or sparse map (default: the model's own)")
     p.add_argument("--threshold", type=_maybe(float), default=_UNSET, metavar="PHI",
                    help="confidence threshold (strict >); 'none' disables it")
@@ -61,13 +61,13 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
                         dest="center", help="centre each cloud on its mean first")
     centre.add_argument("--no-center", action="store_const", const=False, dest="center",
                         help="do not centre (overrides a --config that centres)")
-    p.add_argument("--refine", choices=["none", "icp", "icp-plane", "opt"], default=_UNSET,
+    p.add_argument("--refine", choices=_SETTING_VALUES["refine"], default=_UNSET,
                    metavar="METHOD", help="refinement: none, icp, icp-plane or opt")
-    p.add_argument("--rotation-search", choices=["none", "yaw", "full", "data", "data-then-full", "auto"], default=_UNSET,
+    p.add_argument("--rotation-search", choices=_SETTING_VALUES["rotation_search"], default=_UNSET,
                    metavar="MODE", help="rotation hypotheses: none, yaw, full or auto (default)")
-    p.add_argument("--units", choices=["scale-free", "metric"], default=_UNSET,
+    p.add_argument("--units", choices=_SETTING_VALUES["units"], default=_UNSET,
                    help="units of the network's input sizes (default: the model's convention)")
-    p.add_argument("--precision", choices=["f32", "bf16"], default=_UNSET,
+    p.add_argument("--precision", choices=_SETTING_VALUES["precision"], default=_UNSET,
                    help="arithmetic of the network's large products (bf16: AMX or AVX512-BF16; default f32)")
     p.add_argument("--fine", choices=["on", "off"], default=_UNSET, metavar="ON|OFF",
                    help="the fine stage after the search's ICP, at the input's point spacing, "
