@@ -196,3 +196,28 @@ impl PcamError {
         }
     }
 }
+
+/// The value of `all` that `given` names (trimmed, case-insensitive, `_` read as `-`), else
+/// [`PcamError::InvalidOption`] for `option`: "unknown {what} '...' (expected 'a', 'b' or 'c')".
+/// The `FromStr` of every setting that takes a name.
+pub(crate) fn parse_named<T: Copy>(
+    option: &'static str,
+    what: &str,
+    given: &str,
+    all: &[T],
+    name: fn(T) -> &'static str,
+) -> Result<T> {
+    let wanted = given.trim().to_ascii_lowercase().replace('_', "-");
+    if let Some(&v) = all.iter().find(|&&v| name(v) == wanted) {
+        return Ok(v);
+    }
+    let names: Vec<String> = all.iter().map(|&v| format!("'{}'", name(v))).collect();
+    let expected = match names.split_last() {
+        Some((last, rest)) if !rest.is_empty() => format!("{} or {last}", rest.join(", ")),
+        _ => names.join(""),
+    };
+    Err(PcamError::InvalidOption {
+        name: option,
+        reason: format!("unknown {what} '{}' (expected {expected})", given.trim()),
+    })
+}

@@ -134,14 +134,7 @@ fn invalid(name: &'static str, reason: impl Into<String>) -> PcamError {
 /// Python's values into the core's settings: integer ranges and names here, every other
 /// domain check in [`PipelineSettings::validate`].
 pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
-    let map = match r.map.as_deref() {
-        None => None,
-        Some(m) => Some(
-            m.trim()
-                .parse::<MatchMap>()
-                .map_err(|e| invalid("map", e))?,
-        ),
-    };
+    let map = r.map.as_deref().map(str::parse::<MatchMap>).transpose()?;
     let refine = r
         .refine
         .as_deref()
@@ -171,11 +164,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
     let precision = r
         .precision
         .as_deref()
-        .map(|p| {
-            p.trim()
-                .to_ascii_lowercase()
-                .parse::<pcam_core::Precision>()
-        })
+        .map(str::parse::<pcam_core::Precision>)
         .transpose()?;
     let top_n = match r.top_n {
         None => None,

@@ -54,13 +54,9 @@ impl MatchMap {
 }
 
 impl std::str::FromStr for MatchMap {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s.to_ascii_lowercase().as_str() {
-            "soft" => Ok(MatchMap::Soft),
-            "sparse" => Ok(MatchMap::Sparse),
-            other => Err(format!("unknown map '{other}' (expected soft or sparse)")),
-        }
+    type Err = crate::error::PcamError;
+    fn from_str(s: &str) -> crate::error::Result<Self> {
+        crate::error::parse_named("map", "map", s, &MatchMap::ALL, MatchMap::name)
     }
 }
 

@@ -6,7 +6,7 @@ use std::str::FromStr;
 use faer::{Accum, MatMut, MatRef, Par};
 use serde::Serialize;
 
-use crate::error::{PcamError, Result};
+use crate::error::{PcamError, Result, parse_named};
 #[cfg(test)]
 use crate::net::kernels::bf16::round_bf16;
 use crate::net::kernels::bf16::{PANEL, bf16_bits};
@@ -62,14 +62,13 @@ impl Precision {
 impl FromStr for Precision {
     type Err = PcamError;
     fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            other => Err(PcamError::InvalidOption {
-                name: "precision",
-                reason: format!("expected f32 or bf16, got {other:?}"),
-            }),
-        }
+        parse_named(
+            "precision",
+            "precision",
+            s,
+            &Precision::ALL,
+            Precision::name,
+        )
     }
 }
 

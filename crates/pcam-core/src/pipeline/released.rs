@@ -8,7 +8,7 @@ use std::str::FromStr;
 use super::convention::{FORMAT_VERSION, InputConvention};
 use super::types::{RefineMethod, Units};
 use crate::attention::MatchMap;
-use crate::error::{PcamError, Result};
+use crate::error::{PcamError, Result, parse_named};
 
 /// The released configurations (spec §13), by the names of the authors' config files.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -329,18 +329,7 @@ impl FromStr for Preset {
     type Err = PcamError;
 
     fn from_str(s: &str) -> Result<Self> {
-        let key = s.trim().to_ascii_lowercase();
-        Preset::ALL
-            .into_iter()
-            .find(|p| p.name() == key)
-            .ok_or_else(|| PcamError::InvalidOption {
-                name: "config",
-                reason: format!(
-                    "unknown configuration '{}' (expected one of: {})",
-                    s.trim(),
-                    Preset::ALL.map(Preset::name).join(", ")
-                ),
-            })
+        parse_named("config", "configuration", s, &Preset::ALL, Preset::name)
     }
 }
 

@@ -7,7 +7,7 @@ use std::str::FromStr;
 use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
-use crate::error::{PcamError, Result};
+use crate::error::{PcamError, Result, parse_named};
 
 /// Which rotations of the source are tried.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -111,19 +111,13 @@ impl RotationSearch {
 impl FromStr for RotationSearch {
     type Err = PcamError;
     fn from_str(s: &str) -> Result<Self> {
-        let wanted = s.trim().to_ascii_lowercase();
-        RotationSearch::ALL
-            .into_iter()
-            .find(|m| m.name() == wanted)
-            .ok_or_else(|| PcamError::InvalidOption {
-                name: "rotation_search",
-                reason: format!(
-                    "unknown mode '{wanted}' (expected {})",
-                    RotationSearch::ALL
-                        .map(|m| format!("'{}'", m.name()))
-                        .join(", ")
-                ),
-            })
+        parse_named(
+            "rotation_search",
+            "mode",
+            s,
+            &RotationSearch::ALL,
+            RotationSearch::name,
+        )
     }
 }
 

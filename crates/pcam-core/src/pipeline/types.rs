@@ -9,7 +9,7 @@ use super::rotations::RotationSearch;
 use super::search::report::{FineReport, Reliability, SearchReport};
 use crate::Point3;
 use crate::attention::MatchMap;
-use crate::error::{PcamError, Result};
+use crate::error::{PcamError, Result, parse_named};
 use crate::gemm::Precision;
 use crate::refine::IcpMethod;
 use crate::sampling;
@@ -53,14 +53,7 @@ impl FromStr for Units {
 
     /// Case-insensitive; `scale_free` is accepted for `scale-free`.
     fn from_str(s: &str) -> Result<Self> {
-        let wanted = s.trim().to_ascii_lowercase();
-        Units::ALL
-            .into_iter()
-            .find(|u| u.name() == wanted.replace('_', "-"))
-            .ok_or_else(|| PcamError::InvalidOption {
-                name: "units",
-                reason: format!("unknown units '{wanted}' (expected 'scale-free' or 'metric')"),
-            })
+        parse_named("units", "units", s, &Units::ALL, Units::name)
     }
 }
 
@@ -123,18 +116,13 @@ impl FromStr for RefineMethod {
 
     /// Case-insensitive; `icp_plane` is accepted for `icp-plane`.
     fn from_str(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "none" => Ok(RefineMethod::None),
-            "icp" => Ok(RefineMethod::Icp),
-            "icp-plane" | "icp_plane" => Ok(RefineMethod::IcpPlane),
-            "opt" => Ok(RefineMethod::Opt),
-            other => Err(PcamError::InvalidOption {
-                name: "refine",
-                reason: format!(
-                    "unknown method '{other}' (expected 'none', 'icp', 'icp-plane' or 'opt')"
-                ),
-            }),
-        }
+        parse_named(
+            "refine",
+            "method",
+            s,
+            &RefineMethod::ALL,
+            RefineMethod::name,
+        )
     }
 }
 
@@ -405,5 +393,13 @@ mod tests {
         assert!("furlongs".parse::<Units>().is_err());
         assert_eq!("Scale-Free".parse::<Units>().unwrap(), Units::ScaleFree);
         assert_eq!("scale_free".parse::<Units>().unwrap(), Units::ScaleFree);
+        assert_eq!(
+            " X ".parse::<RefineMethod>().unwrap_err().to_string(),
+            "invalid option refine: unknown method 'X' (expected 'none', 'icp', 'icp-plane' or 'opt')"
+        );
+        assert_eq!(
+            "f16".parse::<MatchMap>().unwrap_err().to_string(),
+            "invalid option map: unknown map 'f16' (expected 'soft' or 'sparse')"
+        );
     }
 }
