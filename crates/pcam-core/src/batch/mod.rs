@@ -183,7 +183,7 @@ pub struct SettingsRecord {
     pub precision: Option<String>,
     /// `refine`: `none`, `icp`, `icp-plane` or `opt`.
     pub refine: Option<String>,
-    /// `rotation_search`: `none`, `yaw`, `full`, `data` or `auto`.
+    /// `rotation_search`: `none`, `yaw`, `full`, `data`, `data-then-full` or `auto`.
     pub rotation_search: Option<String>,
     /// `safeguard`: the confidence mass below which RANSAC takes over.
     pub safeguard: Option<f64>,

@@ -220,13 +220,9 @@ pub fn fpfh_poses(
     let chosen = sampling::random_sample_indices(source.len(), opts.max_source_points, opts.seed);
     let chosen_feat: Vec<Fpfh> = chosen.iter().map(|&i| feat_s[i]).collect();
     let nearest = nearest_descriptors(&chosen_feat, &feat_t);
-    if nearest.len() != chosen.len() {
-        return Ok(Vec::new());
-    }
-    let pairs: Vec<(usize, usize)> = chosen.iter().copied().zip(nearest).collect();
-    let xs: Vec<Point3> = pairs.iter().map(|&(i, _)| source[i]).collect();
-    let ys: Vec<Point3> = pairs.iter().map(|&(_, j)| target[j]).collect();
-    if xs.len() < 3 {
+    let xs: Vec<Point3> = chosen.iter().map(|&i| source[i]).collect();
+    let ys: Vec<Point3> = nearest.iter().map(|&j| target[j]).collect();
+    if xs.len() < 3 || ys.len() != xs.len() {
         return Ok(Vec::new());
     }
     let found = refine::ransac_distinct_poses(

@@ -98,14 +98,16 @@ pub(crate) fn register_search(
             };
             let (passes, found) =
                 stage.run(&input, &hypotheses, fixed, &poses, opts.seed, &mut laps)?;
+            if mode == RotationSearch::Data {
+                return context.conclude(&passes, &found, &hypotheses, &mut laps, false);
+            }
+            // `data-then-full`: a conclusion the verdict passes stops the search early.
             let mut trial = laps.clone();
-            // Stopped early: the 24 that `data-then-full` would add are skipped.
-            let early = mode == RotationSearch::DataThenFull;
-            let concluded = context.conclude(&passes, &found, &hypotheses, &mut trial, early);
-            let reliable = concluded
+            let concluded = context.conclude(&passes, &found, &hypotheses, &mut trial, true);
+            if concluded
                 .as_ref()
-                .is_ok_and(|r| r.reliability.as_ref().is_some_and(|v| v.reliable));
-            if mode == RotationSearch::Data || reliable {
+                .is_ok_and(|r| r.reliability.as_ref().is_some_and(|v| v.reliable))
+            {
                 return concluded;
             }
             laps.lap("verify (data)");
