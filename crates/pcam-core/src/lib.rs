@@ -22,7 +22,7 @@ pub mod io;
 pub mod net;
 
 #[doc(hidden)]
-pub use geometry::{knn, metrics, procrustes, refine, sampling};
+pub use geometry::{correlation, knn, metrics, procrustes, refine, sampling};
 // The old private path of the kernels (`crate::simd::kernel_level`), until the pipeline is swept.
 use net::kernels as simd;
 #[cfg(feature = "onnx")]

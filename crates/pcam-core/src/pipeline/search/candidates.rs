@@ -38,10 +38,14 @@ pub enum Estimator {
     RansacVote,
     /// The pose FPFH descriptor matches vote for (RANSAC on them), before any network pass.
     Fpfh,
+    /// The best candidate's rotation, with a translation the FFT correlation of the clouds
+    /// finds best over every shift.
+    Correlation,
 }
 
 impl Estimator {
-    /// The name in the record: `network`, `network+vote`, `ransac`, `ransac+vote` or `fpfh`.
+    /// The name in the record: `network`, `network+vote`, `ransac`, `ransac+vote`, `fpfh` or
+    /// `correlation`.
     pub fn name(self) -> &'static str {
         match self {
             Estimator::Network => "network",
@@ -49,6 +53,7 @@ impl Estimator {
             Estimator::Ransac => "ransac",
             Estimator::RansacVote => "ransac+vote",
             Estimator::Fpfh => "fpfh",
+            Estimator::Correlation => "correlation",
         }
     }
 }
@@ -197,7 +202,7 @@ pub(crate) fn candidates(
 
 /// A pose polished by the short ICP and scored: (polished pose, share of the scoring points
 /// within the score distance, their inlier RMSE).
-fn score_pose(input: &SearchInput, pose: &Isometry3<f64>) -> (Isometry3<f64>, f64, f64) {
+pub(crate) fn score_pose(input: &SearchInput, pose: &Isometry3<f64>) -> (Isometry3<f64>, f64, f64) {
     let score_distance = SCORE_SPACINGS * input.spacing;
     let short_icp = IcpOptions {
         max_distance: 2.0 * score_distance,
@@ -281,9 +286,21 @@ pub(crate) mod tests {
             Estimator::NetworkVote,
             Estimator::Ransac,
             Estimator::RansacVote,
+            Estimator::Fpfh,
+            Estimator::Correlation,
         ]
         .map(Estimator::name);
-        assert_eq!(names, ["network", "network+vote", "ransac", "ransac+vote"]);
+        assert_eq!(
+            names,
+            [
+                "network",
+                "network+vote",
+                "ransac",
+                "ransac+vote",
+                "fpfh",
+                "correlation"
+            ]
+        );
     }
 
     #[test]

@@ -5,7 +5,7 @@
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 
-use super::candidates::Candidate;
+use super::candidates::{Candidate, Estimator};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::error::Result;
@@ -13,8 +13,10 @@ use crate::metrics::quality_with_index;
 use crate::refine::{self, IcpMethod, IcpOptions};
 use crate::sampling;
 
-/// Distinct candidates refined by the full ICP.
+/// Distinct candidates refined by the full ICP ...
 const FINALISTS: usize = 4;
+/// ... and of the correlation's candidates, besides them.
+const CORRELATION_FINALISTS: usize = 1;
 
 /// A candidate after the full ICP.
 #[derive(Clone, Debug, PartialEq)]
@@ -27,10 +29,26 @@ pub(crate) struct Finalist {
     pub fitness: f64,
     /// Inlier RMSE at the fitness distance, input units.
     pub rmse: f64,
+    /// The truncated quadratic score at [`CHOICE_DISTANCE_RATIO`] of the fitness distance.
+    pub close_score: f64,
+}
+
+/// The finalists are compared at this share of the fitness distance: a pose slid along a wall
+/// gains inliers loosely spread through the distance, the right one keeps its surfaces on each
+/// other (BENCHMARKS.md, "Translations from the correlation").
+const CHOICE_DISTANCE_RATIO: f64 = 0.5;
+
+/// The truncated quadratic score of `pose` at [`CHOICE_DISTANCE_RATIO`] × `fitness_distance`.
+fn close_score(input: &SearchInput, pose: &Isometry3<f64>, fitness_distance: f64) -> f64 {
+    let d = CHOICE_DISTANCE_RATIO * fitness_distance;
+    let q = quality_with_index(&input.full_s, &input.index_t, pose, d);
+    truncated_quadratic_score(q.fitness, q.inlier_rmse, d)
 }
 
 /// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
-/// distinct from those before it.
+/// distinct from those before it, then the best [`Estimator::Correlation`] candidate at a pose
+/// distinct from theirs. The correlation's candidates share one rotation: among the others
+/// they could crowd out every other rotation.
 pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize> {
     let mut order: Vec<usize> = (0..candidates.len()).collect();
     order.sort_by(|&a, &b| {
@@ -39,18 +57,30 @@ pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize
             .total_cmp(&candidates[a].score)
             .then(a.cmp(&b))
     });
+    let shifted = |i: &usize| candidates[*i].estimator == Estimator::Correlation;
     let mut finalists: Vec<usize> = Vec::new();
-    for i in order {
-        if finalists
-            .iter()
-            .all(|&f| distinct(&candidates[f].refined, &candidates[i].refined, spacing))
-        {
-            finalists.push(i);
-            if finalists.len() == FINALISTS {
-                break;
+    let mut add = |from: &mut dyn Iterator<Item = usize>, count: usize| {
+        let limit = finalists.len() + count;
+        for i in from {
+            if finalists
+                .iter()
+                .all(|&f| distinct(&candidates[f].refined, &candidates[i].refined, spacing))
+            {
+                finalists.push(i);
+                if finalists.len() == limit {
+                    break;
+                }
             }
         }
-    }
+    };
+    add(
+        &mut order.iter().copied().filter(|i| !shifted(i)),
+        FINALISTS,
+    );
+    add(
+        &mut order.iter().copied().filter(shifted),
+        CORRELATION_FINALISTS,
+    );
     finalists
 }
 
@@ -92,22 +122,24 @@ pub(crate) fn refine_finalists(
                 pose: r.target_from_source,
                 fitness: q.fitness,
                 rmse: q.inlier_rmse,
+                close_score: close_score(input, &r.target_from_source, fitness_distance),
             })
         })
         .collect::<Result<Vec<_>>>()?;
-    let top = closest_fit(&finals, fitness_distance).expect("at least one finalist");
+    let top = closest_fit(&finals).expect("at least one finalist");
     finals.swap(0, top);
     Ok(finals)
 }
 
 /// The finalist that fits closest, not the one with most points merely within the distance: a
 /// pose slid along a wall can gain a few inliers at twice the residual (BENCHMARKS.md, "The
-/// final choice and RANSAC"). The truncated quadratic score, then the lower rmse, then the first.
-pub(crate) fn closest_fit(finals: &[Finalist], fitness_distance: f64) -> Option<usize> {
-    let key = |f: &Finalist| truncated_quadratic_score(f.fitness, f.rmse, fitness_distance);
+/// final choice and RANSAC"). The close score, then the lower rmse, then the first.
+pub(crate) fn closest_fit(finals: &[Finalist]) -> Option<usize> {
     (0..finals.len()).reduce(|a, b| {
         let (fa, fb) = (&finals[a], &finals[b]);
-        if key(fb) > key(fa) || (key(fb) == key(fa) && fb.rmse < fa.rmse) {
+        if fb.close_score > fa.close_score
+            || (fb.close_score == fa.close_score && fb.rmse < fa.rmse)
+        {
             b
         } else {
             a
@@ -152,11 +184,21 @@ mod tests {
             pose: at(0.0),
             fitness,
             rmse,
+            close_score: truncated_quadratic_score(fitness, rmse, 1.0),
         };
-        // 0.507 at 0.52 scores below 0.483 at 0.42 (distance 1).
-        let finals = [f(0, 0.507, 0.52), f(1, 0.483, 0.42), f(2, 0.483, 0.42)];
-        assert_eq!(closest_fit(&finals, 1.0), Some(1));
-        assert_eq!(closest_fit(&finals[..1], 1.0), Some(0));
-        assert_eq!(closest_fit(&[], 1.0), None);
+        // 0.507 at 0.52 scores below 0.483 at 0.42 (distance 1); ties go to the lower rmse.
+        let finals = [
+            f(0, 0.507, 0.52),
+            f(1, 0.483, 0.42),
+            f(2, 0.483, 0.42),
+            Finalist {
+                rmse: 0.40,
+                ..f(3, 0.483, 0.42)
+            },
+        ];
+        assert_eq!(closest_fit(&finals[..3]), Some(1));
+        assert_eq!(closest_fit(&finals), Some(3));
+        assert_eq!(closest_fit(&finals[..1]), Some(0));
+        assert_eq!(closest_fit(&[]), None);
     }
 }

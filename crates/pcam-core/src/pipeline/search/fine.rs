@@ -188,6 +188,7 @@ mod tests {
             pose,
             fitness,
             rmse: 0.01,
+            close_score: fitness,
         }
     }
 

@@ -13,6 +13,7 @@ pub(crate) mod passes;
 pub(crate) mod prepare;
 pub mod report;
 pub(crate) mod score;
+pub(crate) mod translations;
 pub(crate) mod verdict;
 
 use nalgebra::Isometry3;
@@ -26,6 +27,7 @@ use self::passes::{
 use self::prepare::{SearchInput, prepare};
 use self::report::{FineReport, HypothesisScore, SearchReport};
 use self::score::{FITNESS_SPACINGS, SCORE_SPACINGS};
+use self::translations::translation_candidates;
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
@@ -206,11 +208,18 @@ impl Conclusion<'_> {
         stopped_early: bool,
     ) -> Result<Registration> {
         let (input, opts) = (self.input, self.opts);
-        let mut best = best_candidate(candidates).ok_or(PcamError::NoConfidentMatches {
+        let no_matches = || PcamError::NoConfidentMatches {
             threshold: opts.threshold.map(|v| v as f32),
             top_n: opts.top_n,
-        })?;
+        };
+        let mut best = best_candidate(candidates).ok_or_else(no_matches)?;
         laps.lap("score");
+        let mut candidates = candidates.to_vec();
+        let shifted = translation_candidates(input, &candidates[best])?;
+        candidates.extend(shifted);
+        best = best_candidate(&candidates).ok_or_else(no_matches)?;
+        laps.lap("translations");
+        let candidates = &candidates[..];
         let fitness_distance = opts
             .fitness_distance
             .unwrap_or(FITNESS_SPACINGS * input.spacing);
@@ -245,6 +254,10 @@ impl Conclusion<'_> {
             quality.inlier_rmse,
             fitness_distance,
             rival,
+            fine.as_ref()
+                .filter(|f| !f.applied)
+                .and_then(|f| f.warnings.first())
+                .map(String::as_str),
         );
         laps.lap("evaluate");
         let mut report = search_report(self.mode, input, hypotheses, passes, candidates, best);

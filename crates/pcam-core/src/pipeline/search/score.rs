@@ -15,7 +15,7 @@ pub const FITNESS_SPACINGS: f64 = 1.5;
 /// Two candidates are "different poses" beyond this rotation (degrees) ...
 const DISTINCT_ROTATION_DEG: f64 = 10.0;
 /// ... or this translation, in multiples of the spacing.
-const DISTINCT_TRANSLATION_SPACINGS: f64 = 5.0;
+pub(crate) const DISTINCT_TRANSLATION_SPACINGS: f64 = 5.0;
 
 /// `Σ max(0, 1 − r²/d²) / N` over the source points, from Open3D's fitness and inlier RMSE at
 /// the distance `d` (`fitness − fitness · rmse² / d²`): a truncated quadratic that counts an

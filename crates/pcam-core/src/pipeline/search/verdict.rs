@@ -19,14 +19,24 @@ pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.92;
 
 /// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
-/// and the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own).
+/// the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own),
+/// and why the fine stage refused the pose, if it did. A pose the fine stage refuses (it ran
+/// off, or the geometry leaves a direction free) was wrong on every pair of the accuracy runs
+/// where that happened (BENCHMARKS.md, "Translations from the correlation").
 pub fn verdict(
     fitness: f64,
     inlier_rmse: f64,
     fitness_distance: f64,
     rival: Option<(usize, f64, f64)>,
+    fine_refusal: Option<&str>,
 ) -> Reliability {
     let mut reasons = Vec::new();
+    if let Some(why) = fine_refusal {
+        reasons.push(format!(
+            "not held at the input's resolution: {}",
+            why.trim_start_matches("fine refinement skipped: ")
+        ));
+    }
     if fitness < MIN_RELIABLE_FITNESS {
         reasons.push(format!(
             "low fitness: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {MIN_RELIABLE_FITNESS})"
@@ -91,17 +101,21 @@ mod tests {
     #[test]
     fn verdict_flags_low_fitness_loose_fits_and_rivals() {
         let d = 0.06;
-        assert!(verdict(0.6, 0.4 * d, d, None).reliable);
-        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.5, 0.6))).reliable);
-        let low = verdict(0.2, 0.4 * d, d, None);
+        assert!(verdict(0.6, 0.4 * d, d, None, None).reliable);
+        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.5, 0.6)), None).reliable);
+        let low = verdict(0.2, 0.4 * d, d, None, None);
         assert!(!low.reliable && low.reasons[0].starts_with("low fitness"));
-        let loose = verdict(0.6, 0.55 * d, d, None);
+        let loose = verdict(0.6, 0.55 * d, d, None, None);
         assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
-        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.58, 0.6)));
+        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.58, 0.6)), None);
         assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
+        let refused = verdict(0.6, 0.4 * d, d, None, Some("it moved the points 0.1"));
+        assert!(!refused.reliable && refused.reasons[0].ends_with("it moved the points 0.1"));
         assert_eq!(
-            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1))).reasons.len(),
-            3
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), Some("x"))
+                .reasons
+                .len(),
+            4
         );
     }
 
@@ -124,6 +138,7 @@ mod tests {
             pose: at(x),
             fitness,
             rmse: 0.01,
+            close_score: fitness,
         };
         // With finalists: their fits against the final pose's own fitness; the first finalist
         // is the winner and never its own rival.
