@@ -20,6 +20,9 @@ use crate::error::{PcamError, Result};
 /// The correlation grid holds at most this many cells; a larger extent coarsens the cell.
 pub const MAX_GRID_CELLS: usize = 1 << 21;
 
+/// Local maxima below this share of the best are not peaks.
+const PEAK_FLOOR: f32 = 0.25;
+
 /// How the translations are searched.
 #[derive(Clone, Debug)]
 pub struct TranslationSearchOptions {
@@ -291,14 +294,16 @@ fn occupancy(source: &[Point3], grid: &Grid, cell: f64, dims: [usize; 3]) -> Vol
 }
 
 /// The cells of `scores` (a `dims` volume, periodic) at least as high as their 26 neighbours
-/// and above zero, best first (the lower index on ties).
+/// and above [`PEAK_FLOOR`] of the highest, best first (the lower index on ties).
 fn local_maxima(scores: &[f32], dims: [usize; 3]) -> Vec<usize> {
     let [nx, ny, nz] = dims;
+    let top = scores.par_iter().copied().reduce(|| 0.0, f32::max);
+    let floor = (PEAK_FLOOR * top).max(f32::MIN_POSITIVE);
     let mut maxima: Vec<usize> = (0..scores.len())
         .into_par_iter()
         .filter(|&k| {
             let v = scores[k];
-            if !(v > 0.0) {
+            if !(v >= floor) {
                 return false;
             }
             let (x, y, z) = (k / (ny * nz), (k / nz) % ny, k % nz);

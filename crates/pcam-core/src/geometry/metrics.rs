@@ -77,6 +77,42 @@ pub(crate) fn quality_with_index(
     quality_from_sums(num_inliers, sum_d2, source.len())
 }
 
+/// [`quality_with_index`] at several distances from one nearest-neighbour query per point.
+pub(crate) fn qualities_with_index<const K: usize>(
+    source: &[Point3],
+    index: &PointIndex,
+    target_from_source: &Isometry3<f64>,
+    distances: [f64; K],
+) -> [RegistrationQuality; K] {
+    let d2s = distances.map(|d| d * d);
+    let max_d2 = d2s.iter().copied().fold(0.0, f64::max);
+    let zero = [(0usize, 0.0f64); K];
+    let sums = source
+        .par_chunks(1024)
+        .map(|chunk| {
+            chunk.iter().fold(zero, |mut acc, p| {
+                let q = transform_point(target_from_source, p);
+                if let Some((_, d2)) = index.nearest_within(&q, max_d2) {
+                    for (a, &limit) in acc.iter_mut().zip(&d2s) {
+                        if d2 <= limit {
+                            *a = (a.0 + 1, a.1 + d2);
+                        }
+                    }
+                }
+                acc
+            })
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold(zero, |mut a, b| {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x = (x.0 + y.0, x.1 + y.1);
+            }
+            a
+        });
+    sums.map(|(n, sum_d2)| quality_from_sums(n, sum_d2, source.len()))
+}
+
 pub(crate) fn quality_from_sums(
     num_inliers: usize,
     sum_d2: f64,
@@ -341,5 +377,30 @@ mod tests {
         assert_eq!(empty.fitness, 0.0);
         assert!(evaluate_registration(&source, &[], &iso, 0.1).is_err());
         assert!(evaluate_registration(&source, &target, &iso, 0.0).is_err());
+    }
+
+    #[test]
+    fn qualities_at_several_distances_are_each_distance_s_own() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let mut cloud = |n| -> Vec<Point3> {
+            (0..n)
+                .map(|_| [rng.random(), rng.random(), rng.random()])
+                .collect()
+        };
+        let (source, target) = (cloud(3000), cloud(2000));
+        let index = PointIndex::new(&target).unwrap();
+        let iso = isometry_from_parts(&ry(0.1), &Vector3::new(0.02, -0.01, 0.0));
+        let distances = [0.06, 0.03, 0.015];
+        let both = qualities_with_index(&source, &index, &iso, distances);
+        for (q, d) in both.iter().zip(distances) {
+            let one = quality_with_index(&source, &index, &iso, d);
+            assert_eq!(q.num_inliers, one.num_inliers, "distance {d}");
+            assert!(q.num_inliers > 0, "distance {d}");
+            assert!(
+                (q.inlier_rmse - one.inlier_rmse).abs() < 1e-12,
+                "distance {d}"
+            );
+        }
     }
 }

@@ -9,12 +9,14 @@ use super::candidates::{Candidate, Estimator};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::error::Result;
-use crate::metrics::quality_with_index;
+use crate::metrics::qualities_with_index;
 use crate::refine::{self, IcpMethod, IcpOptions};
 use crate::sampling;
 
-/// Distinct candidates refined by the full ICP ...
-const FINALISTS: usize = 4;
+/// Distinct candidates refined by the full ICP (three and the correlation's best gave the
+/// successes that four and it did, at one ICP less: BENCHMARKS.md, "Translations from the
+/// correlation") ...
+const FINALISTS: usize = 3;
 /// ... and of the correlation's candidates, besides them.
 const CORRELATION_FINALISTS: usize = 1;
 
@@ -37,13 +39,6 @@ pub(crate) struct Finalist {
 /// gains inliers loosely spread through the distance, the right one keeps its surfaces on each
 /// other (BENCHMARKS.md, "Translations from the correlation").
 const CHOICE_DISTANCE_RATIO: f64 = 0.5;
-
-/// The truncated quadratic score of `pose` at [`CHOICE_DISTANCE_RATIO`] × `fitness_distance`.
-fn close_score(input: &SearchInput, pose: &Isometry3<f64>, fitness_distance: f64) -> f64 {
-    let d = CHOICE_DISTANCE_RATIO * fitness_distance;
-    let q = quality_with_index(&input.full_s, &input.index_t, pose, d);
-    truncated_quadratic_score(q.fitness, q.inlier_rmse, d)
-}
 
 /// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
 /// distinct from those before it, then the best [`Estimator::Correlation`] candidate at a pose
@@ -111,18 +106,23 @@ pub(crate) fn refine_finalists(
                 &candidates[i].refined,
                 &icp_opts,
             )?;
-            let q = quality_with_index(
+            let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
+            let [q, close] = qualities_with_index(
                 &input.full_s,
                 &input.index_t,
                 &r.target_from_source,
-                fitness_distance,
+                [fitness_distance, close_distance],
             );
             Ok(Finalist {
                 candidate: i,
                 pose: r.target_from_source,
                 fitness: q.fitness,
                 rmse: q.inlier_rmse,
-                close_score: close_score(input, &r.target_from_source, fitness_distance),
+                close_score: truncated_quadratic_score(
+                    close.fitness,
+                    close.inlier_rmse,
+                    close_distance,
+                ),
             })
         })
         .collect::<Result<Vec<_>>>()?;
@@ -172,8 +172,17 @@ mod tests {
             candidate(5, 0.6, 0.1, at(6.0)),
             candidate(6, 0.5, 0.1, at(8.0)),
         ];
-        assert_eq!(distinct_best(&c, 0.1), [1, 3, 4, 5]);
+        assert_eq!(distinct_best(&c, 0.1), [1, 3, 4]);
         assert_eq!(distinct_best(&c[..3], 0.1), [1]);
+        // The correlation's candidates, however high they score, take one place besides, at a
+        // pose distinct from the others'.
+        let mut with = c.clone();
+        let shifted = |score, x| Candidate {
+            estimator: Estimator::Correlation,
+            ..candidate(0, score, 0.1, at(x))
+        };
+        with.extend([shifted(0.99, 0.1), shifted(0.97, 10.0), shifted(0.95, 12.0)]);
+        assert_eq!(distinct_best(&with, 0.1), [1, 3, 4, 8]);
         assert!(distinct_best(&[], 0.1).is_empty());
     }
 
