@@ -2,9 +2,8 @@
 //! convention, run the network `passes` (one per rotation hypothesis), turn each pass's
 //! matches into scored `candidates`, add the best `translations` at the best one's rotation,
 //! refine the distinct best `finalists` by ICP, the `fine` stage at the input's own resolution,
-//! and the reliability `verdict`. The hypotheses are the
-//! passes' input ([`Hypothesis`]): a new source of them plugs in without touching the stages
-//! after.
+//! and the reliability `verdict`. The hypotheses are the passes' input ([`Hypothesis`]): a new
+//! source of them plugs in without touching the stages after.
 
 pub(crate) mod candidates;
 pub(crate) mod descriptors;

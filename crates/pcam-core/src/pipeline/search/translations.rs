@@ -19,11 +19,15 @@ const CELL_SPACINGS: f64 = 2.0;
 const TRANSLATIONS: usize = 5;
 
 /// The candidates at `best`'s rotation and the best translations of the correlation, scored
-/// like every other candidate and credited to `best`'s pass.
+/// like every other candidate and credited to `best`'s pass; none where the data has no spacing
+/// (duplicate points only), which the grid cannot take.
 pub(crate) fn translation_candidates(
     input: &SearchInput,
     best: &Candidate,
 ) -> Result<Vec<Candidate>> {
+    if !(input.spacing > 0.0 && input.spacing.is_finite()) {
+        return Ok(Vec::new());
+    }
     let rotation = best.refined.rotation;
     let turned: Vec<Point3> = input
         .full_s
