@@ -270,3 +270,52 @@ fn explicit_flags_give_the_exact_path_bit_for_bit() {
     assert_eq!(a.target_from_source, b.target_from_source);
     assert!(a.search.is_none() && a.reliability.is_none());
 }
+
+/// A real LiDAR pair (BALM, `shared/data/train_real`, scan 164 onto scan 096) whose candidates
+/// all had the right rotation and sat 6.5 m along the street from the truth (12-24, before the
+/// translation stage): the correlation's shifts find the translation.
+#[test]
+fn the_correlation_finds_the_translation_along_a_street() {
+    let Some(data) = pcam_suite::shared_data() else {
+        eprintln!("skipped: no ../shared/data beside the checkout");
+        return;
+    };
+    let dir = data.join("train_real/outdoor_lidar/balm_realworld");
+    let read = |name: &str| pcam_core::io::read_point_cloud(&dir.join(name)).unwrap();
+    let (s, t) = (read("scan_164.ply"), read("scan_096.ply"));
+    // target_from_source from the trajectory's per-scan poses, as scripts/check_pairs.py
+    // writes it.
+    let gt = Matrix4::from_row_slice(&[
+        -0.547085832,
+        -0.808043392,
+        0.218549685,
+        10.1822979,
+        0.655637805,
+        -0.575961163,
+        -0.488269951,
+        -2.33993814,
+        0.520419246,
+        -0.123835699,
+        0.844883912,
+        -3.15677935,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ]);
+    let model = bundled();
+    let r = model
+        .register(&s, &t, &default_pipeline(&model, &s, &t))
+        .unwrap();
+    let (re, te) = errors(&r, &gt);
+    // Measured: 0.21° and 0.09 m (the afternoon's default: 0.11° and 6.45 m).
+    assert!(re < 1.0 && te < 0.3, "{re}° {te} m");
+    let search = r.search.as_ref().expect("the search ran");
+    assert!(
+        search
+            .candidates
+            .iter()
+            .any(|c| c.estimator == "correlation"),
+        "no correlation candidate in the record"
+    );
+}

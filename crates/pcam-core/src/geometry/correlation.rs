@@ -177,6 +177,9 @@ pub fn best_translations(
             ),
         });
     }
+    if opts.num_peaks == 0 {
+        return Ok(Vec::new());
+    }
     // The cell: as asked, or coarser until the padded grid fits.
     let mut cell = opts.cell;
     let (grid_t, grid_s, dims) = loop {
@@ -420,6 +423,15 @@ mod tests {
         let peaks = best_translations(&source, &target, &opts).unwrap();
         assert!(!peaks.is_empty());
         assert!(best_translations(&[], &target, &opts).is_err());
+        let none = TranslationSearchOptions {
+            num_peaks: 0,
+            ..opts.clone()
+        };
+        assert!(
+            best_translations(&source, &target, &none)
+                .unwrap()
+                .is_empty()
+        );
         let bad = TranslationSearchOptions { cell: 0.0, ..opts };
         assert!(best_translations(&source, &target, &bad).is_err());
     }

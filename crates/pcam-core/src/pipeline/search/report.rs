@@ -12,7 +12,8 @@ pub struct HypothesisScore {
     pub hypothesis: usize,
     /// `network` (weighted Procrustes), `ransac` (RANSAC on the confident matches), and each
     /// with `+vote` (its rotation, the translation most matches agree on); `fpfh` (the pose FPFH
-    /// descriptor matches vote for).
+    /// descriptor matches vote for); `correlation` (the best candidate's rotation, with a
+    /// translation the FFT correlation of the clouds finds best).
     pub estimator: &'static str,
     /// Share of the scoring points within the score distance after a short ICP.
     pub score: f64,
