@@ -277,7 +277,7 @@ fn explicit_flags_give_the_exact_path_bit_for_bit() {
 #[test]
 fn the_correlation_finds_the_translation_along_a_street() {
     let Some(data) = pcam_suite::shared_data() else {
-        eprintln!("skipped: no ../shared/data beside the checkout");
+        pcam_core::absent::absent("shared-data", "../shared/data is missing: the BALM pair");
         return;
     };
     let dir = data.join("train_real/outdoor_lidar/balm_realworld");

@@ -348,16 +348,21 @@ mod tests {
             .collect()
     }
 
+    /// The points of `cloud` with `x` below `max_x`, moved back by `t`: a source that `t` moves
+    /// onto `cloud`.
+    fn moved_back(cloud: &[Point3], t: Vector3<f64>, max_x: f64) -> Vec<Point3> {
+        cloud
+            .iter()
+            .filter(|p| p[0] < max_x)
+            .map(|p| (Vector3::from(*p) - t).into())
+            .collect()
+    }
+
     #[test]
     fn the_best_shift_of_a_moved_copy_is_the_move() {
         let target = corner();
         let t = Vector3::new(0.73, -1.21, 0.38);
-        // The source: a part of the target, moved back by t.
-        let source: Vec<Point3> = target
-            .iter()
-            .filter(|p| p[0] < 3.0)
-            .map(|p| (Vector3::from(*p) - t).into())
-            .collect();
+        let source = moved_back(&target, t, 3.0);
         let opts = TranslationSearchOptions {
             cell: 0.08,
             distance: 0.08,
@@ -391,10 +396,7 @@ mod tests {
     fn negative_and_positive_shifts_are_found() {
         let target = corner();
         for t in [Vector3::new(-2.5, 0.4, -0.6), Vector3::new(3.0, 2.0, 1.0)] {
-            let source: Vec<Point3> = target
-                .iter()
-                .map(|p| (Vector3::from(*p) - t).into())
-                .collect();
+            let source = moved_back(&target, t, f64::INFINITY);
             let opts = TranslationSearchOptions {
                 cell: 0.1,
                 distance: 0.12,

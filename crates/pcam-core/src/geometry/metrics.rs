@@ -58,23 +58,8 @@ pub(crate) fn quality_with_index(
     target_from_source: &Isometry3<f64>,
     max_distance: f64,
 ) -> RegistrationQuality {
-    let max_d2 = max_distance * max_distance;
-    // Fixed chunks summed in order: the result does not depend on the thread count.
-    let (num_inliers, sum_d2) = source
-        .par_chunks(1024)
-        .map(|chunk| {
-            chunk.iter().fold((0usize, 0.0f64), |acc, p| {
-                let q = transform_point(target_from_source, p);
-                match index.nearest_within(&q, max_d2) {
-                    Some((_, d2)) => (acc.0 + 1, acc.1 + d2),
-                    None => acc,
-                }
-            })
-        })
-        .collect::<Vec<_>>()
-        .into_iter()
-        .fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-    quality_from_sums(num_inliers, sum_d2, source.len())
+    let [q] = qualities_with_index(source, index, target_from_source, [max_distance]);
+    q
 }
 
 /// [`quality_with_index`] at several distances from one nearest-neighbour query per point.
@@ -87,6 +72,7 @@ pub(crate) fn qualities_with_index<const K: usize>(
     let d2s = distances.map(|d| d * d);
     let max_d2 = d2s.iter().copied().fold(0.0, f64::max);
     let zero = [(0usize, 0.0f64); K];
+    // Fixed chunks summed in order: the result does not depend on the thread count.
     let sums = source
         .par_chunks(1024)
         .map(|chunk| {
@@ -393,13 +379,27 @@ mod tests {
         let iso = isometry_from_parts(&ry(0.1), &Vector3::new(0.02, -0.01, 0.0));
         let distances = [0.06, 0.03, 0.015];
         let both = qualities_with_index(&source, &index, &iso, distances);
+        // Brute force: every source point's nearest target distance.
+        let nearest: Vec<f64> = source
+            .iter()
+            .map(|p| {
+                let tp = transform_point(&iso, p);
+                target
+                    .iter()
+                    .map(|t| (0..3).map(|k| (t[k] - tp[k]).powi(2)).sum::<f64>())
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
         for (q, d) in both.iter().zip(distances) {
-            let one = quality_with_index(&source, &index, &iso, d);
-            assert_eq!(q.num_inliers, one.num_inliers, "distance {d}");
+            let inliers: Vec<f64> = nearest.iter().copied().filter(|&d2| d2 <= d * d).collect();
+            let rmse = (inliers.iter().sum::<f64>() / inliers.len() as f64).sqrt();
+            assert_eq!(q.num_inliers, inliers.len(), "distance {d}");
             assert!(q.num_inliers > 0, "distance {d}");
-            assert!(
-                (q.inlier_rmse - one.inlier_rmse).abs() < 1e-12,
-                "distance {d}"
+            assert!((q.inlier_rmse - rmse).abs() < 1e-12, "distance {d}");
+            let one = quality_with_index(&source, &index, &iso, d);
+            assert_eq!(
+                (one.num_inliers, one.inlier_rmse),
+                (q.num_inliers, q.inlier_rmse)
             );
         }
     }

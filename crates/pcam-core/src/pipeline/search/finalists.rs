@@ -52,30 +52,23 @@ pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize
             .total_cmp(&candidates[a].score)
             .then(a.cmp(&b))
     });
-    let shifted = |i: &usize| candidates[*i].estimator == Estimator::Correlation;
     let mut finalists: Vec<usize> = Vec::new();
-    let mut add = |from: &mut dyn Iterator<Item = usize>, count: usize| {
+    for (shifted, count) in [(false, FINALISTS), (true, CORRELATION_FINALISTS)] {
         let limit = finalists.len() + count;
-        for i in from {
-            if finalists
-                .iter()
-                .all(|&f| distinct(&candidates[f].refined, &candidates[i].refined, spacing))
+        for &i in &order {
+            if finalists.len() == limit {
+                break;
+            }
+            let c = &candidates[i];
+            if (c.estimator == Estimator::Correlation) == shifted
+                && finalists
+                    .iter()
+                    .all(|&f| distinct(&candidates[f].refined, &c.refined, spacing))
             {
                 finalists.push(i);
-                if finalists.len() == limit {
-                    break;
-                }
             }
         }
-    };
-    add(
-        &mut order.iter().copied().filter(|i| !shifted(i)),
-        FINALISTS,
-    );
-    add(
-        &mut order.iter().copied().filter(shifted),
-        CORRELATION_FINALISTS,
-    );
+    }
     finalists
 }
 

@@ -32,10 +32,7 @@ pub fn verdict(
 ) -> Reliability {
     let mut reasons = Vec::new();
     if let Some(why) = fine_refusal {
-        reasons.push(format!(
-            "not held at the input's resolution: {}",
-            why.trim_start_matches("fine refinement skipped: ")
-        ));
+        reasons.push(format!("not held at the input's resolution: {why}"));
     }
     if fitness < MIN_RELIABLE_FITNESS {
         reasons.push(format!(
