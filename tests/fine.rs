@@ -83,8 +83,8 @@ fn the_fine_stage_brings_the_default_pose_to_the_scanner_ground_truth() {
     assert!(coarse.fine.is_none());
     let report = fine.fine.as_ref().expect("the fine stage ran");
     assert!(report.applied, "{:?}", report.warnings);
-    // Measured: 0.16° / 0.30 mm coarse, 0.065° / 0.06 mm fine (the scanner's ground truth is
-    // good to well under a millimetre).
+    // Measured: 0.16° / 0.30 mm coarse, 0.053° / 0.05 mm fine (0.065° / 0.06 mm when the last
+    // level was at two spacings; the scanner's ground truth is good to well under a millimetre).
     assert!(
         re_fine < 0.1 && te_fine < 2e-4,
         "fine {re_fine}° {te_fine} (coarse {re_coarse}° {te_coarse})"

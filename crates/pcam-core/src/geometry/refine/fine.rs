@@ -22,8 +22,11 @@ use crate::geometry::{Point3, squared_distance};
 
 /// Neighbours of a target point's normal (Open3D's customary `max_nn`).
 pub const FINE_NORMAL_NEIGHBORS: usize = 30;
-/// The last level's distance, in input point spacings.
-pub const FINE_END_SPACINGS: f64 = 2.0;
+/// The last level's distance, in input point spacings: at 1 (2 before 2026-12-24) the median TE
+/// against FPFH + RANSAC + ICP's fell from 0.95x to 0.72x on 3DMatch and from 1.55x to 0.38x on
+/// the car pair, at the same successes (BENCHMARKS.md, "The fine stage down to the input's
+/// spacing").
+pub const FINE_END_SPACINGS: f64 = 1.0;
 /// At most this many source points take part (a seeded sample of the input).
 pub const FINE_SOURCE_POINTS: usize = 8000;
 /// Gauss–Newton updates per level, at most.
