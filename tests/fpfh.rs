@@ -1,5 +1,6 @@
-//! FPFH + RANSAC (`pcam_core::geometry::fpfh`) on the bundled real bunny pair, turned by a large
-//! rotation: the descriptors are rotation-invariant, so the pose must still be found.
+//! FPFH with RANSAC, and with the matches' spatial compatibility (`pcam_core::geometry::fpfh`), on
+//! the bundled real bunny pair turned by a large rotation: the descriptors are rotation-invariant,
+//! so each must still find the pose.
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use pcam_core::Point3;
 use pcam_core::geometry::fpfh::{FpfhOptions, fpfh_poses};
@@ -27,27 +28,38 @@ fn fpfh_finds_the_demo_pair_turned_by_150_degrees() {
     let truth = gt * turn.inverse();
     let voxel = 0.003;
     let down = |pts: &[Point3]| pcam_core::sampling::voxel_downsample(pts, voxel).unwrap();
-    let poses = fpfh_poses(
-        &down(&turned),
-        &down(&target),
-        &FpfhOptions {
-            voxel,
-            max_iterations: 20_000,
-            seed: 1,
-            max_source_points: 2000,
-            num_poses: 1,
-            min_angle_deg: 0.0,
-        },
-    )
-    .unwrap();
-    let pose = poses.first().expect("a pose");
-    let rotation_error = (pose.rotation.inverse() * truth.rotation)
-        .angle()
-        .to_degrees();
-    let translation_error = (pose.translation.vector - truth.translation.vector).norm();
-    assert!(rotation_error < 3.0, "rotation off by {rotation_error}°");
-    assert!(
-        translation_error < 0.005,
-        "translation off by {translation_error} m"
-    );
+    for (num_poses, compatible_poses) in [(1, 0), (0, 1)] {
+        let case = if num_poses > 0 {
+            "RANSAC"
+        } else {
+            "compatibility"
+        };
+        let poses = fpfh_poses(
+            &down(&turned),
+            &down(&target),
+            &FpfhOptions {
+                voxel,
+                max_iterations: 20_000,
+                seed: 1,
+                max_source_points: 2000,
+                num_poses,
+                compatible_poses,
+                min_angle_deg: 0.0,
+            },
+        )
+        .unwrap();
+        let pose = poses.first().unwrap_or_else(|| panic!("{case}: no pose"));
+        let rotation_error = (pose.rotation.inverse() * truth.rotation)
+            .angle()
+            .to_degrees();
+        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+        assert!(
+            rotation_error < 3.0,
+            "{case}: rotation off by {rotation_error}°"
+        );
+        assert!(
+            translation_error < 0.005,
+            "{case}: translation off by {translation_error} m"
+        );
+    }
 }

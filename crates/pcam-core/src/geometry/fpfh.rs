@@ -12,11 +12,16 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::geometry::Point3;
-use crate::geometry::refine::{self, RansacOptions};
+use crate::geometry::refine::{self, CompatibilityOptions, RansacOptions, RansacResult};
 use crate::geometry::sampling::{self, PointIndex};
 
 /// Bins per angular feature; a descriptor holds three of them.
 const BINS: usize = 11;
+/// Two matches are compatible when their distances differ by less than this many voxels: each
+/// right match is off by up to the inlier distance (1.5 voxels), so their distances by up to 3.
+const COMPATIBILITY_TOLERANCE_VOXELS: f64 = 2.0;
+/// Matches fitted per compatibility seed: the seed and its most compatible neighbours.
+const COMPATIBILITY_CONSENSUS: usize = 30;
 /// Length of a descriptor.
 pub const FPFH_LEN: usize = 3 * BINS;
 /// Neighbours used for a normal (at most, within the normal radius).
@@ -192,16 +197,21 @@ pub struct FpfhOptions {
     pub seed: u64,
     /// Source points matched at most (a seeded sample); every target point is a match candidate.
     pub max_source_points: usize,
-    /// Poses returned at most: RANSAC's best ones whose rotations differ pairwise by more than
-    /// `min_angle_deg` (see [`refine::ransac_distinct_poses`]).
+    /// RANSAC's poses returned at most: its best ones whose rotations differ pairwise by more
+    /// than `min_angle_deg` (see [`refine::ransac_distinct_poses`]); 0 runs no RANSAC.
     pub num_poses: usize,
+    /// Poses from the matches' spatial compatibility returned at most
+    /// ([`refine::compatible_poses`]), beside RANSAC's: where one lies within `min_angle_deg`
+    /// of a RANSAC pose, the one with more inliers stays. 0 computes none.
+    pub compatible_poses: usize,
     /// The least angle, in degrees, between two returned poses' rotations.
     pub min_angle_deg: f64,
 }
 
 /// Poses from descriptor matches: FPFH on both voxelised clouds, each (sampled) source point
-/// matched to its nearest target descriptor, RANSAC over those matches; best first. Empty when
-/// RANSAC finds no pose (too few matches, degenerate samples).
+/// matched to its nearest target descriptor, then RANSAC over those matches and the matches'
+/// spatial compatibility ([`refine::compatible_poses`]); best first by the matches they agree
+/// with. Empty when neither finds a pose (too few matches, degenerate samples).
 pub fn fpfh_poses(
     source: &[Point3],
     target: &[Point3],
@@ -225,23 +235,53 @@ pub fn fpfh_poses(
     if xs.len() < 3 || ys.len() != xs.len() {
         return Ok(Vec::new());
     }
-    let found = refine::ransac_distinct_poses(
-        &xs,
-        &ys,
-        &RansacOptions {
-            max_distance: 1.5 * opts.voxel,
-            sample_size: 3,
-            max_iterations: opts.max_iterations,
-            edge_length_ratio: Some(0.9),
-            seed: opts.seed,
-            ..RansacOptions::default()
-        },
-        opts.num_poses,
-        opts.min_angle_deg,
-    );
-    Ok(found
-        .map(|poses| poses.iter().map(|r| r.target_from_source).collect())
-        .unwrap_or_default())
+    let max_distance = 1.5 * opts.voxel;
+    let mut found = if opts.num_poses > 0 && opts.max_iterations > 0 {
+        refine::ransac_distinct_poses(
+            &xs,
+            &ys,
+            &RansacOptions {
+                max_distance,
+                sample_size: 3,
+                max_iterations: opts.max_iterations,
+                edge_length_ratio: Some(0.9),
+                seed: opts.seed,
+                ..RansacOptions::default()
+            },
+            opts.num_poses,
+            opts.min_angle_deg,
+        )
+        .unwrap_or_default()
+    } else {
+        Vec::new()
+    };
+    if opts.compatible_poses > 0 {
+        let compatible = refine::compatible_poses(
+            &xs,
+            &ys,
+            &CompatibilityOptions {
+                tolerance: COMPATIBILITY_TOLERANCE_VOXELS * opts.voxel,
+                max_distance,
+                consensus_size: COMPATIBILITY_CONSENSUS,
+                num_poses: opts.compatible_poses,
+                min_angle_deg: opts.min_angle_deg,
+            },
+        )?;
+        let min_angle = opts.min_angle_deg.to_radians();
+        for pose in compatible {
+            let near = |r: &RansacResult| {
+                (r.target_from_source.rotation.inverse() * pose.target_from_source.rotation).angle()
+                    <= min_angle
+            };
+            match found.iter().position(near) {
+                Some(i) if found[i].num_inliers < pose.num_inliers => found[i] = pose,
+                Some(_) => {}
+                None => found.push(pose),
+            }
+        }
+        found.sort_by_key(|r| std::cmp::Reverse(r.num_inliers));
+    }
+    Ok(found.iter().map(|r| r.target_from_source).collect())
 }
 
 #[cfg(test)]
@@ -333,34 +373,45 @@ mod tests {
                     .into()
             })
             .collect();
-        let poses = fpfh_poses(
-            &source,
-            &target,
-            &FpfhOptions {
-                voxel: 0.04,
-                max_iterations: 20_000,
-                seed: 5,
-                max_source_points: 1000,
-                num_poses: 3,
-                min_angle_deg: 15.0,
-            },
-        )
-        .unwrap();
-        let pose = poses.first().expect("a pose");
-        for (k, a) in poses.iter().enumerate() {
-            for b in &poses[..k] {
-                let apart = (a.rotation.inverse() * b.rotation).angle().to_degrees();
-                assert!(apart > 15.0, "poses {k} and an earlier one {apart}° apart");
+        // RANSAC alone, the compatibility alone, and both.
+        for (num_poses, compatible_poses) in [(3, 0), (0, 3), (3, 3)] {
+            let case = format!("{num_poses} RANSAC poses, {compatible_poses} compatible ones");
+            let poses = fpfh_poses(
+                &source,
+                &target,
+                &FpfhOptions {
+                    voxel: 0.04,
+                    max_iterations: 20_000,
+                    seed: 5,
+                    max_source_points: 1000,
+                    num_poses,
+                    compatible_poses,
+                    min_angle_deg: 15.0,
+                },
+            )
+            .unwrap();
+            let pose = poses.first().unwrap_or_else(|| panic!("{case}: no pose"));
+            for (k, a) in poses.iter().enumerate() {
+                for b in &poses[..k] {
+                    let apart = (a.rotation.inverse() * b.rotation).angle().to_degrees();
+                    assert!(
+                        apart > 15.0,
+                        "{case}: poses {k} and an earlier one {apart}° apart"
+                    );
+                }
             }
+            let rotation_error = (pose.rotation.inverse() * truth.rotation)
+                .angle()
+                .to_degrees();
+            let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+            assert!(
+                rotation_error < 3.0,
+                "{case}: rotation off by {rotation_error}°"
+            );
+            assert!(
+                translation_error < 0.05,
+                "{case}: translation off by {translation_error}"
+            );
         }
-        let rotation_error = (pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
-        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
-        assert!(rotation_error < 3.0, "rotation off by {rotation_error}°");
-        assert!(
-            translation_error < 0.05,
-            "translation off by {translation_error}"
-        );
     }
 }

@@ -9,12 +9,14 @@
 //! algorithms live in `icp.rs`, `fine.rs`, `ransac.rs` and `dgr.rs`, and what they share (the
 //! chunk size of the parallel sums) in `parallel.rs`, below them.
 
+mod compatibility;
 mod dgr;
 mod fine;
 mod icp;
 mod parallel;
 mod ransac;
 
+pub use compatibility::{CompatibilityOptions, compatible_poses};
 pub use dgr::{DgrOptions, DgrResult, dgr_optimize, dgr_optimize_detailed};
 pub use fine::{
     FINE_END_SPACINGS, FINE_NORMAL_NEIGHBORS, FINE_SOURCE_POINTS, FineLevel, FineResult,

@@ -112,7 +112,7 @@ pub fn ransac_distinct_poses(
             .collect();
         done += batch;
         for (t, q) in scored.into_iter().flatten() {
-            if keep(&mut kept, t, q, count, min_angle) {
+            if keep_distinct(&mut kept, t, q, count, min_angle) {
                 let w = kept[0].1.fitness.powi(opts.sample_size as i32);
                 est_k = if w >= 1.0 {
                     0.0
@@ -135,7 +135,21 @@ pub fn ransac_distinct_poses(
             reason: format!("every one of the {done} RANSAC samples was {why}"),
         });
     }
-    // A refit can bring a runner-up next to a better pose: then it is dropped.
+    Ok(refit_distinct(
+        source, matched, kept, max_d2, min_angle, done,
+    ))
+}
+
+/// Each kept pose refitted on its inliers, best first; a refit can bring a runner-up next to a
+/// better pose, and then it is dropped.
+pub(super) fn refit_distinct(
+    source: &[Point3],
+    matched: &[Point3],
+    kept: Vec<(Isometry3<f64>, RegistrationQuality)>,
+    max_d2: f64,
+    min_angle: f64,
+    iterations: usize,
+) -> Vec<RansacResult> {
     let mut out: Vec<RansacResult> = Vec::with_capacity(kept.len());
     for (t, q) in kept {
         let (t, q) = refit_on_inliers(source, matched, t, q, max_d2);
@@ -148,11 +162,11 @@ pub fn ransac_distinct_poses(
                 num_inliers: q.num_inliers,
                 fitness: q.fitness,
                 inlier_rmse: q.inlier_rmse,
-                iterations: done,
+                iterations,
             });
         }
     }
-    Ok(out)
+    out
 }
 
 /// One minimal sample's fit and score; `None` when it fails the edge check or is degenerate.
@@ -177,7 +191,7 @@ fn score_sample(
 
 /// Puts a scored sample among the `count` best distinct ones (best first); whether the best
 /// one changed.
-fn keep(
+pub(super) fn keep_distinct(
     kept: &mut Vec<(Isometry3<f64>, RegistrationQuality)>,
     t: Isometry3<f64>,
     q: RegistrationQuality,
@@ -303,7 +317,7 @@ fn residual2(t: &Isometry3<f64>, p: &Point3, m: &Point3) -> f64 {
     (q[0] - m[0]).powi(2) + (q[1] - m[1]).powi(2) + (q[2] - m[2]).powi(2)
 }
 
-fn score_pairs(
+pub(super) fn score_pairs(
     source: &[Point3],
     matched: &[Point3],
     t: &Isometry3<f64>,

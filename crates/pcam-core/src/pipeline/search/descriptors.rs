@@ -1,6 +1,7 @@
-//! Hypotheses from the data: the pose that FPFH descriptor matches vote for, on the search's
-//! clouds voxelised a little coarser. Its rotation becomes the first hypothesis the network
-//! tries, and the pose itself a candidate.
+//! Hypotheses from the data: the poses that FPFH descriptor matches vote for (RANSAC's and the
+//! matches' spatial compatibility's), on the search's clouds voxelised a little coarser. The
+//! best one's rotation becomes the first hypothesis the network tries, and the poses themselves
+//! candidates.
 
 use nalgebra::Isometry3;
 
@@ -21,6 +22,10 @@ const DESCRIPTOR_SOURCE_POINTS: usize = 2000;
 /// RANSAC's best poses kept, with rotations at least [`DESCRIPTOR_MIN_ANGLE_DEG`] apart: the
 /// runners-up become candidates too (a symmetric room votes for two or more).
 const DESCRIPTOR_POSES: usize = 3;
+/// Poses from the matches' spatial compatibility, beside RANSAC's: at 1 % right matches its
+/// seeds find poses that RANSAC's samples miss (3DLoMatch 1 → 3 of 13 right, the seed-901 rooms
+/// 13 → 15 of 24: BENCHMARKS.md, "Hypotheses from compatible matches").
+const COMPATIBLE_POSES: usize = 3;
 /// The least angle between two kept descriptor poses.
 const DESCRIPTOR_MIN_ANGLE_DEG: f64 = 15.0;
 
@@ -38,6 +43,7 @@ pub(crate) fn descriptor_poses(input: &SearchInput, seed: u64) -> Result<Vec<Iso
             seed,
             max_source_points: DESCRIPTOR_SOURCE_POINTS,
             num_poses: DESCRIPTOR_POSES,
+            compatible_poses: COMPATIBLE_POSES,
             min_angle_deg: DESCRIPTOR_MIN_ANGLE_DEG,
         },
     )

@@ -1,13 +1,11 @@
 //! The fine stage: ICP on the input clouds down to their own point spacing from the winning
-//! finalist, and the pose's uncertainty; a close rival at a different pose is refined the same
-//! way, and the better of the two at the input's resolution is kept.
+//! finalist, and the pose's uncertainty.
 
 use nalgebra::Isometry3;
 
 use super::finalists::Finalist;
 use super::report::FineReport;
-use super::score::{FITNESS_SPACINGS, distinct, spacing_quantile, truncated_quadratic_score};
-use super::verdict::AMBIGUOUS_SCORE_RATIO;
+use super::score::{FITNESS_SPACINGS, spacing_quantile};
 use crate::Point3;
 use crate::error::Result;
 use crate::refine::{self, FINE_END_SPACINGS, FINE_SOURCE_POINTS, FineResult};
@@ -124,63 +122,27 @@ impl<'a> FineInputs<'a> {
     }
 }
 
-/// The truncated quadratic score of a fine stage's pose at the input's resolution.
-fn fine_score(report: &FineReport) -> f64 {
-    if report.fitness_distance > 0.0 {
-        truncated_quadratic_score(report.fitness, report.inlier_rmse, report.fitness_distance)
-    } else {
-        0.0
-    }
-}
-
-/// The finalist (after the winner) that rivals it: the best fit at a pose distinct from the
-/// winner's, when it fitted almost as well ([`AMBIGUOUS_SCORE_RATIO`]) at the search's
-/// resolution; the earlier on ties.
-pub(crate) fn close_rival(finals: &[Finalist], spacing: f64) -> Option<usize> {
-    (1..finals.len())
-        .filter(|&k| distinct(&finals[k].pose, &finals[0].pose, spacing))
-        .max_by(|&a, &b| {
-            finals[a]
-                .fitness
-                .total_cmp(&finals[b].fitness)
-                .then(b.cmp(&a))
-        })
-        .filter(|&k| finals[k].fitness >= AMBIGUOUS_SCORE_RATIO * finals[0].fitness)
-}
-
 /// Stage fine: the winner (`finals[0]`) refined at the input's resolution, starting at half the
-/// coarse ICP distance `icp_distance`; its close rival too, and the rival takes first place
-/// when it scores higher there at a pose still distinct. `finals[0].pose` becomes the fine pose.
+/// coarse ICP distance `icp_distance`; `finals[0].pose` becomes the fine pose. The finalists are
+/// not compared again there: at the input's resolution a LiDAR sweep turned about its sensor
+/// keeps its scan rings on the other's, and a street turned 90° outscored the right pose on every
+/// BALM pair where the two met (BENCHMARKS.md, "Hypotheses from compatible matches").
 pub(crate) fn fine_stage(
     finals: &mut [Finalist],
     (source, target): (&[Point3], &[Point3]),
     seed: u64,
     icp_distance: f64,
-    spacing: f64,
 ) -> Result<FineReport> {
     let inputs = FineInputs::new(source, target, seed)?;
-    let mut chosen = inputs.refine(&finals[0].pose, icp_distance);
-    if let Some(k) = close_rival(finals, spacing) {
-        let (rival_pose, rival_report) = inputs.refine(&finals[k].pose, icp_distance);
-        let (own, theirs) = (fine_score(&chosen.1), fine_score(&rival_report));
-        let apart = distinct(&rival_pose, &chosen.0, spacing);
-        if apart && theirs > own {
-            finals.swap(0, k);
-            chosen = (rival_pose, rival_report);
-        }
-    }
-    finals[0].pose = chosen.0;
-    Ok(chosen.1)
+    let (pose, report) = inputs.refine(&finals[0].pose, icp_distance);
+    finals[0].pose = pose;
+    Ok(report)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
-
-    fn at(x: f64) -> Isometry3<f64> {
-        Isometry3::from_parts(Translation3::new(x, 0.0, 0.0), UnitQuaternion::identity())
-    }
 
     fn finalist(candidate: usize, pose: Isometry3<f64>, fitness: f64) -> Finalist {
         Finalist {
@@ -190,21 +152,6 @@ mod tests {
             rmse: 0.01,
             close_score: fitness,
         }
-    }
-
-    #[test]
-    fn the_close_rival_is_distinct_and_nearly_as_fit() {
-        let f = [
-            finalist(0, at(0.0), 0.60),
-            finalist(1, at(0.2), 0.59),
-            finalist(2, at(3.0), 0.56),
-            finalist(3, at(6.0), 0.57),
-        ];
-        // 0.2 is the same pose at spacing 0.1; 3 fits better than 2; 0.57 ≥ 0.92 · 0.6.
-        assert_eq!(close_rival(&f, 0.1), Some(3));
-        let far = [finalist(0, at(0.0), 0.60), finalist(1, at(3.0), 0.50)];
-        assert_eq!(close_rival(&far, 0.1), None);
-        assert_eq!(close_rival(&f[..1], 0.1), None);
     }
 
     /// A wavy surface sampled on a grid of spacing `h`.
@@ -230,10 +177,10 @@ mod tests {
             .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords.into())
             .collect();
         let mut finals = [finalist(0, Isometry3::identity(), 0.5)];
-        let report = fine_stage(&mut finals, (&source, &target), 0, 0.2, 0.05).unwrap();
+        let report = fine_stage(&mut finals, (&source, &target), 0, 0.2).unwrap();
         assert!(report.input_spacing > 0.0 && !report.levels.is_empty());
         let moved = finals[0].pose.translation.vector - truth.translation.vector;
         assert!(moved.norm() < 2e-3, "{moved:?} {:?}", report.warnings);
-        assert!(fine_score(&report) > 0.5, "{}", fine_score(&report));
+        assert!(report.fitness > 0.9, "{}", report.fitness);
     }
 }

@@ -27,7 +27,7 @@ use self::passes::{
 use self::prepare::{SearchInput, prepare};
 use self::report::{FineReport, HypothesisScore, SearchReport};
 use self::score::{FITNESS_SPACINGS, SCORE_SPACINGS};
-use self::translations::translation_candidates;
+use self::translations::{searched_rotations, translation_candidates};
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
@@ -212,12 +212,14 @@ impl Conclusion<'_> {
             threshold: opts.threshold.map(|v| v as f32),
             top_n: opts.top_n,
         };
-        let mut best = best_candidate(candidates).ok_or_else(no_matches)?;
+        best_candidate(candidates).ok_or_else(no_matches)?;
         laps.lap("score");
         let mut candidates = candidates.to_vec();
-        let shifted = translation_candidates(input, &candidates[best])?;
-        candidates.extend(shifted);
-        best = best_candidate(&candidates).ok_or_else(no_matches)?;
+        for i in searched_rotations(&candidates) {
+            let shifted = translation_candidates(input, &candidates[i])?;
+            candidates.extend(shifted);
+        }
+        let mut best = best_candidate(&candidates).ok_or_else(no_matches)?;
         laps.lap("translations");
         let candidates = &candidates[..];
         let fitness_distance = opts
@@ -396,7 +398,6 @@ fn finalists_and_fine(
             clouds,
             opts.seed,
             max_distance,
-            input.spacing,
         )?);
         laps.lap("fine");
     }

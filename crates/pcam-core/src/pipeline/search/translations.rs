@@ -1,7 +1,9 @@
-//! The translation stage: for the best candidate's rotation, the translations that the FFT
-//! correlation of the clouds finds best over every shift become candidates too. A candidate
-//! whose rotation is right can sit a wall's length off on low-overlap scans, where ICP cannot
-//! leave its basin (BENCHMARKS.md, "Translations from the correlation").
+//! The translation stage: for the best candidate's rotation, and for the best one's at a rotation
+//! distinct from it, the translations that the FFT correlation of the clouds finds best over
+//! every shift become candidates too. A candidate whose rotation is right can sit a wall's length
+//! off on low-overlap scans, where ICP cannot leave its basin (BENCHMARKS.md, "Translations from
+//! the correlation"); and a wrong rotation can outscore the right one while that one's
+//! translation is off (a street turned 90°: BENCHMARKS.md, "Hypotheses from compatible matches").
 
 use nalgebra::{Isometry3, Point3 as NPoint3, Translation3};
 use rayon::prelude::*;
@@ -17,6 +19,38 @@ use crate::error::Result;
 const CELL_SPACINGS: f64 = 2.0;
 /// Translations tried per rotation.
 const TRANSLATIONS: usize = 5;
+/// Rotations whose translations are searched: the best candidate's, then the best of those at
+/// least [`DISTINCT_ROTATION_DEG`] from the ones before.
+const ROTATIONS: usize = 2;
+/// The least angle between two searched rotations.
+const DISTINCT_ROTATION_DEG: f64 = 15.0;
+
+/// The candidates whose rotations the stage searches: the best-scoring one, then the best at a
+/// rotation distinct from those before (the first on ties), [`ROTATIONS`] at most.
+pub(crate) fn searched_rotations(candidates: &[Candidate]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..candidates.len()).collect();
+    order.sort_by(|&a, &b| {
+        candidates[b]
+            .score
+            .total_cmp(&candidates[a].score)
+            .then(a.cmp(&b))
+    });
+    let min_angle = DISTINCT_ROTATION_DEG.to_radians();
+    let mut chosen: Vec<usize> = Vec::new();
+    for i in order {
+        if chosen.len() == ROTATIONS {
+            break;
+        }
+        let r = candidates[i].refined.rotation;
+        if chosen
+            .iter()
+            .all(|&k| (candidates[k].refined.rotation.inverse() * r).angle() > min_angle)
+        {
+            chosen.push(i);
+        }
+    }
+    chosen
+}
 
 /// The candidates at `best`'s rotation and the best translations of the correlation, scored
 /// like every other candidate and credited to `best`'s pass; none where the data has no spacing
@@ -60,4 +94,32 @@ pub(crate) fn translation_candidates(
             }
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::search::candidates::tests::candidate;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn turned(deg: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, deg.to_radians()),
+        )
+    }
+
+    #[test]
+    fn the_searched_rotations_are_the_best_and_the_best_distinct_one() {
+        // 0.6 at 0°, 0.58 at 5° (the same rotation), 0.5 at 90°, 0.4 at 180°.
+        let candidates = [
+            candidate(0, 0.5, 0.01, turned(90.0)),
+            candidate(1, 0.6, 0.01, turned(0.0)),
+            candidate(2, 0.58, 0.01, turned(5.0)),
+            candidate(3, 0.4, 0.01, turned(180.0)),
+        ];
+        assert_eq!(searched_rotations(&candidates), vec![1, 0]);
+        assert_eq!(searched_rotations(&candidates[1..3]), vec![0]);
+        assert!(searched_rotations(&[]).is_empty());
+    }
 }
