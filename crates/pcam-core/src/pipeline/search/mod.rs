@@ -244,13 +244,7 @@ impl Conclusion<'_> {
         };
         // Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
-        let rival = verdict::rival(
-            candidates,
-            &finals,
-            best,
-            (&pose, quality.fitness),
-            input.spacing,
-        );
+        let rival = verdict::rival(candidates, &finals, best, &pose, input.spacing);
         let reliability = verdict::verdict(
             quality.fitness,
             quality.inlier_rmse,

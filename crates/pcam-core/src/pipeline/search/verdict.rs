@@ -19,7 +19,8 @@ pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.92;
 
 /// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
-/// the best rival at a different pose, if any, as (hypothesis, its fitness, the pose's own),
+/// the best rival at a different pose, if any, as (hypothesis, its score, the pose's own; `rival`
+/// says how it is judged),
 /// and why the fine stage refused the pose, if it did. A pose the fine stage refuses (it ran
 /// off, or the geometry leaves a direction free) was wrong on every pair of the accuracy runs
 /// where that happened (BENCHMARKS.md, "Translations from the correlation").
@@ -45,12 +46,12 @@ pub fn verdict(
             inlier_rmse / fitness_distance
         ));
     }
-    if let Some((h, rival_fitness, own)) = rival
+    if let Some((h, rival_score, own)) = rival
         && own > 0.0
-        && rival_fitness >= AMBIGUOUS_SCORE_RATIO * own
+        && rival_score >= AMBIGUOUS_SCORE_RATIO * own
     {
         reasons.push(format!(
-            "ambiguous: hypothesis {h} fits {rival_fitness:.2} against the best's {own:.2} at a different pose"
+            "ambiguous: hypothesis {h} scores {rival_score:.2} against the best's {own:.2} at a different pose"
         ));
     }
     Reliability {
@@ -59,16 +60,18 @@ pub fn verdict(
     }
 }
 
-/// The best rival of the final `pose` (fitness `fitness`) at a different pose, as (hypothesis,
-/// its fit, the pose's own): among the finalists after the full ICP when it ran, else among the
-/// scored candidates against the chosen one. The verdict's rival stays the search's: judged at
-/// the input's resolution instead, a rival that lost was dismissed on too many wrong poses
-/// (BENCHMARKS.md, "Precision: the fine stage").
+/// The best rival of the final `pose` at a different pose, as (hypothesis, its fit, the pose's
+/// own): among the finalists after the full ICP when it ran, judged by the close score that
+/// chose the winner (since the rival test of the fine stage went, fitness flagged 15 of 55
+/// right held-out poses, the close score 11: BENCHMARKS.md, "Hypotheses from compatible
+/// matches"); else among the scored candidates against the chosen one, by their score. The
+/// verdict's rival stays the search's: judged at the input's resolution instead, a rival that
+/// lost was dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage").
 pub(crate) fn rival(
     candidates: &[Candidate],
     finals: &[Finalist],
     chosen: usize,
-    (pose, fitness): (&Isometry3<f64>, f64),
+    pose: &Isometry3<f64>,
     spacing: f64,
 ) -> Option<(usize, f64, f64)> {
     if finals.is_empty() {
@@ -83,9 +86,9 @@ pub(crate) fn rival(
         finals[1..]
             .iter()
             .filter(|f| distinct(&f.pose, pose, spacing))
-            .map(|f| (candidates[f.candidate].hypothesis, f.fitness))
+            .map(|f| (candidates[f.candidate].hypothesis, f.close_score))
             .max_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(h, fit)| (h, fit, fitness))
+            .map(|(h, close)| (h, close, finals[0].close_score))
     }
 }
 
@@ -129,26 +132,23 @@ mod tests {
             candidate(9, 0.5, 0.1, at(6.0)),
         ];
         // Without finalists: the best-scoring candidate at another pose than the chosen.
-        assert_eq!(rival(&c, &[], 0, (&at(0.0), 0.9), 0.1), Some((7, 0.6, 0.8)));
-        let f = |candidate, x, fitness| Finalist {
+        assert_eq!(rival(&c, &[], 0, &at(0.0), 0.1), Some((7, 0.6, 0.8)));
+        let f = |candidate, x, fitness, close_score| Finalist {
             candidate,
             pose: at(x),
             fitness,
             rmse: 0.01,
-            close_score: fitness,
+            close_score,
         };
-        // With finalists: their fits against the final pose's own fitness; the first finalist
-        // is the winner and never its own rival.
+        // With finalists: their close scores (which chose the winner) against the winner's,
+        // not their fitness; the first finalist is the winner and never its own rival.
         let finals = [
-            f(0, 0.0, 0.9),
-            f(3, 6.0, 0.4),
-            f(2, 3.0, 0.55),
-            f(1, 0.1, 0.85),
+            f(0, 0.0, 0.9, 0.62),
+            f(3, 6.0, 0.6, 0.4),
+            f(2, 3.0, 0.55, 0.5),
+            f(1, 0.1, 0.85, 0.6),
         ];
-        assert_eq!(
-            rival(&c, &finals, 0, (&at(0.0), 0.62), 0.1),
-            Some((7, 0.55, 0.62))
-        );
-        assert_eq!(rival(&c, &finals[..1], 0, (&at(0.0), 0.62), 0.1), None);
+        assert_eq!(rival(&c, &finals, 0, &at(0.0), 0.1), Some((7, 0.5, 0.62)));
+        assert_eq!(rival(&c, &finals[..1], 0, &at(0.0), 0.1), None);
     }
 }
