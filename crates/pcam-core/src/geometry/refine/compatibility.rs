@@ -14,6 +14,9 @@ use crate::geometry::metrics::{RegistrationQuality, check_max_distance};
 use crate::geometry::procrustes::weighted_procrustes;
 use crate::geometry::refine::ransac::{RansacResult, keep_distinct, refit_distinct, score_pairs};
 
+/// Matches taken at most: the graph holds one bit per pair of matches (32 MiB at this count).
+pub const MAX_COMPATIBILITY_MATCHES: usize = 16_384;
+
 /// Settings of [`compatible_poses`], in the clouds' units.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CompatibilityOptions {
@@ -87,7 +90,8 @@ impl Compatibility {
 /// `consensus_size` most second-order-compatible neighbours, refitted on its inliers; the
 /// hypotheses are ranked by their inliers among all pairs (then RMSE); a result's `iterations`
 /// is the number of seeds. Empty when no seed has two compatible neighbours or the lists differ
-/// in length; a distance or tolerance that is not positive and finite is an error.
+/// in length; a distance or tolerance that is not positive and finite, or more than
+/// [`MAX_COMPATIBILITY_MATCHES`] matches, is an error.
 pub fn compatible_poses(
     source: &[Point3],
     matched: &[Point3],
@@ -102,6 +106,15 @@ pub fn compatible_poses(
     }
     if source.len() != matched.len() || source.len() < 3 {
         return Ok(Vec::new());
+    }
+    if source.len() > MAX_COMPATIBILITY_MATCHES {
+        return Err(PcamError::InvalidOption {
+            name: "matches",
+            reason: format!(
+                "{} matches; the compatibility graph takes at most {MAX_COMPATIBILITY_MATCHES} (sample them)",
+                source.len()
+            ),
+        });
     }
     let graph = Compatibility::new(source, matched, opts.tolerance);
     let max_d2 = opts.max_distance * opts.max_distance;
@@ -147,7 +160,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     #[test]
-    fn five_percent_right_matches_give_the_motion() {
+    fn five_percent_right_matches_give_the_motion_and_bad_input_is_an_error() {
         let truth = motion(70.0, [0.3, -1.0, 0.5], [0.4, -0.2, 1.0]);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
         let mut source = Vec::new();
@@ -176,6 +189,20 @@ mod tests {
         )
         .unwrap();
         let best = found.first().expect("a pose");
+        let too_many = vec![[0.0; 3]; MAX_COMPATIBILITY_MATCHES + 1];
+        let opts = CompatibilityOptions {
+            tolerance: 0.03,
+            max_distance: 0.03,
+            consensus_size: 20,
+            num_poses: 3,
+            min_angle_deg: 15.0,
+        };
+        assert!(compatible_poses(&too_many, &too_many, &opts).is_err());
+        let bad = CompatibilityOptions {
+            tolerance: f64::NAN,
+            ..opts
+        };
+        assert!(compatible_poses(&source, &matched, &bad).is_err());
         let (re, te) = pose_errors(&best.target_from_source, &truth);
         assert!(re < 0.5 && te < 0.02, "RE {re}° TE {te}");
         assert!(best.num_inliers >= 50, "{} inliers", best.num_inliers);

@@ -16,7 +16,7 @@ mod icp;
 mod parallel;
 mod ransac;
 
-pub use compatibility::{CompatibilityOptions, compatible_poses};
+pub use compatibility::{CompatibilityOptions, MAX_COMPATIBILITY_MATCHES, compatible_poses};
 pub use dgr::{DgrOptions, DgrResult, dgr_optimize, dgr_optimize_detailed};
 pub use fine::{
     FINE_END_SPACINGS, FINE_NORMAL_NEIGHBORS, FINE_SOURCE_POINTS, FineLevel, FineResult,
