@@ -237,6 +237,18 @@ pub(crate) fn best_candidate(candidates: &[Candidate]) -> Option<usize> {
     })
 }
 
+/// The candidates' indices by descending score, the lower index first on ties.
+pub(crate) fn by_descending_score(candidates: &[Candidate]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..candidates.len()).collect();
+    order.sort_by(|&a, &b| {
+        candidates[b]
+            .score
+            .total_cmp(&candidates[a].score)
+            .then(a.cmp(&b))
+    });
+    order
+}
+
 /// The `count` hypotheses (of `hypotheses`) whose best candidate scored highest, best first,
 /// the lower index on ties: those the second stage runs again on the whole samples.
 pub(crate) fn best_hypotheses(

@@ -5,7 +5,7 @@
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 
-use super::candidates::{Candidate, Estimator};
+use super::candidates::{Candidate, Estimator, by_descending_score};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::error::Result;
@@ -42,16 +42,10 @@ const CHOICE_DISTANCE_RATIO: f64 = 0.5;
 
 /// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
 /// distinct from those before it, then the best [`Estimator::Correlation`] candidate at a pose
-/// distinct from theirs. The correlation's candidates share one rotation: among the others
-/// they could crowd out every other rotation.
+/// distinct from theirs. The correlation's candidates share one or two rotations: among the
+/// others they could crowd out every other rotation.
 pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..candidates.len()).collect();
-    order.sort_by(|&a, &b| {
-        candidates[b]
-            .score
-            .total_cmp(&candidates[a].score)
-            .then(a.cmp(&b))
-    });
+    let order = by_descending_score(candidates);
     let mut finalists: Vec<usize> = Vec::new();
     for (shifted, count) in [(false, FINALISTS), (true, CORRELATION_FINALISTS)] {
         let limit = finalists.len() + count;

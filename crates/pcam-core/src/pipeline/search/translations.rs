@@ -8,7 +8,7 @@
 use nalgebra::{Isometry3, Point3 as NPoint3, Translation3};
 use rayon::prelude::*;
 
-use super::candidates::{Candidate, Estimator, score_pose};
+use super::candidates::{Candidate, Estimator, by_descending_score, score_pose};
 use super::prepare::SearchInput;
 use super::score::{DISTINCT_TRANSLATION_SPACINGS, SCORE_SPACINGS};
 use crate::Point3;
@@ -28,13 +28,7 @@ const DISTINCT_ROTATION_DEG: f64 = 15.0;
 /// The candidates whose rotations the stage searches: the best-scoring one, then the best at a
 /// rotation distinct from those before (the first on ties), [`ROTATIONS`] at most.
 pub(crate) fn searched_rotations(candidates: &[Candidate]) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..candidates.len()).collect();
-    order.sort_by(|&a, &b| {
-        candidates[b]
-            .score
-            .total_cmp(&candidates[a].score)
-            .then(a.cmp(&b))
-    });
+    let order = by_descending_score(candidates);
     let min_angle = DISTINCT_ROTATION_DEG.to_radians();
     let mut chosen: Vec<usize> = Vec::new();
     for i in order {
