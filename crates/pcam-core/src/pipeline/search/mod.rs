@@ -212,7 +212,9 @@ impl Conclusion<'_> {
             threshold: opts.threshold.map(|v| v as f32),
             top_n: opts.top_n,
         };
-        best_candidate(candidates).ok_or_else(no_matches)?;
+        if candidates.is_empty() {
+            return Err(no_matches());
+        }
         laps.lap("score");
         let mut candidates = candidates.to_vec();
         for i in searched_rotations(&candidates) {
