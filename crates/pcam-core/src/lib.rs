@@ -81,6 +81,7 @@ pub mod search {
     };
     pub use crate::pipeline::search::score::{FITNESS_SPACINGS, ICP_SPACINGS, SCORE_SPACINGS};
     pub use crate::pipeline::search::verdict::{
-        AMBIGUOUS_SCORE_RATIO, MAX_RELIABLE_RMSE_RATIO, MIN_RELIABLE_FITNESS, verdict,
+        AMBIGUOUS_SCORE_RATIO, LOW_FITNESS, MAX_LOW_FITNESS_RMSE_RATIO, MAX_RELIABLE_RMSE_RATIO,
+        MIN_RELIABLE_FITNESS, verdict,
     };
 }
