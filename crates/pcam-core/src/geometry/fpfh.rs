@@ -6,7 +6,7 @@
 //! squared distance. Source points are matched to their nearest target descriptor, and RANSAC
 //! with an edge-length check on those matches gives a pose.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use faer::{Accum, MatMut, MatRef, Par};
 use nalgebra::{Isometry3, Vector3};
 use rayon::prelude::*;
 
@@ -46,9 +46,10 @@ pub(crate) fn oriented_normals(
     points
         .par_iter()
         .map(|p| {
-            let mut nn = index.knn(p, NORMAL_MAX_NEIGHBORS);
-            let within = nn.iter().filter(|&&(_, d2)| d2 <= r2).count().max(3);
-            nn.truncate(within);
+            let mut nn = index.knn_within(p, NORMAL_MAX_NEIGHBORS, r2);
+            if nn.len() < 3 {
+                nn = index.knn(p, 3);
+            }
             let n = Vector3::from(sampling::normal_from_neighbours(points, &nn));
             if n.dot(&(centre - Vector3::from(*p))) < 0.0 {
                 -n
@@ -75,7 +76,8 @@ fn pair_features(
     }
     d /= dist;
     let (a1, a2) = (n1.dot(&d), n2.dot(&d));
-    let (u, n_other, d, along) = if a1.abs().acos() > a2.abs().acos() {
+    // Rusu's acos(|a1|) > acos(|a2|), without the two arc cosines: acos falls on [0, 1].
+    let (u, n_other, d, along) = if a1.abs() < a2.abs() {
         (n2, n1, -d, -a2)
     } else {
         (n1, n2, d, a1)
@@ -103,22 +105,22 @@ fn spfh(
 ) -> [f64; FPFH_LEN] {
     let mut h = [0.0; FPFH_LEN];
     let p = Vector3::from(points[i]);
-    let pairs: Vec<[f64; 3]> = nn
-        .iter()
-        .filter(|&&(j, _)| j != i)
-        .filter_map(|&(j, _)| {
-            pair_features(&p, &normals[i], &Vector3::from(points[j]), &normals[j])
-        })
-        .collect();
-    if pairs.is_empty() {
-        return h;
-    }
-    let unit = 100.0 / pairs.len() as f64;
     let pi = std::f64::consts::PI;
-    for f in pairs {
-        h[bin(f[0], -pi, pi)] += unit;
-        h[BINS + bin(f[1], -1.0, 1.0)] += unit;
-        h[2 * BINS + bin(f[2], -1.0, 1.0)] += unit;
+    let mut count = 0usize;
+    for &(j, _) in nn {
+        if j == i {
+            continue;
+        }
+        if let Some(f) = pair_features(&p, &normals[i], &Vector3::from(points[j]), &normals[j]) {
+            h[bin(f[0], -pi, pi)] += 1.0;
+            h[BINS + bin(f[1], -1.0, 1.0)] += 1.0;
+            h[2 * BINS + bin(f[2], -1.0, 1.0)] += 1.0;
+            count += 1;
+        }
+    }
+    if count > 0 {
+        let unit = 100.0 / count as f64;
+        h.iter_mut().for_each(|x| *x *= unit);
     }
     h
 }
@@ -133,11 +135,7 @@ pub(crate) fn fpfh(
     let r2 = radius * radius;
     let neighbours: Vec<Vec<(usize, f64)>> = points
         .par_iter()
-        .map(|p| {
-            let mut nn = index.knn(p, FEATURE_MAX_NEIGHBORS + 1);
-            nn.retain(|&(_, d2)| d2 <= r2);
-            nn
-        })
+        .map(|p| index.knn_within(p, FEATURE_MAX_NEIGHBORS + 1, r2))
         .collect();
     let simple: Vec<[f64; FPFH_LEN]> = (0..points.len())
         .into_par_iter()
@@ -169,18 +167,45 @@ pub(crate) fn fpfh(
         .collect()
 }
 
-/// For each source descriptor, the index of the nearest target descriptor (Euclidean).
+/// Source descriptors whose distances to every target descriptor one product computes.
+const NEAREST_BLOCK: usize = 256;
+
+/// For each source descriptor, the index of the nearest target descriptor (Euclidean; the lower
+/// index on ties). By blocks of products, `|t|² − 2 s·t` (faer's f32 GEMM): a k-d tree in 33
+/// dimensions visits most of its leaves, and took 55 ms for 2000 against 4000 descriptors where
+/// the products take a few.
 pub(crate) fn nearest_descriptors(source: &[Fpfh], target: &[Fpfh]) -> Vec<usize> {
-    let Ok(tree) = ImmutableKdTree::<f32, FPFH_LEN>::new_from_slice(target) else {
+    if target.is_empty() {
         return Vec::new();
-    };
+    }
+    let n = target.len();
+    let norms: Vec<f32> = target
+        .iter()
+        .map(|t| t.iter().map(|x| x * x).sum())
+        .collect();
+    let t = MatRef::from_row_major_slice(target.as_flattened(), n, FPFH_LEN);
     source
-        .par_iter()
-        .map(|f| {
-            tree.query(f)
-                .nearest_one::<SquaredEuclidean<f32>>()
-                .execute()
-                .item as usize
+        .par_chunks(NEAREST_BLOCK)
+        .flat_map_iter(|block| {
+            let m = block.len();
+            let a = MatRef::from_row_major_slice(block.as_flattened(), m, FPFH_LEN);
+            // dots[r·n + j] = s_r · t_j, written as its transpose seen column-major.
+            let mut dots = vec![0.0f32; m * n];
+            let dst = MatMut::from_column_major_slice_mut(&mut dots, n, m);
+            faer::linalg::matmul::matmul(dst, Accum::Replace, t, a.transpose(), 1.0f32, Par::Seq);
+            (0..m)
+                .map(|r| {
+                    let row = &dots[r * n..(r + 1) * n];
+                    let mut best = (0, f32::INFINITY);
+                    for (j, (&dot, &norm)) in row.iter().zip(&norms).enumerate() {
+                        let d = norm - 2.0 * dot;
+                        if d < best.1 {
+                            best = (j, d);
+                        }
+                    }
+                    best.0
+                })
+                .collect::<Vec<_>>()
         })
         .collect()
 }
@@ -300,6 +325,33 @@ mod tests {
                 [x, y, z]
             })
             .collect()
+    }
+
+    #[test]
+    fn nearest_descriptors_are_the_brute_force_nearest() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        let mut histogram = || -> Fpfh { std::array::from_fn(|_| rng.random_range(0.0..40.0)) };
+        // More source descriptors than a block, so that blocks end mid-way.
+        let source: Vec<Fpfh> = (0..NEAREST_BLOCK + 37).map(|_| histogram()).collect();
+        let target: Vec<Fpfh> = (0..500).map(|_| histogram()).collect();
+        let d2 = |a: &Fpfh, b: &Fpfh| -> f64 {
+            a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum()
+        };
+        let found = nearest_descriptors(&source, &target);
+        assert_eq!(found.len(), source.len());
+        for (s, &j) in source.iter().zip(&found) {
+            let best = (0..target.len())
+                .map(|k| d2(s, &target[k]))
+                .fold(f64::INFINITY, f64::min);
+            // f32 products: the nearest, or one as near to within rounding.
+            assert!(
+                d2(s, &target[j]) <= best * (1.0 + 1e-4),
+                "{} > {best}",
+                d2(s, &target[j])
+            );
+        }
+        assert!(nearest_descriptors(&source, &[]).is_empty());
+        assert!(nearest_descriptors(&[], &target).is_empty());
     }
 
     #[test]
