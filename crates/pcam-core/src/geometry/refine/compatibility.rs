@@ -5,14 +5,14 @@
 //! the matches they agree with. Where three-match RANSAC needs about a million samples to draw
 //! one all-right sample at 1 % right matches, this tries every seed once.
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Isometry3;
 use rayon::prelude::*;
 
 use crate::error::{PcamError, Result};
 use crate::geometry::Point3;
-use crate::geometry::metrics::{RegistrationQuality, check_max_distance};
+use crate::geometry::metrics::{RegistrationQuality, check_max_distance, quality_from_sums};
 use crate::geometry::procrustes::weighted_procrustes;
-use crate::geometry::refine::ransac::{RansacResult, keep_distinct, refit_distinct, score_pairs};
+use crate::geometry::refine::ransac::{RansacResult, keep_distinct, refit_distinct};
 
 /// Matches taken at most: the graph holds one bit per pair of matches (32 MiB at this count).
 pub const MAX_COMPATIBILITY_MATCHES: usize = 16_384;
@@ -41,22 +41,23 @@ struct Compatibility {
 }
 
 impl Compatibility {
-    fn new(source: &[Point3], matched: &[Point3], tolerance: f64) -> Self {
-        let n = source.len();
+    fn new(pairs: &PairColumns, tolerance: f64) -> Self {
+        let n = pairs.len();
         let words = n.div_ceil(64);
+        let tolerance = tolerance as f32;
         let mut rows = vec![0u64; n * words];
         rows.par_chunks_mut(words).enumerate().for_each(|(i, row)| {
-            let (xi, yi) = (Vector3::from(source[i]), Vector3::from(matched[i]));
-            for j in 0..n {
-                if j == i {
-                    continue;
+            let (xi, yi) = (pairs.source(i), pairs.matched(i));
+            for (w, word) in row.iter_mut().enumerate() {
+                let mut bits = 0u64;
+                for j in w * 64..(w * 64 + 64).min(n) {
+                    let ds = pairs.source_distance2(j, &xi).sqrt();
+                    let dt = pairs.matched_distance2(j, &yi).sqrt();
+                    bits |= (((ds - dt).abs() < tolerance) as u64) << (j - w * 64);
                 }
-                let ds = (xi - Vector3::from(source[j])).norm();
-                let dt = (yi - Vector3::from(matched[j])).norm();
-                if (ds - dt).abs() < tolerance {
-                    row[j / 64] |= 1 << (j % 64);
-                }
+                *word = bits;
             }
+            row[i / 64] &= !(1 << (i % 64));
         });
         Compatibility { words, rows }
     }
@@ -83,6 +84,87 @@ impl Compatibility {
             }
         }
         out
+    }
+}
+
+/// The pairs as f32 columns: the graph's distances and the seeds' scores run over every pair
+/// for each match, and in this layout eight at a time (AVX2).
+struct PairColumns {
+    source: [Vec<f32>; 3],
+    matched: [Vec<f32>; 3],
+}
+
+impl PairColumns {
+    fn new(source: &[Point3], matched: &[Point3]) -> Self {
+        let column = |points: &[Point3], a: usize| points.iter().map(|p| p[a] as f32).collect();
+        PairColumns {
+            source: std::array::from_fn(|a| column(source, a)),
+            matched: std::array::from_fn(|a| column(matched, a)),
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.source[0].len()
+    }
+
+    fn source(&self, i: usize) -> [f32; 3] {
+        std::array::from_fn(|a| self.source[a][i])
+    }
+
+    fn matched(&self, i: usize) -> [f32; 3] {
+        std::array::from_fn(|a| self.matched[a][i])
+    }
+
+    fn source_distance2(&self, j: usize, p: &[f32; 3]) -> f32 {
+        (0..3).map(|a| (self.source[a][j] - p[a]).powi(2)).sum()
+    }
+
+    fn matched_distance2(&self, j: usize, p: &[f32; 3]) -> f32 {
+        (0..3).map(|a| (self.matched[a][j] - p[a]).powi(2)).sum()
+    }
+
+    /// The pairs that `t` brings within `sqrt(max_d2)`, as [`score_pairs`] counts them, in f32.
+    fn score(&self, t: &Isometry3<f64>, max_d2: f64) -> RegistrationQuality {
+        const LANES: usize = 8;
+        let r = t.rotation.to_rotation_matrix();
+        let r: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32));
+        let tr: [f32; 3] = std::array::from_fn(|a| t.translation.vector[a] as f32);
+        let max_d2 = max_d2 as f32;
+        let residual2 = |p: [f32; 3], m: [f32; 3]| -> f32 {
+            (0..3)
+                .map(|a| (r[a][0] * p[0] + r[a][1] * p[1] + r[a][2] * p[2] + tr[a] - m[a]).powi(2))
+                .sum()
+        };
+        let [sx, sy, sz] = &self.source;
+        let [mx, my, mz] = &self.matched;
+        let (mut count, mut sum) = ([0u32; LANES], [0f32; LANES]);
+        let chunks = sx
+            .chunks_exact(LANES)
+            .zip(sy.chunks_exact(LANES))
+            .zip(sz.chunks_exact(LANES))
+            .zip(mx.chunks_exact(LANES).zip(my.chunks_exact(LANES)))
+            .zip(mz.chunks_exact(LANES));
+        for ((((x, y), z), (u, v)), w) in chunks {
+            for l in 0..LANES {
+                let d2 = residual2([x[l], y[l], z[l]], [u[l], v[l], w[l]]);
+                let inside = d2 < max_d2;
+                count[l] += inside as u32;
+                sum[l] += if inside { d2 } else { 0.0 };
+            }
+        }
+        let n = self.len();
+        let (mut count, mut sum) = (
+            count.iter().sum::<u32>() as usize,
+            sum.iter().map(|&s| s as f64).sum::<f64>(),
+        );
+        for i in n / LANES * LANES..n {
+            let d2 = residual2(self.source(i), self.matched(i));
+            if d2 < max_d2 {
+                count += 1;
+                sum += d2 as f64;
+            }
+        }
+        quality_from_sums(count, sum, n)
     }
 }
 
@@ -116,7 +198,8 @@ pub fn compatible_poses(
             ),
         });
     }
-    let graph = Compatibility::new(source, matched, opts.tolerance);
+    let pairs = PairColumns::new(source, matched);
+    let graph = Compatibility::new(&pairs, opts.tolerance);
     let max_d2 = opts.max_distance * opts.max_distance;
     let hypotheses: Vec<(Isometry3<f64>, RegistrationQuality)> = (0..source.len())
         .into_par_iter()
@@ -125,7 +208,13 @@ pub fn compatible_poses(
             if near.len() < 2 {
                 return None;
             }
-            near.sort_unstable_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+            // The consensus: the most shared neighbours first, the lower index on ties.
+            let order = |a: &(usize, u32), b: &(usize, u32)| b.1.cmp(&a.1).then(a.0.cmp(&b.0));
+            if near.len() > opts.consensus_size && opts.consensus_size > 0 {
+                near.select_nth_unstable_by(opts.consensus_size - 1, order);
+                near.truncate(opts.consensus_size);
+            }
+            near.sort_unstable_by(order);
             near.truncate(opts.consensus_size);
             let chosen: Vec<usize> = std::iter::once(seed)
                 .chain(near.iter().map(|&(j, _)| j))
@@ -135,7 +224,7 @@ pub fn compatible_poses(
             let pose = weighted_procrustes(&x, &y, &vec![1.0; x.len()])
                 .ok()?
                 .isometry();
-            Some((pose, score_pairs(source, matched, &pose, max_d2)))
+            Some((pose, pairs.score(&pose, max_d2)))
         })
         .collect();
     let mut kept = Vec::new();
@@ -158,6 +247,29 @@ mod tests {
     use super::*;
     use crate::geometry::refine::tests::{motion, pose_errors};
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_f32_columns_score_as_the_pairs_do() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let t = motion(40.0, [1.0, 0.2, -0.4], [0.3, 0.1, -0.2]);
+        // 203 pairs: the eight-lane blocks and a remainder; about half within the distance.
+        let source: Vec<Point3> = (0..203)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-2.0..2.0)))
+            .collect();
+        let matched: Vec<Point3> = source
+            .iter()
+            .map(|p| {
+                let q = t * nalgebra::Point3::from(*p);
+                [q.x + rng.random_range(-0.1..0.1), q.y, q.z]
+            })
+            .collect();
+        let exact =
+            crate::geometry::refine::ransac::score_pairs(&source, &matched, &t, 0.05 * 0.05);
+        let columns = PairColumns::new(&source, &matched).score(&t, 0.05 * 0.05);
+        assert!(exact.num_inliers > 50 && exact.num_inliers < 150);
+        assert!(columns.num_inliers.abs_diff(exact.num_inliers) <= 1);
+        assert!((columns.inlier_rmse - exact.inlier_rmse).abs() < 1e-4);
+    }
 
     #[test]
     fn five_percent_right_matches_give_the_motion_and_bad_input_is_an_error() {
