@@ -259,6 +259,10 @@ fn constraint(
     )
 }
 
+/// A halving that lands less than this factor above the end distance goes to the end instead:
+/// a level at 1.02 of the last one (0.1145 then 0.1122 on a BALM sweep) only repeats it.
+const LAST_LEVEL_MERGE: f64 = 1.25;
+
 /// The distances of the fine levels: halving from `start_distance` (at least `end_distance`)
 /// down to `end_distance`, at most [`MAX_LEVELS`] of them.
 fn level_distances(start_distance: f64, end_distance: f64) -> Vec<f64> {
@@ -269,7 +273,11 @@ fn level_distances(start_distance: f64, end_distance: f64) -> Vec<f64> {
         if d <= end_distance || distances.len() == MAX_LEVELS {
             break;
         }
-        d = (d / 2.0).max(end_distance);
+        d = if d / 2.0 < LAST_LEVEL_MERGE * end_distance {
+            end_distance
+        } else {
+            d / 2.0
+        };
     }
     distances
 }
@@ -540,6 +548,14 @@ mod tests {
             .map(|q| q.map(|v| v + noise * (rng.random::<f64>() - 0.5)))
             .collect();
         (source, target)
+    }
+
+    #[test]
+    fn the_levels_halve_to_the_end_without_a_near_repeat() {
+        assert_eq!(level_distances(0.2, 0.03), [0.2, 0.1, 0.05, 0.03]);
+        assert_eq!(level_distances(0.4, 0.11), [0.4, 0.2, 0.11]);
+        assert_eq!(level_distances(0.01, 0.03), [0.03]);
+        assert_eq!(level_distances(1e6, 1e-6).len(), MAX_LEVELS);
     }
 
     #[test]
