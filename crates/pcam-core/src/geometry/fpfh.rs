@@ -295,7 +295,9 @@ pub fn fpfh_poses(
         let min_angle = opts.min_angle_deg.to_radians();
         for pose in compatible {
             let near = |r: &RansacResult| {
-                (r.target_from_source.rotation.inverse() * pose.target_from_source.rotation).angle()
+                r.target_from_source
+                    .rotation
+                    .angle_to(&pose.target_from_source.rotation)
                     <= min_angle
             };
             match found.iter().position(near) {

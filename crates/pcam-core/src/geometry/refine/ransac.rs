@@ -155,7 +155,7 @@ pub(super) fn refit_distinct(
         let (t, q) = refit_on_inliers(source, matched, t, q, max_d2);
         let near_better = out
             .iter()
-            .any(|r| (r.target_from_source.rotation.inverse() * t.rotation).angle() <= min_angle);
+            .any(|r| r.target_from_source.rotation.angle_to(&t.rotation) <= min_angle);
         if !near_better {
             out.push(RansacResult {
                 target_from_source: t,
@@ -200,7 +200,7 @@ pub(super) fn keep_distinct(
 ) -> bool {
     let near = kept
         .iter()
-        .position(|(k, _)| (k.rotation.inverse() * t.rotation).angle() <= min_angle);
+        .position(|(k, _)| k.rotation.angle_to(&t.rotation) <= min_angle);
     match near {
         Some(i) if !is_better(&q, Some(&kept[i].1)) => return false,
         Some(i) => {

@@ -20,16 +20,16 @@ const CELL_SPACINGS: f64 = 2.0;
 /// Translations tried per rotation.
 const TRANSLATIONS: usize = 5;
 /// Rotations whose translations are searched: the best candidate's, then the best of those at
-/// least [`DISTINCT_ROTATION_DEG`] from the ones before.
+/// least [`MIN_ROTATION_APART_DEG`] from the ones before.
 const ROTATIONS: usize = 2;
 /// The least angle between two searched rotations.
-const DISTINCT_ROTATION_DEG: f64 = 15.0;
+const MIN_ROTATION_APART_DEG: f64 = 15.0;
 
 /// The candidates whose rotations the stage searches: the best-scoring one, then the best at a
 /// rotation distinct from those before (the first on ties), [`ROTATIONS`] at most.
 pub(crate) fn searched_rotations(candidates: &[Candidate]) -> Vec<usize> {
     let order = by_descending_score(candidates);
-    let min_angle = DISTINCT_ROTATION_DEG.to_radians();
+    let min_angle = MIN_ROTATION_APART_DEG.to_radians();
     let mut chosen: Vec<usize> = Vec::new();
     for i in order {
         if chosen.len() == ROTATIONS {
@@ -38,7 +38,7 @@ pub(crate) fn searched_rotations(candidates: &[Candidate]) -> Vec<usize> {
         let r = candidates[i].refined.rotation;
         if chosen
             .iter()
-            .all(|&k| (candidates[k].refined.rotation.inverse() * r).angle() > min_angle)
+            .all(|&k| candidates[k].refined.rotation.angle_to(&r) > min_angle)
         {
             chosen.push(i);
         }
