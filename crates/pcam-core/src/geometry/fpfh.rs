@@ -167,8 +167,11 @@ pub(crate) fn fpfh(
         .collect()
 }
 
-/// Source descriptors whose distances to every target descriptor one product computes.
+/// Source descriptors whose distances to every target descriptor one product computes, at most.
 const NEAREST_BLOCK: usize = 256;
+/// Entries of one block's product at most (16 MB of f32 per thread), so that a large target takes
+/// fewer source rows at a time rather than more memory.
+const NEAREST_BLOCK_ENTRIES: usize = 4 << 20;
 
 /// For each source descriptor, the index of the nearest target descriptor (Euclidean; the lower
 /// index on ties). By blocks of products, `|t|² − 2 s·t` (faer's f32 GEMM): a k-d tree in 33
@@ -184,8 +187,9 @@ pub(crate) fn nearest_descriptors(source: &[Fpfh], target: &[Fpfh]) -> Vec<usize
         .map(|t| t.iter().map(|x| x * x).sum())
         .collect();
     let t = MatRef::from_row_major_slice(target.as_flattened(), n, FPFH_LEN);
+    let rows = (NEAREST_BLOCK_ENTRIES / n).clamp(1, NEAREST_BLOCK);
     source
-        .par_chunks(NEAREST_BLOCK)
+        .par_chunks(rows)
         .flat_map_iter(|block| {
             let m = block.len();
             let a = MatRef::from_row_major_slice(block.as_flattened(), m, FPFH_LEN);
