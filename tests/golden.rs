@@ -319,3 +319,57 @@ fn the_correlation_finds_the_translation_along_a_street() {
         "no correlation candidate in the record"
     );
 }
+
+/// A 3DLoMatch pair from `shared/data/3dmatch` (its pairs.tsv row): the clouds and the ground truth.
+fn lomatch_pair(src: &str, tgt: &str) -> Option<(Vec<Point3>, Vec<Point3>, Matrix4<f64>)> {
+    let root = pcam_suite::shared_data()?.join("3dmatch");
+    let table = std::fs::read_to_string(root.join("pairs.tsv")).unwrap();
+    let row: Vec<&str> = table
+        .lines()
+        .map(|l| l.split('\t').collect::<Vec<_>>())
+        .find(|f| f[0] == "3DLoMatch" && f[2] == src && f[3] == tgt)?;
+    let values: Vec<f64> = row[8]
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let frag = root.join("fragments").join(row[1]);
+    let read = |n: &str| pcam_core::io::read_point_cloud(&frag.join(format!("{n}.ply"))).unwrap();
+    Some((read(src), read(tgt), Matrix4::from_row_slice(&values)))
+}
+
+#[test]
+fn a_low_overlap_pair_is_registered_and_a_hopeless_one_flagged() {
+    let (Some(right), Some(wrong)) = (
+        lomatch_pair("cloud_bin_59", "cloud_bin_5"),
+        lomatch_pair("cloud_bin_34", "cloud_bin_6"),
+    ) else {
+        pcam_core::absent::absent(
+            "shared-data",
+            "../shared/data is missing: the 3DLoMatch pairs",
+        );
+        return;
+    };
+    let model = bundled();
+    let run = |(s, t, gt): &(Vec<Point3>, Vec<Point3>, Matrix4<f64>)| {
+        let r = model
+            .register(s, t, &default_pipeline(&model, s, t))
+            .unwrap();
+        let (re, te) = errors(&r, gt);
+        let verdict = r.reliability.clone().unwrap();
+        eprintln!(
+            "RE {re:.2}° TE {te:.3} m, fitness {:.2}: {verdict:?}",
+            r.fitness
+        );
+        (re < 15.0 && te < 0.3, verdict)
+    };
+    // 25 % overlap: measured RE 1.98°, TE 0.04 m, fitness 0.38 and called reliable (its inlier
+    // RMSE at 0.398 of the distance and its rival at 0.94 of its score sit too near the verdict's
+    // thresholds, 0.40 and 0.95, for a test that must hold on every CPU; BENCHMARKS.md, "The
+    // verdict at low overlap", measures the rule).
+    let (ok, _) = run(&right);
+    assert!(ok);
+    // 16 % overlap: every pose the search finds is wrong (measured 157° off, fitness 0.27 with the
+    // RMSE at 0.50 of the distance), and the verdict must say so.
+    let (ok, verdict) = run(&wrong);
+    assert!(ok || !verdict.reliable, "{verdict:?}");
+}
