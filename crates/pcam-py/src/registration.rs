@@ -257,7 +257,9 @@ impl PyRegistration {
     }
 
     /// Whether the pose can be trusted (None: not assessed, the exact PCAM path). The verdict
-    /// is False on a low fitness at the data's own scale or when rotation hypotheses disagree.
+    /// is False when few source points fit and those loosely, when the fit is loose, when a pose
+    /// elsewhere scores almost as well, or when the fine stage refused the pose
+    /// (`reliability_reasons` says which).
     #[getter]
     fn reliable(&self) -> Option<bool> {
         self.r.reliability.as_ref().map(|x| x.reliable)
