@@ -49,10 +49,7 @@ fn fpfh_finds_the_demo_pair_turned_by_150_degrees() {
         )
         .unwrap();
         let pose = poses.first().unwrap_or_else(|| panic!("{case}: no pose"));
-        let rotation_error = (pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
-        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+        let (rotation_error, translation_error) = pcam_core::metrics::pose_errors(pose, &truth);
         assert!(
             rotation_error < 3.0,
             "{case}: rotation off by {rotation_error}°"

@@ -451,17 +451,15 @@ mod tests {
             let pose = poses.first().unwrap_or_else(|| panic!("{case}: no pose"));
             for (k, a) in poses.iter().enumerate() {
                 for b in &poses[..k] {
-                    let apart = (a.rotation.inverse() * b.rotation).angle().to_degrees();
+                    let apart = a.rotation.angle_to(&b.rotation).to_degrees();
                     assert!(
                         apart > 15.0,
                         "{case}: poses {k} and an earlier one {apart}° apart"
                     );
                 }
             }
-            let rotation_error = (pose.rotation.inverse() * truth.rotation)
-                .angle()
-                .to_degrees();
-            let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+            let (rotation_error, translation_error) =
+                crate::geometry::metrics::pose_errors(pose, &truth);
             assert!(
                 rotation_error < 3.0,
                 "{case}: rotation off by {rotation_error}°"

@@ -156,6 +156,18 @@ pub fn translation_error(t_est: &Vector3<f64>, t_gt: &Vector3<f64>) -> f64 {
     (t_gt - t_est).norm()
 }
 
+/// The rotation error (degrees, [`rotation_error_deg`]) and the translation error
+/// ([`translation_error`]) of an estimated pose against the true one.
+pub fn pose_errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    (
+        rotation_error_deg(
+            estimate.rotation.to_rotation_matrix().matrix(),
+            truth.rotation.to_rotation_matrix().matrix(),
+        ),
+        translation_error(&estimate.translation.vector, &truth.translation.vector),
+    )
+}
+
 /// Euler angles in degrees as scipy's `Rotation.from_matrix(R).as_euler('zyx', degrees=True)`:
 /// extrinsic z, then y, then x, i.e. `R = Rx(c) · Ry(b) · Rz(a)` returned as `[a, b, c]`.
 /// At gimbal lock (|b| = 90°) the z angle is set to 0 (scipy's choice for extrinsic sequences, as

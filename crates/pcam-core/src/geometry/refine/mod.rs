@@ -35,9 +35,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     use crate::geometry::Point3;
-    use crate::geometry::metrics::{
-        isometry_from_parts, rotation_error_deg, transform_point, translation_error,
-    };
+    use crate::geometry::metrics::{isometry_from_parts, transform_point};
 
     pub(super) fn motion(deg: f64, axis: [f64; 3], t: [f64; 3]) -> Isometry3<f64> {
         let r = Rotation3::from_axis_angle(
@@ -47,14 +45,7 @@ mod tests {
         isometry_from_parts(r.matrix(), &Vector3::from(t))
     }
 
-    pub(super) fn pose_errors(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
-        let ra = a.rotation.to_rotation_matrix();
-        let rb = b.rotation.to_rotation_matrix();
-        (
-            rotation_error_deg(ra.matrix(), rb.matrix()),
-            translation_error(&a.translation.vector, &b.translation.vector),
-        )
-    }
+    pub(super) use crate::geometry::metrics::pose_errors;
 
     pub(super) fn noisy_pairs(
         n: usize,

@@ -93,10 +93,7 @@ mod tests {
         let input = prepare(&source, &target, &opts).unwrap();
         let poses = descriptor_poses(&input, 3).unwrap();
         let pose = poses.first().expect("a pose");
-        let rotation_error = (pose.rotation.inverse() * truth.rotation)
-            .angle()
-            .to_degrees();
-        let translation_error = (pose.translation.vector - truth.translation.vector).norm();
+        let (rotation_error, translation_error) = crate::metrics::pose_errors(pose, &truth);
         assert!(rotation_error < 5.0, "rotation off by {rotation_error}°");
         assert!(
             translation_error < 0.1,
