@@ -51,8 +51,8 @@ impl Compatibility {
             for (w, word) in row.iter_mut().enumerate() {
                 let mut bits = 0u64;
                 for j in w * 64..(w * 64 + 64).min(n) {
-                    let ds = pairs.source_distance2(j, &xi).sqrt();
-                    let dt = pairs.matched_distance2(j, &yi).sqrt();
+                    let ds = PairColumns::distance2(&pairs.source, j, &xi).sqrt();
+                    let dt = PairColumns::distance2(&pairs.matched, j, &yi).sqrt();
                     bits |= (((ds - dt).abs() < tolerance) as u64) << (j - w * 64);
                 }
                 *word = bits;
@@ -115,12 +115,9 @@ impl PairColumns {
         std::array::from_fn(|a| self.matched[a][i])
     }
 
-    fn source_distance2(&self, j: usize, p: &[f32; 3]) -> f32 {
-        (0..3).map(|a| (self.source[a][j] - p[a]).powi(2)).sum()
-    }
-
-    fn matched_distance2(&self, j: usize, p: &[f32; 3]) -> f32 {
-        (0..3).map(|a| (self.matched[a][j] - p[a]).powi(2)).sum()
+    /// The squared distance of point `j` of `columns` (the source's or the matched) to `p`.
+    fn distance2(columns: &[Vec<f32>; 3], j: usize, p: &[f32; 3]) -> f32 {
+        (0..3).map(|a| (columns[a][j] - p[a]).powi(2)).sum()
     }
 
     /// The pairs that `t` brings within `sqrt(max_d2)`, as [`score_pairs`] counts them, in f32.
