@@ -62,6 +62,42 @@ pub(crate) fn quality_with_index(
     q
 }
 
+/// The mean `|n_s · n_t|` of the source points whose nearest target point lies within
+/// `max_distance` under `target_from_source` (0 without inliers): surfaces that truly coincide
+/// share their orientation, a pose slid across them crosses some at an angle.
+pub(crate) fn normal_agreement(
+    source: &[Point3],
+    source_normals: &[[f64; 3]],
+    index: &PointIndex,
+    target_normals: &[[f64; 3]],
+    target_from_source: &Isometry3<f64>,
+    max_distance: f64,
+) -> f64 {
+    let max_d2 = max_distance * max_distance;
+    let (count, sum) = source
+        .par_chunks(1024)
+        .zip(source_normals.par_chunks(1024))
+        .map(|(points, normals)| {
+            points
+                .iter()
+                .zip(normals)
+                .fold((0usize, 0.0f64), |(c, s), (p, n)| {
+                    let q = transform_point(target_from_source, p);
+                    match index.nearest_within(&q, max_d2) {
+                        Some((j, _)) => {
+                            let n = target_from_source.rotation * Vector3::from(*n);
+                            (c + 1, s + n.dot(&Vector3::from(target_normals[j])).abs())
+                        }
+                        None => (c, s),
+                    }
+                })
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    if count == 0 { 0.0 } else { sum / count as f64 }
+}
+
 /// [`quality_with_index`] at several distances from one nearest-neighbour query per point.
 pub(crate) fn qualities_with_index<const K: usize>(
     source: &[Point3],
@@ -265,6 +301,38 @@ mod tests {
     }
     fn rz(a: f64) -> Matrix3<f64> {
         *Rotation3::from_axis_angle(&Vector3::z_axis(), a).matrix()
+    }
+
+    #[test]
+    fn normal_agreement_counts_the_inliers_orientation() {
+        // Target: the floor z = 0 on a 0.05 grid, normals +z.
+        let floor: Vec<Point3> = (0..400)
+            .map(|i| [(i % 20) as f64 * 0.05, (i / 20) as f64 * 0.05, 0.0])
+            .collect();
+        let up = vec![[0.0, 0.0, 1.0]; floor.len()];
+        let index = PointIndex::new(&floor).unwrap();
+        let id = Isometry3::identity();
+        // The floor 1 mm above, normals facing down: the sign does not count.
+        let above: Vec<Point3> = floor.iter().map(|p| [p[0], p[1], 0.001]).collect();
+        let down = vec![[0.0, 0.0, -1.0]; above.len()];
+        let agree = normal_agreement(&above, &down, &index, &up, &id, 0.1);
+        assert!((agree - 1.0).abs() < 1e-12);
+        // A wall standing on the floor: its foot lies within the distance, across the floor.
+        let wall: Vec<Point3> = (0..40)
+            .map(|i| [0.5, (i % 20) as f64 * 0.05, (i / 20) as f64 * 0.05])
+            .collect();
+        let across = vec![[1.0, 0.0, 0.0]; wall.len()];
+        assert!(normal_agreement(&wall, &across, &index, &up, &id, 0.1).abs() < 1e-12);
+        // The same wall laid onto the floor by the pose: normals turn with it.
+        let lay = Isometry3::new(
+            Vector3::new(0.5, 0.0, -0.5),
+            Vector3::y() * (-std::f64::consts::FRAC_PI_2),
+        );
+        let laid = normal_agreement(&wall, &across, &index, &up, &lay, 0.1);
+        assert!((laid - 1.0).abs() < 1e-9, "{laid}");
+        // No inliers: 0.
+        let far = Isometry3::translation(0.0, 0.0, 5.0);
+        assert_eq!(normal_agreement(&above, &down, &index, &up, &far, 0.1), 0.0);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use super::candidates::{Candidate, Estimator, by_descending_score};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::error::Result;
-use crate::metrics::qualities_with_index;
+use crate::metrics::{normal_agreement, qualities_with_index};
 use crate::refine::{self, IcpMethod, IcpOptions};
 use crate::sampling;
 
@@ -31,7 +31,8 @@ pub(crate) struct Finalist {
     pub fitness: f64,
     /// Inlier RMSE at the fitness distance, input units.
     pub rmse: f64,
-    /// The truncated quadratic score at [`CHOICE_DISTANCE_RATIO`] of the fitness distance.
+    /// The truncated quadratic score at [`CHOICE_DISTANCE_RATIO`] of the fitness distance, times
+    /// the inliers' normal agreement to the power [`NORMAL_AGREEMENT_POWER`].
     pub close_score: f64,
 }
 
@@ -39,6 +40,12 @@ pub(crate) struct Finalist {
 /// gains inliers loosely spread through the distance, the right one keeps its surfaces on each
 /// other (BENCHMARKS.md, "Translations from the correlation").
 const CHOICE_DISTANCE_RATIO: f64 = 0.5;
+
+/// The close score is weighed by the mean `|n_s · n_t|` of the inliers to this power: surfaces
+/// that truly coincide share their orientation, and a room slid or turned onto itself gains
+/// inliers where its walls cross the target's. At 2 the fresh rooms got 9 right poses instead of
+/// 7, at no loss on any list; at 4 BALM lost two (BENCHMARKS.md, "Normals that agree").
+const NORMAL_AGREEMENT_POWER: i32 = 2;
 
 /// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
 /// distinct from those before it, then the best [`Estimator::Correlation`] candidate at a pose
@@ -67,7 +74,7 @@ pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize
 }
 
 /// The full ICP (`method`, `max_distance`) from each finalist's short-ICP pose, and its fit at
-/// `fitness_distance`; the closest fit first.
+/// `fitness_distance` and its normals' agreement; the closest fit first.
 pub(crate) fn refine_finalists(
     input: &SearchInput,
     candidates: &[Candidate],
@@ -75,8 +82,11 @@ pub(crate) fn refine_finalists(
     (method, max_distance): (IcpMethod, f64),
     fitness_distance: f64,
 ) -> Result<Vec<Finalist>> {
-    let normals = (method == IcpMethod::PointToPlane)
-        .then(|| sampling::estimate_normals(&input.full_t, refine::ICP_NORMAL_NEIGHBORS));
+    let (source_normals, target_normals) = rayon::join(
+        || sampling::estimate_normals(&input.full_s, refine::ICP_NORMAL_NEIGHBORS),
+        || sampling::estimate_normals(&input.full_t, refine::ICP_NORMAL_NEIGHBORS),
+    );
+    let icp_normals = (method == IcpMethod::PointToPlane).then_some(target_normals.as_slice());
     let icp_opts = IcpOptions {
         max_distance,
         method,
@@ -89,7 +99,7 @@ pub(crate) fn refine_finalists(
                 &input.full_s,
                 &input.full_t,
                 &input.index_t,
-                normals.as_deref(),
+                icp_normals,
                 &candidates[i].refined,
                 &icp_opts,
             )?;
@@ -100,6 +110,14 @@ pub(crate) fn refine_finalists(
                 &r.target_from_source,
                 [fitness_distance, close_distance],
             );
+            let agreement = normal_agreement(
+                &input.full_s,
+                &source_normals,
+                &input.index_t,
+                &target_normals,
+                &r.target_from_source,
+                fitness_distance,
+            );
             Ok(Finalist {
                 candidate: i,
                 pose: r.target_from_source,
@@ -109,7 +127,7 @@ pub(crate) fn refine_finalists(
                     close.fitness,
                     close.inlier_rmse,
                     close_distance,
-                ),
+                ) * agreement.powi(NORMAL_AGREEMENT_POWER),
             })
         })
         .collect::<Result<Vec<_>>>()?;
@@ -120,7 +138,8 @@ pub(crate) fn refine_finalists(
 
 /// The finalist that fits closest, not the one with most points merely within the distance: a
 /// pose slid along a wall can gain a few inliers at twice the residual (BENCHMARKS.md, "The
-/// final choice and RANSAC"). The close score, then the lower rmse, then the first.
+/// final choice and RANSAC"), with normals that agree. The close score, then the lower rmse,
+/// then the first.
 pub(crate) fn closest_fit(finals: &[Finalist]) -> Option<usize> {
     (0..finals.len()).reduce(|a, b| {
         let (fa, fb) = (&finals[a], &finals[b]);
