@@ -31,9 +31,12 @@ pub(crate) struct Finalist {
     pub fitness: f64,
     /// Inlier RMSE at the fitness distance, input units.
     pub rmse: f64,
-    /// The truncated quadratic score at [`CHOICE_DISTANCE_RATIO`] of the fitness distance, times
-    /// the inliers' normal agreement to the power [`NORMAL_AGREEMENT_POWER`].
+    /// The truncated quadratic score at [`CHOICE_DISTANCE_RATIO`] of the fitness distance: how
+    /// closely the points fit (the verdict's ambiguity compares it).
     pub close_score: f64,
+    /// `close_score` times the inliers' normal agreement to the power
+    /// [`NORMAL_AGREEMENT_POWER`]: what chooses the winner.
+    pub choice_score: f64,
 }
 
 /// The finalists are compared at this share of the fitness distance: a pose slid along a wall
@@ -118,16 +121,15 @@ pub(crate) fn refine_finalists(
                 &r.target_from_source,
                 fitness_distance,
             );
+            let close_score =
+                truncated_quadratic_score(close.fitness, close.inlier_rmse, close_distance);
             Ok(Finalist {
                 candidate: i,
                 pose: r.target_from_source,
                 fitness: q.fitness,
                 rmse: q.inlier_rmse,
-                close_score: truncated_quadratic_score(
-                    close.fitness,
-                    close.inlier_rmse,
-                    close_distance,
-                ) * agreement.powi(NORMAL_AGREEMENT_POWER),
+                close_score,
+                choice_score: close_score * agreement.powi(NORMAL_AGREEMENT_POWER),
             })
         })
         .collect::<Result<Vec<_>>>()?;
@@ -138,13 +140,13 @@ pub(crate) fn refine_finalists(
 
 /// The finalist that fits closest, not the one with most points merely within the distance: a
 /// pose slid along a wall can gain a few inliers at twice the residual (BENCHMARKS.md, "The
-/// final choice and RANSAC"), with normals that agree. The close score, then the lower rmse,
+/// final choice and RANSAC"), with normals that agree. The choice score, then the lower rmse,
 /// then the first.
 pub(crate) fn closest_fit(finals: &[Finalist]) -> Option<usize> {
     (0..finals.len()).reduce(|a, b| {
         let (fa, fb) = (&finals[a], &finals[b]);
-        if fb.close_score > fa.close_score
-            || (fb.close_score == fa.close_score && fb.rmse < fa.rmse)
+        if fb.choice_score > fa.choice_score
+            || (fb.choice_score == fa.choice_score && fb.rmse < fa.rmse)
         {
             b
         } else {
@@ -200,6 +202,7 @@ mod tests {
             fitness,
             rmse,
             close_score: truncated_quadratic_score(fitness, rmse, 1.0),
+            choice_score: truncated_quadratic_score(fitness, rmse, 1.0),
         };
         // 0.507 at 0.52 scores below 0.483 at 0.42 (distance 1); ties go to the lower rmse.
         let finals = [
@@ -215,5 +218,11 @@ mod tests {
         assert_eq!(closest_fit(&finals), Some(3));
         assert_eq!(closest_fit(&finals[..1]), Some(0));
         assert_eq!(closest_fit(&[]), None);
+        // The choice score decides: a closer fit whose normals cross the target's loses.
+        let crossing = Finalist {
+            choice_score: finals[1].close_score * 0.8f64.powi(NORMAL_AGREEMENT_POWER),
+            ..finals[1].clone()
+        };
+        assert_eq!(closest_fit(&[crossing, finals[0].clone()]), Some(1));
     }
 }

@@ -151,6 +151,7 @@ mod tests {
             fitness,
             rmse: 0.01,
             close_score: fitness,
+            choice_score: fitness,
         }
     }
 

@@ -80,10 +80,11 @@ pub fn verdict(
 }
 
 /// The best rival of the final `pose` at a different pose, as (hypothesis, its fit, the pose's
-/// own): among the finalists after the full ICP when it ran, judged by the close score that
-/// chose the winner (since the rival test of the fine stage went, fitness flagged 15 of 55
-/// right held-out poses, the close score 11: BENCHMARKS.md, "Hypotheses from compatible
-/// matches"); else among the scored candidates against the chosen one, by their score. The
+/// own): among the finalists after the full ICP when it ran, judged by the close score, the fit
+/// alone (since the rival test of the fine stage went, fitness flagged 15 of 55 right held-out
+/// poses, the close score 11: BENCHMARKS.md, "Hypotheses from compatible matches"; and when the
+/// normals' agreement picked a winner that fits less closely, that is ambiguous too: judged by
+/// the choice score, 2 more wrong poses of 17 passed on a fresh list: "Normals that agree"); else among the scored candidates against the chosen one, by their score. The
 /// verdict's rival stays the search's: judged at the input's resolution instead, a rival that
 /// lost was dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage").
 pub(crate) fn rival(
@@ -163,9 +164,11 @@ mod tests {
             fitness,
             rmse: 0.01,
             close_score,
+            choice_score: close_score,
         };
-        // With finalists: their close scores (which chose the winner) against the winner's,
-        // not their fitness; the first finalist is the winner and never its own rival.
+        // With finalists: their close scores against the winner's, not their fitness nor the
+        // choice scores (the normals' agreement may have picked a winner that fits less
+        // closely); the first finalist is the winner and never its own rival.
         let finals = [
             f(0, 0.0, 0.9, 0.62),
             f(3, 6.0, 0.6, 0.4),
@@ -173,6 +176,17 @@ mod tests {
             f(1, 0.1, 0.85, 0.6),
         ];
         assert_eq!(rival(&c, &finals, 0, &at(0.0), 0.1), Some((7, 0.5, 0.62)));
+        let by_normals = [
+            Finalist {
+                choice_score: 0.9,
+                ..f(0, 0.0, 0.9, 0.45)
+            },
+            finals[2].clone(),
+        ];
+        assert_eq!(
+            rival(&c, &by_normals, 0, &at(0.0), 0.1),
+            Some((7, 0.5, 0.45))
+        );
         assert_eq!(rival(&c, &finals[..1], 0, &at(0.0), 0.1), None);
     }
 }
