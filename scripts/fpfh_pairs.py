@@ -10,7 +10,10 @@ Inputs, any number, in order:
   same order): ``3dmatch`` / ``3dlomatch`` (shared/data/3dmatch/pairs.tsv by its benchmark column),
   ``bunny`` (shared/data/stanford_bunny/pairs.tsv with frac_src_within_2mm ≥ 0.3, raw range scans),
   ``lidar`` (the koide pair with the target turned 0°, 90° and 180° about z, names ``yaw 0`` /
-  ``yaw 90`` / ``yaw 180``), or ``all`` (those four in `real_pairs all`'s order);
+  ``yaw 90`` / ``yaw 180``), or ``all`` (those four in `real_pairs all`'s order); ``bunny_turned``:
+  the ``bunny`` pairs with both clouds turned by seeded random rotations of any size (pair k's
+  from numpy's generator seeded k; the ground truth follows; names ``SRC->TGT turned``; not in
+  ``all``: write it with ``--write-tsv`` for `real_pairs tsv:FILE`);
 * a pairs TSV as `scripts/check_pairs.py` writes it and `real_pairs tsv:FILE` reads it: set, name,
   source path, target path, 16 row-major values of target_from_source; no header.
 
@@ -211,8 +214,36 @@ def rot_z(deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform over the rotations: a normalised Gaussian quaternion."""
+    w, x, y, z = rng.standard_normal(4)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def turned_pairs(pairs: List[Pair]) -> List[Pair]:
+    """Both clouds of each pair turned (pair k's rotations from a generator seeded k): with
+    P' = A P and Q' = B Q, target_from_source becomes B T A⁻¹."""
+    out = []
+    for k, p in enumerate(pairs):
+        rng = np.random.default_rng(k)
+        A, B = np.eye(4), np.eye(4)
+        A[:3, :3], B[:3, :3] = random_rotation(rng), random_rotation(rng)
+        out.append(Pair(p.list, p.set, f"{p.name} turned", p.source @ A[:3, :3].T, p.target @ B[:3, :3].T,
+                        B @ p.gt @ A.T, "", ""))
+    return out
+
+
 def named_pairs(data: str, which: str) -> List[Pair]:
-    """`real_pairs.rs`'s `fn pairs` for a named set (3dmatch, 3dlomatch, bunny, lidar or all)."""
+    """`real_pairs.rs`'s `fn pairs` for a named set (3dmatch, 3dlomatch, bunny, lidar or all), or
+    ``bunny_turned``."""
+    if which == "bunny_turned":
+        return turned_pairs(named_pairs(data, "bunny"))
     out: List[Pair] = []
     if which in ("3dmatch", "3dlomatch", "all"):
         root = os.path.join(data, "3dmatch")
@@ -248,7 +279,7 @@ def named_pairs(data: str, which: str) -> List[Pair]:
             M[:3, :3] = Y
             out.append(Pair("real", "lidar", f"yaw {yaw}", P, Q @ Y.T, M @ gt, sp, tp if yaw == 0 else ""))
     if which not in ("3dmatch", "3dlomatch", "bunny", "lidar", "all"):
-        raise ValueError(f"unknown set {which!r} (3dmatch, 3dlomatch, bunny, lidar, all or a .tsv file)")
+        raise ValueError(f"unknown set {which!r} (3dmatch, 3dlomatch, bunny, lidar, all, bunny_turned or a .tsv file)")
     return out
 
 
@@ -277,7 +308,8 @@ def write_pairs_tsv(path: str, pairs: List[Pair]) -> None:
 
     with open(path, "w") as f:
         for p in pairs:
-            sstem = f"{p.set}_{os.path.splitext(os.path.basename(p.source_path))[0]}"
+            sstem = (f"{p.set}_{os.path.splitext(os.path.basename(p.source_path))[0]}" if p.source_path
+                     else f"{p.set}_{p.name}_source")
             tstem = (f"{p.set}_{os.path.splitext(os.path.basename(p.target_path))[0]}" if p.target_path
                      else f"{p.set}_{p.name}_target")
             sp = place(p.source_path, p.source, sstem)
@@ -307,7 +339,8 @@ def run_pair(p: Pair, seed: int, overrides: Dict[str, str]) -> Dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("inputs", nargs="+", help="all, 3dmatch, 3dlomatch, bunny, lidar, or a pairs .tsv")
+    ap.add_argument("inputs", nargs="+",
+                    help="all, 3dmatch, 3dlomatch, bunny, lidar, bunny_turned, or a pairs .tsv")
     ap.add_argument("--out", default=None, help="results TSV (default: standard output)")
     ap.add_argument("--threads", type=int, default=2, help="OpenMP threads (set before Open3D loads)")
     ap.add_argument("--data", default=DEFAULT_DATA, help="shared/data (default: ../shared/data)")
