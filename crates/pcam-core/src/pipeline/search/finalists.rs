@@ -46,8 +46,8 @@ const CHOICE_DISTANCE_RATIO: f64 = 0.5;
 
 /// The close score is weighed by the mean `|n_s · n_t|` of the inliers to this power: surfaces
 /// that truly coincide share their orientation, and a room slid or turned onto itself gains
-/// inliers where its walls cross the target's. At 2 the fresh rooms got 9 right poses instead of
-/// 7, at no loss on any list; at 4 BALM lost two (BENCHMARKS.md, "Normals that agree").
+/// inliers where its walls cross the target's. At 2 the seed-2026 rooms got 9 right poses
+/// instead of 7, at no loss on any list; at 4 BALM lost two (BENCHMARKS.md, "Normals that agree").
 const NORMAL_AGREEMENT_POWER: i32 = 2;
 
 /// Up to [`FINALISTS`] candidates by descending score (the first on ties), each at a pose
