@@ -62,42 +62,6 @@ pub(crate) fn quality_with_index(
     q
 }
 
-/// The mean `|n_s · n_t|` of the source points whose nearest target point lies within
-/// `max_distance` under `target_from_source` (0 without inliers): surfaces that truly coincide
-/// share their orientation, a pose slid across them crosses some at an angle.
-pub(crate) fn normal_agreement(
-    source: &[Point3],
-    source_normals: &[[f64; 3]],
-    index: &PointIndex,
-    target_normals: &[[f64; 3]],
-    target_from_source: &Isometry3<f64>,
-    max_distance: f64,
-) -> f64 {
-    let max_d2 = max_distance * max_distance;
-    let (count, sum) = source
-        .par_chunks(1024)
-        .zip(source_normals.par_chunks(1024))
-        .map(|(points, normals)| {
-            points
-                .iter()
-                .zip(normals)
-                .fold((0usize, 0.0f64), |(c, s), (p, n)| {
-                    let q = transform_point(target_from_source, p);
-                    match index.nearest_within(&q, max_d2) {
-                        Some((j, _)) => {
-                            let n = target_from_source.rotation * Vector3::from(*n);
-                            (c + 1, s + n.dot(&Vector3::from(target_normals[j])).abs())
-                        }
-                        None => (c, s),
-                    }
-                })
-        })
-        .collect::<Vec<_>>()
-        .into_iter()
-        .fold((0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-    if count == 0 { 0.0 } else { sum / count as f64 }
-}
-
 /// [`quality_with_index`] at several distances from one nearest-neighbour query per point.
 pub(crate) fn qualities_with_index<const K: usize>(
     source: &[Point3],
@@ -105,34 +69,89 @@ pub(crate) fn qualities_with_index<const K: usize>(
     target_from_source: &Isometry3<f64>,
     distances: [f64; K],
 ) -> [RegistrationQuality; K] {
+    fit_sums(source, index, target_from_source, distances, None).0
+}
+
+/// [`qualities_with_index`], and from the same queries the mean `|n_s · n_t|` of the inliers at
+/// the largest distance (0 without inliers): surfaces that truly coincide share their
+/// orientation, a pose slid across them crosses some at an angle.
+pub(crate) fn qualities_and_normal_agreement<const K: usize>(
+    source: &[Point3],
+    source_normals: &[[f64; 3]],
+    index: &PointIndex,
+    target_normals: &[[f64; 3]],
+    target_from_source: &Isometry3<f64>,
+    distances: [f64; K],
+) -> ([RegistrationQuality; K], f64) {
+    fit_sums(
+        source,
+        index,
+        target_from_source,
+        distances,
+        Some((source_normals, target_normals)),
+    )
+}
+
+/// The source's normals and the target's.
+type Normals<'a> = (&'a [[f64; 3]], &'a [[f64; 3]]);
+
+/// Inlier counts and squared residuals at each distance and, with normals, the agreement of the
+/// inliers at the largest one.
+fn fit_sums<const K: usize>(
+    source: &[Point3],
+    index: &PointIndex,
+    target_from_source: &Isometry3<f64>,
+    distances: [f64; K],
+    normals: Option<Normals<'_>>,
+) -> ([RegistrationQuality; K], f64) {
     let d2s = distances.map(|d| d * d);
     let max_d2 = d2s.iter().copied().fold(0.0, f64::max);
-    let zero = [(0usize, 0.0f64); K];
+    let zero = ([(0usize, 0.0f64); K], 0.0f64);
     // Fixed chunks summed in order: the result does not depend on the thread count.
-    let sums = source
+    let (sums, agreement) = source
         .par_chunks(1024)
-        .map(|chunk| {
-            chunk.iter().fold(zero, |mut acc, p| {
-                let q = transform_point(target_from_source, p);
-                if let Some((_, d2)) = index.nearest_within(&q, max_d2) {
-                    for (a, &limit) in acc.iter_mut().zip(&d2s) {
-                        if d2 <= limit {
-                            *a = (a.0 + 1, a.1 + d2);
+        .enumerate()
+        .map(|(c, chunk)| {
+            chunk
+                .iter()
+                .enumerate()
+                .fold(zero, |(mut acc, mut agree), (k, p)| {
+                    let q = transform_point(target_from_source, p);
+                    if let Some((j, d2)) = index.nearest_within(&q, max_d2) {
+                        for (a, &limit) in acc.iter_mut().zip(&d2s) {
+                            if d2 <= limit {
+                                *a = (a.0 + 1, a.1 + d2);
+                            }
+                        }
+                        if let Some((ns, nt)) = normals {
+                            let n = target_from_source.rotation * Vector3::from(ns[c * 1024 + k]);
+                            agree += n.dot(&Vector3::from(nt[j])).abs();
                         }
                     }
-                }
-                acc
-            })
+                    (acc, agree)
+                })
         })
         .collect::<Vec<_>>()
         .into_iter()
-        .fold(zero, |mut a, b| {
+        .fold(zero, |(mut a, agree_a), (b, agree_b)| {
             for (x, y) in a.iter_mut().zip(b) {
                 *x = (x.0 + y.0, x.1 + y.1);
             }
-            a
+            (a, agree_a + agree_b)
         });
-    sums.map(|(n, sum_d2)| quality_from_sums(n, sum_d2, source.len()))
+    let widest = d2s
+        .iter()
+        .position(|&d2| d2 == max_d2)
+        .map_or(0, |i| sums[i].0);
+    let agreement = if widest == 0 {
+        0.0
+    } else {
+        agreement / widest as f64
+    };
+    (
+        sums.map(|(n, sum_d2)| quality_from_sums(n, sum_d2, source.len())),
+        agreement,
+    )
 }
 
 pub(crate) fn quality_from_sums(
@@ -305,6 +324,9 @@ mod tests {
 
     #[test]
     fn normal_agreement_counts_the_inliers_orientation() {
+        let agreement = |s: &[Point3], ns: &[[f64; 3]], index: &PointIndex, nt: &[[f64; 3]], t| {
+            qualities_and_normal_agreement(s, ns, index, nt, t, [0.1, 0.05]).1
+        };
         // Target: the floor z = 0 on a 0.05 grid, normals +z.
         let floor: Vec<Point3> = (0..400)
             .map(|i| [(i % 20) as f64 * 0.05, (i / 20) as f64 * 0.05, 0.0])
@@ -315,24 +337,24 @@ mod tests {
         // The floor 1 mm above, normals facing down: the sign does not count.
         let above: Vec<Point3> = floor.iter().map(|p| [p[0], p[1], 0.001]).collect();
         let down = vec![[0.0, 0.0, -1.0]; above.len()];
-        let agree = normal_agreement(&above, &down, &index, &up, &id, 0.1);
+        let agree = agreement(&above, &down, &index, &up, &id);
         assert!((agree - 1.0).abs() < 1e-12);
         // A wall standing on the floor: its foot lies within the distance, across the floor.
         let wall: Vec<Point3> = (0..40)
             .map(|i| [0.5, (i % 20) as f64 * 0.05, (i / 20) as f64 * 0.05])
             .collect();
         let across = vec![[1.0, 0.0, 0.0]; wall.len()];
-        assert!(normal_agreement(&wall, &across, &index, &up, &id, 0.1).abs() < 1e-12);
+        assert!(agreement(&wall, &across, &index, &up, &id).abs() < 1e-12);
         // The same wall laid onto the floor by the pose: normals turn with it.
         let lay = Isometry3::new(
             Vector3::new(0.5, 0.0, -0.5),
             Vector3::y() * (-std::f64::consts::FRAC_PI_2),
         );
-        let laid = normal_agreement(&wall, &across, &index, &up, &lay, 0.1);
+        let laid = agreement(&wall, &across, &index, &up, &lay);
         assert!((laid - 1.0).abs() < 1e-9, "{laid}");
         // No inliers: 0.
         let far = Isometry3::translation(0.0, 0.0, 5.0);
-        assert_eq!(normal_agreement(&above, &down, &index, &up, &far, 0.1), 0.0);
+        assert_eq!(agreement(&above, &down, &index, &up, &far), 0.0);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use super::candidates::{Candidate, Estimator, by_descending_score};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::error::Result;
-use crate::metrics::{normal_agreement, qualities_with_index};
+use crate::metrics::qualities_and_normal_agreement;
 use crate::refine::{self, IcpMethod, IcpOptions};
 use crate::sampling;
 
@@ -107,19 +107,13 @@ pub(crate) fn refine_finalists(
                 &icp_opts,
             )?;
             let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
-            let [q, close] = qualities_with_index(
-                &input.full_s,
-                &input.index_t,
-                &r.target_from_source,
-                [fitness_distance, close_distance],
-            );
-            let agreement = normal_agreement(
+            let ([q, close], agreement) = qualities_and_normal_agreement(
                 &input.full_s,
                 &source_normals,
                 &input.index_t,
                 &target_normals,
                 &r.target_from_source,
-                fitness_distance,
+                [fitness_distance, close_distance],
             );
             let close_score =
                 truncated_quadratic_score(close.fitness, close.inlier_rmse, close_distance);

@@ -84,9 +84,10 @@ pub fn verdict(
 /// alone (since the rival test of the fine stage went, fitness flagged 15 of 55 right held-out
 /// poses, the close score 11: BENCHMARKS.md, "Hypotheses from compatible matches"; and when the
 /// normals' agreement picked a winner that fits less closely, that is ambiguous too: judged by
-/// the choice score, 2 more wrong poses of 17 passed on a fresh list: "Normals that agree"); else among the scored candidates against the chosen one, by their score. The
-/// verdict's rival stays the search's: judged at the input's resolution instead, a rival that
-/// lost was dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage").
+/// the choice score, 2 more wrong poses of 17 passed on a fresh list: "Normals that agree");
+/// else among the scored candidates against the chosen one, by their score. The verdict's rival
+/// stays the search's: judged at the input's resolution instead, a rival that lost was
+/// dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage").
 pub(crate) fn rival(
     candidates: &[Candidate],
     finals: &[Finalist],
