@@ -23,9 +23,9 @@ import numpy as np
 
 
 def errors(T, G):
-    D = np.linalg.inv(G) @ T
-    c = np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(c)), np.linalg.norm(D[:3, 3])
+    from fpfh_pairs import rotation_error_deg
+
+    return rotation_error_deg(T[:3, :3], G[:3, :3]), np.linalg.norm(T[:3, 3] - G[:3, 3])
 
 
 def main():
