@@ -2,9 +2,10 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE]`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE] [SENSORS]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
-//! `yaw`, `full`, `data`, `data-then-full` or `auto` the rotation search; FINE: `on` or `off` the fine stage). The set `tsv:FILE`
+//! `yaw`, `full`, `data`, `data-then-full` or `auto` the rotation search; FINE: `on` or `off` the fine stage; SENSORS: `origin`
+//! declares each cloud's sensor at its origin, on every set but the bunny, whose scans share the scanner's registered frame). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -179,6 +180,11 @@ fn main() {
         "off" => false,
         _ => panic!("FINE is on or off"),
     });
+    let sensors_at_origin = match args.next().as_deref() {
+        None | Some("-") => false,
+        Some("origin") => true,
+        Some(other) => panic!("SENSORS is origin or -, got {other}"),
+    };
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
@@ -191,8 +197,12 @@ fn main() {
     };
     let mut by_set: std::collections::BTreeMap<String, SetTally> = Default::default();
     for p in pairs(&data, &which) {
+        let pair_settings = PipelineSettings {
+            sensors_at_origin: (sensors_at_origin && p.set != "bunny").then_some(true),
+            ..settings.clone()
+        };
         let mut resolved =
-            settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
+            pair_settings.resolve(convention.as_ref(), &p.source, &p.target, "icp_distance");
         resolved.options.precision = precision;
         let clock = Instant::now();
         let r = model.register(&p.source, &p.target, &resolved.options);
@@ -276,7 +286,7 @@ fn main() {
             )
         });
         println!(
-            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {}",
+            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {} | free space {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -298,7 +308,9 @@ fn main() {
                 .map(|v| v.reasons.join("; "))
                 .unwrap_or_default(),
             oracle.unwrap_or_default(),
-            fine_text.unwrap_or_default()
+            fine_text.unwrap_or_default(),
+            r.free_space_violation
+                .map_or("-".to_string(), |v| format!("{v:.3}"))
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

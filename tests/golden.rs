@@ -6,6 +6,7 @@
 use nalgebra::Matrix4;
 use pcam_core::metrics::{rotation_error_deg, translation_error};
 use pcam_core::refine::IcpMethod;
+use pcam_core::search::MAX_FREE_SPACE_VIOLATION;
 use pcam_core::{Model, Point3, Refinement, RegisterOptions};
 
 fn bundled() -> Model {
@@ -372,4 +373,61 @@ fn a_low_overlap_pair_is_registered_and_a_hopeless_one_flagged() {
     // RMSE at 0.50 of the distance), and the verdict must say so.
     let (ok, verdict) = run(&wrong);
     assert!(ok || !verdict.reliable, "{verdict:?}");
+}
+
+#[test]
+fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
+    // cloud_bin_59 → cloud_bin_0 (3DLoMatch): the search's pose is wrong (measured 96° off) and
+    // fits better than the truth (fitness 0.48 against 0.21), so it passes every test of fit;
+    // it stands in the free space the fragments' first cameras saw (measured 0.171 of the points
+    // they could judge). cloud_bin_59 → cloud_bin_5 is right, measured at 0.083.
+    let (Some(wrong), Some(right)) = (
+        lomatch_pair("cloud_bin_59", "cloud_bin_0"),
+        lomatch_pair("cloud_bin_59", "cloud_bin_5"),
+    ) else {
+        pcam_core::absent::absent(
+            "shared-data",
+            "../shared/data is missing: the 3DLoMatch pairs",
+        );
+        return;
+    };
+    let model = bundled();
+    let run = |(s, t, gt): &(Vec<Point3>, Vec<Point3>, Matrix4<f64>), sensors: bool| {
+        let conv = model.convention().unwrap();
+        let settings = pcam_core::PipelineSettings {
+            sensors_at_origin: Some(sensors),
+            ..Default::default()
+        };
+        let opts = settings
+            .resolve(conv.as_ref(), s, t, "icp_distance")
+            .options;
+        let r = model.register(s, t, &opts).unwrap();
+        let (re, te) = errors(&r, gt);
+        eprintln!(
+            "RE {re:.2}° TE {te:.3} m, free space {:?}: {:?}",
+            r.free_space_violation, r.reliability
+        );
+        (re < 15.0 && te < 0.3, r)
+    };
+    let crossed = |r: &pcam_core::Registration| {
+        r.reliability
+            .as_ref()
+            .unwrap()
+            .reasons
+            .iter()
+            .any(|m| m.starts_with("free space crossed"))
+    };
+    let (ok, r) = run(&wrong, true);
+    let share = r.free_space_violation.expect("assessed");
+    assert!(
+        ok || (share > MAX_FREE_SPACE_VIOLATION && crossed(&r)),
+        "{share}"
+    );
+    let (ok, r) = run(&right, true);
+    assert!(ok);
+    assert!(r.free_space_violation.unwrap() < MAX_FREE_SPACE_VIOLATION);
+    assert!(!crossed(&r));
+    // Not declared: not assessed.
+    let (_, r) = run(&right, false);
+    assert_eq!(r.free_space_violation, None);
 }

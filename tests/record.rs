@@ -1,4 +1,4 @@
-//! The registration record's layout (`pcam_core::record`, version 2) against the committed
+//! The registration record's layout (`pcam_core::record`, `RECORD_VERSION`) against the committed
 //! example `tests/data/record-v3.json`: the same keys at every level and the same JSON types.
 //! The record comes from a real registration (the bundled model on the demo pair, the default
 //! pipeline: rotation search and reliability verdict included). After a deliberate change of the

@@ -177,11 +177,17 @@ pub struct PipelineArgs {
     #[arg(long, value_name = "PRECISION", value_parser = core_values!(Precision))]
     pub precision: Option<Precision>,
     /// The fine stage after the search's ICP: point-to-plane ICP on the input clouds at distances
-    /// halving down to twice their own point spacing, then the pose's information matrix and
+    /// halving down to their own point spacing, then the pose's information matrix and
     /// standard deviations (the record's `fine`). It runs on the search path with ICP only.
     /// Default: on.
     #[arg(long, value_enum, value_name = "ON|OFF")]
     pub fine: Option<OnOff>,
+    /// Each cloud's sensor sits at its origin (LiDAR sweeps, depth frames, fragments in their
+    /// first camera's frame): the verdict also flags a pose that puts either cloud in the free
+    /// space the other's sensor saw (the record's `free_space_violation`). Not for object scans
+    /// in a shared frame or centred clouds.
+    #[arg(long)]
+    pub sensors_at_origin: bool,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
     #[arg(long, overrides_with = "no_center")]
     pub center: bool,

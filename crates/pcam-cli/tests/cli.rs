@@ -889,6 +889,9 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     assert_eq!(origin("icp_distance").as_deref(), Some("data"));
     // the fitness distance follows the sampling density (millimetres on the bunny)
     assert!(v["fitness_distance"].as_f64().unwrap() < 0.01);
+    // the sensors are not declared at the origins: the free space is not assessed
+    assert_eq!(origin("sensors_at_origin").as_deref(), Some("default"));
+    assert!(v["free_space_violation"].is_null());
 
     // the exact PCAM path is one flag set away, and says it was not assessed
     let o = pcam(&[
@@ -911,6 +914,28 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     let v = read_json(&out);
     assert!(v["search"].is_null() && v["reliable"].is_null());
     assert_eq!(origin_of(&v, "num_points"), "explicit");
+}
+
+/// `--sensors-at-origin`: the record carries the free space's share, a fraction, and says the
+/// setting was given.
+#[test]
+fn sensors_at_origin_assess_the_free_space() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--sensors-at-origin",
+        "-o",
+        s(&out),
+        "--quiet",
+    ]);
+    assert_ok(&o);
+    let v = read_json(&out);
+    let share = v["free_space_violation"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{share}");
+    assert_eq!(origin_of(&v, "sensors_at_origin"), "explicit");
 }
 
 fn origin_of(v: &Value, name: &str) -> String {

@@ -84,6 +84,11 @@ pub struct PipelineSettings {
     /// The fine stage after the search's ICP (at the input's own point spacing, with the pose's
     /// uncertainty); `None`: on. It runs on the search path with ICP only.
     pub fine: Option<bool>,
+    /// Each cloud's sensor sits at its origin (a LiDAR sweep, a depth frame or a fragment in its
+    /// first camera's frame; PCL's default viewpoint): the verdict then also checks that neither
+    /// cloud lies in the free space the other's sensor saw. `None`: off (object scans in a
+    /// shared frame, and centred clouds, have no sensor there).
+    pub sensors_at_origin: Option<bool>,
 }
 
 impl Default for PipelineSettings {
@@ -106,6 +111,7 @@ impl Default for PipelineSettings {
             units: None,
             precision: None,
             fine: None,
+            sensors_at_origin: None,
         }
     }
 }
@@ -361,6 +367,7 @@ impl PipelineSettings {
             rotation_search: inputs.search,
             precision: inputs.precision,
             fine: inputs.fine,
+            sensors_at_origin: inputs.sensors_at_origin,
         };
         Resolved {
             options,
@@ -436,6 +443,8 @@ impl PipelineSettings {
         notes.note("precision", precision.name().into(), o);
         let (fine, o) = pick(self.fine, None, None, true);
         notes.note("fine", fine.into(), o);
+        let (sensors_at_origin, o) = pick(self.sensors_at_origin, None, None, false);
+        notes.note("sensors_at_origin", sensors_at_origin.into(), o);
         Inputs {
             units,
             voxel,
@@ -447,6 +456,7 @@ impl PipelineSettings {
             search,
             precision,
             fine,
+            sensors_at_origin,
         }
     }
 }
@@ -480,6 +490,7 @@ struct Inputs {
     search: RotationSearch,
     precision: Precision,
     fine: bool,
+    sensors_at_origin: bool,
 }
 
 /// The refinement the engine runs for the one users named (ICP at `icp_distance`).

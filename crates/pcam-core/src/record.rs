@@ -168,6 +168,9 @@ pub struct Record {
     pub reliable: Option<bool>,
     /// Why not, when `reliable` is false.
     pub reliability_reasons: Vec<String>,
+    /// With `sensors_at_origin`: the share of the points one sensor could judge that lie in the
+    /// free space it saw, the larger of the two clouds' (`null`: not assessed).
+    pub free_space_violation: Option<f64>,
     /// Every setting applied, with its value and origin (explicit, preset, model, data, default).
     pub applied: Vec<Applied>,
     /// The rotation search and the convention's scale (`null` on the exact PCAM path).
@@ -275,6 +278,7 @@ impl Record {
                 .as_ref()
                 .map(|x| x.reasons.clone())
                 .unwrap_or_default(),
+            free_space_violation: r.free_space_violation,
             applied: resolved.applied.clone(),
             search: r.search.clone(),
             fine: r.fine.clone(),

@@ -275,6 +275,13 @@ impl PyRegistration {
             .unwrap_or_default()
     }
 
+    /// With ``sensors_at_origin=True``: the share of the points one sensor could judge that lie
+    /// in the free space it saw (the larger of the two clouds'); None when not assessed.
+    #[getter]
+    fn free_space_violation(&self) -> Option<f64> {
+        self.r.free_space_violation
+    }
+
     /// The weighted points are (nearly) planar: the rotation is less well determined.
     #[getter]
     fn planar_warning(&self) -> bool {
@@ -310,9 +317,9 @@ impl PyRegistration {
     /// (nested lists), rotation_angle_deg, translation_norm, euler_zyx_deg,
     /// network_target_from_source, points, fitness, inlier_rmse, fitness_distance, confidence,
     /// map, refinement, safeguard, safeguard_fired, planar_warning, model, seed, options,
-    /// reliable, reliability_reasons, applied, search, fine (the fine stage: its levels, fitness
-    /// at the input's resolution, information_matrix, covariance, rotation_std_deg,
-    /// translation_std, warnings), timings_s.
+    /// reliable, reliability_reasons, free_space_violation, applied, search, fine (the fine
+    /// stage: its levels, fitness at the input's resolution, information_matrix, covariance,
+    /// rotation_std_deg, translation_std, warnings), timings_s.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let json = py.import("json")?;
         json.call_method1("loads", (self.record_json(),))?

@@ -73,6 +73,7 @@ keyword_options! {
     seed: i128 = 0,
     max_points: i64 = PipelineSettings::default().max_points as i64,
     fine: Option<bool> = None,
+    sensors_at_origin: Option<bool> = None,
 }
 
 /// `value` as the option `name`: the conversion of a pyo3 parameter of type `T`, and its error
@@ -185,6 +186,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         units,
         precision,
         fine: r.fine,
+        sensors_at_origin: r.sensors_at_origin,
         map,
         threshold: r.threshold.map(Some),
         top_n,
@@ -223,11 +225,12 @@ mod tests {
     fn defaults_are_the_stubs() {
         let d = raw();
         assert_eq!((d.seed, d.max_points), (0, 50_000_000));
-        assert_eq!(OPTION_NAMES.len(), 16);
+        assert_eq!(OPTION_NAMES.len(), 17);
         assert_eq!(OPTION_NAMES[0], "voxel");
         assert_eq!(OPTION_NAMES[12], "precision");
         assert_eq!(OPTION_NAMES[14], "max_points");
         assert_eq!(OPTION_NAMES[15], "fine");
+        assert_eq!(OPTION_NAMES[16], "sensors_at_origin");
     }
 
     #[test]

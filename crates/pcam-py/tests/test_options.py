@@ -83,7 +83,8 @@ def test_the_three_convert_the_options_alike(model, source, target):
     options = dict(num_points=NUM_POINTS, seed=7, voxel=0.002, map="sparse", refine="icp",
                    icp_distance=0.01, fitness_distance=0.02, center=True, top_n=200,
                    rotation_search="none", units="metric", threshold=None, safeguard=None,
-                   precision="f32", max_points=1_000_000, fine=True)
+                   precision="f32", max_points=1_000_000, fine=True,
+                   sensors_at_origin=False)
     assert set(options) == set(_pcam._OPTION_DEFAULTS)
     results = {name: call((source, target), model, **options) for name, call in CALLS.items()}
     first = results["register"]

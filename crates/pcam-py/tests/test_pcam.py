@@ -886,6 +886,11 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     assert search["hypotheses"] == 1 and search["stopped_early"] is False
     origins = {a["name"]: a["origin"] for a in d["applied"]}
     assert origins["units"] == "model" and origins["rotation_search"] == "model"
+    # the free space is assessed only with the sensors declared at the clouds' origins
+    assert reg.free_space_violation is None and d["free_space_violation"] is None
+    declared = pcam.register(SOURCE, TARGET, sensors_at_origin=True)
+    assert 0.0 <= declared.free_space_violation <= 1.0
+    assert declared.to_dict()["free_space_violation"] == declared.free_space_violation
     # the exact path, one set of keywords away
     exact = pcam.register(SOURCE, TARGET, units="metric", rotation_search="none", refine="none",
                           num_points=64)

@@ -9,5 +9,6 @@ mod points;
 pub mod procrustes;
 pub mod refine;
 pub mod sampling;
+pub mod visibility;
 
 pub use points::{Point3, squared_distance};

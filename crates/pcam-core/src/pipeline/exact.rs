@@ -370,6 +370,7 @@ fn finish(
         .map(|p| uncentre(&p))
         .unwrap_or(target_from_source);
     Registration {
+        free_space_violation: None,
         target_from_source,
         network_target_from_source,
         source_points: shift(&e.src_net, mu_s),

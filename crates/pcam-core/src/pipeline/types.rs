@@ -182,6 +182,9 @@ pub struct RegisterOptions {
     /// After the search's ICP, the fine stage (`refine::fine`, [`FineReport`]): ICP on the input
     /// clouds down to their own point spacing, and the pose's uncertainty. The search path only.
     pub fine: bool,
+    /// Each cloud's sensor sits at its origin: the verdict checks the pose against the free space
+    /// each sensor saw ([`crate::geometry::visibility`]). The search path only.
+    pub sensors_at_origin: bool,
 }
 
 impl RegisterOptions {
@@ -209,6 +212,7 @@ impl Default for RegisterOptions {
             rotation_search: RotationSearch::None,
             precision: Precision::F32,
             fine: false,
+            sensors_at_origin: false,
         }
     }
 }
@@ -290,6 +294,10 @@ pub struct Registration {
     pub reliability: Option<Reliability>,
     /// The fine stage at the input's resolution (`None`: not run).
     pub fine: Option<FineReport>,
+    /// The share of the points one sensor could judge that lie in the free space it saw, the
+    /// larger of the two clouds' (`None`: not assessed: sensors not declared at the origins, or
+    /// the exact PCAM path).
+    pub free_space_violation: Option<f64>,
 }
 
 impl Registration {

@@ -197,6 +197,8 @@ class Registration:
     @property
     def reliability_reasons(self) -> List[str]: ...
     @property
+    def free_space_violation(self) -> Optional[float]: ...
+    @property
     def planar_warning(self) -> bool: ...
     @property
     def source_counts(self) -> _PointCounts: ...
@@ -273,6 +275,7 @@ class Model:
         seed: int = 0,
         max_points: int = 50_000_000,
         fine: Optional[bool] = None,
+        sensors_at_origin: Optional[bool] = None,
     ) -> Registration: ...
 
 def register(
@@ -295,6 +298,7 @@ def register(
     seed: int = 0,
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
+    sensors_at_origin: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> Registration: ...
 @overload
@@ -319,6 +323,7 @@ def register_many(
     seed: int = 0,
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
+    sensors_at_origin: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Registration]: ...
 @overload
@@ -343,6 +348,7 @@ def register_many(
     seed: int = 0,
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
+    sensors_at_origin: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Union[Registration, PcamError]]: ...
 def read_point_cloud(path: _PathLike) -> npt.NDArray[np.float64]: ...
@@ -391,6 +397,7 @@ def _batch_settings_record(
     seed: int = 0,
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
+    sensors_at_origin: Optional[bool] = None,
 ) -> Dict[str, Any]: ...
 def _write_text_atomic(
     path: _PathLike, text: str, before_rename: Optional[Callable[[], None]] = None

@@ -72,6 +72,9 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fine", choices=["on", "off"], default=_UNSET, metavar="ON|OFF",
                    help="the fine stage after the search's ICP, at the input's point spacing, "
                    "with the pose's uncertainty (default on)")
+    p.add_argument("--sensors-at-origin", action="store_const", const=True, default=_UNSET,
+                   help="each cloud's sensor sits at its origin: the verdict also flags a pose "
+                   "that puts a cloud in the free space the other's sensor saw")
     p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
                    help="maximum ICP correspondence distance")
     p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
@@ -139,6 +142,7 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
         "units": args.units,
         "precision": args.precision,
         "fine": args.fine if args.fine is _UNSET else args.fine == "on",
+        "sensors_at_origin": args.sensors_at_origin,
         "icp_distance": args.icp_distance,
         "fitness_distance": args.fitness_distance,
         "safeguard": args.safeguard,

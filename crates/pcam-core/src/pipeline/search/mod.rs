@@ -31,6 +31,7 @@ use self::translations::{searched_rotations, translation_candidates};
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
+use crate::geometry::visibility::pair_free_space_violation;
 use crate::metrics::{matrix_from_isometry, quality_with_index};
 use crate::pipeline::laps::Laps;
 use crate::pipeline::matcher::Matcher;
@@ -247,11 +248,20 @@ impl Conclusion<'_> {
         // Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
         let rival = verdict::rival(candidates, &finals, best, &pose, input.spacing);
+        let free_space_violation = opts.sensors_at_origin.then(|| {
+            pair_free_space_violation(
+                &input.full_s,
+                &input.full_t,
+                &pose,
+                verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance,
+            )
+        });
         let reliability = verdict::verdict(
             quality.fitness,
             quality.inlier_rmse,
             fitness_distance,
             rival,
+            free_space_violation,
             fine.as_ref()
                 .filter(|f| !f.applied)
                 .and_then(|f| f.warnings.first())
@@ -291,6 +301,7 @@ impl Conclusion<'_> {
             search: Some(report),
             reliability: Some(reliability),
             fine,
+            free_space_violation,
             target_points: input.sample_t.clone(),
         })
     }

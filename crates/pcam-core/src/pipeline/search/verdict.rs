@@ -32,10 +32,20 @@ pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 /// poses of the tuning lists that only this rule could flag had rivals at 0.962 and 0.988
 /// (BENCHMARKS.md, "The verdict at low overlap").
 pub const AMBIGUOUS_SCORE_RATIO: f64 = 0.95;
+/// With the sensors at the clouds' origins, a pose is flagged when more than this share of the
+/// points a sensor could judge lie in the free space it saw (the larger of the two clouds'). On
+/// the tuning lists right poses measured at most 0.10 and the wrong ones that passed every other
+/// test 0.14–0.34 but one; 0.10 to 0.14 flagged the same poses (BENCHMARKS.md, "Free space").
+pub const MAX_FREE_SPACE_VIOLATION: f64 = 0.12;
+/// A point lies in a sensor's free space when it is nearer than the sensor's nearest return in
+/// its direction by more than this many fitness distances (the returns' noise and the voxel
+/// stay within it).
+pub const FREE_SPACE_MARGIN_RATIO: f64 = 3.0;
 
 /// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
 /// the best rival at a different pose, if any, as (hypothesis, its score, the pose's own; `rival`
 /// says how it is judged),
+/// the free-space violation when the sensors sit at the origins ([`MAX_FREE_SPACE_VIOLATION`]),
 /// and why the fine stage refused the pose, if it did. A pose the fine stage refuses (it ran
 /// off, or the geometry leaves a direction free) was wrong on every pair of the accuracy runs
 /// where that happened (BENCHMARKS.md, "Translations from the correlation").
@@ -44,6 +54,7 @@ pub fn verdict(
     inlier_rmse: f64,
     fitness_distance: f64,
     rival: Option<(usize, f64, f64)>,
+    free_space_violation: Option<f64>,
     fine_refusal: Option<&str>,
 ) -> Reliability {
     let mut reasons = Vec::new();
@@ -71,6 +82,13 @@ pub fn verdict(
     {
         reasons.push(format!(
             "ambiguous: hypothesis {h} scores {rival_score:.3} against the best's {own:.3} at a different pose"
+        ));
+    }
+    if let Some(share) = free_space_violation
+        && share > MAX_FREE_SPACE_VIOLATION
+    {
+        reasons.push(format!(
+            "free space crossed: {share:.2} of the points a sensor could see lie in front of what it saw there (above {MAX_FREE_SPACE_VIOLATION}): the other cloud stands where this sensor saw through"
         ));
     }
     Reliability {
@@ -122,26 +140,30 @@ mod tests {
     #[test]
     fn verdict_flags_low_fitness_loose_fits_and_rivals() {
         let d = 0.06;
-        assert!(verdict(0.6, 0.4 * d, d, None, None).reliable);
-        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.55, 0.6)), None).reliable);
-        let low = verdict(0.05, 0.3 * d, d, None, None);
+        assert!(verdict(0.6, 0.4 * d, d, None, None, None).reliable);
+        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.55, 0.6)), None, None).reliable);
+        let low = verdict(0.05, 0.3 * d, d, None, None, None);
         assert!(!low.reliable && low.reasons[0].starts_with("low fitness:"));
         // A low fitness passes when the points that fit lie tight (a right pose of little
         // overlap), and is flagged when they spread through the band.
-        assert!(verdict(0.2, 0.35 * d, d, None, None).reliable);
-        let spread = verdict(0.2, 0.45 * d, d, None, None);
+        assert!(verdict(0.2, 0.35 * d, d, None, None, None).reliable);
+        let spread = verdict(0.2, 0.45 * d, d, None, None, None);
         assert!(!spread.reliable && spread.reasons[0].starts_with("low fitness, not tight"));
-        let loose = verdict(0.6, 0.55 * d, d, None, None);
+        let loose = verdict(0.6, 0.55 * d, d, None, None, None);
         assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
-        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None);
+        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None, None);
         assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
-        let refused = verdict(0.6, 0.4 * d, d, None, Some("it moved the points 0.1"));
+        let refused = verdict(0.6, 0.4 * d, d, None, None, Some("it moved the points 0.1"));
         assert!(!refused.reliable && refused.reasons[0].ends_with("it moved the points 0.1"));
+        // The free space: flagged above the share, silent at it or when not assessed.
+        assert!(verdict(0.6, 0.4 * d, d, None, Some(MAX_FREE_SPACE_VIOLATION), None).reliable);
+        let crossed = verdict(0.6, 0.4 * d, d, None, Some(0.3), None);
+        assert!(!crossed.reliable && crossed.reasons[0].starts_with("free space crossed: 0.30"));
         assert_eq!(
-            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), Some("x"))
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), Some(0.5), Some("x"))
                 .reasons
                 .len(),
-            4
+            5
         );
     }
 
