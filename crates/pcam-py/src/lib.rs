@@ -68,6 +68,12 @@ use crate::settings::{RawOptions, Settings};
 /// * ``precision``: 'f32' (default) or 'bf16' (the network's large products with bfloat16
 ///   factors and float32 sums, on CPUs with AMX or AVX512-BF16; InvalidOptionError elsewhere).
 /// * ``center``: centre each cloud on its mean first (3DMatch protocol); undone on the result.
+/// * ``fine``: the fine stage at the input's point spacing, with the pose's uncertainty
+///   (default True; the search path with ICP only).
+/// * ``sensors_at_origin``: each cloud's sensor sits at its origin (LiDAR sweeps, depth frames,
+///   fragments in their first camera's frame): the verdict also flags a pose that puts a cloud
+///   in the free space the other's sensor saw (``free_space_violation``). Default False: not for
+///   object scans in a shared frame or centred clouds.
 /// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
 ///   safetensors weights (loaded on every call: prefer a Model for repeated use).
