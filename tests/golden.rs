@@ -322,7 +322,7 @@ fn the_correlation_finds_the_translation_along_a_street() {
 }
 
 /// A 3DLoMatch pair from `shared/data/3dmatch` (its pairs.tsv row): the clouds and the ground truth.
-fn lomatch_pair(src: &str, tgt: &str) -> Option<(Vec<Point3>, Vec<Point3>, Matrix4<f64>)> {
+fn lomatch_pair(src: &str, tgt: &str) -> Option<Pair> {
     let root = pcam_suite::shared_data()?.join("3dmatch");
     let table = std::fs::read_to_string(root.join("pairs.tsv")).unwrap();
     let row: Vec<&str> = table
@@ -338,20 +338,30 @@ fn lomatch_pair(src: &str, tgt: &str) -> Option<(Vec<Point3>, Vec<Point3>, Matri
     Some((read(src), read(tgt), Matrix4::from_row_slice(&values)))
 }
 
-#[test]
-fn a_low_overlap_pair_is_registered_and_a_hopeless_one_flagged() {
-    let (Some(right), Some(wrong)) = (
-        lomatch_pair("cloud_bin_59", "cloud_bin_5"),
-        lomatch_pair("cloud_bin_34", "cloud_bin_6"),
-    ) else {
+type Pair = (Vec<Point3>, Vec<Point3>, Matrix4<f64>);
+
+/// Two 3DLoMatch pairs (source, target names), or `None` with the absence said.
+fn lomatch_pairs(first: (&str, &str), second: (&str, &str)) -> Option<(Pair, Pair)> {
+    let pairs = lomatch_pair(first.0, first.1).zip(lomatch_pair(second.0, second.1));
+    if pairs.is_none() {
         pcam_core::absent::absent(
             "shared-data",
             "../shared/data is missing: the 3DLoMatch pairs",
         );
+    }
+    pairs
+}
+
+#[test]
+fn a_low_overlap_pair_is_registered_and_a_hopeless_one_flagged() {
+    let Some((right, wrong)) = lomatch_pairs(
+        ("cloud_bin_59", "cloud_bin_5"),
+        ("cloud_bin_34", "cloud_bin_6"),
+    ) else {
         return;
     };
     let model = bundled();
-    let run = |(s, t, gt): &(Vec<Point3>, Vec<Point3>, Matrix4<f64>)| {
+    let run = |(s, t, gt): &Pair| {
         let r = model
             .register(s, t, &default_pipeline(&model, s, t))
             .unwrap();
@@ -381,18 +391,14 @@ fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
     // fits better than the truth (fitness 0.48 against 0.21), so it passes every test of fit;
     // it stands in the free space the fragments' first cameras saw (measured 0.171 of the points
     // they could judge). cloud_bin_59 → cloud_bin_5 is right, measured at 0.083.
-    let (Some(wrong), Some(right)) = (
-        lomatch_pair("cloud_bin_59", "cloud_bin_0"),
-        lomatch_pair("cloud_bin_59", "cloud_bin_5"),
+    let Some((wrong, right)) = lomatch_pairs(
+        ("cloud_bin_59", "cloud_bin_0"),
+        ("cloud_bin_59", "cloud_bin_5"),
     ) else {
-        pcam_core::absent::absent(
-            "shared-data",
-            "../shared/data is missing: the 3DLoMatch pairs",
-        );
         return;
     };
     let model = bundled();
-    let run = |(s, t, gt): &(Vec<Point3>, Vec<Point3>, Matrix4<f64>), sensors: bool| {
+    let run = |(s, t, gt): &Pair, sensors: bool| {
         let conv = model.convention().unwrap();
         let settings = pcam_core::PipelineSettings {
             sensors_at_origin: Some(sensors),

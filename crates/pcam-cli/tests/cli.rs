@@ -916,23 +916,24 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     assert_eq!(origin_of(&v, "num_points"), "explicit");
 }
 
+/// `pcam register` on the demo pair with `extra` flags: its record.
+fn register_demo(extra: &[&str]) -> Value {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let (source, target) = (demo("bun000.ply"), demo("bun045.ply"));
+    let mut args = vec!["register", s(&source), s(&target)];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["-o", s(&out), "--quiet"]);
+    let o = pcam(&args);
+    assert_ok(&o);
+    read_json(&out)
+}
+
 /// `--sensors-at-origin`: the record carries the free space's share, a fraction, and says the
 /// setting was given.
 #[test]
 fn sensors_at_origin_assess_the_free_space() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("T.json");
-    let o = pcam(&[
-        "register",
-        s(&demo("bun000.ply")),
-        s(&demo("bun045.ply")),
-        "--sensors-at-origin",
-        "-o",
-        s(&out),
-        "--quiet",
-    ]);
-    assert_ok(&o);
-    let v = read_json(&out);
+    let v = register_demo(&["--sensors-at-origin"]);
     let share = v["free_space_violation"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&share), "{share}");
     assert_eq!(origin_of(&v, "sensors_at_origin"), "explicit");
