@@ -130,6 +130,8 @@ pub enum Warning {
     },
     /// A safeguard was set off the exact path.
     UnusedSafeguard,
+    /// The sensors were declared at the origins on the exact path, which gives no verdict.
+    UnusedSensorsAtOrigin,
     /// One cloud is [`SIZE_MISMATCH_RATIO`] times the other's size or more (robust radii): most
     /// often two units (millimetres and metres), else a small part of a large scene.
     SizeMismatch {
@@ -156,6 +158,9 @@ impl std::fmt::Display for Warning {
             }
             Warning::UnusedSafeguard => f.write_str(
                 "the safeguard has no effect with the rotation search or scale-free units (the search already runs RANSAC on every pass's matches); it applies with rotation search none and metric units",
+            ),
+            Warning::UnusedSensorsAtOrigin => f.write_str(
+                "the sensors at the origins have no effect on the exact PCAM path (rotation search none, metric units): the free space is a test of the search's verdict",
             ),
             Warning::SizeMismatch { larger, ratio } => {
                 let smaller = if *larger == "source" { "target" } else { "source" };
@@ -346,6 +351,12 @@ impl PipelineSettings {
             && (inputs.search != RotationSearch::None || inputs.units == Units::ScaleFree)
         {
             notes.warnings.push(Warning::UnusedSafeguard);
+        }
+        if inputs.sensors_at_origin
+            && inputs.search == RotationSearch::None
+            && inputs.units == Units::Metric
+        {
+            notes.warnings.push(Warning::UnusedSensorsAtOrigin);
         }
         if let Some(d) = self.fitness_distance {
             notes.note("fitness_distance", d.into(), Origin::Explicit);
@@ -771,6 +782,26 @@ mod tests {
         };
         let r = resolve(&preset, Some(&conv));
         assert_eq!(r.options.safeguard, Some(930.0));
+        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+    }
+
+    #[test]
+    fn sensors_at_origin_on_the_exact_path_are_reported_as_unused() {
+        let conv = scan_convention();
+        let declared = |rotation_search| PipelineSettings {
+            sensors_at_origin: Some(true),
+            rotation_search,
+            units: Some(Units::Metric),
+            ..PipelineSettings::default()
+        };
+        let r = resolve(&declared(Some(RotationSearch::None)), Some(&conv));
+        assert!(r.options.sensors_at_origin);
+        assert!(
+            r.warnings.contains(&Warning::UnusedSensorsAtOrigin),
+            "{:?}",
+            r.warnings
+        );
+        let r = resolve(&declared(Some(RotationSearch::Data)), Some(&conv));
         assert!(r.warnings.is_empty(), "{:?}", r.warnings);
     }
 

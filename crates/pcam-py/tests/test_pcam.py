@@ -301,6 +301,14 @@ def test_a_safeguard_off_the_exact_path_warns(source, target):
         pcam.register(source, target, safeguard=930.0, **small)
 
 
+def test_sensors_at_origin_on_the_exact_path_warn(source, target):
+    # The exact path gives no verdict, so the free space is not assessed there: said, not dropped.
+    exact = dict(num_points=256, refine="none", units="metric", rotation_search="none")
+    with pytest.warns(UserWarning, match="sensors at the origins have no effect"):
+        reg = pcam.register(source, target, sensors_at_origin=True, **exact)
+    assert reg.free_space_violation is None
+
+
 def test_a_model_without_input_convention_warns_once_at_load(model_bytes, model_file, source):
     # The clouds go to such a network as given, in their own units: said when the model is
     # read (from a file, from bytes, or from a path passed to register), not at every call.
