@@ -2,16 +2,19 @@
 //! the input-frame clouds; the one that fits closest at the data's scale wins (the short ICP of
 //! the score can stop short of a basin that the full one reaches).
 
-use nalgebra::Isometry3;
+use std::f64::consts::FRAC_PI_2;
+
+use nalgebra::{Isometry3, Matrix3, SymmetricEigen, Translation3, Unit, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::candidates::{Candidate, Estimator, by_descending_score};
 use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
+use crate::Point3;
 use crate::error::Result;
-use crate::metrics::qualities_and_normal_agreement;
+use crate::metrics::{qualities_and_normal_agreement, quality_with_index};
 use crate::refine::{self, IcpMethod, IcpOptions};
-use crate::sampling;
+use crate::sampling::{self, PointIndex};
 
 /// Distinct candidates refined by the full ICP (three and the correlation's best gave the
 /// successes that four and it did, at one ICP less: BENCHMARKS.md, "Translations from the
@@ -76,8 +79,22 @@ pub(crate) fn distinct_best(candidates: &[Candidate], spacing: f64) -> Vec<usize
     finalists
 }
 
+/// The winner is also tried turned by a quarter, a half and three quarters about each of the
+/// target's own axes (the eigenvectors of its normals' scatter: a room's walls and floor, a
+/// street's ground and façades), through the centre of its inliers, each refined on the scoring
+/// sample by the ICP at these multiples of its distance, the closest fit of them then as a
+/// finalist. A sweep turned 90° onto its own street, and a fragment turned
+/// onto its room, fit almost as well as the truth: on the tuning lists the truth was such a turn of
+/// the wrong BALM sweeps and 3DLoMatch pairs that no hypothesis reached, and fit better than them
+/// (BENCHMARKS.md, "Turns about the target's axes").
+const TURN_START_DISTANCES: [f64; 3] = [3.0, 1.5, 1.0];
+/// ICP updates per level of a turn's descent.
+const TURN_ICP_ITERATIONS: usize = 10;
+
 /// The full ICP (`method`, `max_distance`) from each finalist's short-ICP pose, and its fit at
-/// `fitness_distance` and its normals' agreement; the closest fit first.
+/// `fitness_distance` and its normals' agreement; then the best of the winner's turns about the
+/// target's axes ([`TURN_START_DISTANCES`]), the finalist it came from as its candidate; the
+/// closest fit first.
 pub(crate) fn refine_finalists(
     input: &SearchInput,
     candidates: &[Candidate],
@@ -95,41 +112,125 @@ pub(crate) fn refine_finalists(
         method,
         ..IcpOptions::default()
     };
+    // The full ICP from `start`, then the fit and the normals' agreement.
+    let finalist = |candidate: usize, start: &Isometry3<f64>| -> Result<Finalist> {
+        let pose = refine::icp_with_index(
+            &input.full_s,
+            &input.full_t,
+            &input.index_t,
+            icp_normals,
+            start,
+            &icp_opts,
+        )?
+        .target_from_source;
+        let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
+        let ([q, close], agreement) = qualities_and_normal_agreement(
+            &input.full_s,
+            &source_normals,
+            &input.index_t,
+            &target_normals,
+            &pose,
+            [fitness_distance, close_distance],
+        );
+        let close_score =
+            truncated_quadratic_score(close.fitness, close.inlier_rmse, close_distance);
+        Ok(Finalist {
+            candidate,
+            pose,
+            fitness: q.fitness,
+            rmse: q.inlier_rmse,
+            close_score,
+            choice_score: close_score * agreement.powi(NORMAL_AGREEMENT_POWER),
+        })
+    };
     let mut finals = finalists
         .par_iter()
-        .map(|&i| -> Result<Finalist> {
-            let r = refine::icp_with_index(
-                &input.full_s,
-                &input.full_t,
-                &input.index_t,
-                icp_normals,
-                &candidates[i].refined,
-                &icp_opts,
-            )?;
-            let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
-            let ([q, close], agreement) = qualities_and_normal_agreement(
-                &input.full_s,
-                &source_normals,
-                &input.index_t,
-                &target_normals,
-                &r.target_from_source,
-                [fitness_distance, close_distance],
-            );
-            let close_score =
-                truncated_quadratic_score(close.fitness, close.inlier_rmse, close_distance);
-            Ok(Finalist {
-                candidate: i,
-                pose: r.target_from_source,
-                fitness: q.fitness,
-                rmse: q.inlier_rmse,
-                close_score,
-                choice_score: close_score * agreement.powi(NORMAL_AGREEMENT_POWER),
-            })
-        })
+        .map(|&i| finalist(i, &candidates[i].refined))
         .collect::<Result<Vec<_>>>()?;
     let top = closest_fit(&finals).expect("at least one finalist");
     finals.swap(0, top);
+    let turns = turns_about_target_axes(
+        &finals[0].pose,
+        &input.full_s,
+        &input.index_t,
+        &target_normals,
+        fitness_distance,
+    );
+    // Each turn descends on the scoring sample; the closest fit of them becomes a finalist.
+    let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
+    let turned = turns
+        .par_iter()
+        .map(|start| -> Result<(f64, Isometry3<f64>)> {
+            let mut pose = *start;
+            for &scale in &TURN_START_DISTANCES {
+                let opts = IcpOptions {
+                    max_distance: scale * max_distance,
+                    max_iterations: TURN_ICP_ITERATIONS,
+                    ..icp_opts.clone()
+                };
+                pose = refine::icp_with_index(
+                    &input.score_s,
+                    &input.full_t,
+                    &input.index_t,
+                    icp_normals,
+                    &pose,
+                    &opts,
+                )?
+                .target_from_source;
+            }
+            let close = quality_with_index(&input.score_s, &input.index_t, &pose, close_distance);
+            let score = truncated_quadratic_score(close.fitness, close.inlier_rmse, close_distance);
+            Ok((score, pose))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if let Some((_, start)) = turned.iter().max_by(|a, b| a.0.total_cmp(&b.0)) {
+        finals.push(finalist(finals[0].candidate, start)?);
+    }
+    let top = closest_fit(&finals).expect("at least one finalist");
+    finals.swap(0, top);
     Ok(finals)
+}
+
+/// `pose` turned by a quarter, a half and three quarters about each eigenvector of the target
+/// normals' scatter `Σ n nᵀ`, about the centre of the source points that lie within
+/// `fitness_distance` of the target at `pose` (nine poses; none without such points).
+fn turns_about_target_axes(
+    pose: &Isometry3<f64>,
+    source: &[Point3],
+    index_t: &PointIndex,
+    target_normals: &[[f64; 3]],
+    fitness_distance: f64,
+) -> Vec<Isometry3<f64>> {
+    let max_d2 = fitness_distance * fitness_distance;
+    let (sum, count) = source
+        .iter()
+        .map(|p| pose * nalgebra::Point3::from(*p))
+        .filter(|q| index_t.nearest_within(&[q.x, q.y, q.z], max_d2).is_some())
+        .fold((Vector3::zeros(), 0usize), |(s, n), q| {
+            (s + q.coords, n + 1)
+        });
+    if count == 0 || target_normals.is_empty() {
+        return Vec::new();
+    }
+    let centre = Translation3::from(sum / count as f64);
+    let scatter = target_normals
+        .iter()
+        .map(|n| Vector3::from(*n))
+        .fold(Matrix3::zeros(), |m, n| m + n * n.transpose());
+    let axes = SymmetricEigen::new(scatter).eigenvectors;
+    let mut turns = Vec::with_capacity(9);
+    for axis in axes.column_iter() {
+        let Some(axis) = Unit::try_new(axis.into_owned(), 1e-9) else {
+            continue;
+        };
+        for quarter in 1..=3 {
+            let turn = UnitQuaternion::from_axis_angle(&axis, quarter as f64 * FRAC_PI_2);
+            let about_centre =
+                centre * Isometry3::from_parts(Translation3::identity(), turn) * centre.inverse();
+            turns.push(about_centre * pose);
+        }
+    }
+    turns
 }
 
 /// The finalist that fits closest, not the one with most points merely within the distance: a
@@ -153,7 +254,6 @@ pub(crate) fn closest_fit(finals: &[Finalist]) -> Option<usize> {
 mod tests {
     use super::*;
     use crate::pipeline::search::candidates::tests::candidate;
-    use nalgebra::{Translation3, Vector3};
 
     fn at(x: f64) -> Isometry3<f64> {
         Isometry3::from_parts(
@@ -186,6 +286,48 @@ mod tests {
         with.extend([shifted(0.99, 0.1), shifted(0.97, 10.0), shifted(0.95, 12.0)]);
         assert_eq!(distinct_best(&with, 0.1), [1, 3, 4, 8]);
         assert!(distinct_best(&[], 0.1).is_empty());
+    }
+
+    #[test]
+    fn the_winner_is_turned_about_the_targets_axes_through_its_inliers() {
+        // A floor (normals along z) and a wall (along x) of a room corner, at x, y in 0..2.
+        let mut target = Vec::new();
+        let mut normals = Vec::new();
+        for i in 0..21 {
+            for j in 0..21 {
+                let (u, v) = (0.1 * i as f64, 0.1 * j as f64);
+                target.push([u, v, 0.0]);
+                normals.push([0.0, 0.0, 1.0]);
+                target.push([0.0, u, v]);
+                normals.push([1.0, 0.0, 0.0]);
+            }
+        }
+        let index = PointIndex::new(&target).unwrap();
+        let pose = at(0.0);
+        let turns = turns_about_target_axes(&pose, &target, &index, &normals, 0.05);
+        assert_eq!(turns.len(), 9);
+        let centre = Vector3::from(sampling::centroid(&target));
+        let mut angles: Vec<f64> = turns
+            .iter()
+            .map(|t| {
+                // Each turn keeps the inliers' centre where it was.
+                let moved = t * nalgebra::Point3::from(centre);
+                assert!((moved.coords - centre).norm() < 1e-9);
+                t.rotation.angle().to_degrees().round()
+            })
+            .collect();
+        angles.sort_by(f64::total_cmp);
+        assert_eq!(
+            angles,
+            [90.0, 90.0, 90.0, 90.0, 90.0, 90.0, 180.0, 180.0, 180.0]
+        );
+        // The turns are about the floor's and the wall's normals, and the axis along both.
+        for t in &turns {
+            let axis = t.rotation.axis().unwrap();
+            assert!(axis.iter().map(|c| c.abs()).fold(0.0, f64::max) > 1.0 - 1e-9);
+        }
+        // Nothing of the source on the target: no turns.
+        assert!(turns_about_target_axes(&at(10.0), &target, &index, &normals, 0.05).is_empty());
     }
 
     #[test]
