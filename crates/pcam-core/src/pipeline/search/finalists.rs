@@ -166,7 +166,7 @@ pub(crate) fn refine_finalists(
                 let opts = IcpOptions {
                     max_distance: scale * max_distance,
                     max_iterations: TURN_ICP_ITERATIONS,
-                    ..icp_opts.clone()
+                    ..icp_opts
                 };
                 pose = refine::icp_with_index(
                     &input.score_s,
