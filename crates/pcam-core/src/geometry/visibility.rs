@@ -10,6 +10,7 @@
 use nalgebra::Isometry3;
 
 use super::Point3;
+use super::metrics::transform_points;
 
 /// Width of a range-image bin in azimuth and elevation, degrees.
 pub const BIN_DEGREES: f64 = 2.0;
@@ -58,9 +59,14 @@ impl RangeImage {
 
     /// The nearest return in the direction of `p`, if the sensor saw one there.
     pub fn nearest_return(&self, p: &Point3) -> Option<f64> {
-        let (cell, _) = self.cell(p)?;
+        self.nearest_return_and_range(p).map(|(nearest, _)| nearest)
+    }
+
+    /// The nearest return in the direction of `p` and the range of `p`.
+    fn nearest_return_and_range(&self, p: &Point3) -> Option<(f64, f64)> {
+        let (cell, range) = self.cell(p)?;
         let r = self.nearest[cell];
-        r.is_finite().then_some(r)
+        r.is_finite().then_some((r, range))
     }
 }
 
@@ -90,10 +96,9 @@ impl FreeSpaceCounts {
 pub fn free_space_counts(image: &RangeImage, others: &[Point3], margin: f64) -> FreeSpaceCounts {
     let mut counts = FreeSpaceCounts::default();
     for p in others {
-        let Some(nearest) = image.nearest_return(p) else {
+        let Some((nearest, range)) = image.nearest_return_and_range(p) else {
             continue;
         };
-        let range = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
         if range < nearest - margin {
             counts.violations += 1;
         } else if range <= nearest + margin {
@@ -112,24 +117,21 @@ pub fn pair_free_space_violation(
     target_from_source: &Isometry3<f64>,
     margin: f64,
 ) -> f64 {
-    let moved = |pose: &Isometry3<f64>, pts: &[Point3]| -> Vec<Point3> {
-        pts.iter()
-            .map(|p| {
-                let q = pose * nalgebra::Point3::from(*p);
-                [q.x, q.y, q.z]
-            })
-            .collect()
-    };
     let (in_target, in_source) = rayon::join(
         || {
             let image = RangeImage::new(target, BIN_DEGREES);
-            free_space_counts(&image, &moved(target_from_source, source), margin).share()
+            free_space_counts(
+                &image,
+                &transform_points(target_from_source, source),
+                margin,
+            )
+            .share()
         },
         || {
             let image = RangeImage::new(source, BIN_DEGREES);
             free_space_counts(
                 &image,
-                &moved(&target_from_source.inverse(), target),
+                &transform_points(&target_from_source.inverse(), target),
                 margin,
             )
             .share()
@@ -183,13 +185,7 @@ mod tests {
             Translation3::new(0.0, -1.0, 0.0),
             UnitQuaternion::identity(),
         );
-        let source: Vec<Point3> = target
-            .iter()
-            .map(|p| {
-                let q = source_from_target * nalgebra::Point3::from(*p);
-                [q.x, q.y, q.z]
-            })
-            .collect();
+        let source = transform_points(&source_from_target, &target);
         let truth = source_from_target.inverse();
         assert!(pair_free_space_violation(&source, &target, &truth, 0.1) < 0.01);
         // Turned 180° about z around the target's sensor: the wall lands behind it, out of view

@@ -12,7 +12,7 @@ use super::prepare::SearchInput;
 use super::score::{distinct, truncated_quadratic_score};
 use crate::Point3;
 use crate::error::Result;
-use crate::metrics::{qualities_and_normal_agreement, quality_with_index};
+use crate::metrics::{qualities_and_normal_agreement, quality_with_index, transform_point};
 use crate::refine::{self, IcpMethod, IcpOptions};
 use crate::sampling::{self, PointIndex};
 
@@ -204,10 +204,10 @@ fn turns_about_target_axes(
     let max_d2 = fitness_distance * fitness_distance;
     let (sum, count) = source
         .iter()
-        .map(|p| pose * nalgebra::Point3::from(*p))
-        .filter(|q| index_t.nearest_within(&[q.x, q.y, q.z], max_d2).is_some())
+        .map(|p| transform_point(pose, p))
+        .filter(|q| index_t.nearest_within(q, max_d2).is_some())
         .fold((Vector3::zeros(), 0usize), |(s, n), q| {
-            (s + q.coords, n + 1)
+            (s + Vector3::from(q), n + 1)
         });
     if count == 0 || target_normals.is_empty() {
         return Vec::new();
