@@ -26,6 +26,9 @@ pub const MAX_LOW_FITNESS_RMSE_RATIO: f64 = 0.40;
 /// Residuals spread evenly over the band give 1/√3 ≈ 0.58; right poses measured 0.31–0.50 on the
 /// tuning lists, wrong ones 0.36–0.59. At 0.49 two more right tuning poses passed, and two wrong
 /// held-out streets (0.477, 0.485) with them (BENCHMARKS.md, "The verdict at low overlap").
+/// The rule stands down when the free space is judged: then every wrong pose it flagged on
+/// seven lists was flagged by another rule too, and it alone flagged right ones (sparse streets
+/// at 0.47–0.51; BENCHMARKS.md, "Free space").
 pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 /// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
 /// Right BALM street poses won by 5–7 % (rivals at 0.935–0.946, sweeps turned 90°); the wrong
@@ -71,7 +74,7 @@ pub fn verdict(
             "low fitness, not tight: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {LOW_FITNESS}) with an inlier RMSE {rmse_ratio:.2} of that distance (above {MAX_LOW_FITNESS_RMSE_RATIO})"
         ));
     }
-    if rmse_ratio > MAX_RELIABLE_RMSE_RATIO {
+    if rmse_ratio > MAX_RELIABLE_RMSE_RATIO && free_space_violation.is_none() {
         reasons.push(format!(
             "loose fit: the inlier RMSE {inlier_rmse:.3} is {rmse_ratio:.2} of the fitness distance (above {MAX_RELIABLE_RMSE_RATIO}): the surfaces lie near each other, not on each other"
         ));
@@ -151,6 +154,12 @@ mod tests {
         assert!(!spread.reliable && spread.reasons[0].starts_with("low fitness, not tight"));
         let loose = verdict(0.6, 0.55 * d, d, None, None, None);
         assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
+        // With the free space judged, a loose fit that crosses none passes, one that does not
+        // is flagged for the free space.
+        assert!(verdict(0.6, 0.55 * d, d, None, Some(0.05), None).reliable);
+        let loose_crossed = verdict(0.6, 0.55 * d, d, None, Some(0.3), None);
+        assert_eq!(loose_crossed.reasons.len(), 1);
+        assert!(loose_crossed.reasons[0].starts_with("free space crossed"));
         let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None, None);
         assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
         let refused = verdict(0.6, 0.4 * d, d, None, None, Some("it moved the points 0.1"));
@@ -160,10 +169,16 @@ mod tests {
         let crossed = verdict(0.6, 0.4 * d, d, None, Some(0.3), None);
         assert!(!crossed.reliable && crossed.reasons[0].starts_with("free space crossed: 0.30"));
         assert_eq!(
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), None, Some("x"))
+                .reasons
+                .len(),
+            4
+        );
+        assert_eq!(
             verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), Some(0.5), Some("x"))
                 .reasons
                 .len(),
-            5
+            4
         );
     }
 
