@@ -257,8 +257,10 @@ impl PyRegistration {
     }
 
     /// Whether the pose can be trusted (None: not assessed, the exact PCAM path). The verdict
-    /// is False when few source points fit and those loosely, when the fit is loose, when a pose
-    /// elsewhere scores almost as well, or when the fine stage refused the pose
+    /// is False when few source points fit and those loosely, when the fit is loose (not judged
+    /// with `sensors_at_origin=True`, whose free-space test takes its place), when a pose
+    /// elsewhere scores almost as well, when the pose crosses the free space a sensor saw (with
+    /// `sensors_at_origin=True`), or when the fine stage refused the pose
     /// (`reliability_reasons` says which).
     #[getter]
     fn reliable(&self) -> Option<bool> {

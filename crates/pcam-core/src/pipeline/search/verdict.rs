@@ -28,7 +28,7 @@ pub const MAX_LOW_FITNESS_RMSE_RATIO: f64 = 0.40;
 /// held-out streets (0.477, 0.485) with them (BENCHMARKS.md, "The verdict at low overlap").
 /// The rule stands down when the free space is judged: then every wrong pose it flagged on
 /// seven lists was flagged by another rule too, and it alone flagged right ones (sparse streets
-/// at 0.47–0.51; BENCHMARKS.md, "Free space").
+/// at 0.47–0.51; BENCHMARKS.md, "The loose fit yields to the free space").
 pub const MAX_RELIABLE_RMSE_RATIO: f64 = 0.47;
 /// A runner-up candidate at a different pose scoring within this ratio of the best: ambiguous.
 /// Right BALM street poses won by 5–7 % (rivals at 0.935–0.946, sweeps turned 90°); the wrong
