@@ -114,12 +114,22 @@ pub fn estimate_normals(points: &[Point3], num_neighbors: usize) -> Vec<[f64; 3]
     let Ok(index) = PointIndex::new(points) else {
         return vec![[0.0, 0.0, 1.0]; points.len()];
     };
+    estimate_normals_with_index(points, &index, num_neighbors)
+}
+
+/// [`estimate_normals`] with the cloud's index already built (`index` must index `points`).
+pub(crate) fn estimate_normals_with_index(
+    points: &[Point3],
+    index: &PointIndex,
+    num_neighbors: usize,
+) -> Vec<[f64; 3]> {
+    let k = num_neighbors.min(points.len());
+    if k < 3 {
+        return vec![[0.0, 0.0, 1.0]; points.len()];
+    }
     points
         .par_iter()
-        .map(|q| {
-            let nn = index.knn(q, k);
-            normal_from_neighbours(points, &nn)
-        })
+        .map(|q| normal_from_neighbours(points, &index.knn(q, k)))
         .collect()
 }
 

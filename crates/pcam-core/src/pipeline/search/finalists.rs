@@ -104,7 +104,13 @@ pub(crate) fn refine_finalists(
 ) -> Result<Vec<Finalist>> {
     let (source_normals, target_normals) = rayon::join(
         || sampling::estimate_normals(&input.full_s, refine::ICP_NORMAL_NEIGHBORS),
-        || sampling::estimate_normals(&input.full_t, refine::ICP_NORMAL_NEIGHBORS),
+        || {
+            sampling::estimate_normals_with_index(
+                &input.full_t,
+                &input.index_t,
+                refine::ICP_NORMAL_NEIGHBORS,
+            )
+        },
     );
     let icp_normals = (method == IcpMethod::PointToPlane).then_some(target_normals.as_slice());
     let icp_opts = IcpOptions {
