@@ -6,7 +6,7 @@
 use nalgebra::Matrix4;
 use pcam_core::metrics::{rotation_error_deg, translation_error};
 use pcam_core::refine::IcpMethod;
-use pcam_core::search::MAX_FREE_SPACE_VIOLATION;
+use pcam_core::search::{MAX_FREE_SPACE_VIOLATION, MAX_RELIABLE_RMSE_RATIO};
 use pcam_core::{Model, Point3, Refinement, RegisterOptions};
 
 fn bundled() -> Model {
@@ -321,14 +321,15 @@ fn the_correlation_finds_the_translation_along_a_street() {
     );
 }
 
-/// A 3DLoMatch pair from `shared/data/3dmatch` (its pairs.tsv row): the clouds and the ground truth.
-fn lomatch_pair(src: &str, tgt: &str) -> Option<Pair> {
+/// A pair of `benchmark` (3DMatch or 3DLoMatch) from `shared/data/3dmatch` (its pairs.tsv row):
+/// the clouds and the ground truth.
+fn fragment_pair(benchmark: &str, src: &str, tgt: &str) -> Option<Pair> {
     let root = pcam_suite::shared_data()?.join("3dmatch");
     let table = std::fs::read_to_string(root.join("pairs.tsv")).unwrap();
     let row: Vec<&str> = table
         .lines()
         .map(|l| l.split('\t').collect::<Vec<_>>())
-        .find(|f| f[0] == "3DLoMatch" && f[2] == src && f[3] == tgt)?;
+        .find(|f| f[0] == benchmark && f[2] == src && f[3] == tgt)?;
     let values: Vec<f64> = row[8]
         .split_whitespace()
         .map(|v| v.parse().unwrap())
@@ -342,7 +343,11 @@ type Pair = (Vec<Point3>, Vec<Point3>, Matrix4<f64>);
 
 /// Two 3DLoMatch pairs (source, target names), or `None` with the absence said.
 fn lomatch_pairs(first: (&str, &str), second: (&str, &str)) -> Option<(Pair, Pair)> {
-    let pairs = lomatch_pair(first.0, first.1).zip(lomatch_pair(second.0, second.1));
+    let pairs = fragment_pair("3DLoMatch", first.0, first.1).zip(fragment_pair(
+        "3DLoMatch",
+        second.0,
+        second.1,
+    ));
     if pairs.is_none() {
         pcam_core::absent::absent(
             "shared-data",
@@ -398,23 +403,7 @@ fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
         return;
     };
     let model = bundled();
-    let run = |(s, t, gt): &Pair, sensors: bool| {
-        let conv = model.convention().unwrap();
-        let settings = pcam_core::PipelineSettings {
-            sensors_at_origin: Some(sensors),
-            ..Default::default()
-        };
-        let opts = settings
-            .resolve(conv.as_ref(), s, t, "icp_distance")
-            .options;
-        let r = model.register(s, t, &opts).unwrap();
-        let (re, te) = errors(&r, gt);
-        eprintln!(
-            "RE {re:.2}° TE {te:.3} m, free space {:?}: {:?}",
-            r.free_space_violation, r.reliability
-        );
-        (re < 15.0 && te < 0.3, r)
-    };
+    let run = |pair: &Pair, sensors: bool| register_declared(&model, pair, sensors);
     let crossed = |r: &pcam_core::Registration| {
         r.reliability
             .as_ref()
@@ -436,4 +425,57 @@ fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
     // Not declared: not assessed.
     let (_, r) = run(&right, false);
     assert_eq!(r.free_space_violation, None);
+}
+
+/// The default pipeline with the sensors declared at the origins or not: whether the pose is
+/// right (15° / 0.3 m), and the registration.
+fn register_declared(
+    model: &Model,
+    (s, t, gt): &Pair,
+    sensors: bool,
+) -> (bool, pcam_core::Registration) {
+    let conv = model.convention().unwrap();
+    let settings = pcam_core::PipelineSettings {
+        sensors_at_origin: Some(sensors),
+        ..Default::default()
+    };
+    let opts = settings
+        .resolve(conv.as_ref(), s, t, "icp_distance")
+        .options;
+    let r = model.register(s, t, &opts).unwrap();
+    let (re, te) = errors(&r, gt);
+    eprintln!(
+        "RE {re:.2}° TE {te:.3} m, free space {:?}: {:?}",
+        r.free_space_violation, r.reliability
+    );
+    (re < 15.0 && te < 0.3, r)
+}
+
+#[test]
+fn with_the_sensors_at_the_origins_a_loose_fit_that_crosses_no_free_space_passes() {
+    // cloud_bin_21 → cloud_bin_7 (3DMatch, 49 % overlap): right (measured 0.98°, 0.07 m), its
+    // inlier RMSE at 0.486 of the fitness distance, above the loose-fit share, and 0.069 of the
+    // points the first cameras could judge in their free space.
+    let Some(pair) = fragment_pair("3DMatch", "cloud_bin_21", "cloud_bin_7") else {
+        pcam_core::absent::absent("shared-data", "../shared/data is missing: a 3DMatch pair");
+        return;
+    };
+    let model = bundled();
+    let loose = |r: &pcam_core::Registration| {
+        let verdict = r.reliability.as_ref().unwrap();
+        verdict.reasons.iter().any(|m| m.starts_with("loose fit"))
+    };
+    let (ok, undeclared) = register_declared(&model, &pair, false);
+    assert!(ok);
+    let ratio = undeclared.inlier_rmse / undeclared.fitness_distance;
+    assert!(
+        ratio > MAX_RELIABLE_RMSE_RATIO,
+        "{ratio}: the case no longer arises"
+    );
+    assert!(loose(&undeclared));
+    let (ok, declared) = register_declared(&model, &pair, true);
+    assert!(ok);
+    assert!(declared.free_space_violation.unwrap() < MAX_FREE_SPACE_VIOLATION);
+    assert!(!loose(&declared));
+    assert!(declared.reliability.unwrap().reliable);
 }
