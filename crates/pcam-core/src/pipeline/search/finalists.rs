@@ -118,6 +118,7 @@ pub(crate) fn refine_finalists(
         method,
         ..IcpOptions::default()
     };
+    let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
     // The full ICP from `start`, then the fit and the normals' agreement.
     let finalist = |candidate: usize, start: &Isometry3<f64>| -> Result<Finalist> {
         let pose = refine::icp_with_index(
@@ -129,7 +130,6 @@ pub(crate) fn refine_finalists(
             &icp_opts,
         )?
         .target_from_source;
-        let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
         let ([q, close], agreement) = qualities_and_normal_agreement(
             &input.full_s,
             &source_normals,
@@ -163,7 +163,6 @@ pub(crate) fn refine_finalists(
         fitness_distance,
     );
     // Each turn descends on the scoring sample; the closest fit of them becomes a finalist.
-    let close_distance = CHOICE_DISTANCE_RATIO * fitness_distance;
     let turned = turns
         .par_iter()
         .map(|start| -> Result<(f64, Isometry3<f64>)> {
