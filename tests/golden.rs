@@ -403,7 +403,6 @@ fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
         return;
     };
     let model = bundled();
-    let run = |pair: &Pair, sensors: bool| register_declared(&model, pair, sensors);
     let crossed = |r: &pcam_core::Registration| {
         r.reliability
             .as_ref()
@@ -412,18 +411,18 @@ fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
             .iter()
             .any(|m| m.starts_with("free space crossed"))
     };
-    let (ok, r) = run(&wrong, true);
+    let (ok, r) = register_declared(&model, &wrong, true);
     let share = r.free_space_violation.expect("assessed");
     assert!(
         ok || (share > MAX_FREE_SPACE_VIOLATION && crossed(&r)),
         "{share}"
     );
-    let (ok, r) = run(&right, true);
+    let (ok, r) = register_declared(&model, &right, true);
     assert!(ok);
     assert!(r.free_space_violation.unwrap() < MAX_FREE_SPACE_VIOLATION);
     assert!(!crossed(&r));
     // Not declared: not assessed.
-    let (_, r) = run(&right, false);
+    let (_, r) = register_declared(&model, &right, false);
     assert_eq!(r.free_space_violation, None);
 }
 

@@ -107,10 +107,6 @@ pub fn bounding_extent(points: &[Point3]) -> f64 {
 /// the first non-zero component among (z, y, x) is made positive. Points with fewer than 3
 /// neighbours available, or a zero covariance, get `[0, 0, 1]`.
 pub fn estimate_normals(points: &[Point3], num_neighbors: usize) -> Vec<[f64; 3]> {
-    let k = num_neighbors.min(points.len());
-    if k < 3 {
-        return vec![[0.0, 0.0, 1.0]; points.len()];
-    }
     let Ok(index) = PointIndex::new(points) else {
         return vec![[0.0, 0.0, 1.0]; points.len()];
     };
