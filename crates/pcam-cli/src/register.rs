@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Result, bail};
 use pcam_core::metrics::transform_points;
+use pcam_core::pipeline::search::MAX_FREE_SPACE_VIOLATION;
 use pcam_core::record::Record;
 
 use crate::cli::{Format, RegisterArgs};
@@ -165,6 +166,9 @@ pub fn summary_text(record: &Record, output: Option<&Path>) -> String {
             );
         }
     }
+    if record.reliable.is_some() {
+        let _ = writeln!(out, "{}", free_space_line(record.free_space_violation));
+    }
     let total = record
         .timings_s
         .0
@@ -183,6 +187,23 @@ pub fn summary_text(record: &Record, output: Option<&Path>) -> String {
         }
     }
     out
+}
+
+/// The verdict's free-space test: its figure when the sensors were declared, and otherwise what
+/// the verdict went without, since a pose can pass on fit alone and still be wrong.
+fn free_space_line(violation: Option<f64>) -> String {
+    match violation {
+        Some(v) => format!(
+            "free space: {:.1} % of the judged points in the other sensor's free space \
+             (flagged above {:.0} %)",
+            100.0 * v,
+            100.0 * MAX_FREE_SPACE_VIOLATION
+        ),
+        None => {
+            "free space: not judged (--sensors-at-origin if each cloud is in its sensor's frame)"
+                .to_string()
+        }
+    }
 }
 
 /// Six decimals, without the sign of a value that rounds to zero.

@@ -142,6 +142,35 @@ fn summary_of_the_default_pipeline_has_a_verdict() {
         text.contains("verdict: reliable") || text.contains("verdict: UNRELIABLE"),
         "{text}"
     );
+    // Without the sensors declared the verdict went without its free-space test, and says so.
+    assert!(
+        text.contains("free space: not judged (--sensors-at-origin"),
+        "{text}"
+    );
     let m = summary_matrix(&text);
     assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
+    // With them, it gives the share the test measured, as the record holds it.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let o = pcam(&[
+        "register",
+        s(&demo("bun000.ply")),
+        s(&demo("bun045.ply")),
+        "--format",
+        "summary",
+        "--sensors-at-origin",
+        "-o",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "pcam failed: {}", stderr(&o));
+    let text = stdout(&o);
+    let record = json(&fs::read_to_string(&out).unwrap());
+    let share = record["free_space_violation"]
+        .as_f64()
+        .expect("the free-space share in the record");
+    let line = format!(
+        "free space: {:.1} % of the judged points in the other sensor's free space",
+        100.0 * share
+    );
+    assert!(text.contains(&line), "{line} in {text}");
 }

@@ -16,6 +16,8 @@ pub(crate) mod score;
 pub(crate) mod translations;
 pub(crate) mod verdict;
 
+pub use self::verdict::MAX_FREE_SPACE_VIOLATION;
+
 use nalgebra::Isometry3;
 
 use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
