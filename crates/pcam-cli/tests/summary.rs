@@ -126,18 +126,31 @@ fn json_format_and_piped_auto_print_the_record() {
     assert_eq!(stdout(&o).lines().count(), 4);
 }
 
+/// The demo pair on the bundled model (the real pipeline), its summary on stdout and its record
+/// in `out`.
+fn default_summary(out: &Path, extra: &[&str]) -> (String, Value) {
+    let (source, target) = (demo("bun000.ply"), demo("bun045.ply"));
+    let mut args = vec![
+        "register",
+        s(&source),
+        s(&target),
+        "--format",
+        "summary",
+        "-o",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    let o = pcam(&args);
+    assert!(o.status.success(), "pcam failed: {}", stderr(&o));
+    (stdout(&o), json(&fs::read_to_string(out).unwrap()))
+}
+
 /// The real pipeline on the bundled model gives a verdict, which the summary prints.
 #[test]
 fn summary_of_the_default_pipeline_has_a_verdict() {
-    let o = pcam(&[
-        "register",
-        s(&demo("bun000.ply")),
-        s(&demo("bun045.ply")),
-        "--format",
-        "summary",
-    ]);
-    assert!(o.status.success(), "pcam failed: {}", stderr(&o));
-    let text = stdout(&o);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("T.json");
+    let (text, _) = default_summary(&out, &[]);
     assert!(
         text.contains("verdict: reliable") || text.contains("verdict: UNRELIABLE"),
         "{text}"
@@ -150,21 +163,7 @@ fn summary_of_the_default_pipeline_has_a_verdict() {
     let m = summary_matrix(&text);
     assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
     // With them, it gives the share the test measured, as the record holds it.
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("T.json");
-    let o = pcam(&[
-        "register",
-        s(&demo("bun000.ply")),
-        s(&demo("bun045.ply")),
-        "--format",
-        "summary",
-        "--sensors-at-origin",
-        "-o",
-        s(&out),
-    ]);
-    assert!(o.status.success(), "pcam failed: {}", stderr(&o));
-    let text = stdout(&o);
-    let record = json(&fs::read_to_string(&out).unwrap());
+    let (text, record) = default_summary(&out, &["--sensors-at-origin"]);
     let share = record["free_space_violation"]
         .as_f64()
         .expect("the free-space share in the record");
