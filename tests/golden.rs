@@ -321,15 +321,23 @@ fn the_correlation_finds_the_translation_along_a_street() {
     );
 }
 
-/// A pair of `benchmark` (3DMatch or 3DLoMatch) from `shared/data/3dmatch` (its pairs.tsv row):
-/// the clouds and the ground truth.
+/// A 3DMatch or 3DLoMatch pair of `shared/data` (source, target, target_from_source), or `None`
+/// with the absence said; a pair its table lacks is a failure.
 fn fragment_pair(benchmark: &str, src: &str, tgt: &str) -> Option<Pair> {
-    let root = pcam_suite::shared_data()?.join("3dmatch");
+    let Some(data) = pcam_suite::shared_data() else {
+        pcam_core::absent::absent(
+            "shared-data",
+            &format!("../shared/data is missing: the {benchmark} pair {src} -> {tgt}"),
+        );
+        return None;
+    };
+    let root = data.join("3dmatch");
     let table = std::fs::read_to_string(root.join("pairs.tsv")).unwrap();
     let row: Vec<&str> = table
         .lines()
         .map(|l| l.split('\t').collect::<Vec<_>>())
-        .find(|f| f[0] == benchmark && f[2] == src && f[3] == tgt)?;
+        .find(|f| f[0] == benchmark && f[2] == src && f[3] == tgt)
+        .unwrap_or_else(|| panic!("{benchmark} {src} -> {tgt} is not in 3dmatch/pairs.tsv"));
     let values: Vec<f64> = row[8]
         .split_whitespace()
         .map(|v| v.parse().unwrap())
@@ -343,18 +351,8 @@ type Pair = (Vec<Point3>, Vec<Point3>, Matrix4<f64>);
 
 /// Two 3DLoMatch pairs (source, target names), or `None` with the absence said.
 fn lomatch_pairs(first: (&str, &str), second: (&str, &str)) -> Option<(Pair, Pair)> {
-    let pairs = fragment_pair("3DLoMatch", first.0, first.1).zip(fragment_pair(
-        "3DLoMatch",
-        second.0,
-        second.1,
-    ));
-    if pairs.is_none() {
-        pcam_core::absent::absent(
-            "shared-data",
-            "../shared/data is missing: the 3DLoMatch pairs",
-        );
-    }
-    pairs
+    let first = fragment_pair("3DLoMatch", first.0, first.1)?;
+    Some((first, fragment_pair("3DLoMatch", second.0, second.1)?))
 }
 
 #[test]
@@ -456,7 +454,6 @@ fn with_the_sensors_at_the_origins_a_loose_fit_that_crosses_no_free_space_passes
     // inlier RMSE at 0.486 of the fitness distance, above the loose-fit share, and 0.069 of the
     // points the first cameras could judge in their free space.
     let Some(pair) = fragment_pair("3DMatch", "cloud_bin_21", "cloud_bin_7") else {
-        pcam_core::absent::absent("shared-data", "../shared/data is missing: a 3DMatch pair");
         return;
     };
     let model = bundled();
