@@ -2,10 +2,10 @@
 //! convention, what `pcam register a.ply b.ply` runs) on the real pairs of `../shared/data`:
 //! success at 15° / 0.3 m (bunny: 5° / 1 cm), RE / TE, the reliability verdict and the time per
 //! pair. A quick loop for the pipeline; `scripts/accuracy_report.py` is the full report.
-//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE] [SENSORS]`
+//! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE] [SENSORS] [REVERSE]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
 //! `yaw`, `full`, `data`, `data-then-full` or `auto` the rotation search; FINE: `on` or `off` the fine stage; SENSORS: `origin`
-//! declares each cloud's sensor at its origin, on every set but the bunny, whose scans share the scanner's registered frame). The set `tsv:FILE`
+//! declares each cloud's sensor at its origin, on every set but the bunny, whose scans share the scanner's registered frame; REVERSE: `reverse` adds the reverse check). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -185,6 +185,11 @@ fn main() {
         Some("origin") => true,
         Some(other) => panic!("SENSORS is origin or -, got {other}"),
     };
+    let reverse_check = match args.next().as_deref() {
+        None | Some("-") => None,
+        Some("reverse") => Some(true),
+        Some(other) => panic!("REVERSE is reverse or -, got {other}"),
+    };
     let data = pcam_suite::shared_data().expect("../shared/data");
     let model = Model::load(&model_path).expect("model");
     let convention = model.convention().expect("convention");
@@ -193,6 +198,7 @@ fn main() {
         refine,
         rotation_search,
         fine,
+        reverse_check,
         ..PipelineSettings::default()
     };
     let mut by_set: std::collections::BTreeMap<String, SetTally> = Default::default();
@@ -285,8 +291,19 @@ fn main() {
                 f.warnings.join("; ")
             )
         });
+        let reverse_text = r
+            .search
+            .as_ref()
+            .and_then(|s| s.reverse_check.as_ref())
+            .map_or("-".to_string(), |c| {
+                format!(
+                    "{:.2}° {:.2} d",
+                    c.rotation_difference_deg.unwrap_or(f64::NAN),
+                    c.centroid_shift.unwrap_or(f64::NAN) / r.fitness_distance
+                )
+            });
         println!(
-            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {} | free space {}",
+            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {} | free space {} | reverse {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -310,7 +327,8 @@ fn main() {
             oracle.unwrap_or_default(),
             fine_text.unwrap_or_default(),
             r.free_space_violation
-                .map_or("-".to_string(), |v| format!("{v:.3}"))
+                .map_or("-".to_string(), |v| format!("{v:.3}")),
+            reverse_text
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

@@ -1,7 +1,8 @@
 //! The registration record's layout (`pcam_core::record`, `RECORD_VERSION`) against the committed
 //! example `tests/data/record-v3.json`: the same keys at every level and the same JSON types.
 //! The record comes from a real registration (the bundled model on the demo pair, the default
-//! pipeline: rotation search and reliability verdict included). After a deliberate change of the
+//! pipeline: rotation search and reliability verdict included, with the reverse check so that the
+//! example shows its layout). After a deliberate change of the
 //! layout, raise `RECORD_VERSION` and regenerate the example with `PCAM_WRITE_RECORD_EXAMPLE=1`.
 
 use pcam_core::record::{ModelRecord, RECORD_VERSION, Record, RecordContext};
@@ -18,7 +19,10 @@ fn record() -> (Value, String) {
     let demo = root.join("data/demo");
     let s = pcam_core::io::read_point_cloud(&demo.join("bun000.ply")).unwrap();
     let t = pcam_core::io::read_point_cloud(&demo.join("bun045.ply")).unwrap();
-    let settings = PipelineSettings::default();
+    let settings = PipelineSettings {
+        reverse_check: Some(true),
+        ..PipelineSettings::default()
+    };
     let conv = model.convention().unwrap();
     let resolved = settings.resolve(conv.as_ref(), &s, &t, "--icp-distance");
     let r = model.register(&s, &t, &resolved.options).unwrap();

@@ -188,6 +188,11 @@ pub struct PipelineArgs {
     /// in a shared frame or centred clouds.
     #[arg(long)]
     pub sensors_at_origin: bool,
+    /// Register the pair the other way round too (the target onto the source) and flag a pose
+    /// the two directions disagree on (the record's `search.reverse_check`): for clouds in any
+    /// frame, at the cost of a second search.
+    #[arg(long)]
+    pub reverse_check: bool,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.
     #[arg(long, overrides_with = "no_center")]
     pub center: bool,

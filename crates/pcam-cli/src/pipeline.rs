@@ -56,6 +56,7 @@ impl Settings {
             precision: a.precision,
             fine: a.fine.map(|f| f == crate::cli::OnOff::On),
             sensors_at_origin: a.sensors_at_origin.then_some(true),
+            reverse_check: a.reverse_check.then_some(true),
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {

@@ -8,6 +8,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Result, bail};
+use pcam_core::ReverseCheck;
 use pcam_core::metrics::transform_points;
 use pcam_core::pipeline::search::MAX_FREE_SPACE_VIOLATION;
 use pcam_core::record::Record;
@@ -169,6 +170,13 @@ pub fn summary_text(record: &Record, output: Option<&Path>) -> String {
     if record.reliable.is_some() {
         let _ = writeln!(out, "{}", free_space_line(record.free_space_violation));
     }
+    let reverse = record
+        .search
+        .as_ref()
+        .and_then(|s| s.reverse_check.as_ref());
+    if let Some(check) = reverse {
+        let _ = writeln!(out, "{}", reverse_line(check));
+    }
     let total = record
         .timings_s
         .0
@@ -203,6 +211,22 @@ fn free_space_line(violation: Option<f64>) -> String {
             "free space: not judged (--sensors-at-origin if each cloud is in its sensor's frame)"
                 .to_string()
         }
+    }
+}
+
+/// The reverse check, when it ran: whether the other way round agrees, and by how much.
+fn reverse_line(check: &ReverseCheck) -> String {
+    match (check.rotation_difference_deg, check.centroid_shift) {
+        (Some(angle), Some(shift)) => format!(
+            "other way round: {} ({angle:.2}°, {} at the source's centroid)",
+            if check.consistent {
+                "agrees"
+            } else {
+                "DIFFERS"
+            },
+            significant(shift)
+        ),
+        _ => "other way round: no pose found".to_string(),
     }
 }
 

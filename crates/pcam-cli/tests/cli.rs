@@ -939,6 +939,31 @@ fn sensors_at_origin_assess_the_free_space() {
     assert_eq!(origin_of(&v, "sensors_at_origin"), "explicit");
 }
 
+/// `--reverse-check`: the demo pair registered the other way round lands on the inverse, so the
+/// record's check is consistent, its pose is that inverse, and the verdict still passes.
+#[test]
+fn the_reverse_check_agrees_on_the_demo_pair() {
+    let v = register_demo(&[]);
+    assert!(v["search"]["reverse_check"].is_null());
+    assert_eq!(origin_of(&v, "reverse_check"), "default");
+    let v = register_demo(&["--reverse-check"]);
+    assert_eq!(origin_of(&v, "reverse_check"), "explicit");
+    let check = &v["search"]["reverse_check"];
+    assert_eq!(check["consistent"], true, "{check}");
+    assert!(
+        check["rotation_difference_deg"].as_f64().unwrap() < 0.5,
+        "{check}"
+    );
+    assert_eq!(v["reliable"], true);
+    assert!(v["timings_s"]["reverse check"].as_f64().unwrap() > 0.0);
+    let m = |value: &Value| nalgebra::Matrix4::from_fn(|r, c| value[r][c].as_f64().unwrap());
+    let round_trip = m(&check["source_from_target"]) * m(&v["target_from_source"]);
+    assert!(
+        (round_trip - nalgebra::Matrix4::identity()).abs().max() < 0.01,
+        "{round_trip}"
+    );
+}
+
 fn origin_of(v: &Value, name: &str) -> String {
     v["applied"]
         .as_array()

@@ -172,4 +172,14 @@ fn summary_of_the_default_pipeline_has_a_verdict() {
         100.0 * share
     );
     assert!(text.contains(&line), "{line} in {text}");
+    assert!(!text.contains("other way round"), "{text}");
+    // The reverse check, when asked for, says whether the other way round agrees.
+    let (text, record) = default_summary(&out, &["--reverse-check"]);
+    let check = &record["search"]["reverse_check"];
+    assert_eq!(check["consistent"], true, "{check}");
+    let line = format!(
+        "other way round: agrees ({:.2}°,",
+        check["rotation_difference_deg"].as_f64().unwrap()
+    );
+    assert!(text.contains(&line), "{line} in {text}");
 }

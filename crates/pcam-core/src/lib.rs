@@ -47,7 +47,7 @@ pub use pipeline::convention::InputConvention;
 pub use pipeline::matcher::Backend;
 pub use pipeline::model::Model;
 pub use pipeline::rotations::RotationSearch;
-pub use pipeline::search::report::{Reliability, SearchReport};
+pub use pipeline::search::report::{Reliability, ReverseCheck, SearchReport};
 pub use pipeline::types::Units;
 pub use pipeline::types::{Refinement, RegisterOptions, Registration};
 pub use simd::kernel_level;

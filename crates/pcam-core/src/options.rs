@@ -89,6 +89,11 @@ pub struct PipelineSettings {
     /// cloud lies in the free space the other's sensor saw. `None`: off (object scans in a
     /// shared frame, and centred clouds, have no sensor there).
     pub sensors_at_origin: Option<bool>,
+    /// Register the pair the other way round too (the target onto the source, without the fine
+    /// stage) and flag a pose the two directions disagree on ([`crate::ReverseCheck`]): it
+    /// catches wrong poses that fit well, such as a room laid onto itself turned 90°, on clouds
+    /// whatever their frame, for a second search's time. `None`: off.
+    pub reverse_check: Option<bool>,
 }
 
 impl Default for PipelineSettings {
@@ -112,6 +117,7 @@ impl Default for PipelineSettings {
             precision: None,
             fine: None,
             sensors_at_origin: None,
+            reverse_check: None,
         }
     }
 }
@@ -132,6 +138,8 @@ pub enum Warning {
     UnusedSafeguard,
     /// The sensors were declared at the origins on the exact path, which gives no verdict.
     UnusedSensorsAtOrigin,
+    /// The reverse check was asked for on the exact path, which gives no verdict.
+    UnusedReverseCheck,
     /// One cloud is [`SIZE_MISMATCH_RATIO`] times the other's size or more (robust radii): most
     /// often two units (millimetres and metres), else a small part of a large scene.
     SizeMismatch {
@@ -161,6 +169,9 @@ impl std::fmt::Display for Warning {
             ),
             Warning::UnusedSensorsAtOrigin => f.write_str(
                 "the sensors at the origins have no effect on the exact PCAM path (rotation search none, metric units): the free space is a test of the search's verdict",
+            ),
+            Warning::UnusedReverseCheck => f.write_str(
+                "the reverse check has no effect on the exact PCAM path (rotation search none, metric units): it is a test of the search's verdict",
             ),
             Warning::SizeMismatch { larger, ratio } => {
                 let smaller = if *larger == "source" { "target" } else { "source" };
@@ -358,6 +369,12 @@ impl PipelineSettings {
         {
             notes.warnings.push(Warning::UnusedSensorsAtOrigin);
         }
+        if inputs.reverse_check
+            && inputs.search == RotationSearch::None
+            && inputs.units == Units::Metric
+        {
+            notes.warnings.push(Warning::UnusedReverseCheck);
+        }
         if let Some(d) = self.fitness_distance {
             notes.note("fitness_distance", d.into(), Origin::Explicit);
         }
@@ -379,6 +396,7 @@ impl PipelineSettings {
             precision: inputs.precision,
             fine: inputs.fine,
             sensors_at_origin: inputs.sensors_at_origin,
+            reverse_check: inputs.reverse_check,
         };
         Resolved {
             options,
@@ -456,6 +474,8 @@ impl PipelineSettings {
         notes.note("fine", fine.into(), o);
         let (sensors_at_origin, o) = pick(self.sensors_at_origin, None, None, false);
         notes.note("sensors_at_origin", sensors_at_origin.into(), o);
+        let (reverse_check, o) = pick(self.reverse_check, None, None, false);
+        notes.note("reverse_check", reverse_check.into(), o);
         Inputs {
             units,
             voxel,
@@ -468,6 +488,7 @@ impl PipelineSettings {
             precision,
             fine,
             sensors_at_origin,
+            reverse_check,
         }
     }
 }
@@ -502,6 +523,7 @@ struct Inputs {
     precision: Precision,
     fine: bool,
     sensors_at_origin: bool,
+    reverse_check: bool,
 }
 
 /// The refinement the engine runs for the one users named (ICP at `icp_distance`).
@@ -786,23 +808,32 @@ mod tests {
     }
 
     #[test]
-    fn sensors_at_origin_on_the_exact_path_are_reported_as_unused() {
+    fn verdict_tests_on_the_exact_path_are_reported_as_unused() {
         let conv = scan_convention();
-        let declared = |rotation_search| PipelineSettings {
-            sensors_at_origin: Some(true),
+        let on_path = |rotation_search, sensors, reverse| PipelineSettings {
+            sensors_at_origin: sensors,
+            reverse_check: reverse,
             rotation_search,
             units: Some(Units::Metric),
             ..PipelineSettings::default()
         };
-        let r = resolve(&declared(Some(RotationSearch::None)), Some(&conv));
-        assert!(r.options.sensors_at_origin);
-        assert!(
-            r.warnings.contains(&Warning::UnusedSensorsAtOrigin),
-            "{:?}",
-            r.warnings
-        );
-        let r = resolve(&declared(Some(RotationSearch::Data)), Some(&conv));
-        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+        for (sensors, reverse, warning) in [
+            (Some(true), None, Warning::UnusedSensorsAtOrigin),
+            (None, Some(true), Warning::UnusedReverseCheck),
+        ] {
+            let r = resolve(
+                &on_path(Some(RotationSearch::None), sensors, reverse),
+                Some(&conv),
+            );
+            assert_eq!(r.options.sensors_at_origin, sensors.is_some());
+            assert_eq!(r.options.reverse_check, reverse.is_some());
+            assert_eq!(r.warnings, [warning]);
+            let r = resolve(
+                &on_path(Some(RotationSearch::Data), sensors, reverse),
+                Some(&conv),
+            );
+            assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+        }
     }
 
     #[test]

@@ -74,6 +74,10 @@ use crate::settings::{RawOptions, Settings};
 ///   fragments in their first camera's frame): the verdict also flags a pose that puts a cloud
 ///   in the free space the other's sensor saw (``free_space_violation``). Default False: not for
 ///   object scans in a shared frame or centred clouds.
+/// * ``reverse_check``: register the pair the other way round too (the target onto the source)
+///   and flag a pose the two directions disagree on (``search["reverse_check"]`` in
+///   :meth:`Registration.to_dict`); for clouds in any frame, at the cost of a second search.
+///   Default False.
 /// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to
 ///   safetensors weights (loaded on every call: prefer a Model for repeated use).

@@ -74,6 +74,7 @@ keyword_options! {
     max_points: i64 = PipelineSettings::default().max_points as i64,
     fine: Option<bool> = None,
     sensors_at_origin: Option<bool> = None,
+    reverse_check: Option<bool> = None,
 }
 
 /// `value` as the option `name`: the conversion of a pyo3 parameter of type `T`, and its error
@@ -187,6 +188,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         precision,
         fine: r.fine,
         sensors_at_origin: r.sensors_at_origin,
+        reverse_check: r.reverse_check,
         map,
         threshold: r.threshold.map(Some),
         top_n,
@@ -225,12 +227,13 @@ mod tests {
     fn defaults_are_the_stubs() {
         let d = raw();
         assert_eq!((d.seed, d.max_points), (0, 50_000_000));
-        assert_eq!(OPTION_NAMES.len(), 17);
+        assert_eq!(OPTION_NAMES.len(), 18);
         assert_eq!(OPTION_NAMES[0], "voxel");
         assert_eq!(OPTION_NAMES[12], "precision");
         assert_eq!(OPTION_NAMES[14], "max_points");
         assert_eq!(OPTION_NAMES[15], "fine");
         assert_eq!(OPTION_NAMES[16], "sensors_at_origin");
+        assert_eq!(OPTION_NAMES[17], "reverse_check");
     }
 
     #[test]

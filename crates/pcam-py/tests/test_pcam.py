@@ -899,6 +899,12 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     declared = pcam.register(SOURCE, TARGET, sensors_at_origin=True)
     assert 0.0 <= declared.free_space_violation <= 1.0
     assert declared.to_dict()["free_space_violation"] == declared.free_space_violation
+    # the reverse check runs only when asked for, and agrees on the demo pair
+    assert search["reverse_check"] is None
+    checked = pcam.register(SOURCE, TARGET, reverse_check=True)
+    check = checked.to_dict()["search"]["reverse_check"]
+    assert check["consistent"] is True and check["rotation_difference_deg"] < 0.5
+    assert checked.reliable is True and "reverse check" in checked.timings
     # the exact path, one set of keywords away
     exact = pcam.register(SOURCE, TARGET, units="metric", rotation_search="none", refine="none",
                           num_points=64)

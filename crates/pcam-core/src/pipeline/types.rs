@@ -185,6 +185,9 @@ pub struct RegisterOptions {
     /// Each cloud's sensor sits at its origin: the verdict checks the pose against the free space
     /// each sensor saw ([`crate::geometry::visibility`]). The search path only.
     pub sensors_at_origin: bool,
+    /// The pair registered the other way round too, and a pose the two directions disagree on
+    /// flagged ([`crate::ReverseCheck`]). The search path only.
+    pub reverse_check: bool,
 }
 
 impl RegisterOptions {
@@ -213,6 +216,7 @@ impl Default for RegisterOptions {
             precision: Precision::F32,
             fine: false,
             sensors_at_origin: false,
+            reverse_check: false,
         }
     }
 }

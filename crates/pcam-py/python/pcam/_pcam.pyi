@@ -276,6 +276,7 @@ class Model:
         max_points: int = 50_000_000,
         fine: Optional[bool] = None,
         sensors_at_origin: Optional[bool] = None,
+        reverse_check: Optional[bool] = None,
     ) -> Registration: ...
 
 def register(
@@ -299,6 +300,7 @@ def register(
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
     sensors_at_origin: Optional[bool] = None,
+    reverse_check: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> Registration: ...
 @overload
@@ -324,6 +326,7 @@ def register_many(
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
     sensors_at_origin: Optional[bool] = None,
+    reverse_check: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Registration]: ...
 @overload
@@ -349,6 +352,7 @@ def register_many(
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
     sensors_at_origin: Optional[bool] = None,
+    reverse_check: Optional[bool] = None,
     model: _ModelLike = None,
 ) -> List[Union[Registration, PcamError]]: ...
 def read_point_cloud(path: _PathLike) -> npt.NDArray[np.float64]: ...
@@ -398,6 +402,7 @@ def _batch_settings_record(
     max_points: int = 50_000_000,
     fine: Optional[bool] = None,
     sensors_at_origin: Optional[bool] = None,
+    reverse_check: Optional[bool] = None,
 ) -> Dict[str, Any]: ...
 def _write_text_atomic(
     path: _PathLike, text: str, before_rename: Optional[Callable[[], None]] = None

@@ -75,6 +75,9 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors-at-origin", action="store_const", const=True, default=_UNSET,
                    help="each cloud's sensor sits at its origin: the verdict also flags a pose "
                    "that puts a cloud in the free space the other's sensor saw")
+    p.add_argument("--reverse-check", action="store_const", const=True, default=_UNSET,
+                   help="register the pair the other way round too and flag a pose the two "
+                   "directions disagree on (a second search's time)")
     p.add_argument("--icp-distance", type=float, default=_UNSET, metavar="D",
                    help="maximum ICP correspondence distance")
     p.add_argument("--fitness-distance", type=float, default=_UNSET, metavar="D",
@@ -143,6 +146,7 @@ def _options(args: argparse.Namespace) -> Dict[str, Any]:
         "precision": args.precision,
         "fine": args.fine if args.fine is _UNSET else args.fine == "on",
         "sensors_at_origin": args.sensors_at_origin,
+        "reverse_check": args.reverse_check,
         "icp_distance": args.icp_distance,
         "fitness_distance": args.fitness_distance,
         "safeguard": args.safeguard,

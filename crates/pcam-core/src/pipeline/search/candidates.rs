@@ -41,11 +41,14 @@ pub enum Estimator {
     /// The best candidate's rotation, with a translation the FFT correlation of the clouds
     /// finds best over every shift.
     Correlation,
+    /// In the reverse check's search, the inverse of the pose the search of the source onto the
+    /// target found.
+    Inverse,
 }
 
 impl Estimator {
-    /// The name in the record: `network`, `network+vote`, `ransac`, `ransac+vote`, `fpfh` or
-    /// `correlation`.
+    /// The name in the record: `network`, `network+vote`, `ransac`, `ransac+vote`, `fpfh`,
+    /// `correlation` or `inverse`.
     pub fn name(self) -> &'static str {
         match self {
             Estimator::Network => "network",
@@ -54,6 +57,7 @@ impl Estimator {
             Estimator::RansacVote => "ransac+vote",
             Estimator::Fpfh => "fpfh",
             Estimator::Correlation => "correlation",
+            Estimator::Inverse => "inverse",
         }
     }
 }

@@ -16,7 +16,9 @@ pub(crate) mod score;
 pub(crate) mod translations;
 pub(crate) mod verdict;
 
-pub use self::verdict::MAX_FREE_SPACE_VIOLATION;
+pub use self::verdict::{
+    MAX_FREE_SPACE_VIOLATION, MAX_REVERSE_ROTATION_DEG, MAX_REVERSE_SHIFT_RATIO,
+};
 
 use nalgebra::Isometry3;
 
@@ -33,6 +35,7 @@ use self::translations::{searched_rotations, translation_candidates};
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
+use crate::geometry::sampling::centroid;
 use crate::geometry::visibility::pair_free_space_violation;
 use crate::metrics::{matrix_from_isometry, quality_with_index};
 use crate::pipeline::laps::Laps;
@@ -44,11 +47,12 @@ use crate::refine::{self, DgrOptions};
 
 pub use self::candidates::Estimator;
 
-/// The search on checked inputs and options: `mode`'s hypotheses, `default_map` the model's.
-/// With `data`, the poses FPFH descriptors vote for and one network pass on the best one's
-/// rotation give the candidates (the 24 of `full` only when the descriptors find no pose);
-/// `data-then-full` adds the 24 when the verdict rejects that conclusion; `full` and `yaw` run
-/// their fixed hypotheses. The conclusion weighs every candidate.
+/// The search on checked inputs and options ([`search_one_way`]), and with `reverse_check`, on a
+/// pose the verdict passed, the same search the other way round (the target onto the source,
+/// without the fine stage or the free space), with the pose's inverse among its candidates: a
+/// pose whose inverse loses there to another pose is flagged. Without that candidate a reverse
+/// search that merely missed the truth flagged right poses: on six tuning lists 23 of 191
+/// instead of 17, for 80 of 84 wrong ones instead of 76 (BENCHMARKS.md, "The other way round").
 pub(crate) fn register_search(
     matcher: Matcher<'_>,
     default_map: MatchMap,
@@ -57,6 +61,68 @@ pub(crate) fn register_search(
     opts: &RegisterOptions,
     mode: RotationSearch,
 ) -> Result<Registration> {
+    let clouds = (source, target);
+    let mut registration = search_one_way(matcher, default_map, clouds, opts, mode, None)?;
+    let passed = |r: &Registration| r.reliability.as_ref().is_some_and(|v| v.reliable);
+    if !opts.reverse_check || !passed(&registration) {
+        return Ok(registration);
+    }
+    let mut laps = Laps::new();
+    let reverse_opts = RegisterOptions {
+        fine: false,
+        sensors_at_origin: false,
+        reverse_check: false,
+        ..opts.clone()
+    };
+    let inverse = registration.target_from_source.inverse();
+    let reverse = search_one_way(
+        matcher,
+        default_map,
+        (target, source),
+        &reverse_opts,
+        mode,
+        Some(inverse),
+    );
+    let check = verdict::reverse_check(
+        &registration.target_from_source,
+        reverse
+            .as_ref()
+            .map(|r| &r.target_from_source)
+            .map_err(ToString::to_string),
+        &centroid(source),
+        registration.fitness_distance,
+    );
+    if let Some(reason) = verdict::reverse_reason(&check, registration.fitness_distance)
+        && let Some(v) = registration.reliability.as_mut()
+    {
+        v.reliable = false;
+        v.reasons.push(reason);
+    }
+    if let Some(report) = registration.search.as_mut() {
+        report.reverse_check = Some(check);
+    }
+    laps.lap("reverse check");
+    registration.timings.extend(laps.timings);
+    Ok(registration)
+}
+
+/// The search of `source` onto `target`: `mode`'s hypotheses, `default_map` the model's.
+/// With `data`, the poses FPFH descriptors vote for and one network pass on the best one's
+/// rotation give the candidates (the 24 of `full` only when the descriptors find no pose);
+/// `data-then-full` adds the 24 when the verdict rejects that conclusion; `full` and `yaw` run
+/// their fixed hypotheses. The conclusion weighs every candidate.
+fn search_one_way(
+    matcher: Matcher<'_>,
+    default_map: MatchMap,
+    (source, target): (&[Point3], &[Point3]),
+    opts: &RegisterOptions,
+    mode: RotationSearch,
+    inverse: Option<Isometry3<f64>>,
+) -> Result<Registration> {
+    let inverse: Vec<(Estimator, Isometry3<f64>)> = inverse
+        .map(|pose| (Estimator::Inverse, pose))
+        .into_iter()
+        .collect();
     let mut laps = Laps::new();
     let input = prepare(source, target, opts)?;
     laps.lap("preprocess");
@@ -101,8 +167,11 @@ pub(crate) fn register_search(
                 tables: &tables,
                 settings: &settings,
             };
+            let mut extra: Vec<(Estimator, Isometry3<f64>)> =
+                poses.iter().map(|&pose| (Estimator::Fpfh, pose)).collect();
+            extra.extend_from_slice(&inverse);
             let (passes, found) =
-                stage.run(&input, &hypotheses, fixed, &poses, opts.seed, &mut laps)?;
+                stage.run(&input, &hypotheses, fixed, &extra, opts.seed, &mut laps)?;
             if mode == RotationSearch::Data {
                 return context.conclude(&passes, &found, &hypotheses, &mut laps, false);
             }
@@ -128,7 +197,7 @@ pub(crate) fn register_search(
         (&hypotheses, fixed),
         (&stages, &tables),
         &settings,
-        opts.seed,
+        (opts.seed, &inverse),
         &mut laps,
     )?;
     if let Some((data_passes, data_candidates)) = from_data {
@@ -151,14 +220,14 @@ struct DataStage<'a> {
 }
 
 impl DataStage<'_> {
-    /// The pass of hypothesis `index` and its candidates, with every descriptor pose (`poses`,
-    /// input frames) a candidate of that pass too.
+    /// The pass of hypothesis `index` and its candidates, with every `extra` pose (the
+    /// descriptors', input frames) a candidate of that pass too.
     fn run(
         &self,
         input: &SearchInput,
         hypotheses: &[Hypothesis],
         index: usize,
-        poses: &[Isometry3<f64>],
+        extra: &[(Estimator, Isometry3<f64>)],
         seed: u64,
         laps: &mut Laps,
     ) -> Result<(Vec<Pass>, Vec<Candidate>)> {
@@ -182,9 +251,7 @@ impl DataStage<'_> {
             self.settings,
         )?;
         laps.lap("network (data)");
-        let extra: Vec<(Estimator, Isometry3<f64>)> =
-            poses.iter().map(|&pose| (Estimator::Fpfh, pose)).collect();
-        let found = candidates(&passes, 0, input, hypotheses, seed, &extra);
+        let found = candidates(&passes, 0, input, hypotheses, seed, extra);
         laps.lap("score (data)");
         Ok((passes, found))
     }
@@ -311,14 +378,15 @@ impl Conclusion<'_> {
 
 /// The passes and their candidates over the first `count` of `hypotheses` (the fixed ones): one
 /// stage, or with many hypotheses a first stage on half the samples and a second on the whole
-/// for the [`SECOND_STAGE_HYPOTHESES`] best (the candidates of both kept).
+/// for the [`SECOND_STAGE_HYPOTHESES`] best (the candidates of both kept), the `extra` poses
+/// candidates of the first pass.
 fn search(
     matcher: Matcher<'_>,
     input: &SearchInput,
     (hypotheses, count): (&[Hypothesis], usize),
     (stages, tables): (&StagePlan, &Tables),
     settings: &PassSettings,
-    seed: u64,
+    (seed, extra): (u64, &[(Estimator, Isometry3<f64>)]),
     laps: &mut Laps,
 ) -> Result<(Vec<Pass>, Vec<Candidate>)> {
     let all: Vec<usize> = (0..count).collect();
@@ -335,7 +403,7 @@ fn search(
             settings,
         )?;
         laps.lap("network");
-        let found = candidates(&passes, 0, input, hypotheses, seed, &[]);
+        let found = candidates(&passes, 0, input, hypotheses, seed, extra);
         return Ok((passes, found));
     };
     let mut passes = run_passes(
@@ -348,7 +416,7 @@ fn search(
         settings,
     )?;
     laps.lap("network (first stage)");
-    let mut found = candidates(&passes, 0, input, hypotheses, seed, &[]);
+    let mut found = candidates(&passes, 0, input, hypotheses, seed, extra);
     laps.lap("score (first stage)");
     let order = best_hypotheses(&found, count, SECOND_STAGE_HYPOTHESES);
     let full_sizes = (input.src32.len(), input.tgt32.len());
@@ -469,5 +537,6 @@ fn search_report(
         voxel: input.voxel,
         spacing: input.spacing,
         score_distance: SCORE_SPACINGS * input.spacing,
+        reverse_check: None,
     }
 }

@@ -13,7 +13,8 @@ pub struct HypothesisScore {
     /// `network` (weighted Procrustes), `ransac` (RANSAC on the confident matches), and each
     /// with `+vote` (its rotation, the translation most matches agree on); `fpfh` (the pose FPFH
     /// descriptor matches vote for); `correlation` (the best candidate's rotation, with a
-    /// translation the FFT correlation of the clouds finds best).
+    /// translation the FFT correlation of the clouds finds best); `inverse` (in the reverse
+    /// check's search only: the inverse of the pose being checked).
     pub estimator: &'static str,
     /// Share of the scoring points within the score distance after a short ICP.
     pub score: f64,
@@ -53,6 +54,29 @@ pub struct SearchReport {
     pub spacing: f64,
     /// Score distance, input units ([`super::score::SCORE_SPACINGS`] spacings).
     pub score_distance: f64,
+    /// The pair registered the other way round, against this pose (`null`: not asked for, or
+    /// the pose was flagged before it ran).
+    pub reverse_check: Option<ReverseCheck>,
+}
+
+/// The reverse check: the target registered onto the source by the same search (without the
+/// fine stage, the inverse of the pose among its candidates as `inverse`), and how far the pose
+/// it chose lies from that inverse.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ReverseCheck {
+    /// The reverse search's `target_from_source` (row-major 4×4: it maps the target into the
+    /// source's frame); `null` when that search found no pose.
+    pub source_from_target: Option<[[f64; 4]; 4]>,
+    /// The angle of the rotation that the two poses in turn apply to the source, degrees
+    /// (0 when one is the other's inverse).
+    pub rotation_difference_deg: Option<f64>,
+    /// How far the two poses in turn move the source's centroid, input units.
+    pub centroid_shift: Option<f64>,
+    /// Whether the two directions agree ([`super::verdict::MAX_REVERSE_ROTATION_DEG`],
+    /// [`super::verdict::MAX_REVERSE_SHIFT_RATIO`]).
+    pub consistent: bool,
+    /// Why the reverse search found no pose, when it did not.
+    pub failure: Option<String>,
 }
 
 /// The fine stage at the input's own resolution (recorded in the JSON record).

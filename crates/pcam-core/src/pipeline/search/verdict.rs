@@ -5,8 +5,10 @@ use nalgebra::Isometry3;
 
 use super::candidates::Candidate;
 use super::finalists::Finalist;
-use super::report::Reliability;
+use super::report::{Reliability, ReverseCheck};
 use super::score::distinct;
+use crate::Point3;
+use crate::metrics::matrix_from_isometry;
 
 /// Fitness (at the data-derived distance) below which a pose is flagged whatever its fit: fewer
 /// than one source point in ten lies on the target.
@@ -44,6 +46,69 @@ pub const MAX_FREE_SPACE_VIOLATION: f64 = 0.12;
 /// its direction by more than this many fitness distances (the returns' noise and the voxel
 /// stay within it).
 pub const FREE_SPACE_MARGIN_RATIO: f64 = 3.0;
+/// With the reverse check, a pose is flagged when the pose found the other way round (the
+/// pose's own inverse among that search's candidates), applied after it, turns the source by
+/// more than this angle (degrees)... On five tuning lists (seeds 777, 2026, 3030, 4040, 5050, no
+/// option), right poses whose reverse search also found the truth came back within 1.73° and 0.4
+/// fitness distances, and 13 of the 17 wrong poses that passed the other rules 1.9–180° or
+/// 2.4–33 fitness distances away (BENCHMARKS.md, "The other way round").
+pub const MAX_REVERSE_ROTATION_DEG: f64 = 3.0;
+/// ... or moves the source's centroid by more than this many fitness distances.
+pub const MAX_REVERSE_SHIFT_RATIO: f64 = 5.0;
+
+/// The reverse check of `forward` (`target_from_source`) against the reverse search's pose
+/// (`source_from_target`, or why it found none): the rotation and the shift of the source's
+/// `centroid` that applying one after the other leaves, and whether they stay within
+/// [`MAX_REVERSE_ROTATION_DEG`] and [`MAX_REVERSE_SHIFT_RATIO`] fitness distances.
+pub(crate) fn reverse_check(
+    forward: &Isometry3<f64>,
+    reverse: std::result::Result<&Isometry3<f64>, String>,
+    centroid: &Point3,
+    fitness_distance: f64,
+) -> ReverseCheck {
+    match reverse {
+        Ok(reverse) => {
+            let round_trip = reverse * forward;
+            let c = nalgebra::Point3::from(*centroid);
+            let rotation_deg = round_trip.rotation.angle().to_degrees();
+            let shift = (round_trip * c - c).norm();
+            ReverseCheck {
+                source_from_target: Some(matrix_from_isometry(reverse)),
+                rotation_difference_deg: Some(rotation_deg),
+                centroid_shift: Some(shift),
+                consistent: rotation_deg <= MAX_REVERSE_ROTATION_DEG
+                    && shift <= MAX_REVERSE_SHIFT_RATIO * fitness_distance,
+                failure: None,
+            }
+        }
+        Err(why) => ReverseCheck {
+            source_from_target: None,
+            rotation_difference_deg: None,
+            centroid_shift: None,
+            consistent: false,
+            failure: Some(why),
+        },
+    }
+}
+
+/// Why the verdict flags a pose its reverse check disagrees with (`None`: it agrees).
+pub(crate) fn reverse_reason(check: &ReverseCheck, fitness_distance: f64) -> Option<String> {
+    if check.consistent {
+        return None;
+    }
+    Some(
+        match (check.rotation_difference_deg, check.centroid_shift) {
+            (Some(angle), Some(shift)) => format!(
+                "not the same the other way round: the target registered onto the source lands {angle:.1}° and {shift:.3} ({:.1} fitness distances) from this pose's inverse (above {MAX_REVERSE_ROTATION_DEG}° or {MAX_REVERSE_SHIFT_RATIO})",
+                shift / fitness_distance
+            ),
+            _ => format!(
+                "not found the other way round: registering the target onto the source failed: {}",
+                check.failure.as_deref().unwrap_or("no pose")
+            ),
+        },
+    )
+}
 
 /// The reliability verdict of a final pose: its fitness and inlier RMSE at `fitness_distance`,
 /// the best rival at a different pose, if any, as (hypothesis, its score, the pose's own; `rival`
@@ -226,5 +291,62 @@ mod tests {
             Some((7, 0.5, 0.45))
         );
         assert_eq!(rival(&c, &finals[..1], 0, &at(0.0), 0.1), None);
+    }
+
+    #[test]
+    fn the_reverse_check_measures_the_round_trip_at_the_source_centroid() {
+        let d = 0.05;
+        let centroid = [10.0, 2.0, 0.0];
+        let forward = Isometry3::from_parts(
+            Translation3::new(1.0, -2.0, 0.5),
+            UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3),
+        );
+        // The exact inverse: no rotation, no shift.
+        let same = reverse_check(&forward, Ok(&forward.inverse()), &centroid, d);
+        assert!(same.consistent);
+        assert!(same.rotation_difference_deg.unwrap() < 1e-9);
+        assert!(same.centroid_shift.unwrap() < 1e-9);
+        assert_eq!(reverse_reason(&same, d), None);
+        // Turned 2° about the origin, 10 units from the centroid: within the angle, but the
+        // centroid moves 0.35, 7 fitness distances.
+        let turn = |deg: f64| {
+            Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, deg.to_radians()),
+            )
+        };
+        let turned = reverse_check(&forward, Ok(&(turn(2.0) * forward.inverse())), &centroid, d);
+        assert!((turned.rotation_difference_deg.unwrap() - 2.0).abs() < 1e-9);
+        let expected = 2.0 * (10.0f64.powi(2) + 2.0f64.powi(2)).sqrt() * 1f64.to_radians().sin();
+        assert!((turned.centroid_shift.unwrap() - expected).abs() < 1e-9);
+        assert!(!turned.consistent);
+        let reason = reverse_reason(&turned, d).unwrap();
+        assert!(
+            reason.starts_with("not the same the other way round: "),
+            "{reason}"
+        );
+        assert!(
+            reason.contains("2.0°") && reason.contains("(7.1 fitness distances)"),
+            "{reason}"
+        );
+        // About the centroid itself, the shift is nil and only the angle counts.
+        let about_centroid = |deg: f64| {
+            let c = Translation3::new(centroid[0], centroid[1], centroid[2]);
+            Isometry3::from_parts(c, UnitQuaternion::identity())
+                * turn(deg)
+                * Isometry3::from_parts(c.inverse(), UnitQuaternion::identity())
+        };
+        let small = about_centroid(MAX_REVERSE_ROTATION_DEG - 0.5) * forward.inverse();
+        assert!(reverse_check(&forward, Ok(&small), &centroid, d).consistent);
+        let large = about_centroid(MAX_REVERSE_ROTATION_DEG + 0.5) * forward.inverse();
+        assert!(!reverse_check(&forward, Ok(&large), &centroid, d).consistent);
+        // A reverse search that found nothing flags the pose, and says why.
+        let failed = reverse_check(&forward, Err("no confident matches".into()), &centroid, d);
+        assert!(!failed.consistent && failed.source_from_target.is_none());
+        assert!(
+            reverse_reason(&failed, d)
+                .unwrap()
+                .ends_with("failed: no confident matches")
+        );
     }
 }
