@@ -84,7 +84,7 @@ def test_the_three_convert_the_options_alike(model, source, target):
                    icp_distance=0.01, fitness_distance=0.02, center=True, top_n=200,
                    rotation_search="none", units="metric", threshold=None, safeguard=None,
                    precision="f32", max_points=1_000_000, fine=True,
-                   sensors_at_origin=False)
+                   sensors_at_origin=False, reverse_check=False)
     assert set(options) == set(_pcam._OPTION_DEFAULTS)
     results = {name: call((source, target), model, **options) for name, call in CALLS.items()}
     first = results["register"]
