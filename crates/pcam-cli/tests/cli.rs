@@ -892,6 +892,9 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     // the sensors are not declared at the origins: the free space is not assessed
     assert_eq!(origin("sensors_at_origin").as_deref(), Some("default"));
     assert!(v["free_space_violation"].is_null());
+    // nor is the reverse check asked for
+    assert_eq!(origin("reverse_check").as_deref(), Some("default"));
+    assert!(v["search"]["reverse_check"].is_null());
 
     // the exact PCAM path is one flag set away, and says it was not assessed
     let o = pcam(&[
@@ -943,9 +946,6 @@ fn sensors_at_origin_assess_the_free_space() {
 /// record's check is consistent, its pose is that inverse, and the verdict still passes.
 #[test]
 fn the_reverse_check_agrees_on_the_demo_pair() {
-    let v = register_demo(&[]);
-    assert!(v["search"]["reverse_check"].is_null());
-    assert_eq!(origin_of(&v, "reverse_check"), "default");
     let v = register_demo(&["--reverse-check"]);
     assert_eq!(origin_of(&v, "reverse_check"), "explicit");
     let check = &v["search"]["reverse_check"];

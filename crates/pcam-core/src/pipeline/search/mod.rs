@@ -61,10 +61,13 @@ pub(crate) fn register_search(
     opts: &RegisterOptions,
     mode: RotationSearch,
 ) -> Result<Registration> {
-    let clouds = (source, target);
-    let mut registration = search_one_way(matcher, default_map, clouds, opts, mode, None)?;
-    let passed = |r: &Registration| r.reliability.as_ref().is_some_and(|v| v.reliable);
-    if !opts.reverse_check || !passed(&registration) {
+    let mut registration =
+        search_one_way(matcher, default_map, (source, target), opts, mode, None)?;
+    let passed = registration
+        .reliability
+        .as_ref()
+        .is_some_and(|v| v.reliable);
+    if !opts.reverse_check || !passed {
         return Ok(registration);
     }
     let mut laps = Laps::new();
@@ -378,8 +381,8 @@ impl Conclusion<'_> {
 
 /// The passes and their candidates over the first `count` of `hypotheses` (the fixed ones): one
 /// stage, or with many hypotheses a first stage on half the samples and a second on the whole
-/// for the [`SECOND_STAGE_HYPOTHESES`] best (the candidates of both kept), the `extra` poses
-/// candidates of the first pass.
+/// for the [`SECOND_STAGE_HYPOTHESES`] best (the candidates of both kept). The `extra` poses are
+/// candidates of the last stage's first pass: they do not choose the second stage's hypotheses.
 fn search(
     matcher: Matcher<'_>,
     input: &SearchInput,
@@ -416,7 +419,7 @@ fn search(
         settings,
     )?;
     laps.lap("network (first stage)");
-    let mut found = candidates(&passes, 0, input, hypotheses, seed, extra);
+    let mut found = candidates(&passes, 0, input, hypotheses, seed, &[]);
     laps.lap("score (first stage)");
     let order = best_hypotheses(&found, count, SECOND_STAGE_HYPOTHESES);
     let full_sizes = (input.src32.len(), input.tgt32.len());
@@ -436,7 +439,7 @@ fn search(
         input,
         hypotheses,
         seed,
-        &[],
+        extra,
     ));
     passes.extend(second);
     Ok((passes, found))
