@@ -389,39 +389,51 @@ fn a_low_overlap_pair_is_registered_and_a_hopeless_one_flagged() {
 }
 
 #[test]
-fn with_the_sensors_at_the_origins_a_pose_through_seen_free_space_is_flagged() {
-    // cloud_bin_59 → cloud_bin_0 (3DLoMatch): the search's pose is wrong (measured 96° off) and
+fn with_the_sensors_at_the_origins_a_closest_fit_through_seen_free_space_yields_and_is_flagged() {
+    // cloud_bin_59 → cloud_bin_0 (3DLoMatch): the closest fit is wrong (measured 96° off) and
     // fits better than the truth (fitness 0.48 against 0.21), so it passes every test of fit;
-    // it stands in the free space the fragments' first cameras saw (measured 0.171 of the points
-    // they could judge). cloud_bin_59 → cloud_bin_5 is right, measured at 0.083.
-    let Some((wrong, right)) = lomatch_pairs(
+    // it stands in the free space the fragments' first cameras saw (measured 0.185 of the points
+    // they could judge). Another finalist crosses none (0.091) and is right (measured 1.69°,
+    // 0.13 m): it is chosen, and flagged, since the fit and the free space disagree.
+    // cloud_bin_59 → cloud_bin_5 is right, measured at 0.083, and nothing is passed over.
+    let Some((crossing, right)) = lomatch_pairs(
         ("cloud_bin_59", "cloud_bin_0"),
         ("cloud_bin_59", "cloud_bin_5"),
     ) else {
         return;
     };
     let model = bundled();
-    let crossed = |r: &pcam_core::Registration| {
+    let reasons = |r: &pcam_core::Registration, start: &str| {
         r.reliability
             .as_ref()
             .unwrap()
             .reasons
             .iter()
-            .any(|m| m.starts_with("free space crossed"))
+            .any(|m| m.starts_with(start))
     };
-    let (ok, r) = register_declared(&model, &wrong, true);
-    let share = r.free_space_violation.expect("assessed");
-    assert!(
-        ok || (share > MAX_FREE_SPACE_VIOLATION && crossed(&r)),
-        "{share}"
-    );
+    let (ok, r) = register_declared(&model, &crossing, true);
+    assert!(ok, "the finalist within the free space is the right pose");
+    let passed_over = r.search.as_ref().unwrap().passed_over.clone();
+    let passed_over = passed_over.expect("the closest fit was passed over");
+    assert!(passed_over.free_space_violation > MAX_FREE_SPACE_VIOLATION);
+    assert!(passed_over.choice_score > passed_over.chosen_choice_score);
+    assert!(r.free_space_violation.unwrap() <= MAX_FREE_SPACE_VIOLATION);
+    assert!(reasons(
+        &r,
+        "chosen over a closer fit that crosses the free space"
+    ));
+    assert!(!r.reliability.as_ref().unwrap().reliable);
     let (ok, r) = register_declared(&model, &right, true);
     assert!(ok);
     assert!(r.free_space_violation.unwrap() < MAX_FREE_SPACE_VIOLATION);
-    assert!(!crossed(&r));
-    // Not declared: not assessed.
+    assert!(r.search.as_ref().unwrap().passed_over.is_none());
+    assert!(!reasons(&r, "free space crossed"));
+    // Not declared: not assessed, and the closest fit stays.
     let (_, r) = register_declared(&model, &right, false);
     assert_eq!(r.free_space_violation, None);
+    let (ok, r) = register_declared(&model, &crossing, false);
+    assert!(!ok, "the closest fit is the wrong pose");
+    assert!(r.search.as_ref().unwrap().passed_over.is_none());
 }
 
 /// The default pipeline with the sensors declared at the origins or not: whether the pose is

@@ -108,36 +108,63 @@ pub fn free_space_counts(image: &RangeImage, others: &[Point3], margin: f64) -> 
     counts
 }
 
-/// The free-space violation of `target_from_source` with each cloud's sensor at its origin: the
-/// larger of the two shares (the source moved into the target's view, the target moved back
-/// into the source's).
+/// Both clouds' range images, each from its sensor at its origin: built once, they judge any
+/// number of poses of the pair.
+pub struct PairViews {
+    source: RangeImage,
+    target: RangeImage,
+}
+
+impl PairViews {
+    /// The range images of `source` and `target` (each sensor at its cloud's origin).
+    pub fn new(source: &[Point3], target: &[Point3]) -> Self {
+        let (source, target) = rayon::join(
+            || RangeImage::new(source, BIN_DEGREES),
+            || RangeImage::new(target, BIN_DEGREES),
+        );
+        PairViews { source, target }
+    }
+
+    /// The free-space violation of `target_from_source`: the larger of the two shares (the
+    /// source moved into the target's view, the target moved back into the source's).
+    pub fn violation(
+        &self,
+        source: &[Point3],
+        target: &[Point3],
+        target_from_source: &Isometry3<f64>,
+        margin: f64,
+    ) -> f64 {
+        let (in_target, in_source) = rayon::join(
+            || {
+                free_space_counts(
+                    &self.target,
+                    &transform_points(target_from_source, source),
+                    margin,
+                )
+                .share()
+            },
+            || {
+                free_space_counts(
+                    &self.source,
+                    &transform_points(&target_from_source.inverse(), target),
+                    margin,
+                )
+                .share()
+            },
+        );
+        in_target.max(in_source)
+    }
+}
+
+/// The free-space violation of `target_from_source` with each cloud's sensor at its origin
+/// ([`PairViews::violation`] for one pose).
 pub fn pair_free_space_violation(
     source: &[Point3],
     target: &[Point3],
     target_from_source: &Isometry3<f64>,
     margin: f64,
 ) -> f64 {
-    let (in_target, in_source) = rayon::join(
-        || {
-            let image = RangeImage::new(target, BIN_DEGREES);
-            free_space_counts(
-                &image,
-                &transform_points(target_from_source, source),
-                margin,
-            )
-            .share()
-        },
-        || {
-            let image = RangeImage::new(source, BIN_DEGREES);
-            free_space_counts(
-                &image,
-                &transform_points(&target_from_source.inverse(), target),
-                margin,
-            )
-            .share()
-        },
-    );
-    in_target.max(in_source)
+    PairViews::new(source, target).violation(source, target, target_from_source, margin)
 }
 
 #[cfg(test)]

@@ -238,6 +238,30 @@ fn turns_about_target_axes(
     turns
 }
 
+/// With the sensors declared: when the closest fit (`finals[0]`) puts more than `max_violation`
+/// of the points a sensor could judge into the free space it saw, the best choice score among the
+/// finalists that do not, if any (its index). A symmetric room laid onto itself can fit closer
+/// than the truth but puts the other scan's walls where the sensor saw through: on nine tuning
+/// lists this found the right pose of 6 of the 18 pairs where it moved the choice (BENCHMARKS.md,
+/// "Free space among the finalists").
+pub(crate) fn best_in_free_space(
+    finals: &[Finalist],
+    violations: &[f64],
+    max_violation: f64,
+) -> Option<usize> {
+    if violations.first().is_none_or(|&v| v <= max_violation) {
+        return None;
+    }
+    (1..finals.len().min(violations.len()))
+        .filter(|&i| violations[i] <= max_violation)
+        .reduce(
+            |a, b| match finals[b].choice_score > finals[a].choice_score {
+                true => b,
+                false => a,
+            },
+        )
+}
+
 /// The finalist that fits closest, not the one with most points merely within the distance: a
 /// pose slid along a wall can gain a few inliers at twice the residual (BENCHMARKS.md, "The
 /// final choice and RANSAC"), with normals that agree. The choice score, then the lower rmse,
@@ -365,5 +389,39 @@ mod tests {
             ..finals[1].clone()
         };
         assert_eq!(closest_fit(&[crossing, finals[0].clone()]), Some(1));
+    }
+
+    #[test]
+    fn a_closest_fit_that_crosses_the_free_space_yields_to_the_best_that_does_not() {
+        let f = |candidate, choice_score| Finalist {
+            candidate,
+            pose: at(candidate as f64),
+            fitness: 0.5,
+            rmse: 0.1,
+            close_score: choice_score,
+            choice_score,
+        };
+        let finals = [f(0, 0.9), f(1, 0.5), f(2, 0.7), f(3, 0.8)];
+        // The closest fit within the free space stays.
+        assert_eq!(
+            best_in_free_space(&finals, &[0.12, 0.5, 0.0, 0.0], 0.12),
+            None
+        );
+        // Crossing it, the best choice score among those that do not.
+        assert_eq!(
+            best_in_free_space(&finals, &[0.3, 0.0, 0.05, 0.2], 0.12),
+            Some(2)
+        );
+        assert_eq!(
+            best_in_free_space(&finals, &[0.3, 0.0, 0.05, 0.1], 0.12),
+            Some(3)
+        );
+        // All cross (or there is no other): nothing to prefer.
+        assert_eq!(
+            best_in_free_space(&finals, &[0.3, 0.2, 0.5, 0.13], 0.12),
+            None
+        );
+        assert_eq!(best_in_free_space(&finals[..1], &[0.3], 0.12), None);
+        assert_eq!(best_in_free_space(&finals, &[], 0.12), None);
     }
 }

@@ -24,19 +24,19 @@ use nalgebra::Isometry3;
 
 use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
 use self::descriptors::descriptor_poses;
-use self::finalists::{Finalist, distinct_best, refine_finalists};
+use self::finalists::{Finalist, best_in_free_space, distinct_best, refine_finalists};
 use self::passes::{
     Pass, PassSettings, SECOND_STAGE_HYPOTHESES, StagePlan, Tables, plan, run_passes, tables,
 };
 use self::prepare::{SearchInput, prepare};
-use self::report::{FineReport, HypothesisScore, SearchReport};
+use self::report::{FineReport, HypothesisScore, PassedOver, SearchReport};
 use self::score::{FITNESS_SPACINGS, SCORE_SPACINGS};
 use self::translations::{searched_rotations, translation_candidates};
 use crate::Point3;
 use crate::attention::MatchMap;
 use crate::error::{PcamError, Result};
 use crate::geometry::sampling::centroid;
-use crate::geometry::visibility::pair_free_space_violation;
+use crate::geometry::visibility::PairViews;
 use crate::metrics::{matrix_from_isometry, quality_with_index};
 use crate::pipeline::laps::Laps;
 use crate::pipeline::matcher::Matcher;
@@ -300,8 +300,10 @@ impl Conclusion<'_> {
         let fitness_distance = opts
             .fitness_distance
             .unwrap_or(FITNESS_SPACINGS * input.spacing);
-        let (finals, fine) =
+        let mut stage =
             finalists_and_fine(input, candidates, opts, fitness_distance, self.clouds, laps)?;
+        let fine = stage.fine.take();
+        let (finals, violations) = (&stage.finals, &stage.violations);
         if let Some(winner) = finals.first() {
             best = winner.candidate;
         }
@@ -319,15 +321,8 @@ impl Conclusion<'_> {
         };
         // Fitness at the data's own scale, and the verdict.
         let quality = quality_with_index(&input.full_s, &input.index_t, &pose, fitness_distance);
-        let rival = verdict::rival(candidates, &finals, best, &pose, input.spacing);
-        let free_space_violation = opts.sensors_at_origin.then(|| {
-            pair_free_space_violation(
-                &input.full_s,
-                &input.full_t,
-                &pose,
-                verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance,
-            )
-        });
+        let rival = verdict::rival(candidates, finals, best, &pose, input.spacing, violations);
+        let free_space_violation = stage.free_space(input, &pose, fitness_distance);
         let reliability = verdict::verdict(
             quality.fitness,
             quality.inlier_rmse,
@@ -338,10 +333,12 @@ impl Conclusion<'_> {
                 .filter(|f| !f.applied)
                 .and_then(|f| f.warnings.first())
                 .map(String::as_str),
+            stage.passed_over.as_ref(),
         );
         laps.lap("evaluate");
         let mut report = search_report(self.mode, input, hypotheses, passes, candidates, best);
         report.stopped_early = stopped_early;
+        report.passed_over = stage.passed_over.clone();
         let network_pose = candidates
             .iter()
             .find(|c| c.pass == chosen.pass && c.estimator == Estimator::Network)
@@ -445,8 +442,36 @@ fn search(
     Ok((passes, found))
 }
 
-/// With ICP, the finalists refined (the closest fit first) and, when asked for, the fine stage
-/// on the winner; none without ICP.
+/// The finalists (the winner first), the fine stage's report, each finalist's free-space
+/// violation when the sensors are declared (by index, the winner's before the fine stage), and
+/// the closest fit passed over for crossing it.
+struct FinalStage {
+    finals: Vec<Finalist>,
+    fine: Option<FineReport>,
+    violations: Vec<f64>,
+    passed_over: Option<PassedOver>,
+    /// Both clouds' range images, when the sensors are declared.
+    views: Option<PairViews>,
+}
+
+impl FinalStage {
+    /// The free-space violation of `pose` (`None`: the sensors are not declared).
+    fn free_space(
+        &self,
+        input: &SearchInput,
+        pose: &Isometry3<f64>,
+        fitness_distance: f64,
+    ) -> Option<f64> {
+        let margin = verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance;
+        self.views
+            .as_ref()
+            .map(|views| views.violation(&input.full_s, &input.full_t, pose, margin))
+    }
+}
+
+/// With ICP, the finalists refined (the closest fit first; with the sensors declared, the best
+/// that crosses no free space when the closest fit does) and, when asked for, the fine
+/// stage on the winner; none without ICP.
 fn finalists_and_fine(
     input: &SearchInput,
     candidates: &[Candidate],
@@ -454,13 +479,19 @@ fn finalists_and_fine(
     fitness_distance: f64,
     clouds: (&[Point3], &[Point3]),
     laps: &mut Laps,
-) -> Result<(Vec<Finalist>, Option<FineReport>)> {
+) -> Result<FinalStage> {
     let Refinement::Icp {
         method,
         max_distance,
     } = opts.refinement
     else {
-        return Ok((Vec::new(), None));
+        return Ok(FinalStage {
+            finals: Vec::new(),
+            fine: None,
+            violations: Vec::new(),
+            passed_over: None,
+            views: None,
+        });
     };
     let chosen = distinct_best(candidates, input.spacing);
     let mut finals = refine_finalists(
@@ -471,6 +502,35 @@ fn finalists_and_fine(
         fitness_distance,
     )?;
     laps.lap("icp");
+    let views = opts
+        .sensors_at_origin
+        .then(|| PairViews::new(&input.full_s, &input.full_t));
+    let margin = verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance;
+    let mut violations: Vec<f64> = match &views {
+        Some(views) => finals
+            .iter()
+            .map(|f| views.violation(&input.full_s, &input.full_t, &f.pose, margin))
+            .collect(),
+        None => Vec::new(),
+    };
+    let mut passed_over = None;
+    if let Some(better) =
+        best_in_free_space(&finals, &violations, verdict::MAX_FREE_SPACE_VIOLATION)
+    {
+        let closest = &finals[0];
+        passed_over = Some(PassedOver {
+            hypothesis: candidates[closest.candidate].hypothesis,
+            target_from_source: matrix_from_isometry(&closest.pose),
+            free_space_violation: violations[0],
+            choice_score: closest.choice_score,
+            chosen_choice_score: finals[better].choice_score,
+        });
+        finals.swap(0, better);
+        violations.swap(0, better);
+    }
+    if views.is_some() {
+        laps.lap("free space");
+    }
     let mut fine = None;
     if opts.fine {
         fine = Some(fine::fine_stage(
@@ -481,7 +541,13 @@ fn finalists_and_fine(
         )?);
         laps.lap("fine");
     }
-    Ok((finals, fine))
+    Ok(FinalStage {
+        finals,
+        fine,
+        violations,
+        passed_over,
+        views,
+    })
 }
 
 /// DGR's optimisation from `pose`, in the network coordinates of the chosen pass.
@@ -541,5 +607,6 @@ fn search_report(
         spacing: input.spacing,
         score_distance: SCORE_SPACINGS * input.spacing,
         reverse_check: None,
+        passed_over: None,
     }
 }

@@ -57,6 +57,25 @@ pub struct SearchReport {
     /// The pair registered the other way round, against this pose (`null`: not asked for, or
     /// the pose was flagged before it ran).
     pub reverse_check: Option<ReverseCheck>,
+    /// With the sensors declared: the finalist that fit closest and was passed over because a
+    /// sensor saw through it (`null`: none was; the verdict then flags the pose).
+    pub passed_over: Option<PassedOver>,
+}
+
+/// A closer fit than the chosen pose that put the other cloud into a sensor's free space.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct PassedOver {
+    /// Its rotation hypothesis (`candidates[].hypothesis`).
+    pub hypothesis: usize,
+    /// Its pose after the full ICP (row-major 4×4 `target_from_source`).
+    pub target_from_source: [[f64; 4]; 4],
+    /// The share of the points a sensor could judge that it put in front of that sensor's
+    /// returns (above [`super::verdict::MAX_FREE_SPACE_VIOLATION`]).
+    pub free_space_violation: f64,
+    /// Its choice score (the close score times the normals' agreement squared).
+    pub choice_score: f64,
+    /// The chosen pose's choice score.
+    pub chosen_choice_score: f64,
 }
 
 /// The reverse check: the target registered onto the source by the same search (without the

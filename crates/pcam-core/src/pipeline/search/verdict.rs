@@ -5,7 +5,7 @@ use nalgebra::Isometry3;
 
 use super::candidates::Candidate;
 use super::finalists::Finalist;
-use super::report::{Reliability, ReverseCheck};
+use super::report::{PassedOver, Reliability, ReverseCheck};
 use super::score::distinct;
 use crate::Point3;
 use crate::metrics::matrix_from_isometry;
@@ -114,7 +114,10 @@ pub(crate) fn reverse_reason(check: &ReverseCheck, fitness_distance: f64) -> Opt
 /// the best rival at a different pose, if any, as (hypothesis, its score, the pose's own; `rival`
 /// says how it is judged),
 /// the free-space violation when the sensors sit at the origins ([`MAX_FREE_SPACE_VIOLATION`]),
-/// and why the fine stage refused the pose, if it did. A pose the fine stage refuses (it ran
+/// and why the fine stage refused the pose, if it did, and the closest fit `passed_over` for
+/// crossing the free space, if one was (a choice against the fit is flagged: of the 18 tuning
+/// pairs where it moved the pose, 6 came right and 3 became wrong poses that would pass
+/// otherwise: BENCHMARKS.md, "Free space among the finalists"). A pose the fine stage refuses (it ran
 /// off, or the geometry leaves a direction free) was wrong on every pair of the accuracy runs
 /// where that happened (BENCHMARKS.md, "Translations from the correlation").
 pub fn verdict(
@@ -124,6 +127,7 @@ pub fn verdict(
     rival: Option<(usize, f64, f64)>,
     free_space_violation: Option<f64>,
     fine_refusal: Option<&str>,
+    passed_over: Option<&PassedOver>,
 ) -> Reliability {
     let mut reasons = Vec::new();
     if let Some(why) = fine_refusal {
@@ -159,6 +163,12 @@ pub fn verdict(
             "free space crossed: {share:.2} of the points a sensor could see lie in front of what it saw there (above {MAX_FREE_SPACE_VIOLATION}): the other cloud stands where this sensor saw through"
         ));
     }
+    if let Some(p) = passed_over {
+        reasons.push(format!(
+            "chosen over a closer fit that crosses the free space: hypothesis {}'s pose fits closer (choice score {:.3} against {:.3}) but {:.2} of the points a sensor could see lie where it saw through (above {MAX_FREE_SPACE_VIOLATION}); the two disagree",
+            p.hypothesis, p.choice_score, p.chosen_choice_score, p.free_space_violation
+        ));
+    }
     Reliability {
         reliable: reasons.is_empty(),
         reasons,
@@ -173,13 +183,18 @@ pub fn verdict(
 /// the choice score, 2 more wrong poses of 17 passed on a fresh list: "Normals that agree");
 /// else among the scored candidates against the chosen one, by their score. The verdict's rival
 /// stays the search's: judged at the input's resolution instead, a rival that lost was
-/// dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage").
+/// dismissed on too many wrong poses (BENCHMARKS.md, "Precision: the fine stage"). With the
+/// sensors declared, a finalist whose `violations` (by index) exceed
+/// [`MAX_FREE_SPACE_VIOLATION`] is no rival: a sensor saw through it. On nine tuning lists that
+/// took the right poses flagged from 14 to 8 of 270 and passed no wrong one (BENCHMARKS.md, "Free
+/// space among the finalists").
 pub(crate) fn rival(
     candidates: &[Candidate],
     finals: &[Finalist],
     chosen: usize,
     pose: &Isometry3<f64>,
     spacing: f64,
+    violations: &[f64],
 ) -> Option<(usize, f64, f64)> {
     if finals.is_empty() {
         let chosen = &candidates[chosen];
@@ -190,8 +205,16 @@ pub(crate) fn rival(
             .max_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(h, sc)| (h, sc, chosen.score))
     } else {
-        finals[1..]
+        finals
             .iter()
+            .enumerate()
+            .skip(1)
+            .filter(|(i, _)| {
+                violations
+                    .get(*i)
+                    .is_none_or(|&v| v <= MAX_FREE_SPACE_VIOLATION)
+            })
+            .map(|(_, f)| f)
             .filter(|f| distinct(&f.pose, pose, spacing))
             .map(|f| (candidates[f.candidate].hypothesis, f.close_score))
             .max_by(|a, b| a.1.total_cmp(&b.1))
@@ -208,42 +231,89 @@ mod tests {
     #[test]
     fn verdict_flags_low_fitness_loose_fits_and_rivals() {
         let d = 0.06;
-        assert!(verdict(0.6, 0.4 * d, d, None, None, None).reliable);
-        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.55, 0.6)), None, None).reliable);
-        let low = verdict(0.05, 0.3 * d, d, None, None, None);
+        assert!(verdict(0.6, 0.4 * d, d, None, None, None, None).reliable);
+        assert!(verdict(0.6, 0.4 * d, d, Some((3, 0.55, 0.6)), None, None, None).reliable);
+        let low = verdict(0.05, 0.3 * d, d, None, None, None, None);
         assert!(!low.reliable && low.reasons[0].starts_with("low fitness:"));
         // A low fitness passes when the points that fit lie tight (a right pose of little
         // overlap), and is flagged when they spread through the band.
-        assert!(verdict(0.2, 0.35 * d, d, None, None, None).reliable);
-        let spread = verdict(0.2, 0.45 * d, d, None, None, None);
+        assert!(verdict(0.2, 0.35 * d, d, None, None, None, None).reliable);
+        let spread = verdict(0.2, 0.45 * d, d, None, None, None, None);
         assert!(!spread.reliable && spread.reasons[0].starts_with("low fitness, not tight"));
-        let loose = verdict(0.6, 0.55 * d, d, None, None, None);
+        let loose = verdict(0.6, 0.55 * d, d, None, None, None, None);
         assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
         // With the free space judged, a loose fit that crosses none passes, one that does not
         // is flagged for the free space.
-        assert!(verdict(0.6, 0.55 * d, d, None, Some(0.05), None).reliable);
-        let loose_crossed = verdict(0.6, 0.55 * d, d, None, Some(0.3), None);
+        assert!(verdict(0.6, 0.55 * d, d, None, Some(0.05), None, None).reliable);
+        let loose_crossed = verdict(0.6, 0.55 * d, d, None, Some(0.3), None, None);
         assert_eq!(loose_crossed.reasons.len(), 1);
         assert!(loose_crossed.reasons[0].starts_with("free space crossed"));
-        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None, None);
+        let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None, None, None);
         assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
-        let refused = verdict(0.6, 0.4 * d, d, None, None, Some("it moved the points 0.1"));
+        let refused = verdict(
+            0.6,
+            0.4 * d,
+            d,
+            None,
+            None,
+            Some("it moved the points 0.1"),
+            None,
+        );
         assert!(!refused.reliable && refused.reasons[0].ends_with("it moved the points 0.1"));
         // The free space: flagged above the share, silent at it or when not assessed.
-        assert!(verdict(0.6, 0.4 * d, d, None, Some(MAX_FREE_SPACE_VIOLATION), None).reliable);
-        let crossed = verdict(0.6, 0.4 * d, d, None, Some(0.3), None);
+        assert!(
+            verdict(
+                0.6,
+                0.4 * d,
+                d,
+                None,
+                Some(MAX_FREE_SPACE_VIOLATION),
+                None,
+                None
+            )
+            .reliable
+        );
+        let crossed = verdict(0.6, 0.4 * d, d, None, Some(0.3), None, None);
         assert!(!crossed.reliable && crossed.reasons[0].starts_with("free space crossed: 0.30"));
         assert_eq!(
-            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), None, Some("x"))
+            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), None, Some("x"), None)
                 .reasons
                 .len(),
             4
         );
         assert_eq!(
-            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), Some(0.5), Some("x"))
-                .reasons
-                .len(),
+            verdict(
+                0.1,
+                0.6 * d,
+                d,
+                Some((1, 0.1, 0.1)),
+                Some(0.5),
+                Some("x"),
+                None
+            )
+            .reasons
+            .len(),
             4
+        );
+    }
+
+    #[test]
+    fn a_pose_chosen_over_a_closer_fit_that_crosses_the_free_space_is_flagged() {
+        let d = 0.06;
+        let passed_over = PassedOver {
+            hypothesis: 4,
+            target_from_source: matrix_from_isometry(&Isometry3::identity()),
+            free_space_violation: 0.31,
+            choice_score: 0.52,
+            chosen_choice_score: 0.40,
+        };
+        let v = verdict(0.6, 0.4 * d, d, None, Some(0.02), None, Some(&passed_over));
+        assert!(!v.reliable);
+        assert_eq!(v.reasons.len(), 1);
+        assert!(
+            v.reasons[0].starts_with("chosen over a closer fit that crosses the free space: hypothesis 4's pose fits closer (choice score 0.520 against 0.400) but 0.31"),
+            "{}",
+            v.reasons[0]
         );
     }
 
@@ -260,7 +330,7 @@ mod tests {
             candidate(9, 0.5, 0.1, at(6.0)),
         ];
         // Without finalists: the best-scoring candidate at another pose than the chosen.
-        assert_eq!(rival(&c, &[], 0, &at(0.0), 0.1), Some((7, 0.6, 0.8)));
+        assert_eq!(rival(&c, &[], 0, &at(0.0), 0.1, &[]), Some((7, 0.6, 0.8)));
         let f = |candidate, x, fitness, close_score| Finalist {
             candidate,
             pose: at(x),
@@ -278,7 +348,10 @@ mod tests {
             f(2, 3.0, 0.55, 0.5),
             f(1, 0.1, 0.85, 0.6),
         ];
-        assert_eq!(rival(&c, &finals, 0, &at(0.0), 0.1), Some((7, 0.5, 0.62)));
+        assert_eq!(
+            rival(&c, &finals, 0, &at(0.0), 0.1, &[]),
+            Some((7, 0.5, 0.62))
+        );
         let by_normals = [
             Finalist {
                 choice_score: 0.9,
@@ -287,10 +360,18 @@ mod tests {
             finals[2].clone(),
         ];
         assert_eq!(
-            rival(&c, &by_normals, 0, &at(0.0), 0.1),
+            rival(&c, &by_normals, 0, &at(0.0), 0.1, &[]),
             Some((7, 0.5, 0.45))
         );
-        assert_eq!(rival(&c, &finals[..1], 0, &at(0.0), 0.1), None);
+        assert_eq!(rival(&c, &finals[..1], 0, &at(0.0), 0.1, &[]), None);
+        // With the sensors declared, a finalist a sensor saw through is no rival.
+        let crossing = [0.0, 0.0, 0.3, 0.0];
+        assert_eq!(
+            rival(&c, &finals, 0, &at(0.0), 0.1, &crossing),
+            Some((9, 0.4, 0.62))
+        );
+        let all_crossing = [0.0, 0.2, 0.3, 0.5];
+        assert_eq!(rival(&c, &finals, 0, &at(0.0), 0.1, &all_crossing), None);
     }
 
     #[test]
