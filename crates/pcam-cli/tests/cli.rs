@@ -895,6 +895,8 @@ fn no_options_run_the_real_scan_pipeline_and_record_it() {
     // nor is the reverse check asked for
     assert_eq!(origin("reverse_check").as_deref(), Some("default"));
     assert!(v["search"]["reverse_check"].is_null());
+    // and nothing is passed over for the free space
+    assert!(v["search"]["passed_over"].is_null());
 
     // the exact PCAM path is one flag set away, and says it was not assessed
     let o = pcam(&[

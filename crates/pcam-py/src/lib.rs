@@ -72,8 +72,10 @@ use crate::settings::{RawOptions, Settings};
 ///   (default True; the search path with ICP only).
 /// * ``sensors_at_origin``: each cloud's sensor sits at its origin (LiDAR sweeps, depth frames,
 ///   fragments in their first camera's frame): the verdict also flags a pose that puts a cloud
-///   in the free space the other's sensor saw (``free_space_violation``). Default False: not for
-///   object scans in a shared frame or centred clouds.
+///   in the free space the other's sensor saw (``free_space_violation``), and prefers a finalist
+///   that crosses none to a closer fit that does, flagged (``search["passed_over"]`` in
+///   :meth:`Registration.to_dict`). Default False: not for object scans in a shared frame or
+///   centred clouds.
 /// * ``reverse_check``: register the pair the other way round too (the target onto the source)
 ///   and flag a pose the two directions disagree on (``search["reverse_check"]`` in
 ///   :meth:`Registration.to_dict`); for clouds in any frame, at the cost of a second search.

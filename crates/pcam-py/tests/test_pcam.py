@@ -899,6 +899,9 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     declared = pcam.register(SOURCE, TARGET, sensors_at_origin=True)
     assert 0.0 <= declared.free_space_violation <= 1.0
     assert declared.to_dict()["free_space_violation"] == declared.free_space_violation
+    # no closer fit of the demo pair crosses the free space: none passed over (the record's key)
+    assert search["passed_over"] is None
+    assert declared.to_dict()["search"]["passed_over"] is None
     # the reverse check runs only when asked for, and agrees on the demo pair
     assert search["reverse_check"] is None
     checked = pcam.register(SOURCE, TARGET, reverse_check=True)
