@@ -242,7 +242,7 @@ fn turns_about_target_axes(
 /// of the points a sensor could judge into the free space it saw, the best choice score among the
 /// finalists that do not, if any (its index). A symmetric room laid onto itself can fit closer
 /// than the truth but puts the other scan's walls where the sensor saw through: on nine tuning
-/// lists this found the right pose of 6 of the 18 pairs where it moved the choice (BENCHMARKS.md,
+/// lists this found the right pose of 5 of the 18 pairs where it moved the choice (BENCHMARKS.md,
 /// "Free space among the finalists").
 pub(crate) fn best_in_free_space(
     finals: &[Finalist],

@@ -116,7 +116,7 @@ pub(crate) fn reverse_reason(check: &ReverseCheck, fitness_distance: f64) -> Opt
 /// the free-space violation when the sensors sit at the origins ([`MAX_FREE_SPACE_VIOLATION`]),
 /// and why the fine stage refused the pose, if it did, and the closest fit `passed_over` for
 /// crossing the free space, if one was (a choice against the fit is flagged: of the 18 tuning
-/// pairs where it moved the pose, 6 came right and 3 became wrong poses that would pass
+/// pairs where it moved the pose, 5 came right and 3 became wrong poses that would pass
 /// otherwise: BENCHMARKS.md, "Free space among the finalists"). A pose the fine stage refuses (it ran
 /// off, or the geometry leaves a direction free) was wrong on every pair of the accuracy runs
 /// where that happened (BENCHMARKS.md, "Translations from the correlation").
