@@ -237,28 +237,60 @@ pub struct FpfhOptions {
     pub min_angle_deg: f64,
 }
 
-/// Poses from descriptor matches: FPFH on both voxelised clouds, each (sampled) source point
-/// matched to its nearest target descriptor, then RANSAC over those matches and the matches'
-/// spatial compatibility ([`refine::compatible_poses`]); best first by the matches they agree
-/// with. Empty when neither finds a pose (too few matches, degenerate samples).
+/// A voxelised cloud with one FPFH descriptor per point (normals within 2 voxels, descriptors
+/// within 5): what [`poses_between`] matches. It depends on the cloud and the voxel only, so the
+/// reverse check's search, the clouds swapped, takes it as it is.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DescribedCloud {
+    /// The points, as given.
+    pub points: Vec<Point3>,
+    /// The voxel the descriptors' radii follow.
+    pub voxel: f64,
+    features: Vec<Fpfh>,
+}
+
+impl DescribedCloud {
+    /// The descriptors of `points` (already voxelised at `voxel`).
+    pub fn new(points: Vec<Point3>, voxel: f64) -> Result<Self> {
+        let index = PointIndex::new(&points)?;
+        let normals = oriented_normals(&points, &index, 2.0 * voxel);
+        let features = fpfh(&points, &normals, &index, 5.0 * voxel);
+        Ok(DescribedCloud {
+            points,
+            voxel,
+            features,
+        })
+    }
+}
+
+/// Poses from descriptor matches: FPFH on both voxelised clouds ([`DescribedCloud`]), then
+/// [`poses_between`] them.
 pub fn fpfh_poses(
     source: &[Point3],
     target: &[Point3],
     opts: &FpfhOptions,
 ) -> Result<Vec<Isometry3<f64>>> {
-    let index_s = PointIndex::new(source)?;
-    let index_t = PointIndex::new(target)?;
-    let (normals_s, normals_t) = rayon::join(
-        || oriented_normals(source, &index_s, 2.0 * opts.voxel),
-        || oriented_normals(target, &index_t, 2.0 * opts.voxel),
+    let (s, t) = rayon::join(
+        || DescribedCloud::new(source.to_vec(), opts.voxel),
+        || DescribedCloud::new(target.to_vec(), opts.voxel),
     );
-    let (feat_s, feat_t) = rayon::join(
-        || fpfh(source, &normals_s, &index_s, 5.0 * opts.voxel),
-        || fpfh(target, &normals_t, &index_t, 5.0 * opts.voxel),
-    );
+    poses_between(&s?, &t?, opts)
+}
+
+/// Poses from descriptor matches: each (sampled) source point matched to its nearest target
+/// descriptor, then RANSAC over those matches and the matches' spatial compatibility
+/// ([`refine::compatible_poses`]); best first by the matches they agree with. Empty when
+/// neither finds a pose (too few matches, degenerate samples).
+pub fn poses_between(
+    source: &DescribedCloud,
+    target: &DescribedCloud,
+    opts: &FpfhOptions,
+) -> Result<Vec<Isometry3<f64>>> {
+    let (feat_s, feat_t) = (&source.features, &target.features);
+    let (source, target) = (&source.points, &target.points);
     let chosen = sampling::random_sample_indices(source.len(), opts.max_source_points, opts.seed);
     let chosen_feat: Vec<Fpfh> = chosen.iter().map(|&i| feat_s[i]).collect();
-    let nearest = nearest_descriptors(&chosen_feat, &feat_t);
+    let nearest = nearest_descriptors(&chosen_feat, feat_t);
     let xs: Vec<Point3> = chosen.iter().map(|&i| source[i]).collect();
     let ys: Vec<Point3> = nearest.iter().map(|&j| target[j]).collect();
     if xs.len() < 3 || ys.len() != xs.len() {

@@ -7,7 +7,7 @@ use nalgebra::Isometry3;
 
 use super::prepare::SearchInput;
 use crate::error::Result;
-use crate::geometry::fpfh::{FpfhOptions, fpfh_poses};
+use crate::geometry::fpfh::{DescribedCloud, FpfhOptions, poses_between};
 use crate::sampling;
 
 /// The descriptors' voxel, in search spacings: at 1.4 the real pairs of `shared/data` gave 38 of
@@ -29,14 +29,47 @@ const COMPATIBLE_POSES: usize = 3;
 /// The least angle between two kept descriptor poses.
 const DESCRIPTOR_MIN_ANGLE_DEG: f64 = 15.0;
 
+/// The clouds' descriptors kept between the two directions of the reverse check: (the
+/// search's source, its target).
+#[derive(Default)]
+pub(crate) struct DescriptorMemo(Option<(DescribedCloud, DescribedCloud)>);
+
+impl DescriptorMemo {
+    /// The memo of the search the other way round: the two clouds swapped.
+    pub fn swapped(self) -> Self {
+        DescriptorMemo(self.0.map(|(s, t)| (t, s)))
+    }
+}
+
 /// The poses FPFH matches vote for, in input frames, best first; empty when RANSAC finds none.
-pub(crate) fn descriptor_poses(input: &SearchInput, seed: u64) -> Result<Vec<Isometry3<f64>>> {
+/// The clouds' descriptors come from `memo` when it holds those of the same points at the same
+/// voxel (the reverse check's search), else they are computed and kept there.
+pub(crate) fn descriptor_poses(
+    input: &SearchInput,
+    seed: u64,
+    memo: &mut DescriptorMemo,
+) -> Result<Vec<Isometry3<f64>>> {
     let voxel = DESCRIPTOR_VOXEL_SPACINGS * input.spacing;
-    let source = sampling::voxel_downsample(&input.full_s, voxel)?;
-    let target = sampling::voxel_downsample(&input.full_t, voxel)?;
-    fpfh_poses(
-        &source,
-        &target,
+    let (source, target) = rayon::join(
+        || sampling::voxel_downsample(&input.full_s, voxel),
+        || sampling::voxel_downsample(&input.full_t, voxel),
+    );
+    let (source, target) = (source?, target?);
+    let known =
+        |c: &DescribedCloud, points: &[crate::Point3]| c.voxel == voxel && c.points == points;
+    let described = match memo.0.take() {
+        Some((s, t)) if known(&s, &source) && known(&t, &target) => (s, t),
+        _ => {
+            let (s, t) = rayon::join(
+                || DescribedCloud::new(source, voxel),
+                || DescribedCloud::new(target, voxel),
+            );
+            (s?, t?)
+        }
+    };
+    let poses = poses_between(
+        &described.0,
+        &described.1,
         &FpfhOptions {
             voxel,
             max_iterations: DESCRIPTOR_RANSAC_ITERATIONS,
@@ -46,7 +79,9 @@ pub(crate) fn descriptor_poses(input: &SearchInput, seed: u64) -> Result<Vec<Iso
             compatible_poses: COMPATIBLE_POSES,
             min_angle_deg: DESCRIPTOR_MIN_ANGLE_DEG,
         },
-    )
+    );
+    memo.0 = Some(described);
+    poses
 }
 
 #[cfg(test)]
@@ -91,13 +126,53 @@ mod tests {
             ..RegisterOptions::default()
         };
         let input = prepare(&source, &target, &opts).unwrap();
-        let poses = descriptor_poses(&input, 3).unwrap();
+        let poses = descriptor_poses(&input, 3, &mut DescriptorMemo::default()).unwrap();
         let pose = poses.first().expect("a pose");
         let (rotation_error, translation_error) = crate::metrics::pose_errors(pose, &truth);
         assert!(rotation_error < 5.0, "rotation off by {rotation_error}°");
         assert!(
             translation_error < 0.1,
             "translation off by {translation_error}"
+        );
+    }
+
+    #[test]
+    fn the_search_the_other_way_round_takes_the_descriptors_as_they_are() {
+        let target = surface();
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.1, 0.2, -0.1),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(0.4, 1.2, -0.3)),
+        );
+        let source: Vec<Point3> = target
+            .iter()
+            .filter(|p| p[1] < 0.5)
+            .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords.into())
+            .collect();
+        let opts = RegisterOptions {
+            units: Units::ScaleFree,
+            voxel: Some(0.025),
+            ..RegisterOptions::default()
+        };
+        let forward = prepare(&source, &target, &opts).unwrap();
+        let mut memo = DescriptorMemo::default();
+        descriptor_poses(&forward, 3, &mut memo).unwrap();
+        let (kept_s, kept_t) = memo.0.clone().expect("kept");
+        // The clouds swapped: the same descriptors, swapped, and the poses found without them.
+        let reverse = prepare(&target, &source, &opts).unwrap();
+        let mut swapped = memo.swapped();
+        let reused = descriptor_poses(&reverse, 3, &mut swapped).unwrap();
+        let alone = descriptor_poses(&reverse, 3, &mut DescriptorMemo::default()).unwrap();
+        assert!(!alone.is_empty());
+        assert_eq!(reused, alone);
+        assert_eq!(swapped.0, Some((kept_t, kept_s)));
+        // Other clouds replace what the memo held.
+        let mut stale = DescriptorMemo::default();
+        descriptor_poses(&forward, 3, &mut stale).unwrap();
+        let again = descriptor_poses(&reverse, 3, &mut stale).unwrap();
+        assert_eq!(again, alone);
+        assert_eq!(
+            stale.0.unwrap().0.points.len(),
+            swapped.0.unwrap().0.points.len()
         );
     }
 }

@@ -23,7 +23,7 @@ pub use self::verdict::{
 use nalgebra::Isometry3;
 
 use self::candidates::{Candidate, best_candidate, best_hypotheses, candidates};
-use self::descriptors::descriptor_poses;
+use self::descriptors::{DescriptorMemo, descriptor_poses};
 use self::finalists::{Finalist, best_in_free_space, distinct_best, refine_finalists};
 use self::passes::{
     Pass, PassSettings, SECOND_STAGE_HYPOTHESES, StagePlan, Tables, plan, run_passes, tables,
@@ -61,8 +61,15 @@ pub(crate) fn register_search(
     opts: &RegisterOptions,
     mode: RotationSearch,
 ) -> Result<Registration> {
-    let mut registration =
-        search_one_way(matcher, default_map, (source, target), opts, mode, None)?;
+    let mut descriptors = DescriptorMemo::default();
+    let mut registration = search_one_way(
+        matcher,
+        default_map,
+        (source, target),
+        opts,
+        (mode, None),
+        &mut descriptors,
+    )?;
     let passed = registration
         .reliability
         .as_ref()
@@ -83,8 +90,8 @@ pub(crate) fn register_search(
         default_map,
         (target, source),
         &reverse_opts,
-        mode,
-        Some(inverse),
+        (mode, Some(inverse)),
+        &mut descriptors.swapped(),
     );
     let check = verdict::reverse_check(
         &registration.target_from_source,
@@ -113,14 +120,16 @@ pub(crate) fn register_search(
 /// With `data`, the poses FPFH descriptors vote for and one network pass on the best one's
 /// rotation give the candidates (the 24 of `full` only when the descriptors find no pose);
 /// `data-then-full` adds the 24 when the verdict rejects that conclusion; `full` and `yaw` run
-/// their fixed hypotheses. The conclusion weighs every candidate.
+/// their fixed hypotheses. The conclusion weighs every candidate. `inverse` joins the
+/// candidates (the reverse check's), and `descriptors` keeps the clouds' FPFH descriptors for
+/// the search the other way round.
 fn search_one_way(
     matcher: Matcher<'_>,
     default_map: MatchMap,
     (source, target): (&[Point3], &[Point3]),
     opts: &RegisterOptions,
-    mode: RotationSearch,
-    inverse: Option<Isometry3<f64>>,
+    (mode, inverse): (RotationSearch, Option<Isometry3<f64>>),
+    descriptors: &mut DescriptorMemo,
 ) -> Result<Registration> {
     let inverse: Vec<(Estimator, Isometry3<f64>)> = inverse
         .map(|pose| (Estimator::Inverse, pose))
@@ -156,7 +165,7 @@ fn search_one_way(
     };
     let mut from_data: Option<(Vec<Pass>, Vec<Candidate>)> = None;
     if mode.uses_descriptors() {
-        let poses = descriptor_poses(&input, opts.seed)?;
+        let poses = descriptor_poses(&input, opts.seed, descriptors)?;
         laps.lap("descriptors");
         if let Some(&best) = poses.first() {
             let fixed = hypotheses.len();
