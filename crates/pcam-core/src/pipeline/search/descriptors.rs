@@ -108,16 +108,16 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn the_descriptor_pose_of_a_turned_copy_is_the_turn() {
-        let target = surface();
-        let truth = Isometry3::from_parts(
-            Translation3::new(0.2, -0.1, 0.3),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(2.0, -0.6, 1.1)),
-        );
-        let source: Vec<Point3> = target
+    /// The points of `target` that `keep` keeps, moved by the inverse of `truth` (so that
+    /// `truth` registers them onto `target`), and the options of these tests.
+    fn source_of(
+        target: &[Point3],
+        truth: &Isometry3<f64>,
+        keep: impl Fn(&Point3) -> bool,
+    ) -> (Vec<Point3>, RegisterOptions) {
+        let source = target
             .iter()
-            .filter(|p| p[0] > -0.6)
+            .filter(|p| keep(p))
             .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords.into())
             .collect();
         let opts = RegisterOptions {
@@ -125,6 +125,17 @@ mod tests {
             voxel: Some(0.025),
             ..RegisterOptions::default()
         };
+        (source, opts)
+    }
+
+    #[test]
+    fn the_descriptor_pose_of_a_turned_copy_is_the_turn() {
+        let target = surface();
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.2, -0.1, 0.3),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(2.0, -0.6, 1.1)),
+        );
+        let (source, opts) = source_of(&target, &truth, |p| p[0] > -0.6);
         let input = prepare(&source, &target, &opts).unwrap();
         let poses = descriptor_poses(&input, 3, &mut DescriptorMemo::default()).unwrap();
         let pose = poses.first().expect("a pose");
@@ -143,16 +154,7 @@ mod tests {
             Translation3::new(0.1, 0.2, -0.1),
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(0.4, 1.2, -0.3)),
         );
-        let source: Vec<Point3> = target
-            .iter()
-            .filter(|p| p[1] < 0.5)
-            .map(|p| (truth.inverse() * nalgebra::Point3::from(*p)).coords.into())
-            .collect();
-        let opts = RegisterOptions {
-            units: Units::ScaleFree,
-            voxel: Some(0.025),
-            ..RegisterOptions::default()
-        };
+        let (source, opts) = source_of(&target, &truth, |p| p[1] < 0.5);
         let forward = prepare(&source, &target, &opts).unwrap();
         let mut memo = DescriptorMemo::default();
         descriptor_poses(&forward, 3, &mut memo).unwrap();
