@@ -156,17 +156,6 @@ impl PairViews {
     }
 }
 
-/// The free-space violation of `target_from_source` with each cloud's sensor at its origin
-/// ([`PairViews::violation`] for one pose).
-pub fn pair_free_space_violation(
-    source: &[Point3],
-    target: &[Point3],
-    target_from_source: &Isometry3<f64>,
-    margin: f64,
-) -> f64 {
-    PairViews::new(source, target).violation(source, target, target_from_source, margin)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -214,21 +203,21 @@ mod tests {
         );
         let source = transform_points(&source_from_target, &target);
         let truth = source_from_target.inverse();
-        assert!(pair_free_space_violation(&source, &target, &truth, 0.1) < 0.01);
+        // One pair of range images judges every pose.
+        let views = PairViews::new(&source, &target);
+        let violation = |pose: &Isometry3<f64>| views.violation(&source, &target, pose, 0.1);
+        assert!(violation(&truth) < 0.01);
         // Turned 180° about z around the target's sensor: the wall lands behind it, out of view
         // (nothing to judge); shifted 1.5 towards the sensor, it stands in the seen free space.
         let shifted = Isometry3::from_parts(
             Translation3::new(-1.5, 0.0, 0.0),
             UnitQuaternion::identity(),
         ) * truth;
-        assert!(pair_free_space_violation(&source, &target, &shifted, 0.1) > 0.9);
+        assert!(violation(&shifted) > 0.9);
         let turned = Isometry3::from_parts(
             Translation3::identity(),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
         ) * truth;
-        assert_eq!(
-            pair_free_space_violation(&source, &target, &turned, 0.1),
-            0.0
-        );
+        assert_eq!(violation(&turned), 0.0);
     }
 }
