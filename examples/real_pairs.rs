@@ -5,7 +5,7 @@
 //! `cargo run --release --example real_pairs -- [3dmatch|3dlomatch|bunny|lidar|all] [model.safetensors] [f32|bf16] [REFINE] [SEARCH] [FINE] [SENSORS] [REVERSE]`
 //! (`-` keeps a default; REFINE: `none`, `icp`, `icp-plane` or `opt` overrides the default refinement; SEARCH: `none`,
 //! `yaw`, `full`, `data`, `data-then-full` or `auto` the rotation search; FINE: `on` or `off` the fine stage; SENSORS: `origin`
-//! declares each cloud's sensor at its origin, on every set but the bunny, whose scans share the scanner's registered frame; REVERSE: `reverse` adds the reverse check). The set `tsv:FILE`
+//! declares each cloud's sensor at its origin, on every set but the bunny, whose scans share the scanner's registered frame (`origin-all` declares it there too); REVERSE: `reverse` adds the reverse check). The set `tsv:FILE`
 //! reads pairs from a file of set, name, source path, target path and the 16 row-major values of
 //! target_from_source (`scripts/check_pairs.py` writes one). Each line ends with the verdict's reasons.
 use nalgebra::{Matrix4, Vector3};
@@ -180,10 +180,11 @@ fn main() {
         "off" => false,
         _ => panic!("FINE is on or off"),
     });
-    let sensors_at_origin = match args.next().as_deref() {
-        None | Some("-") => false,
-        Some("origin") => true,
-        Some(other) => panic!("SENSORS is origin or -, got {other}"),
+    let (sensors_at_origin, bunny_too) = match args.next().as_deref() {
+        None | Some("-") => (false, false),
+        Some("origin") => (true, false),
+        Some("origin-all") => (true, true),
+        Some(other) => panic!("SENSORS is origin, origin-all or -, got {other}"),
     };
     let reverse_check = match args.next().as_deref() {
         None | Some("-") => None,
@@ -204,7 +205,8 @@ fn main() {
     let mut by_set: std::collections::BTreeMap<String, SetTally> = Default::default();
     for p in pairs(&data, &which) {
         let pair_settings = PipelineSettings {
-            sensors_at_origin: (sensors_at_origin && p.set != "bunny").then_some(true),
+            sensors_at_origin: (sensors_at_origin && (bunny_too || p.set != "bunny"))
+                .then_some(true),
             ..settings.clone()
         };
         let mut resolved =
@@ -278,11 +280,12 @@ fn main() {
         }
         let fine_text = r.fine.as_ref().map(|f| {
             format!(
-                "fine {} spacing {:.4} fitness {:.3} rmse/d {:.3} ratio {:.1e} sd {:.3}° {:.4} {}",
+                "fine {} spacing {:.4} fitness {:.3} rmse/d {:.3} plane/d {:.3} ratio {:.1e} sd {:.3}° {:.4} {}",
                 if f.applied { "applied" } else { "refused" },
                 f.input_spacing,
                 f.fitness,
                 f.inlier_rmse / f.fitness_distance,
+                f.residual_std / f.fitness_distance,
                 f.constraint_ratio,
                 f.rotation_std_deg
                     .map_or(f64::NAN, |s| s.iter().fold(0.0, |a: f64, b| a.max(*b))),
@@ -291,6 +294,29 @@ fn main() {
                 f.warnings.join("; ")
             )
         });
+        // Each cloud's own points hidden from its origin (more than 3 fitness distances behind
+        // the nearest return in their bin): whether the origin looks like a sensor's
+        // (docs/decisions.md, the free-space test by default).
+        let hidden = |c: &[pcam_core::Point3], deg: f64| {
+            let image = pcam_core::geometry::visibility::RangeImage::new(c, deg);
+            let margin = 3.0 * r.fitness_distance;
+            let (mut hidden, mut seen) = (0usize, 0usize);
+            for q in c {
+                if let Some(nearest) = image.nearest_return(q) {
+                    seen += 1;
+                    hidden += ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt() > nearest + margin)
+                        as usize;
+                }
+            }
+            hidden as f64 / seen.max(1) as f64
+        };
+        let hidden_text = format!(
+            "hidden {:.3} {:.3} 2deg {:.3} {:.3}",
+            hidden(&p.source, 1.0),
+            hidden(&p.target, 1.0),
+            hidden(&p.source, 2.0),
+            hidden(&p.target, 2.0)
+        );
         let reverse_text = r
             .search
             .as_ref()
@@ -303,7 +329,7 @@ fn main() {
                 )
             });
         println!(
-            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {} | free space {} | reverse {}",
+            "{:9} {:28} {} RE {:7.3} TE {:8.5} fitness {:.2} (raw {:.2}, gt {:.2}) rmse/d {:.3} reliable {:5} {:.2} s | {} | {} | {} | {} | free space {} | reverse {} | {}",
             p.set,
             p.name,
             if ok { "ok  " } else { "FAIL" },
@@ -328,7 +354,8 @@ fn main() {
             fine_text.unwrap_or_default(),
             r.free_space_violation
                 .map_or("-".to_string(), |v| format!("{v:.3}")),
-            reverse_text
+            reverse_text,
+            hidden_text
         );
     }
     for (set, (ok, n, mut secs, flag)) in by_set {

@@ -20,6 +20,13 @@ pub const MIN_RELIABLE_FITNESS: f64 = 0.10;
 /// 0.33–0.40, wrong ones of low fitness 0.41–0.59 but one (BENCHMARKS.md, "The verdict at low
 /// overlap").
 pub const LOW_FITNESS: f64 = 0.40;
+/// [`LOW_FITNESS`] when the free space is judged (the sensors declared): there the free space
+/// catches the wrong poses of low overlap, and right ones of real scans are looser than the
+/// simulated rooms the rule was set on. Between 0.30 and 0.40 the rule alone flagged, on nine
+/// tuning lists, 2 wrong poses and 3 right ones (real NYU depth frames), and on the real sets 6
+/// right 3DMatch poses and no wrong one (BENCHMARKS.md, "Tightness where the free space is
+/// judged").
+pub const LOW_FITNESS_FREE_SPACE_JUDGED: f64 = 0.30;
 /// Inlier RMSE above this share of the fitness distance flags a pose of fitness below
 /// [`LOW_FITNESS`].
 pub const MAX_LOW_FITNESS_RMSE_RATIO: f64 = 0.40;
@@ -134,13 +141,18 @@ pub fn verdict(
         reasons.push(format!("not held at the input's resolution: {why}"));
     }
     let rmse_ratio = inlier_rmse / fitness_distance;
+    let low_fitness = if free_space_violation.is_some() {
+        LOW_FITNESS_FREE_SPACE_JUDGED
+    } else {
+        LOW_FITNESS
+    };
     if fitness < MIN_RELIABLE_FITNESS {
         reasons.push(format!(
             "low fitness: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {MIN_RELIABLE_FITNESS})"
         ));
-    } else if fitness < LOW_FITNESS && rmse_ratio > MAX_LOW_FITNESS_RMSE_RATIO {
+    } else if fitness < low_fitness && rmse_ratio > MAX_LOW_FITNESS_RMSE_RATIO {
         reasons.push(format!(
-            "low fitness, not tight: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {LOW_FITNESS}) with an inlier RMSE {rmse_ratio:.2} of that distance (above {MAX_LOW_FITNESS_RMSE_RATIO})"
+            "low fitness, not tight: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {low_fitness}) with an inlier RMSE {rmse_ratio:.2} of that distance (above {MAX_LOW_FITNESS_RMSE_RATIO})"
         ));
     }
     if rmse_ratio > MAX_RELIABLE_RMSE_RATIO && free_space_violation.is_none() {
@@ -248,6 +260,12 @@ mod tests {
         let loose_crossed = verdict(0.6, 0.55 * d, d, None, Some(0.3), None, None);
         assert_eq!(loose_crossed.reasons.len(), 1);
         assert!(loose_crossed.reasons[0].starts_with("free space crossed"));
+        // With the free space judged, the low-fitness rule holds below 0.30 only.
+        assert!(!verdict(0.35, 0.45 * d, d, None, None, None, None).reliable);
+        assert!(verdict(0.35, 0.45 * d, d, None, Some(0.05), None, None).reliable);
+        let judged_low = verdict(0.25, 0.45 * d, d, None, Some(0.05), None, None);
+        assert_eq!(judged_low.reasons.len(), 1);
+        assert!(judged_low.reasons[0].contains("(below 0.3)"));
         let rival = verdict(0.6, 0.4 * d, d, Some((3, 0.59, 0.6)), None, None, None);
         assert!(!rival.reliable && rival.reasons[0].contains("hypothesis 3"));
         let refused = verdict(
