@@ -6,7 +6,10 @@
 use nalgebra::Matrix4;
 use pcam_core::metrics::{rotation_error_deg, translation_error};
 use pcam_core::refine::IcpMethod;
-use pcam_core::search::{MAX_FREE_SPACE_VIOLATION, MAX_RELIABLE_RMSE_RATIO};
+use pcam_core::search::{
+    LOW_FITNESS_FREE_SPACE_JUDGED, MAX_FREE_SPACE_VIOLATION, MAX_LOW_FITNESS_RMSE_RATIO,
+    MAX_RELIABLE_RMSE_RATIO,
+};
 use pcam_core::{Model, Point3, Refinement, RegisterOptions};
 
 fn bundled() -> Model {
@@ -434,6 +437,32 @@ fn with_the_sensors_at_the_origins_a_closest_fit_through_seen_free_space_yields_
     let (ok, r) = register_declared(&model, &crossing, false);
     assert!(!ok, "the closest fit is the wrong pose");
     assert!(r.search.as_ref().unwrap().passed_over.is_none());
+}
+
+#[test]
+fn with_the_sensors_declared_a_right_fragment_pose_of_loose_inliers_is_not_flagged_for_its_fitness()
+{
+    // cloud_bin_21 → cloud_bin_6 (3DMatch): right (measured 2.0°, 0.12 m) and fitting better
+    // than the ground truth, but with few, loose inliers (fitness 0.38, inlier RMSE 0.50 of the
+    // distance), as real fragments fit. With the free space judged, the low-fitness rule holds
+    // below 0.30 only (BENCHMARKS.md, "Tightness where the free space is judged").
+    let Some(pair) = fragment_pair("3DMatch", "cloud_bin_21", "cloud_bin_6") else {
+        return;
+    };
+    let model = bundled();
+    let (ok, r) = register_declared(&model, &pair, true);
+    assert!(ok);
+    let reasons = &r.reliability.as_ref().unwrap().reasons;
+    eprintln!(
+        "fitness {:.3}, inlier RMSE {:.3} of the distance, free space {:?}: {reasons:?}",
+        r.fitness,
+        r.inlier_rmse / r.fitness_distance,
+        r.free_space_violation
+    );
+    assert!(r.fitness >= LOW_FITNESS_FREE_SPACE_JUDGED);
+    assert!(r.inlier_rmse / r.fitness_distance > MAX_LOW_FITNESS_RMSE_RATIO);
+    assert!(!reasons.iter().any(|m| m.starts_with("low fitness")));
+    assert!(!reasons.iter().any(|m| m.starts_with("loose fit")));
 }
 
 /// The default pipeline with the sensors declared at the origins or not: whether the pose is
