@@ -185,9 +185,13 @@ pub struct PipelineArgs {
     /// Each cloud's sensor sits at its origin (LiDAR sweeps, depth frames, fragments in their
     /// first camera's frame): the verdict also flags a pose that puts either cloud in the free
     /// space the other's sensor saw (the record's `free_space_violation`). Not for object scans
-    /// in a shared frame or centred clouds.
-    #[arg(long)]
+    /// in a shared frame or centred clouds. On by default when both files are KITTI `.bin`
+    /// scans, whose format places the sensor there.
+    #[arg(long, overrides_with = "no_sensors_at_origin")]
     pub sensors_at_origin: bool,
+    /// The sensors are not at the clouds' origins, even for KITTI `.bin` files.
+    #[arg(long, overrides_with = "sensors_at_origin")]
+    pub no_sensors_at_origin: bool,
     /// Register the pair the other way round too (the target onto the source) and flag a pose
     /// the two directions disagree on (the record's `search.reverse_check`): for clouds in any
     /// frame, at the cost of a second search.

@@ -55,8 +55,15 @@ impl Settings {
             units: a.units,
             precision: a.precision,
             fine: a.fine.map(|f| f == crate::cli::OnOff::On),
-            sensors_at_origin: a.sensors_at_origin.then_some(true),
+            sensors_at_origin: if a.sensors_at_origin {
+                Some(true)
+            } else if a.no_sensors_at_origin {
+                Some(false)
+            } else {
+                None
+            },
             reverse_check: a.reverse_check.then_some(true),
+            inputs_in_sensor_frames: false,
         };
         // Checks what can be checked before reading any file, naming the option as typed.
         pipeline.validate().map_err(|e| match e {

@@ -12,6 +12,7 @@ use serde_json::Value;
 
 mod common;
 use common::{BIN, demo, s, shared_data, stderr};
+use pcam_core::search::MAX_FREE_SPACE_VIOLATION;
 
 /// The synthetic model file, written once per test process.
 fn model() -> &'static Path {
@@ -942,6 +943,55 @@ fn sensors_at_origin_assess_the_free_space() {
     let share = v["free_space_violation"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&share), "{share}");
     assert_eq!(origin_of(&v, "sensors_at_origin"), "explicit");
+}
+
+/// KITTI `.bin` scans are in their sensor's frame by the format's definition: with both clouds in
+/// that format the free space is judged unless the user says otherwise. The real rotating-LiDAR
+/// pair of `shared/data`, written as KITTI scans.
+#[test]
+fn kitti_scans_have_their_free_space_judged_by_default() {
+    let Some(shared) = shared_data() else {
+        pcam_core::absent::absent("shared-data", "../shared/data is missing: the KITTI scans");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let lidar = shared.join("lidar_pair_koide");
+    let bin = |name: &str| {
+        let points = pcam_core::io::read_point_cloud(&lidar.join(format!("{name}.ply"))).unwrap();
+        let mut bytes = Vec::with_capacity(points.len() * 16);
+        for p in &points {
+            for v in [p[0] as f32, p[1] as f32, p[2] as f32, 0.0] {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let path = dir.path().join(format!("{name}.bin"));
+        std::fs::write(&path, bytes).unwrap();
+        path
+    };
+    let (source, target) = (bin("source"), bin("target"));
+    let gt: Vec<f64> = std::fs::read_to_string(lidar.join("T_target_source.txt"))
+        .unwrap()
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let gt: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| gt[4 * r + c]));
+    let run = |extra: &[&str]| {
+        let out = dir.path().join("T.json");
+        let mut args = vec!["register", s(&source), s(&target), "-o", s(&out), "--quiet"];
+        args.extend_from_slice(extra);
+        assert_ok(&pcam(&args));
+        read_json(&out)
+    };
+    let v = run(&[]);
+    let (re, te) = errors(&matrix(&v["target_from_source"]), &gt);
+    assert!(re < 1.0 && te < 0.2, "RE {re}° TE {te}");
+    assert_eq!(origin_of(&v, "sensors_at_origin"), "input-format");
+    let share = v["free_space_violation"].as_f64().unwrap();
+    assert!(share < MAX_FREE_SPACE_VIOLATION, "{share}");
+    assert_eq!(v["reliable"], true, "{}", v["reliability_reasons"]);
+    let v = run(&["--no-sensors-at-origin"]);
+    assert_eq!(origin_of(&v, "sensors_at_origin"), "explicit");
+    assert!(v["free_space_violation"].is_null());
 }
 
 /// `--reverse-check`: the demo pair registered the other way round lands on the inverse, so the

@@ -28,6 +28,8 @@ pub enum Origin {
     Model,
     /// Derived from the data (sampling density, extent).
     Data,
+    /// Implied by the input files' format (KITTI scans are in their sensor's frame).
+    InputFormat,
     /// The engine's default.
     Default,
 }
@@ -94,6 +96,11 @@ pub struct PipelineSettings {
     /// catches wrong poses that fit well, such as a room laid onto itself turned 90°, on clouds
     /// whatever their frame, for a second search's time. `None`: off.
     pub reverse_check: Option<bool>,
+    /// Both clouds are files of a format that places the sensor at the origin
+    /// ([`crate::io::PointCloudFormat::in_sensor_frame`]: KITTI `.bin`): `sensors_at_origin`
+    /// left unset is then on (origin `input-format`). Set by [`crate::session::run_pair`] from
+    /// the paths; false for clouds given in memory.
+    pub inputs_in_sensor_frames: bool,
 }
 
 impl Default for PipelineSettings {
@@ -118,6 +125,7 @@ impl Default for PipelineSettings {
             fine: None,
             sensors_at_origin: None,
             reverse_check: None,
+            inputs_in_sensor_frames: false,
         }
     }
 }
@@ -363,7 +371,9 @@ impl PipelineSettings {
         {
             notes.warnings.push(Warning::UnusedSafeguard);
         }
+        // Asked for, not implied by the files' format: then it is worth a warning.
         if inputs.sensors_at_origin
+            && self.sensors_at_origin.is_some()
             && inputs.search == RotationSearch::None
             && inputs.units == Units::Metric
         {
@@ -472,7 +482,10 @@ impl PipelineSettings {
         notes.note("precision", precision.name().into(), o);
         let (fine, o) = pick(self.fine, None, None, true);
         notes.note("fine", fine.into(), o);
-        let (sensors_at_origin, o) = pick(self.sensors_at_origin, None, None, false);
+        let (sensors_at_origin, o) = match self.sensors_at_origin {
+            None if self.inputs_in_sensor_frames => (true, Origin::InputFormat),
+            given => pick(given, None, None, false),
+        };
         notes.note("sensors_at_origin", sensors_at_origin.into(), o);
         let (reverse_check, o) = pick(self.reverse_check, None, None, false);
         notes.note("reverse_check", reverse_check.into(), o);
@@ -805,6 +818,35 @@ mod tests {
         let r = resolve(&preset, Some(&conv));
         assert_eq!(r.options.safeguard, Some(930.0));
         assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+    }
+
+    #[test]
+    fn files_in_their_sensors_frames_turn_the_free_space_on_unless_told_otherwise() {
+        let conv = scan_convention();
+        let origin = |r: &Resolved| {
+            r.applied
+                .iter()
+                .find(|a| a.name == "sensors_at_origin")
+                .map(|a| a.origin)
+        };
+        let kitti = |sensors_at_origin, rotation_search| PipelineSettings {
+            sensors_at_origin,
+            rotation_search,
+            inputs_in_sensor_frames: true,
+            ..PipelineSettings::default()
+        };
+        let r = resolve(&kitti(None, None), Some(&conv));
+        assert!(r.options.sensors_at_origin);
+        assert_eq!(origin(&r), Some(Origin::InputFormat));
+        let r = resolve(&kitti(Some(false), None), Some(&conv));
+        assert!(!r.options.sensors_at_origin);
+        assert_eq!(origin(&r), Some(Origin::Explicit));
+        // On the exact path it goes unused, and unasked, so without a warning.
+        let r = resolve(&kitti(None, Some(RotationSearch::None)), Some(&conv));
+        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+        let r = resolve(&PipelineSettings::default(), Some(&conv));
+        assert!(!r.options.sensors_at_origin);
+        assert_eq!(origin(&r), Some(Origin::Default));
     }
 
     #[test]

@@ -171,7 +171,8 @@ pub struct Record {
     /// With `sensors_at_origin`: the share of the points one sensor could judge that lie in the
     /// free space it saw, the larger of the two clouds' (`null`: not assessed).
     pub free_space_violation: Option<f64>,
-    /// Every setting applied, with its value and origin (explicit, preset, model, data, default).
+    /// Every setting applied, with its value and origin (explicit, preset, model, data,
+    /// input-format, default).
     pub applied: Vec<Applied>,
     /// The rotation search and the convention's scale (`null` on the exact PCAM path).
     pub search: Option<SearchReport>,

@@ -24,6 +24,15 @@ pub enum Cloud<'a> {
 }
 
 impl Cloud<'_> {
+    /// Whether the cloud is a file whose format places its sensor at the origin (KITTI `.bin`).
+    pub fn in_sensor_frame(&self) -> bool {
+        match self {
+            Cloud::Path(p) => crate::io::PointCloudFormat::from_path(p)
+                .is_some_and(crate::io::PointCloudFormat::in_sensor_frame),
+            Cloud::Points(_) => false,
+        }
+    }
+
     /// The file, as the record names it (`None` for points in memory).
     pub fn describe(&self) -> Option<String> {
         match self {
@@ -148,6 +157,10 @@ pub fn run_pair<'a>(
     let target_points =
         read(pair.target, max, "read_target", &mut timings).map_err(fail(Step::ReadTarget))?;
     let convention = model.model.convention().map_err(fail(Step::Convention))?;
+    let settings = &PipelineSettings {
+        inputs_in_sensor_frames: pair.source.in_sensor_frame() && pair.target.in_sensor_frame(),
+        ..settings.clone()
+    };
     let resolved = settings.resolve(
         convention.as_ref(),
         &source_points,

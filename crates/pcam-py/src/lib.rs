@@ -74,8 +74,9 @@ use crate::settings::{RawOptions, Settings};
 ///   fragments in their first camera's frame): the verdict also flags a pose that puts a cloud
 ///   in the free space the other's sensor saw (``free_space_violation``), and prefers a finalist
 ///   that crosses none to a closer fit that does, flagged (``search["passed_over"]`` in
-///   :meth:`Registration.to_dict`). Default False: not for object scans in a shared frame or
-///   centred clouds.
+///   :meth:`Registration.to_dict`). Default: True when both clouds are KITTI ``.bin`` files
+///   (their format places the sensor there), else False: not for object scans in a shared frame
+///   or centred clouds.
 /// * ``reverse_check``: register the pair the other way round too (the target onto the source)
 ///   and flag a pose the two directions disagree on (``search["reverse_check"]`` in
 ///   :meth:`Registration.to_dict`); for clouds in any frame, at the cost of a second search.

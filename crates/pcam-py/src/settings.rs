@@ -189,6 +189,7 @@ pub fn settings_from_raw(r: &RawOptions) -> Result<Settings, PcamError> {
         fine: r.fine,
         sensors_at_origin: r.sensors_at_origin,
         reverse_check: r.reverse_check,
+        inputs_in_sensor_frames: false,
         map,
         threshold: r.threshold.map(Some),
         top_n,

@@ -916,6 +916,26 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
         pcam.register(SOURCE, TARGET, rotation_search="sideways")
 
 
+def test_kitti_files_have_their_free_space_judged_unless_told_otherwise(tmp_path, source, target):
+    # KITTI .bin scans are in their sensor's frame by the format's definition
+    paths = []
+    for name, cloud in (("source", source), ("target", target)):
+        rows = np.zeros((len(cloud), 4), dtype="<f4")
+        rows[:, :3] = cloud
+        path = tmp_path / f"{name}.bin"
+        rows.tofile(path)
+        paths.append(str(path))
+    reg = pcam.register(*paths)
+    origins = {a["name"]: a["origin"] for a in reg.to_dict()["applied"]}
+    assert origins["sensors_at_origin"] == "input-format"
+    assert 0.0 <= reg.free_space_violation <= 1.0
+    off = pcam.register(*paths, sensors_at_origin=False)
+    assert off.free_space_violation is None
+    assert {a["name"]: a["origin"] for a in off.to_dict()["applied"]}["sensors_at_origin"] == "explicit"
+    # the same points in memory say nothing of their format
+    assert pcam.register(source, target).free_space_violation is None
+
+
 def test_model_load_by_released_name_reads_the_cache(tmp_path, monkeypatch, source, target):
     monkeypatch.setenv("PCAM_HOME", str(tmp_path))
     with pytest.raises(pcam.ModelNotFoundError) as e:

@@ -74,6 +74,13 @@ impl PointCloudFormat {
         })
     }
 
+    /// Whether the format's clouds are, by its definition, in their sensor's frame (the sensor at
+    /// the origin): KITTI velodyne scans are. Then the verdict's free-space test applies unless
+    /// the user says otherwise ([`crate::PipelineSettings::inputs_in_sensor_frames`]).
+    pub fn in_sensor_frame(self) -> bool {
+        matches!(self, Self::KittiBin)
+    }
+
     /// Short name used in error messages.
     pub fn name(self) -> &'static str {
         match self {
@@ -262,6 +269,20 @@ mod tests {
         match r {
             Err(PcamError::MalformedFile { reason, .. }) => reason,
             other => panic!("expected MalformedFile, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn only_kitti_scans_are_in_their_sensors_frame_by_format() {
+        for (name, in_frame) in [
+            ("000000.bin", true),
+            ("scan.BIN", true),
+            ("scan.ply", false),
+            ("scan.pcd", false),
+            ("scan.xyz", false),
+        ] {
+            let format = PointCloudFormat::from_path(Path::new(name)).unwrap();
+            assert_eq!(format.in_sensor_frame(), in_frame, "{name}");
         }
     }
 

@@ -72,9 +72,15 @@ def _add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fine", choices=["on", "off"], default=_UNSET, metavar="ON|OFF",
                    help="the fine stage after the search's ICP, at the input's point spacing, "
                    "with the pose's uncertainty (default on)")
-    p.add_argument("--sensors-at-origin", action="store_const", const=True, default=_UNSET,
-                   help="each cloud's sensor sits at its origin: the verdict also flags a pose "
-                   "that puts a cloud in the free space the other's sensor saw")
+    sensors = p.add_mutually_exclusive_group()
+    sensors.add_argument("--sensors-at-origin", action="store_const", const=True, default=_UNSET,
+                         dest="sensors_at_origin",
+                         help="each cloud's sensor sits at its origin: the verdict also flags a "
+                         "pose that puts a cloud in the free space the other's sensor saw (on "
+                         "by itself for two KITTI .bin files)")
+    sensors.add_argument("--no-sensors-at-origin", action="store_const", const=False,
+                         dest="sensors_at_origin",
+                         help="the sensors are not at the origins, even for KITTI .bin files")
     p.add_argument("--reverse-check", action="store_const", const=True, default=_UNSET,
                    help="register the pair the other way round too and flag a pose the two "
                    "directions disagree on (a second search's time)")
