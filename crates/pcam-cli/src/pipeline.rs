@@ -28,6 +28,17 @@ impl std::ops::Deref for Settings {
     }
 }
 
+/// A setting with a flag and its `--no-` flag (clap keeps the last one given): on, off or unset.
+fn either(on: bool, off: bool) -> Option<bool> {
+    if on {
+        Some(true)
+    } else if off {
+        Some(false)
+    } else {
+        None
+    }
+}
+
 impl Settings {
     pub fn from_args(a: &PipelineArgs) -> Result<Self> {
         let pipeline = PipelineSettings {
@@ -38,13 +49,7 @@ impl Settings {
             top_n: a.top.map(|m| m.0).unwrap_or(None),
             voxel: a.voxel.map(|m| m.0),
             num_points: a.num_points,
-            center: if a.center {
-                Some(true)
-            } else if a.no_center {
-                Some(false)
-            } else {
-                None
-            },
+            center: either(a.center, a.no_center),
             refine: a.refine,
             icp_distance: a.icp_distance,
             fitness_distance: a.fitness_distance,
@@ -55,13 +60,7 @@ impl Settings {
             units: a.units,
             precision: a.precision,
             fine: a.fine.map(|f| f == crate::cli::OnOff::On),
-            sensors_at_origin: if a.sensors_at_origin {
-                Some(true)
-            } else if a.no_sensors_at_origin {
-                Some(false)
-            } else {
-                None
-            },
+            sensors_at_origin: either(a.sensors_at_origin, a.no_sensors_at_origin),
             reverse_check: a.reverse_check.then_some(true),
             inputs_in_sensor_frames: false,
         };
