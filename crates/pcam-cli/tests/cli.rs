@@ -480,8 +480,7 @@ fn errors(est: &[[f64; 4]; 4], gt: &[[f64; 4]; 4]) -> (f64, f64) {
 
 #[test]
 fn batch_rerun_and_eval_on_bunny_pairs() {
-    let Some(shared) = shared_data() else {
-        pcam_core::absent::absent("shared-data", "../shared/data is missing: the bunny batch");
+    let Some(shared) = shared_data("the bunny batch") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -950,8 +949,7 @@ fn sensors_at_origin_assess_the_free_space() {
 /// pair of `shared/data`, written as KITTI scans.
 #[test]
 fn kitti_scans_have_their_free_space_judged_by_default() {
-    let Some(shared) = shared_data() else {
-        pcam_core::absent::absent("shared-data", "../shared/data is missing: the KITTI scans");
+    let Some(shared) = shared_data("the KITTI scans") else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

@@ -16,10 +16,15 @@ pub fn demo(name: &str) -> PathBuf {
     repo_root().join("data/demo").join(name)
 }
 
-/// `../shared/data` beside the repository, if present.
-pub fn shared_data() -> Option<PathBuf> {
+/// `../shared/data` beside the repository, if present; if not, reported absent for `what` (a
+/// failure in CI unless `PCAM_ABSENT` names `shared-data`).
+pub fn shared_data(what: &str) -> Option<PathBuf> {
     let p = repo_root().join("../shared/data");
-    p.is_dir().then_some(p)
+    if !p.is_dir() {
+        pcam_core::absent::absent("shared-data", &format!("../shared/data is missing: {what}"));
+        return None;
+    }
+    Some(p)
 }
 
 /// pcam-core's `Weights::synthetic(seed)` as a file under the target's temp folder, written
