@@ -254,12 +254,13 @@ pub(crate) fn best_in_free_space(
     }
     (1..finals.len().min(violations.len()))
         .filter(|&i| violations[i] <= max_violation)
-        .reduce(
-            |a, b| match finals[b].choice_score > finals[a].choice_score {
-                true => b,
-                false => a,
-            },
-        )
+        .reduce(|a, b| {
+            if finals[b].choice_score > finals[a].choice_score {
+                b
+            } else {
+                a
+            }
+        })
 }
 
 /// The finalist that fits closest, not the one with most points merely within the distance: a

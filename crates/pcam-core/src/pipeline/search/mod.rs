@@ -454,6 +454,7 @@ fn search(
 /// The finalists (the winner first), the fine stage's report, each finalist's free-space
 /// violation when the sensors are declared (by index, the winner's before the fine stage), and
 /// the closest fit passed over for crossing it.
+#[derive(Default)]
 struct FinalStage {
     finals: Vec<Finalist>,
     fine: Option<FineReport>,
@@ -471,11 +472,22 @@ impl FinalStage {
         pose: &Isometry3<f64>,
         fitness_distance: f64,
     ) -> Option<f64> {
-        let margin = verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance;
         self.views
             .as_ref()
-            .map(|views| views.violation(&input.full_s, &input.full_t, pose, margin))
+            .map(|views| free_space_violation(views, input, pose, fitness_distance))
     }
+}
+
+/// The free-space violation of `pose` between the search's clouds, with the margin the verdict
+/// judges at `fitness_distance`.
+fn free_space_violation(
+    views: &PairViews,
+    input: &SearchInput,
+    pose: &Isometry3<f64>,
+    fitness_distance: f64,
+) -> f64 {
+    let margin = verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance;
+    views.violation(&input.full_s, &input.full_t, pose, margin)
 }
 
 /// With ICP, the finalists refined (the closest fit first; with the sensors declared, the best
@@ -494,13 +506,7 @@ fn finalists_and_fine(
         max_distance,
     } = opts.refinement
     else {
-        return Ok(FinalStage {
-            finals: Vec::new(),
-            fine: None,
-            violations: Vec::new(),
-            passed_over: None,
-            views: None,
-        });
+        return Ok(FinalStage::default());
     };
     let chosen = distinct_best(candidates, input.spacing);
     let mut finals = refine_finalists(
@@ -514,11 +520,10 @@ fn finalists_and_fine(
     let views = opts
         .sensors_at_origin
         .then(|| PairViews::new(&input.full_s, &input.full_t));
-    let margin = verdict::FREE_SPACE_MARGIN_RATIO * fitness_distance;
     let mut violations: Vec<f64> = match &views {
         Some(views) => finals
             .iter()
-            .map(|f| views.violation(&input.full_s, &input.full_t, &f.pose, margin))
+            .map(|f| free_space_violation(views, input, &f.pose, fitness_distance))
             .collect(),
         None => Vec::new(),
     };
