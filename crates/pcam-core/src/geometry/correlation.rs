@@ -64,7 +64,7 @@ impl Grid {
         }
         lo -= Vector3::repeat(margin);
         hi += Vector3::repeat(margin);
-        let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
+        let dims = [0, 1, 2].map(|a| (((hi[a] - lo[a]) / cell).floor() as usize).saturating_add(1));
         Grid { origin: lo, dims }
     }
 
@@ -185,9 +185,16 @@ pub fn best_translations(
     let (grid_t, grid_s, dims) = loop {
         let grid_t = Grid::around(target, opts.distance, cell);
         let grid_s = Grid::around(source, 0.0, cell);
-        let dims = [0, 1, 2].map(|a| fast_length(grid_t.dims[a] + grid_s.dims[a]));
-        if dims.iter().product::<usize>() <= MAX_GRID_CELLS {
-            break (grid_t, grid_s, dims);
+        // Counted in f64 first: a tiny cell (a user's `--voxel 1e-12`) would overflow the
+        // product, and `fast_length` would crawl towards a huge length.
+        let cells: f64 = (0..3)
+            .map(|a| grid_t.dims[a] as f64 + grid_s.dims[a] as f64)
+            .product();
+        if cells <= MAX_GRID_CELLS as f64 {
+            let dims = [0, 1, 2].map(|a| fast_length(grid_t.dims[a] + grid_s.dims[a]));
+            if dims.iter().product::<usize>() <= MAX_GRID_CELLS {
+                break (grid_t, grid_s, dims);
+            }
         }
         cell *= 1.25;
     };
@@ -436,5 +443,21 @@ mod tests {
         );
         let bad = TranslationSearchOptions { cell: 0.0, ..opts };
         assert!(best_translations(&source, &target, &bad).is_err());
+    }
+
+    #[test]
+    fn a_tiny_cell_is_coarsened_without_overflow() {
+        let target = corner();
+        let t = Vector3::new(0.1, -0.05, 0.02);
+        let source = moved_back(&target, t, f64::INFINITY);
+        let opts = TranslationSearchOptions {
+            cell: 1e-12,
+            distance: 2e-12,
+            num_peaks: 1,
+            min_separation: 0.1,
+        };
+        let peaks = best_translations(&source, &target, &opts).unwrap();
+        assert_eq!(peaks.len(), 1);
+        assert!(peaks[0].translation.iter().all(|x| x.is_finite()));
     }
 }

@@ -2,7 +2,8 @@
 //! whole, synced, given mode 0644, then renamed over the destination. A reader (or a crash) sees
 //! the old file or the complete new one, never a part; a failed write leaves the old file and no
 //! temporary behind. Every front end (the command, the Python package, both batch runners, the
-//! model cache) writes through [`write_file_with`].
+//! model cache) writes through [`write_file_with`]. A device or a FIFO (`/dev/null`, `/dev/stdout`,
+//! a named pipe) is written into as it is, not replaced.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, BufWriter, Write};
@@ -72,6 +73,9 @@ pub fn write_file_before_rename(
     write: impl FnOnce(&mut dyn Write) -> io::Result<()>,
     before_rename: impl FnOnce() -> io::Result<()>,
 ) -> io::Result<()> {
+    if is_special(path) {
+        return write_in_place(path, write);
+    }
     let (tmp, file) = create_temporary(path)?;
     let result = (|| {
         let mut w = BufWriter::new(file);
@@ -87,6 +91,32 @@ pub fn write_file_before_rename(
         let _ = fs::remove_file(&tmp);
     }
     result
+}
+
+/// Whether `path` (followed through links) is a device, a FIFO or a socket: renaming over it
+/// would replace `/dev/null` or a pipe with a plain file.
+fn is_special(path: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if let Ok(meta) = fs::metadata(path) {
+            let t = meta.file_type();
+            return t.is_char_device() || t.is_block_device() || t.is_fifo() || t.is_socket();
+        }
+    }
+    let _ = path;
+    false
+}
+
+/// Writes into a special file as it is: no temporary, no rename (its errors, such as
+/// `/dev/full`'s, are the write's).
+fn write_in_place(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> io::Result<()> {
+    let mut w = BufWriter::new(OpenOptions::new().write(true).open(path)?);
+    write(&mut w)?;
+    w.flush()
 }
 
 /// [`write_file_with`] of `bytes`.
@@ -121,6 +151,29 @@ mod tests {
             assert_eq!(mode, FILE_MODE, "{mode:o}");
         }
         assert_eq!(names(dir.path()), ["a.json"]);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn special_files_are_written_into_not_replaced() {
+        use std::os::unix::fs::FileTypeExt;
+        write_file(Path::new("/dev/null"), b"gone\n").unwrap();
+        assert!(
+            fs::metadata("/dev/null")
+                .unwrap()
+                .file_type()
+                .is_char_device()
+        );
+        if fs::metadata("/dev/full").is_ok_and(|m| m.file_type().is_char_device()) {
+            let err = write_file(Path::new("/dev/full"), b"x").unwrap_err();
+            assert!(!err.to_string().is_empty());
+            assert!(
+                fs::metadata("/dev/full")
+                    .unwrap()
+                    .file_type()
+                    .is_char_device()
+            );
+        }
     }
 
     #[test]

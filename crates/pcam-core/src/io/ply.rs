@@ -232,7 +232,9 @@ fn parse_ply_unguarded(bytes: &[u8], limit: usize) -> Parsed {
 }
 
 /// Writes a binary little-endian PLY with `float x y z` (coordinates rounded to f32, the layout of
-/// the project's data files). Atomic: a temporary file is renamed into place.
+/// the project's data files), or `double x y z` where the cloud lies so far from its origin
+/// that f32 would round its points by more than a millionth of its extent (georeferenced scans).
+/// Atomic: a temporary file is renamed into place.
 pub fn write_ply(path: &Path, points: &[Point3]) -> Result<()> {
     write_ply_impl(path, points, None)
 }
@@ -248,12 +250,30 @@ pub fn write_ply_with_colors(path: &Path, points: &[Point3], colors: &[[u8; 3]])
     write_ply_impl(path, points, Some(colors))
 }
 
+/// Whether f32 would round `points` by more than a millionth of their bounding box's diagonal.
+fn needs_double(points: &[Point3]) -> bool {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut largest = 0.0f64;
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+            largest = largest.max(p[a].abs());
+        }
+    }
+    let extent = (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt();
+    largest * f64::from(f32::EPSILON) > 1e-6 * extent
+}
+
 fn write_ply_impl(path: &Path, points: &[Point3], colors: Option<&[[u8; 3]]>) -> Result<()> {
     check_finite_output(points)?;
+    let double = needs_double(points);
+    let ty = if double { "double" } else { "float" };
     write_atomically(path, |w| {
         write!(
             w,
-            "ply\nformat binary_little_endian 1.0\ncomment written by pcam\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
+            "ply\nformat binary_little_endian 1.0\ncomment written by pcam\nelement vertex {}\nproperty {ty} x\nproperty {ty} y\nproperty {ty} z\n",
             points.len()
         )?;
         if colors.is_some() {
@@ -262,7 +282,11 @@ fn write_ply_impl(path: &Path, points: &[Point3], colors: Option<&[[u8; 3]]>) ->
         w.write_all(b"end_header\n")?;
         for (i, p) in points.iter().enumerate() {
             for v in p {
-                w.write_all(&(*v as f32).to_le_bytes())?;
+                if double {
+                    w.write_all(&v.to_le_bytes())?;
+                } else {
+                    w.write_all(&(*v as f32).to_le_bytes())?;
+                }
             }
             if let Some(c) = colors {
                 w.write_all(&c[i])?;
@@ -442,5 +466,28 @@ mod tests {
         assert!(
             malformed_reason(parse_point_cloud(huge, PointCloudFormat::Ply)).contains("truncated")
         );
+    }
+
+    #[test]
+    fn clouds_far_from_their_origin_are_written_in_double() {
+        let dir = tempfile::tempdir().unwrap();
+        let near = sample_points();
+        let far: Vec<Point3> = near
+            .iter()
+            .map(|p| [p[0] + 4.5e5, p[1] + 5.3e6, p[2] + 0.123456789])
+            .collect();
+        for (name, points, ty) in [("near.ply", &near, "float"), ("far.ply", &far, "double")] {
+            let path = dir.path().join(name);
+            write_ply(&path, points).unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let header = String::from_utf8_lossy(&bytes[..120]);
+            assert!(header.contains(&format!("property {ty} x")), "{header}");
+            let back = read_point_cloud(&path).unwrap();
+            if ty == "double" {
+                assert_eq!(&back, points);
+            } else {
+                assert_close(&back, points, 1e-6);
+            }
+        }
     }
 }
