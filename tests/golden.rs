@@ -516,3 +516,79 @@ fn with_the_sensors_at_the_origins_a_loose_fit_that_crosses_no_free_space_passes
     assert!(!loose(&declared));
     assert!(declared.reliability.unwrap().reliable);
 }
+
+/// Georeferenced scans lie 10⁵-10⁷ m from their origin; the search runs in a frame near the
+/// clouds and the record comes back in the inputs' frame.
+#[test]
+fn a_pair_far_from_its_origin_is_registered_as_well_and_its_record_is_in_the_inputs_frame() {
+    let model = bundled();
+    let (s, t, gt) = demo();
+    let offset = nalgebra::Vector3::new(4.5e5, 5.3e6, 120.0);
+    let far = |cloud: &[Point3]| -> Vec<Point3> {
+        cloud
+            .iter()
+            .map(|p| (nalgebra::Vector3::from(*p) + offset).into())
+            .collect()
+    };
+    let (s_far, t_far) = (far(&s), far(&t));
+    let opts = default_pipeline(&model, &s_far, &t_far);
+    let r = model.register(&s_far, &t_far, &opts).unwrap();
+    // Judged near the clouds: 0.05° about an origin 5300 km away is 4.6 km of the 4×4's
+    // translation, whatever the fit.
+    let shift = nalgebra::Translation3::from(offset);
+    let mut near_clouds = r.clone();
+    near_clouds.target_from_source = shift.inverse() * r.target_from_source * shift;
+    let (re, te) = errors(&near_clouds, &gt);
+    eprintln!("far: RE {re:.3}°, TE {te:.5} m, fitness {:.3}", r.fitness);
+    assert!(re < 2.0 && te < 0.005, "far: RE {re:.2}°, TE {te:.4} m");
+    assert_eq!(
+        r.reliability.as_ref().map(|x| x.reliable),
+        Some(true),
+        "{:?}",
+        r.reliability
+    );
+    // The points it reports lie where the inputs do.
+    assert!((nalgebra::Vector3::from(r.source_points[0]) - offset).norm() < 1.0);
+    assert!((nalgebra::Vector3::from(r.target_points[0]) - offset).norm() < 1.0);
+    // The information matrix is Open3D's in the inputs' frame, as if computed there.
+    let fine = r.fine.as_ref().expect("the fine stage");
+    assert!(fine.applied, "{:?}", fine.warnings);
+    let (quality, expected) = pcam_core::refine::information_matrix(
+        &s_far,
+        &t_far,
+        &r.target_from_source,
+        fine.fitness_distance,
+    )
+    .unwrap();
+    let got = nalgebra::Matrix6::from_fn(|i, j| fine.information_matrix[i][j]);
+    assert!(
+        (got - expected).norm() <= 1e-6 * expected.norm(),
+        "{got} against {expected}"
+    );
+    assert!((quality.fitness - fine.fitness).abs() < 1e-3);
+    // Its deviations are those of the same pair registered near the origin, carried to the
+    // inputs' frame: the rotation's alike, the 4×4 translation's grown by the lever of the
+    // rotation about an origin 5300 km away (a twist (ω, v) there is (ω, v + offset × ω)).
+    let near = model
+        .register(&s, &t, &default_pipeline(&model, &s, &t))
+        .unwrap();
+    let near_fine = near.fine.as_ref().unwrap();
+    let near_cov = nalgebra::Matrix6::from_fn(|i, j| near_fine.covariance.unwrap()[i][j]);
+    let mut to_inputs = nalgebra::Matrix6::<f64>::identity();
+    to_inputs
+        .fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&offset.cross_matrix());
+    let carried = to_inputs * near_cov * to_inputs.transpose();
+    let (rotation, translation) = pcam_core::refine::pose_std(&carried, &r.target_from_source);
+    let (far_rotation, far_translation) = (
+        fine.rotation_std_deg.unwrap(),
+        fine.translation_std.unwrap(),
+    );
+    eprintln!(
+        "std: near carried {rotation:?} {translation:?}, far {far_rotation:?} {far_translation:?}"
+    );
+    for k in 0..3 {
+        assert!((far_rotation[k] / rotation[k] - 1.0).abs() < 0.25);
+        assert!((far_translation[k] / translation[k] - 1.0).abs() < 0.25);
+    }
+}

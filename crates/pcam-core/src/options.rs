@@ -148,6 +148,12 @@ pub enum Warning {
     UnusedSensorsAtOrigin,
     /// The reverse check was asked for on the exact path, which gives no verdict.
     UnusedReverseCheck,
+    /// The sensors were declared with a refinement that runs no ICP: the search judges the free
+    /// space on its ICP finalists only.
+    SensorsAtOriginWithoutIcp {
+        /// The refinement that was set.
+        refine: RefineMethod,
+    },
     /// One cloud is [`SIZE_MISMATCH_RATIO`] times the other's size or more (robust radii): most
     /// often two units (millimetres and metres), else a small part of a large scene.
     SizeMismatch {
@@ -180,6 +186,11 @@ impl std::fmt::Display for Warning {
             ),
             Warning::UnusedReverseCheck => f.write_str(
                 "the reverse check has no effect on the exact PCAM path (rotation search none, metric units): it is a test of the search's verdict",
+            ),
+            Warning::SensorsAtOriginWithoutIcp { refine } => write!(
+                f,
+                "the sensors at the origins have no effect with refine {}: the free space is judged on the ICP's finalists (refine icp or icp-plane)",
+                refine.name()
             ),
             Warning::SizeMismatch { larger, ratio } => {
                 let smaller = if *larger == "source" { "target" } else { "source" };
@@ -372,12 +383,14 @@ impl PipelineSettings {
             notes.warnings.push(Warning::UnusedSafeguard);
         }
         // Asked for, not implied by the files' format: then it is worth a warning.
-        if inputs.sensors_at_origin
-            && self.sensors_at_origin.is_some()
-            && inputs.search == RotationSearch::None
-            && inputs.units == Units::Metric
-        {
-            notes.warnings.push(Warning::UnusedSensorsAtOrigin);
+        if inputs.sensors_at_origin && self.sensors_at_origin.is_some() {
+            if inputs.search == RotationSearch::None && inputs.units == Units::Metric {
+                notes.warnings.push(Warning::UnusedSensorsAtOrigin);
+            } else if !refine.runs_icp() {
+                notes
+                    .warnings
+                    .push(Warning::SensorsAtOriginWithoutIcp { refine });
+            }
         }
         if inputs.reverse_check
             && inputs.search == RotationSearch::None
@@ -876,6 +889,37 @@ mod tests {
             );
             assert!(r.warnings.is_empty(), "{:?}", r.warnings);
         }
+    }
+
+    #[test]
+    fn declared_sensors_without_an_icp_are_reported_as_unused() {
+        let conv = scan_convention();
+        for (refine, warned) in [
+            (RefineMethod::None, true),
+            (RefineMethod::Opt, true),
+            (RefineMethod::Icp, false),
+            (RefineMethod::IcpPlane, false),
+        ] {
+            let settings = PipelineSettings {
+                sensors_at_origin: Some(true),
+                refine: Some(refine),
+                ..PipelineSettings::default()
+            };
+            let r = resolve(&settings, Some(&conv));
+            let expected = if warned {
+                vec![Warning::SensorsAtOriginWithoutIcp { refine }]
+            } else {
+                Vec::new()
+            };
+            assert_eq!(r.warnings, expected, "{}", refine.name());
+        }
+        // Implied by the files' format, not asked for: no warning.
+        let implied = PipelineSettings {
+            refine: Some(RefineMethod::None),
+            inputs_in_sensor_frames: true,
+            ..PipelineSettings::default()
+        };
+        assert!(resolve(&implied, Some(&conv)).warnings.is_empty());
     }
 
     #[test]

@@ -8,6 +8,7 @@ pub(crate) mod checks;
 pub mod convention;
 pub(crate) mod exact;
 pub(crate) mod laps;
+pub mod local_frame;
 pub mod matcher;
 pub mod model;
 pub(crate) mod prepare;

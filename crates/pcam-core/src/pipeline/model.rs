@@ -6,6 +6,7 @@ use std::path::Path;
 use super::checks::{check_cloud, check_input, rename};
 use super::convention::{InputConvention, METADATA_KEY};
 use super::exact::register_exact;
+use super::local_frame::LocalFrame;
 use super::matcher::{Backend, Matcher};
 use super::rotations::RotationSearch;
 use super::search::register_search;
@@ -138,6 +139,18 @@ impl Model {
         let max_rotation = self.convention()?.map(|c| c.max_rotation_deg);
         let search = opts.rotation_search.resolve(max_rotation);
         if search != RotationSearch::None || opts.units == Units::ScaleFree {
+            if let Some(frame) = LocalFrame::for_pair(target, opts.sensors_at_origin) {
+                let (source, target) = (frame.enter(source), frame.enter(target));
+                let inner = register_search(
+                    self.matcher(),
+                    self.default_map,
+                    &source,
+                    &target,
+                    opts,
+                    search,
+                )?;
+                return Ok(frame.leave(inner));
+            }
             return register_search(
                 self.matcher(),
                 self.default_map,
