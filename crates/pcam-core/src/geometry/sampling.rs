@@ -36,12 +36,21 @@ pub fn voxel_downsample_indices(points: &[Point3], voxel: f64) -> Result<Vec<usi
     let mut seen: HashSet<[i64; 3]> = HashSet::with_capacity(points.len() / 4 + 1);
     let mut kept = Vec::new();
     for (i, p) in points.iter().enumerate() {
-        // `as` saturates for huge or non-finite values: no panic, just a shared edge voxel.
-        let key = [
-            (p[0] / voxel).floor() as i64,
-            (p[1] / voxel).floor() as i64,
-            (p[2] / voxel).floor() as i64,
-        ];
+        let scaled = [p[0] / voxel, p[1] / voxel, p[2] / voxel];
+        // A finite point whose voxel index leaves i64 would share a saturated edge voxel with
+        // every other such point: the voxel is too fine for these coordinates.
+        if let Some(a) = (0..3).find(|&a| p[a].is_finite() && !(scaled[a].abs() < 9.0e18)) {
+            return Err(PcamError::InvalidOption {
+                name: "voxel",
+                reason: format!(
+                    "the voxel {voxel:e} is too fine for coordinates as large as {:e}: their voxel indices overflow (a voxel above {:e})",
+                    p[a].abs(),
+                    p[a].abs() / 9.0e18
+                ),
+            });
+        }
+        // `as` saturates for non-finite values: no panic, just a shared edge voxel.
+        let key = scaled.map(|x| x.floor() as i64);
         if seen.insert(key) {
             kept.push(i);
         }
@@ -267,6 +276,14 @@ impl PointIndex {
 mod tests {
     use super::*;
     use rand::Rng;
+
+    #[test]
+    fn a_voxel_too_fine_for_the_coordinates_is_an_error() {
+        let pts = vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]];
+        let err = voxel_downsample(&pts, 1e-30).unwrap_err().to_string();
+        assert!(err.contains("too fine"), "{err}");
+        assert_eq!(voxel_downsample(&pts, 1e-12).unwrap().len(), 2);
+    }
 
     #[test]
     fn voxel_keeps_first_point_per_voxel_in_order() {

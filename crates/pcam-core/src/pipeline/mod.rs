@@ -2,7 +2,8 @@
 //! model's input [`convention`] and the [`released`] configurations, the rotation hypotheses
 //! ([`rotations`]), the input checks and the preprocessing (written once), the network run by
 //! its backend, then the two paths built on them — the exact PCAM path and the [`search`] — and
-//! on top the [`model`] whose [`model::Model::register`] picks one.
+//! on top the [`model`] whose [`model::Model::register`] picks one (and runs the search in a
+//! [`local_frame`] near clouds given far from their origin).
 
 pub(crate) mod checks;
 pub mod convention;
