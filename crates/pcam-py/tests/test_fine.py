@@ -55,3 +55,24 @@ def test_fine_off_leaves_the_coarse_pose_and_no_matrix(source, target, default_r
     # The exact PCAM path never runs it.
     e = pcam.register(source, target, rotation_search="none", refine="none", units="metric")
     assert e.to_dict()["fine"] is None
+
+
+def test_a_pair_far_from_its_origin_gets_the_same_pose_and_a_record_in_its_own_frame(
+    default_result, source, target
+):
+    # Georeferenced coordinates: the search runs near the clouds, the record comes back.
+    offset = np.array([4.5e5, 5.3e6, 120.0])
+    far = pcam.register(source + offset, target + offset)
+    assert far.reliable, far.reliability_reasons
+    shift = np.eye(4)
+    shift[:3, 3] = offset
+    near_clouds = np.linalg.inv(shift) @ far.target_from_source @ shift
+    np.testing.assert_allclose(near_clouds, default_result.target_from_source, atol=1e-6)
+    # Open3D's information matrix in those coordinates: its rows for a target point q are
+    # [-[q]x  I], so moving q by the offset c maps the near matrix by B = [[I, 0], [-[c]x, I]].
+    c = offset
+    skew = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+    b = np.eye(6)
+    b[3:, :3] = -skew
+    expected = b.T @ default_result.information_matrix @ b
+    np.testing.assert_allclose(far.information_matrix, expected, rtol=1e-6, atol=1e-6 * np.abs(expected).max())
