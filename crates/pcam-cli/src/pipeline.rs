@@ -126,21 +126,26 @@ pub fn run_pair<'a>(
     };
     let out =
         session::run_pair(model, &settings.pipeline, &pair, run).map_err(|f| failure(f, input))?;
-    // Said after a successful registration only: a failure prints its one error line.
+    // Said after a successful registration only: a failure prints its one error line. In a
+    // batch each line names its pair.
+    let pair_prefix = input
+        .name
+        .map(|n| format!("pair {n}: "))
+        .unwrap_or_default();
     for w in &out.resolved.warnings {
         match w {
             // A named model is the user's choice; the ICP distance was reported when the
             // options were checked.
             pcam_core::Warning::NoConvention if input.name.is_some() => {}
             pcam_core::Warning::UnusedIcpDistance { .. } => {}
-            w => crate::warn(&w.to_string()),
+            w => crate::warn(&format!("{pair_prefix}{w}")),
         }
     }
     if let Some(rel) = &out.registration.reliability
         && !rel.reliable
     {
         crate::warn(&format!(
-            "the registration looks unreliable: {}",
+            "{pair_prefix}the registration looks unreliable: {}",
             rel.reasons.join("; ")
         ));
     }

@@ -877,3 +877,38 @@ fn a_batch_with_corrupt_pairs_finishes_every_good_pair() {
         vec!["good1.json", "good2.json", "summary.json"]
     );
 }
+
+#[test]
+fn a_batch_names_the_pair_in_each_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (demo("bun000.ply"), demo("bun045.ply"));
+    let list = dir.path().join("pairs.tsv");
+    fs::write(
+        &list,
+        format!("name\tsource\ttarget\nfirst\t{}\t{}\n", s(&a), s(&b)),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let o = pcam(
+        &[
+            "batch",
+            s(&list),
+            "--out-dir",
+            s(&out),
+            "--model",
+            s(model()),
+            "--num-points",
+            "256",
+            "--sensors-at-origin",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.lines().any(
+            |l| l.starts_with("warning: pair first: the sensors at the origins have no effect")
+        ),
+        "{err}"
+    );
+}
