@@ -824,6 +824,22 @@ fn a_batch_killed_midway_resumes_without_redoing_finished_pairs() {
     );
 }
 
+/// `pcam batch LIST --out-dir OUT` with the synthetic model at 256 points, and `extra`.
+fn batch_256(list: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "batch",
+        s(list),
+        "--out-dir",
+        s(out),
+        "--model",
+        s(model()),
+        "--num-points",
+        "256",
+    ];
+    args.extend_from_slice(extra);
+    pcam(&args, &[])
+}
+
 #[test]
 fn a_batch_with_corrupt_pairs_finishes_every_good_pair() {
     let dir = tempfile::tempdir().unwrap();
@@ -843,19 +859,7 @@ fn a_batch_with_corrupt_pairs_finishes_every_good_pair() {
     let list = dir.path().join("pairs.tsv");
     fs::write(&list, tsv).unwrap();
     let out = dir.path().join("out");
-    let o = pcam(
-        &[
-            "batch",
-            s(&list),
-            "--out-dir",
-            s(&out),
-            "--model",
-            s(model()),
-            "--num-points",
-            "256",
-        ],
-        &[],
-    );
+    let o = batch_256(&list, &out, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     for bad in ["corrupt", "missing", "nan", "few"] {
@@ -889,20 +893,7 @@ fn a_batch_names_the_pair_in_each_warning() {
     )
     .unwrap();
     let out = dir.path().join("out");
-    let o = pcam(
-        &[
-            "batch",
-            s(&list),
-            "--out-dir",
-            s(&out),
-            "--model",
-            s(model()),
-            "--num-points",
-            "256",
-            "--sensors-at-origin",
-        ],
-        &[],
-    );
+    let o = batch_256(&list, &out, &["--sensors-at-origin"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     assert!(

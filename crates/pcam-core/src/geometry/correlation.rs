@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
-use super::Point3;
+use super::{Point3, bounds};
 use crate::error::{PcamError, Result};
 
 /// The correlation grid holds at most this many cells; a larger extent coarsens the cell.
@@ -55,13 +55,8 @@ struct Grid {
 
 impl Grid {
     fn around(points: &[Point3], margin: f64, cell: f64) -> Grid {
-        let mut lo = Vector3::repeat(f64::INFINITY);
-        let mut hi = Vector3::repeat(f64::NEG_INFINITY);
-        for p in points {
-            let v = Vector3::from(*p);
-            lo = lo.inf(&v);
-            hi = hi.sup(&v);
-        }
+        let (lo, hi) = bounds(points);
+        let (mut lo, mut hi) = (Vector3::from(lo), Vector3::from(hi));
         lo -= Vector3::repeat(margin);
         hi += Vector3::repeat(margin);
         let dims = [0, 1, 2].map(|a| (((hi[a] - lo[a]) / cell).floor() as usize).saturating_add(1));

@@ -11,4 +11,5 @@ pub mod refine;
 pub mod sampling;
 pub mod visibility;
 
+pub(crate) use points::bounds;
 pub use points::{Point3, squared_distance};

@@ -14,7 +14,7 @@ use ply_rs_bw::ply::{
 use super::parse::{Fail, Parsed, check_count, clip, malformed};
 use super::write::{check_finite_output, write_atomically};
 use crate::error::{PcamError, Result};
-use crate::geometry::Point3;
+use crate::geometry::{Point3, bounds};
 
 /// A vertex that keeps x, y, z (any scalar type) and ignores every other property.
 struct PlyXyz([f64; 3]);
@@ -252,16 +252,10 @@ pub fn write_ply_with_colors(path: &Path, points: &[Point3], colors: &[[u8; 3]])
 
 /// Whether f32 would round `points` by more than a millionth of their bounding box's diagonal.
 fn needs_double(points: &[Point3]) -> bool {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut largest = 0.0f64;
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-            largest = largest.max(p[a].abs());
-        }
-    }
+    let (lo, hi) = bounds(points);
+    let largest = (0..3)
+        .map(|a| lo[a].abs().max(hi[a].abs()))
+        .fold(0.0, f64::max);
     let extent = (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt();
     largest * f64::from(f32::EPSILON) > 1e-6 * extent
 }

@@ -13,6 +13,7 @@ use nalgebra::{Isometry3, Matrix3, Matrix6, Translation3, Vector3};
 use super::search::report::SearchReport;
 use super::types::Registration;
 use crate::geometry::Point3;
+use crate::geometry::bounds;
 use crate::geometry::refine::pose_std;
 
 /// The clouds are moved when the target's bounding-box centre lies farther from the origin
@@ -32,13 +33,8 @@ impl LocalFrame {
         if sensors_at_origin || target.is_empty() {
             return None;
         }
-        let mut lo = Vector3::repeat(f64::INFINITY);
-        let mut hi = Vector3::repeat(f64::NEG_INFINITY);
-        for p in target {
-            let v = Vector3::from(*p);
-            lo = lo.inf(&v);
-            hi = hi.sup(&v);
-        }
+        let (lo, hi) = bounds(target);
+        let (lo, hi) = (Vector3::from(lo), Vector3::from(hi));
         let centre = (lo + hi) / 2.0;
         (centre.norm() > FAR_EXTENTS * (hi - lo).norm()).then_some(LocalFrame { offset: centre })
     }
