@@ -8,7 +8,7 @@
 //! that every such registration is unchanged; so are clouds declared in their sensors' frames,
 //! whose origins the free-space test needs.
 
-use nalgebra::{Isometry3, Matrix3, Matrix6, Translation3, Vector3};
+use nalgebra::{Isometry3, Matrix4, Matrix6, Translation3, Vector3};
 
 use super::search::report::SearchReport;
 use super::types::Registration;
@@ -59,16 +59,23 @@ impl LocalFrame {
         shift * pose * shift.inverse()
     }
 
+    /// [`LocalFrame::leave_pose`] of a row-major 4×4, by matrix products (no rotation rebuilt).
     fn leave_matrix(&self, m: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-        to_rows(&self.leave_pose(&from_rows(m)))
+        let shift = Translation3::from(self.offset);
+        let moved = shift.to_homogeneous()
+            * Matrix4::from_fn(|i, j| m[i][j])
+            * shift.inverse().to_homogeneous();
+        std::array::from_fn(|i| std::array::from_fn(|j| moved[(i, j)]))
     }
 
     /// `B` of `ξ_frame = B ξ_input` for left twists `(ω, v)` about each frame's origin: a motion
-    /// that turns by `ω` about the input's origin shifts the frame's by `ω × offset` more.
-    fn twist_map(&self) -> Matrix6<f64> {
+    /// that turns by `ω` about the input's origin shifts the frame's by `ω × offset` more. Its
+    /// inverse (`inverse: true`) negates the shear.
+    fn twist_map(&self, inverse: bool) -> Matrix6<f64> {
+        let shear = self.offset.cross_matrix();
         let mut b = Matrix6::identity();
         b.fixed_view_mut::<3, 3>(3, 0)
-            .copy_from(&(-skew(&self.offset)));
+            .copy_from(&if inverse { shear } else { -shear });
         b
     }
 
@@ -84,11 +91,11 @@ impl LocalFrame {
             self.leave_search(search);
         }
         if let Some(fine) = reg.fine.as_mut() {
-            let b = self.twist_map();
+            let b = self.twist_map(false);
             let info = b.transpose() * from_rows6(&fine.information_matrix) * b;
             fine.information_matrix = to_rows6(&info);
             if let Some(cov) = fine.covariance {
-                let b_inv = b.try_inverse().expect("a shear is invertible");
+                let b_inv = self.twist_map(true);
                 let cov = b_inv * from_rows6(&cov) * b_inv.transpose();
                 fine.covariance = Some(to_rows6(&cov));
                 let (rotation, translation) = pose_std(&cov, &reg.target_from_source);
@@ -110,21 +117,6 @@ impl LocalFrame {
             r.source_from_target = r.source_from_target.map(|m| self.leave_matrix(&m));
         }
     }
-}
-
-fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
-
-fn from_rows(m: &[[f64; 4]; 4]) -> Isometry3<f64> {
-    let r = Matrix3::from_fn(|i, j| m[i][j]);
-    let rotation = nalgebra::UnitQuaternion::from_matrix(&r);
-    Isometry3::from_parts(Translation3::new(m[0][3], m[1][3], m[2][3]), rotation)
-}
-
-fn to_rows(pose: &Isometry3<f64>) -> [[f64; 4]; 4] {
-    let h = pose.to_homogeneous();
-    std::array::from_fn(|i| std::array::from_fn(|j| h[(i, j)]))
 }
 
 fn from_rows6(m: &[[f64; 6]; 6]) -> Matrix6<f64> {
@@ -176,8 +168,9 @@ mod tests {
         }
         let back = f.leave_pose(&inner);
         assert!((back.to_homogeneous() - truth.to_homogeneous()).norm() < 1e-6);
-        let m = f.leave_matrix(&to_rows(&inner));
-        assert!((from_rows(&m).to_homogeneous() - truth.to_homogeneous()).norm() < 1e-6);
+        let h = inner.to_homogeneous();
+        let m = f.leave_matrix(&std::array::from_fn(|i| std::array::from_fn(|j| h[(i, j)])));
+        assert!((Matrix4::from_fn(|i, j| m[i][j]) - truth.to_homogeneous()).norm() < 1e-6);
     }
 
     #[test]
@@ -187,9 +180,10 @@ mod tests {
             let mut h = Matrix6::zeros();
             for q in points {
                 let mut g = nalgebra::Matrix3x6::zeros();
-                g.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(q)));
+                g.fixed_view_mut::<3, 3>(0, 0)
+                    .copy_from(&(-q.cross_matrix()));
                 g.fixed_view_mut::<3, 3>(0, 3)
-                    .copy_from(&Matrix3::identity());
+                    .copy_from(&nalgebra::Matrix3::identity());
                 h += g.transpose() * g;
             }
             h
@@ -206,12 +200,13 @@ mod tests {
             })
             .collect();
         let inside: Vec<Vector3<f64>> = inputs.iter().map(|q| q - f.offset).collect();
-        let b = f.twist_map();
+        let b = f.twist_map(false);
         let moved = b.transpose() * information(&inside) * b;
         let expected = information(&inputs);
         assert!(
             (moved - expected).norm() <= 1e-9 * expected.norm(),
             "{moved} {expected}"
         );
+        assert!((f.twist_map(true) * b - Matrix6::identity()).norm() < 1e-12);
     }
 }
