@@ -23,7 +23,11 @@ fn demo() -> (Vec<Point3>, Vec<Point3>, Matrix4<f64>) {
 }
 
 fn errors(r: &pcam_core::Registration, gt: &Matrix4<f64>) -> (f64, f64) {
-    let m = r.target_from_source.to_homogeneous();
+    pose_errors(&r.target_from_source, gt)
+}
+
+fn pose_errors(pose: &nalgebra::Isometry3<f64>, gt: &Matrix4<f64>) -> (f64, f64) {
+    let m = pose.to_homogeneous();
     let re = rotation_error_deg(
         &m.fixed_view::<3, 3>(0, 0).into(),
         &gt.fixed_view::<3, 3>(0, 0).into(),
@@ -536,9 +540,7 @@ fn a_pair_far_from_its_origin_is_registered_as_well_and_its_record_is_in_the_inp
     // Judged near the clouds: 0.05° about an origin 5300 km away is 4.6 km of the 4×4's
     // translation, whatever the fit.
     let shift = nalgebra::Translation3::from(offset);
-    let mut near_clouds = r.clone();
-    near_clouds.target_from_source = shift.inverse() * r.target_from_source * shift;
-    let (re, te) = errors(&near_clouds, &gt);
+    let (re, te) = pose_errors(&(shift.inverse() * r.target_from_source * shift), &gt);
     eprintln!("far: RE {re:.3}°, TE {te:.5} m, fitness {:.3}", r.fitness);
     assert!(re < 2.0 && te < 0.005, "far: RE {re:.2}°, TE {te:.4} m");
     assert_eq!(

@@ -139,26 +139,17 @@ impl Model {
         let max_rotation = self.convention()?.map(|c| c.max_rotation_deg);
         let search = opts.rotation_search.resolve(max_rotation);
         if search != RotationSearch::None || opts.units == Units::ScaleFree {
-            if let Some(frame) = LocalFrame::for_pair(target, opts.sensors_at_origin) {
-                let (source, target) = (frame.enter(source), frame.enter(target));
-                let inner = register_search(
-                    self.matcher(),
-                    self.default_map,
-                    &source,
-                    &target,
-                    opts,
-                    search,
-                )?;
-                return Ok(frame.leave(inner));
-            }
-            return register_search(
-                self.matcher(),
-                self.default_map,
-                source,
-                target,
-                opts,
-                search,
-            );
+            let frame = LocalFrame::for_pair(target, opts.sensors_at_origin);
+            let entered = frame.map(|f| (f.enter(source), f.enter(target)));
+            let (s, t) = match &entered {
+                Some((s, t)) => (s.as_slice(), t.as_slice()),
+                None => (source, target),
+            };
+            let reg = register_search(self.matcher(), self.default_map, s, t, opts, search)?;
+            return Ok(match frame {
+                Some(f) => f.leave(reg),
+                None => reg,
+            });
         }
         register_exact(self.matcher(), self.default_map, source, target, opts)
     }
