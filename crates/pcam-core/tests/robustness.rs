@@ -431,7 +431,14 @@ fn degenerate_clouds_are_typed_errors() {
         assert!(e.to_string().contains(expect), "'{e}' lacks '{expect}'");
     };
     let same = vec![[0.1, 0.2, 0.3]; 500];
-    degenerate(model.register(&same, t, &opts).unwrap_err(), "identical");
+    degenerate(
+        model.register(&same, t, &opts).unwrap_err(),
+        "all 500 points of the source cloud are identical",
+    );
+    degenerate(
+        model.register(s, &same[..1], &opts).unwrap_err(),
+        "the target cloud has a single point",
+    );
     let line: Vec<Point3> = (0..500)
         .map(|i| [i as f64 * 1e-3, 2e-3 * i as f64, 0.5])
         .collect();

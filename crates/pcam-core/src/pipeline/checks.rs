@@ -56,9 +56,19 @@ pub(crate) fn check_input(points: &[Point3], which: &'static str, limit: usize) 
         return Err(PcamError::NonFiniteCoordinate { which, index });
     }
     let first = points[0];
+    if points.len() == 1 {
+        return Err(PcamError::DegenerateGeometry {
+            reason: format!(
+                "the {which} cloud has a single point: a rigid motion needs at least three that are not collinear"
+            ),
+        });
+    }
     if points.iter().all(|p| *p == first) {
         return Err(PcamError::DegenerateGeometry {
-            reason: format!("every point of the {which} cloud is identical"),
+            reason: format!(
+                "all {} points of the {which} cloud are identical",
+                points.len()
+            ),
         });
     }
     if is_collinear(points) {
