@@ -439,6 +439,21 @@ fn degenerate_clouds_are_typed_errors() {
         model.register(s, &same[..1], &opts).unwrap_err(),
         "the target cloud has a single point",
     );
+    // Five places repeated: fewer distinct points than neighbours, whatever the voxel.
+    let five: Vec<Point3> = (0..1000)
+        .map(|i| {
+            let k = (i % 5) as f64;
+            [0.1 * k, 0.03 * k * k, 0.2 - 0.01 * k * k * k]
+        })
+        .collect();
+    let voxelised = RegisterOptions {
+        voxel: Some(0.01),
+        ..opts.clone()
+    };
+    degenerate(
+        model.register(&five, t, &voxelised).unwrap_err(),
+        "the source cloud has 5 distinct points among its 1000, fewer than the 32 neighbours",
+    );
     let line: Vec<Point3> = (0..500)
         .map(|i| [i as f64 * 1e-3, 2e-3 * i as f64, 0.5])
         .collect();

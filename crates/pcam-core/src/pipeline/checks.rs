@@ -10,18 +10,45 @@ use crate::knn::NUM_NEIGHBORS;
 use crate::sampling;
 
 /// A sample smaller than the network's neighbourhood is an error, which names the voxel where it
-/// is what removed the points (the count before it in `before_voxel`).
-pub(crate) fn check_sample_size(which: &'static str, counts: &PointCounts) -> Result<()> {
+/// is what removed the points (the count before it in `before_voxel`), and the duplicates where
+/// the `input` has too few distinct points for any voxel to keep.
+pub(crate) fn check_sample_size(
+    which: &'static str,
+    counts: &PointCounts,
+    input: &[Point3],
+) -> Result<()> {
     if counts.sampled >= NUM_NEIGHBORS {
         return Ok(());
+    }
+    let voxel_removed = counts.voxelized < NUM_NEIGHBORS && counts.input > counts.voxelized;
+    if voxel_removed {
+        let distinct = count_distinct(input);
+        if distinct < NUM_NEIGHBORS {
+            return Err(PcamError::DegenerateGeometry {
+                reason: format!(
+                    "the {which} cloud has {distinct} distinct points among its {}, fewer than the {NUM_NEIGHBORS} neighbours the network needs",
+                    input.len()
+                ),
+            });
+        }
     }
     Err(PcamError::TooFewPoints {
         which,
         num_points: counts.sampled,
         num_neighbors: NUM_NEIGHBORS,
-        before_voxel: (counts.voxelized < NUM_NEIGHBORS && counts.input > counts.voxelized)
-            .then_some(counts.input),
+        before_voxel: voxel_removed.then_some(counts.input),
     })
+}
+
+/// How many different points `points` holds (exact coordinates).
+fn count_distinct(points: &[Point3]) -> usize {
+    let mut bits: Vec<[u64; 3]> = points
+        .iter()
+        .map(|p| p.map(|v| (v + 0.0).to_bits()))
+        .collect();
+    bits.sort_unstable();
+    bits.dedup();
+    bits.len()
 }
 
 pub(crate) fn rename(which: &'static str) -> impl Fn(PcamError) -> PcamError {

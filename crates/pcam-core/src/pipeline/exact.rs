@@ -113,8 +113,8 @@ pub(crate) fn prepare(
         n,
         opts.seed.wrapping_add(1),
     )?;
-    check_sample_size("source", &s.counts)?;
-    check_sample_size("target", &t.counts)?;
+    check_sample_size("source", &s.counts, source)?;
+    check_sample_size("target", &t.counts, target)?;
     check_float32_range(&s.full, "source")?;
     check_float32_range(&t.full, "target")?;
     let src32 = to_f32(&s.sample);

@@ -81,8 +81,8 @@ pub(crate) fn prepare(
     let n = opts.num_points;
     let s = downsample(clipped_s, source.len(), voxel, n, opts.seed)?;
     let t = downsample(clipped_t, target.len(), voxel, n, opts.seed.wrapping_add(1))?;
-    check_sample_size("source", &s.counts)?;
-    check_sample_size("target", &t.counts)?;
+    check_sample_size("source", &s.counts, source)?;
+    check_sample_size("target", &t.counts, target)?;
     let mu_s = Vector3::from(sampling::centroid(&s.sample));
     let mu_t = Vector3::from(sampling::centroid(&t.sample));
     let max_radius = |pts: &[Point3], mu: &Vector3<f64>| {
