@@ -234,8 +234,12 @@ fn unrelated_clouds_are_flagged_unreliable() {
     let opts = default_pipeline(&model, &s, &helix);
     let r = model.register(&s, &helix, &opts).unwrap();
     let rel = r.reliability.unwrap();
-    eprintln!("unrelated: fitness {:.3}, {:?}", r.fitness, rel.reasons);
+    eprintln!(
+        "unrelated: fitness {:.3}, {:?} {:?}",
+        r.fitness, rel.codes, rel.reasons
+    );
     assert!(!rel.reliable && !rel.reasons.is_empty());
+    assert_eq!(rel.codes.len(), rel.reasons.len());
 }
 
 #[test]

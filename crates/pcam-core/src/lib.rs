@@ -47,7 +47,7 @@ pub use pipeline::convention::InputConvention;
 pub use pipeline::matcher::Backend;
 pub use pipeline::model::Model;
 pub use pipeline::rotations::RotationSearch;
-pub use pipeline::search::report::{Reliability, ReverseCheck, SearchReport};
+pub use pipeline::search::report::{ReasonCode, Reliability, ReverseCheck, SearchReport};
 pub use pipeline::types::Units;
 pub use pipeline::types::{Refinement, RegisterOptions, Registration};
 pub use simd::kernel_level;
@@ -77,7 +77,7 @@ pub mod search {
     pub use crate::pipeline::search::fine::FINE_SPACING_QUANTILE;
     pub use crate::pipeline::search::passes::SECOND_STAGE_HYPOTHESES;
     pub use crate::pipeline::search::report::{
-        FineReport, HypothesisScore, Reliability, SearchReport,
+        FineReport, HypothesisScore, ReasonCode, Reliability, SearchReport,
     };
     pub use crate::pipeline::search::score::{FITNESS_SPACINGS, ICP_SPACINGS, SCORE_SPACINGS};
     pub use crate::pipeline::search::verdict::{

@@ -9,7 +9,7 @@ use serde::ser::SerializeMap;
 use crate::metrics::{euler_zyx_deg, matrix_from_isometry};
 use crate::options::{Applied, PipelineSettings, Preset, Resolved};
 use crate::register::{PointCounts, Registration};
-use crate::search::{FineReport, SearchReport};
+use crate::search::{FineReport, ReasonCode, SearchReport};
 
 /// The record layout's version: raised when a field changes meaning or goes away.
 pub const RECORD_VERSION: u32 = 3;
@@ -168,6 +168,10 @@ pub struct Record {
     pub reliable: Option<bool>,
     /// Why not, when `reliable` is false.
     pub reliability_reasons: Vec<String>,
+    /// Which test gave each of `reliability_reasons`, in the same order (`low_fitness`,
+    /// `low_fitness_not_tight`, `loose_fit`, `ambiguous`, `free_space_crossed`,
+    /// `chosen_over_closer_fit`, `reverse_disagrees`, `fine_refused`).
+    pub reliability_codes: Vec<ReasonCode>,
     /// With `sensors_at_origin`: the share of the points one sensor could judge that lie in the
     /// free space it saw, the larger of the two clouds' (`null`: not assessed).
     pub free_space_violation: Option<f64>,
@@ -278,6 +282,11 @@ impl Record {
                 .reliability
                 .as_ref()
                 .map(|x| x.reasons.clone())
+                .unwrap_or_default(),
+            reliability_codes: r
+                .reliability
+                .as_ref()
+                .map(|x| x.codes.clone())
                 .unwrap_or_default(),
             free_space_violation: r.free_space_violation,
             applied: resolved.applied.clone(),

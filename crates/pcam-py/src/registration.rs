@@ -277,6 +277,18 @@ impl PyRegistration {
             .unwrap_or_default()
     }
 
+    /// Which test gave each of ``reliability_reasons``, in the same order: 'low_fitness',
+    /// 'low_fitness_not_tight', 'loose_fit', 'ambiguous', 'free_space_crossed',
+    /// 'chosen_over_closer_fit', 'reverse_disagrees' or 'fine_refused'.
+    #[getter]
+    fn reliability_codes(&self) -> Vec<&'static str> {
+        self.r
+            .reliability
+            .as_ref()
+            .map(|x| x.codes.iter().map(|c| c.name()).collect())
+            .unwrap_or_default()
+    }
+
     /// With ``sensors_at_origin=True``: the share of the points one sensor could judge that lie
     /// in the free space it saw (the larger of the two clouds'); None when not assessed.
     #[getter]
@@ -319,7 +331,8 @@ impl PyRegistration {
     /// (nested lists), rotation_angle_deg, translation_norm, euler_zyx_deg,
     /// network_target_from_source, points, fitness, inlier_rmse, fitness_distance, confidence,
     /// map, refinement, safeguard, safeguard_fired, planar_warning, model, seed, options,
-    /// reliable, reliability_reasons, free_space_violation, applied, search, fine (the fine
+    /// reliable, reliability_reasons, reliability_codes, free_space_violation, applied, search,
+    /// fine (the fine
     /// stage: its levels, fitness at the input's resolution, information_matrix, covariance,
     /// rotation_std_deg, translation_std, warnings), timings_s.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {

@@ -886,8 +886,9 @@ def test_defaults_run_the_real_scan_pipeline_of_the_bundled_model():
     cos = (np.trace(est[:3, :3].T @ gt_turned[:3, :3]) - 1) / 2
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
     assert np.linalg.norm(est[:3, 3] - gt_turned[:3, 3]) < 0.005
-    assert reg.reliable is True and reg.reliability_reasons == []
+    assert reg.reliable is True and reg.reliability_reasons == [] and reg.reliability_codes == []
     d = reg.to_dict()
+    assert d["reliability_codes"] == []
     search = d["search"]
     assert search["mode"] == "data" and search["hypothesis_labels"] == ["fpfh descriptors"]
     # the descriptors' hypothesis alone: the 24 run only with data-then-full
@@ -959,3 +960,17 @@ def test_model_load_by_released_name_reads_the_cache(tmp_path, monkeypatch, sour
     # A path that does not exist is still a file error, not a name lookup.
     with pytest.raises(pcam.FileReadError):
         pcam.Model.load(str(tmp_path / "missing.safetensors"))
+
+
+def test_an_unrelated_pair_is_flagged_with_a_code_for_each_reason():
+    # a helix: nothing of the bunny in it
+    a = np.arange(6000) * 0.01
+    helix = np.stack([0.05 * np.cos(a), 0.05 * np.sin(a), 0.002 * a], axis=1)
+    reg = pcam.register(SOURCE, helix)
+    assert reg.reliable is False
+    codes = reg.reliability_codes
+    assert len(codes) == len(reg.reliability_reasons) > 0
+    known = {"low_fitness", "low_fitness_not_tight", "loose_fit", "ambiguous", "free_space_crossed",
+             "chosen_over_closer_fit", "reverse_disagrees", "fine_refused"}
+    assert set(codes) <= known, codes
+    assert reg.to_dict()["reliability_codes"] == codes

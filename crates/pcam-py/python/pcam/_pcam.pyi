@@ -59,6 +59,16 @@ _PathLike = Union[str, "os.PathLike[str]"]
 _CloudLike = Union[npt.ArrayLike, _PathLike]
 _MapName = Literal["soft", "sparse"]
 _RefineName = Literal["none", "icp", "icp-plane", "opt"]
+_ReasonCode = Literal[
+    "low_fitness",
+    "low_fitness_not_tight",
+    "loose_fit",
+    "ambiguous",
+    "free_space_crossed",
+    "chosen_over_closer_fit",
+    "reverse_disagrees",
+    "fine_refused",
+]
 _ModelLike = Union["Model", _PathLike, None]
 _MatrixLike = Union[npt.ArrayLike, "Registration"]
 
@@ -196,6 +206,8 @@ class Registration:
     def reliable(self) -> Optional[bool]: ...
     @property
     def reliability_reasons(self) -> List[str]: ...
+    @property
+    def reliability_codes(self) -> List[_ReasonCode]: ...
     @property
     def free_space_violation(self) -> Optional[float]: ...
     @property

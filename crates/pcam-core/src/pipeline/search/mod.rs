@@ -105,8 +105,7 @@ pub(crate) fn register_search(
     if let Some(reason) = verdict::reverse_reason(&check, registration.fitness_distance)
         && let Some(v) = registration.reliability.as_mut()
     {
-        v.reliable = false;
-        v.reasons.push(reason);
+        v.flag(report::ReasonCode::ReverseDisagrees, reason);
     }
     if let Some(report) = registration.search.as_mut() {
         report.reverse_check = Some(check);

@@ -146,4 +146,101 @@ pub struct Reliability {
     pub reliable: bool,
     /// Why not, when `reliable` is false.
     pub reasons: Vec<String>,
+    /// Which test gave each of `reasons`, in the same order: what a script filters by.
+    pub codes: Vec<ReasonCode>,
+}
+
+impl Reliability {
+    /// A pose no test has flagged yet.
+    pub(crate) fn trusted() -> Reliability {
+        Reliability {
+            reliable: true,
+            reasons: Vec::new(),
+            codes: Vec::new(),
+        }
+    }
+
+    /// Flags the pose: `code` said why, in the words of `reason`.
+    pub(crate) fn flag(&mut self, code: ReasonCode, reason: String) {
+        self.reliable = false;
+        self.codes.push(code);
+        self.reasons.push(reason);
+    }
+}
+
+/// The test of the verdict behind a reason (`snake_case` in the record and in Python).
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ReasonCode {
+    /// The fine stage refused the pose: it ran off, or the geometry leaves a direction free.
+    FineRefused,
+    /// Fewer than one source point in ten lies on the target.
+    LowFitness,
+    /// A low fitness whose inliers spread through the distance band.
+    LowFitnessNotTight,
+    /// The inlier RMSE is a large share of the fitness distance.
+    LooseFit,
+    /// A rival at a different pose fits almost as well.
+    Ambiguous,
+    /// One cloud stands where the other's sensor saw through (the sensors declared).
+    FreeSpaceCrossed,
+    /// A closer fit crossed the free space and was passed over (the sensors declared).
+    ChosenOverCloserFit,
+    /// The reverse check found another pose the other way round, or none.
+    ReverseDisagrees,
+}
+
+impl ReasonCode {
+    /// The code as the record and Python write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ReasonCode::FineRefused => "fine_refused",
+            ReasonCode::LowFitness => "low_fitness",
+            ReasonCode::LowFitnessNotTight => "low_fitness_not_tight",
+            ReasonCode::LooseFit => "loose_fit",
+            ReasonCode::Ambiguous => "ambiguous",
+            ReasonCode::FreeSpaceCrossed => "free_space_crossed",
+            ReasonCode::ChosenOverCloserFit => "chosen_over_closer_fit",
+            ReasonCode::ReverseDisagrees => "reverse_disagrees",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_flag_adds_its_code_beside_its_reason() {
+        let mut v = Reliability::trusted();
+        assert!(v.reliable && v.reasons.is_empty() && v.codes.is_empty());
+        v.flag(ReasonCode::Ambiguous, "ambiguous: a rival".into());
+        v.flag(
+            ReasonCode::ReverseDisagrees,
+            "not the same the other way round".into(),
+        );
+        assert!(!v.reliable);
+        assert_eq!(
+            v.codes,
+            [ReasonCode::Ambiguous, ReasonCode::ReverseDisagrees]
+        );
+        assert_eq!(v.reasons[1], "not the same the other way round");
+        // The record writes the codes as their names.
+        assert_eq!(
+            serde_json::to_value(&v.codes).unwrap(),
+            serde_json::json!(["ambiguous", "reverse_disagrees"])
+        );
+        for code in [
+            ReasonCode::FineRefused,
+            ReasonCode::LowFitness,
+            ReasonCode::LowFitnessNotTight,
+            ReasonCode::LooseFit,
+            ReasonCode::Ambiguous,
+            ReasonCode::FreeSpaceCrossed,
+            ReasonCode::ChosenOverCloserFit,
+            ReasonCode::ReverseDisagrees,
+        ] {
+            assert_eq!(serde_json::to_value(code).unwrap(), code.name());
+        }
+    }
 }

@@ -5,7 +5,7 @@ use nalgebra::Isometry3;
 
 use super::candidates::Candidate;
 use super::finalists::Finalist;
-use super::report::{PassedOver, Reliability, ReverseCheck};
+use super::report::{PassedOver, ReasonCode, Reliability, ReverseCheck};
 use super::score::distinct;
 use crate::Point3;
 use crate::metrics::matrix_from_isometry;
@@ -136,9 +136,12 @@ pub fn verdict(
     fine_refusal: Option<&str>,
     passed_over: Option<&PassedOver>,
 ) -> Reliability {
-    let mut reasons = Vec::new();
+    let mut v = Reliability::trusted();
     if let Some(why) = fine_refusal {
-        reasons.push(format!("not held at the input's resolution: {why}"));
+        v.flag(
+            ReasonCode::FineRefused,
+            format!("not held at the input's resolution: {why}"),
+        );
     }
     let rmse_ratio = inlier_rmse / fitness_distance;
     let low_fitness = if free_space_violation.is_some() {
@@ -147,16 +150,16 @@ pub fn verdict(
         LOW_FITNESS
     };
     if fitness < MIN_RELIABLE_FITNESS {
-        reasons.push(format!(
+        v.flag(ReasonCode::LowFitness, format!(
             "low fitness: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {MIN_RELIABLE_FITNESS})"
         ));
     } else if fitness < low_fitness && rmse_ratio > MAX_LOW_FITNESS_RMSE_RATIO {
-        reasons.push(format!(
+        v.flag(ReasonCode::LowFitnessNotTight, format!(
             "low fitness, not tight: {fitness:.2} of the source points lie within {fitness_distance:.3} of the target (below {low_fitness}) with an inlier RMSE {rmse_ratio:.2} of that distance (above {MAX_LOW_FITNESS_RMSE_RATIO})"
         ));
     }
     if rmse_ratio > MAX_RELIABLE_RMSE_RATIO && free_space_violation.is_none() {
-        reasons.push(format!(
+        v.flag(ReasonCode::LooseFit, format!(
             "loose fit: the inlier RMSE {inlier_rmse:.3} is {rmse_ratio:.2} of the fitness distance (above {MAX_RELIABLE_RMSE_RATIO}): the surfaces lie near each other, not on each other"
         ));
     }
@@ -164,27 +167,24 @@ pub fn verdict(
         && own > 0.0
         && rival_score >= AMBIGUOUS_SCORE_RATIO * own
     {
-        reasons.push(format!(
+        v.flag(ReasonCode::Ambiguous, format!(
             "ambiguous: hypothesis {h} scores {rival_score:.3} against the best's {own:.3} at a different pose"
         ));
     }
     if let Some(share) = free_space_violation
         && share > MAX_FREE_SPACE_VIOLATION
     {
-        reasons.push(format!(
+        v.flag(ReasonCode::FreeSpaceCrossed, format!(
             "free space crossed: {share:.2} of the points a sensor could see lie in front of what it saw there (above {MAX_FREE_SPACE_VIOLATION}): the other cloud stands where this sensor saw through"
         ));
     }
     if let Some(p) = passed_over {
-        reasons.push(format!(
+        v.flag(ReasonCode::ChosenOverCloserFit, format!(
             "chosen over a closer fit that crosses the free space: hypothesis {}'s pose fits closer (choice score {:.3} against {:.3}) but {:.2} of the points a sensor could see lie where it saw through (above {MAX_FREE_SPACE_VIOLATION}); the two disagree",
             p.hypothesis, p.choice_score, p.chosen_choice_score, p.free_space_violation
         ));
     }
-    Reliability {
-        reliable: reasons.is_empty(),
-        reasons,
-    }
+    v
 }
 
 /// The best rival of the final `pose` at a different pose, as (hypothesis, its fit, the pose's
@@ -254,6 +254,7 @@ mod tests {
         assert!(!spread.reliable && spread.reasons[0].starts_with("low fitness, not tight"));
         let loose = verdict(0.6, 0.55 * d, d, None, None, None, None);
         assert!(!loose.reliable && loose.reasons[0].starts_with("loose fit"));
+        assert_eq!(loose.codes, [ReasonCode::LooseFit]);
         // With the free space judged, a loose fit that crosses none passes, one that does not
         // is flagged for the free space.
         assert!(verdict(0.6, 0.55 * d, d, None, Some(0.05), None, None).reliable);
@@ -293,11 +294,28 @@ mod tests {
         );
         let crossed = verdict(0.6, 0.4 * d, d, None, Some(0.3), None, None);
         assert!(!crossed.reliable && crossed.reasons[0].starts_with("free space crossed: 0.30"));
+        assert_eq!(crossed.codes, [ReasonCode::FreeSpaceCrossed]);
+        let all = verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), None, Some("x"), None);
+        assert_eq!(all.reasons.len(), 4);
+        // One code per reason, in the same order.
         assert_eq!(
-            verdict(0.1, 0.6 * d, d, Some((1, 0.1, 0.1)), None, Some("x"), None)
-                .reasons
-                .len(),
-            4
+            all.codes,
+            [
+                ReasonCode::FineRefused,
+                ReasonCode::LowFitnessNotTight,
+                ReasonCode::LooseFit,
+                ReasonCode::Ambiguous
+            ]
+        );
+        assert!(all.reasons[1].starts_with("low fitness, not tight"));
+        assert_eq!(
+            verdict(0.05, 0.3 * d, d, None, None, None, None).codes,
+            [ReasonCode::LowFitness]
+        );
+        assert!(
+            verdict(0.6, 0.4 * d, d, None, None, None, None)
+                .codes
+                .is_empty()
         );
         assert_eq!(
             verdict(
@@ -328,6 +346,7 @@ mod tests {
         let v = verdict(0.6, 0.4 * d, d, None, Some(0.02), None, Some(&passed_over));
         assert!(!v.reliable);
         assert_eq!(v.reasons.len(), 1);
+        assert_eq!(v.codes, [ReasonCode::ChosenOverCloserFit]);
         assert!(
             v.reasons[0].starts_with("chosen over a closer fit that crosses the free space: hypothesis 4's pose fits closer (choice score 0.520 against 0.400) but 0.31"),
             "{}",
