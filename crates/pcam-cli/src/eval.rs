@@ -276,8 +276,17 @@ struct PairEval {
     time_s: Option<f64>,
     /// The record's reliability verdict (`null`: not assessed).
     reliable: Option<bool>,
+    /// The record's codes of the verdict's reasons (empty: none, or a record without them).
+    reliability_codes: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     error: Option<String>,
+}
+
+/// How often one test of the verdict flagged a wrong pose and a right one.
+#[derive(Serialize, Debug, Default, PartialEq)]
+struct CodeTally {
+    wrong: usize,
+    right: usize,
 }
 
 #[derive(Serialize, Debug)]
@@ -306,6 +315,9 @@ struct EvalReport {
     num_wrong_reliable: usize,
     /// Right poses the flag doubted (successful, yet `reliable: false`).
     num_right_unreliable: usize,
+    /// Per code of the verdict's reasons, the wrong and the right poses it flagged (a pose
+    /// flagged by two tests counts under both).
+    flagged_by: std::collections::BTreeMap<String, CodeTally>,
     /// Mean RE / TE over every pair with an estimate.
     re_all: Option<f64>,
     te_all: Option<f64>,
@@ -425,9 +437,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let mut without_gt = Vec::new();
     for e in &entries {
         let read = read_entry(&args.dir, e);
-        let (estimate, record_gt, reliable) = match &read {
-            Ok((est, gt, rel)) => (Some(*est), *gt, *rel),
-            Err(_) => (None, None, None),
+        let (estimate, record_gt, reliable, codes) = match &read {
+            Ok(r) => (Some(r.estimate), r.gt, r.reliable, r.codes.clone()),
+            Err(_) => (None, None, None, Vec::new()),
         };
         let error = read.err().flatten();
         // A failed registration is a failure whatever the ground truth: only estimates need it.
@@ -457,6 +469,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             te,
             time_s: e.time_s,
             reliable,
+            reliability_codes: codes,
             error: if estimate.is_some() {
                 None
             } else {
@@ -487,9 +500,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// What an entry of the summary says: its estimate, the ground truth and verdict its record
-/// holds, or (Err) why there is no estimate (`None`: the summary's own error, if any).
-type EntryRead = std::result::Result<(Mat4, Option<Mat4>, Option<bool>), Option<String>>;
+/// What a pair's record holds: its estimate, the ground truth and the verdict with its codes.
+struct RecordRead {
+    estimate: Mat4,
+    gt: Option<Mat4>,
+    reliable: Option<bool>,
+    codes: Vec<String>,
+}
+
+/// What an entry of the summary says: its record, or (Err) why there is no estimate (`None`:
+/// the summary's own error, if any).
+type EntryRead = std::result::Result<RecordRead, Option<String>>;
 
 fn read_entry(dir: &Path, e: &Entry) -> EntryRead {
     if e.status == "pending" {
@@ -511,7 +532,21 @@ fn read_entry(dir: &Path, e: &Entry) -> EntryRead {
                 .with_context(|| format!("malformed {}", file.display()))?;
             let gt =
                 matrix_field(&v, "gt").with_context(|| format!("malformed {}", file.display()))?;
-            Ok((est, gt, v.get("reliable").and_then(|r| r.as_bool())))
+            let codes = v
+                .get("reliability_codes")
+                .and_then(|c| c.as_array())
+                .map(|c| {
+                    c.iter()
+                        .filter_map(|x| x.as_str().map(str::to_string))
+                        .collect()
+                })
+                .unwrap_or_default();
+            Ok(RecordRead {
+                estimate: est,
+                gt,
+                reliable: v.get("reliable").and_then(|r| r.as_bool()),
+                codes,
+            })
         })
         .map_err(|err| Some(crate::error_line(&err)))
 }
@@ -549,6 +584,7 @@ fn report(
             .filter(|p| !p.success && p.reliable == Some(true))
             .count(),
         num_right_unreliable: succ.iter().filter(|p| p.reliable == Some(false)).count(),
+        flagged_by: flagged_by(&est),
         re_all: mean(&re_all),
         te_all: mean(&te_all),
         re: mean(&re_s),
@@ -557,6 +593,22 @@ fn report(
         pairs,
         without_gt,
     }
+}
+
+/// The tally of [`EvalReport::flagged_by`] over the estimated pairs.
+fn flagged_by(estimated: &[&PairEval]) -> std::collections::BTreeMap<String, CodeTally> {
+    let mut tally = std::collections::BTreeMap::<String, CodeTally>::new();
+    for p in estimated {
+        for code in &p.reliability_codes {
+            let t = tally.entry(code.clone()).or_default();
+            if p.success {
+                t.right += 1;
+            } else {
+                t.wrong += 1;
+            }
+        }
+    }
+    tally
 }
 
 fn fmt_opt(v: Option<f64>, digits: usize) -> String {
@@ -601,6 +653,14 @@ fn table(r: &EvalReport) -> String {
         "reliability flag: {} flagged unreliable; {} wrong poses passed as reliable, {} right ones flagged\n",
         r.num_unreliable, r.num_wrong_reliable, r.num_right_unreliable
     ));
+    if !r.flagged_by.is_empty() {
+        let by: Vec<String> = r
+            .flagged_by
+            .iter()
+            .map(|(code, t)| format!("{code} {} wrong / {} right", t.wrong, t.right))
+            .collect();
+        s.push_str(&format!("flagged by: {}\n", by.join(", ")));
+    }
     s.push_str(&format!(
         "all estimated pairs ({}):  RE {} deg  TE {}\n",
         r.num_estimated,
@@ -619,6 +679,35 @@ fn table(r: &EvalReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_verdicts_codes_are_tallied_on_wrong_and_right_poses() {
+        let pair = |success: bool, codes: &[&str]| PairEval {
+            name: "p".into(),
+            source: "s".into(),
+            target: "t".into(),
+            status: "ok".into(),
+            success,
+            re_deg: Some(1.0),
+            te: Some(0.1),
+            time_s: None,
+            reliable: Some(codes.is_empty()),
+            reliability_codes: codes.iter().map(|c| c.to_string()).collect(),
+            error: None,
+        };
+        let pairs = [
+            pair(false, &["ambiguous", "loose_fit"]),
+            pair(false, &["loose_fit"]),
+            pair(true, &["loose_fit"]),
+            pair(true, &[]),
+            pair(false, &[]),
+        ];
+        let refs: Vec<&PairEval> = pairs.iter().collect();
+        let tally = flagged_by(&refs);
+        assert_eq!(tally.len(), 2);
+        assert_eq!(tally["ambiguous"], CodeTally { wrong: 1, right: 0 });
+        assert_eq!(tally["loose_fit"], CodeTally { wrong: 2, right: 1 });
+    }
 
     #[test]
     fn errors_match_definitions() {

@@ -607,10 +607,27 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     assert_eq!(ev["trans_threshold"], trans);
     // Recompute from the pair JSONs and the GT of the list.
     let (mut res, mut tes, mut succ_re, mut succ_te) = (vec![], vec![], vec![], vec![]);
+    let mut flagged_by = serde_json::Map::new();
     for (k, (name, gt)) in rows[..3].iter().enumerate() {
-        let est = matrix(&read_json(&out.join(format!("{name}.json")))["target_from_source"]);
+        let record = read_json(&out.join(format!("{name}.json")));
+        let est = matrix(&record["target_from_source"]);
         let (re, te) = errors(&est, gt);
         let p = &ev["pairs"][k];
+        assert_eq!(
+            p["reliability_codes"], record["reliability_codes"],
+            "{name}"
+        );
+        for code in record["reliability_codes"].as_array().unwrap() {
+            let side = if re < rot && te < trans {
+                "right"
+            } else {
+                "wrong"
+            };
+            let t = flagged_by
+                .entry(code.as_str().unwrap())
+                .or_insert(serde_json::json!({"wrong": 0, "right": 0}));
+            t[side] = (t[side].as_u64().unwrap() + 1).into();
+        }
         assert_eq!(p["name"], name.as_str(), "{name}");
         assert!(
             (p["re_deg"].as_f64().unwrap() - re).abs() < 1e-9,
@@ -629,6 +646,7 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
             succ_te.push(te);
         }
     }
+    assert_eq!(ev["flagged_by"], serde_json::Value::Object(flagged_by));
     for k in 3..5 {
         assert_eq!(ev["pairs"][k]["status"], "failed", "{}", ev["pairs"][k]);
         assert_eq!(ev["pairs"][k]["success"], false, "{}", ev["pairs"][k]);
