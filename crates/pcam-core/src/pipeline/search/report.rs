@@ -168,9 +168,9 @@ impl Reliability {
     }
 }
 
-/// The test of the verdict behind a reason (`snake_case` in the record and in Python).
-#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
+/// The test of the verdict behind a reason (written as [`ReasonCode::name`] in the record and
+/// in Python).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ReasonCode {
     /// The fine stage refused the pose: it ran off, or the geometry leaves a direction free.
     FineRefused,
@@ -206,6 +206,12 @@ impl ReasonCode {
     }
 }
 
+impl Serialize for ReasonCode {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.name())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -230,17 +236,5 @@ mod tests {
             serde_json::to_value(&v.codes).unwrap(),
             serde_json::json!(["ambiguous", "reverse_disagrees"])
         );
-        for code in [
-            ReasonCode::FineRefused,
-            ReasonCode::LowFitness,
-            ReasonCode::LowFitnessNotTight,
-            ReasonCode::LooseFit,
-            ReasonCode::Ambiguous,
-            ReasonCode::FreeSpaceCrossed,
-            ReasonCode::ChosenOverCloserFit,
-            ReasonCode::ReverseDisagrees,
-        ] {
-            assert_eq!(serde_json::to_value(code).unwrap(), code.name());
-        }
     }
 }
