@@ -141,20 +141,31 @@ const FAR_FROM_ORIGIN: f64 = 100.0;
 /// The common translation subtracted from both clouds (in float64, and added back to the result)
 /// when they lie far from the origin relative to their size, e.g. georeferenced scans near 1e7:
 /// float32 keeps only about 1 m of resolution there. It is zero for clouds near the origin (the
-/// network sees the input frame unchanged), and otherwise the midpoint of the two centroids
-/// rounded to a multiple of a power of two at least as large as the clouds, so that the same
-/// clouds moved by such a multiple are seen by the network exactly where they were. Per-cloud
-/// centring ([`super::types::RegisterOptions::center`]) replaces it when asked for.
+/// network sees the input frame unchanged). Per-cloud centring
+/// ([`super::types::RegisterOptions::center`]) replaces it when asked for.
 pub(crate) fn precision_offset(source: &[Point3], target: &[Point3]) -> [f64; 3] {
+    far_offset(source, target, FAR_FROM_ORIGIN).unwrap_or([0.0; 3])
+}
+
+/// The offset that brings a pair near the origin when the midpoint of its two centroids lies
+/// farther from it than `far_extents` times the larger cloud's bounding-box diagonal (largest
+/// coordinate against diagonal), else `None`: that midpoint rounded to a multiple of a power of
+/// two at least as large as the clouds, so that the subtraction is exact for coordinates on that
+/// grid and the same clouds moved by such a multiple land exactly where they were.
+pub(crate) fn far_offset(
+    source: &[Point3],
+    target: &[Point3],
+    far_extents: f64,
+) -> Option<[f64; 3]> {
     let (cs, ct) = (sampling::centroid(source), sampling::centroid(target));
     let mid: [f64; 3] = std::array::from_fn(|k| 0.5 * cs[k] + 0.5 * ct[k]);
     let extent = sampling::bounding_extent(source).max(sampling::bounding_extent(target));
     let distance = mid.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    if !(extent > 0.0 && extent.is_finite() && distance > FAR_FROM_ORIGIN * extent) {
-        return [0.0; 3];
+    if !(extent > 0.0 && extent.is_finite() && distance > far_extents * extent) {
+        return None;
     }
     let period = 2f64.powi(extent.log2().ceil() as i32);
-    mid.map(|m| (m / period).round() * period)
+    Some(mid.map(|m| (m / period).round() * period))
 }
 
 /// Largest coordinate magnitude (after centring) that the float32 network accepts: its squared

@@ -10,14 +10,14 @@
 
 use nalgebra::{Isometry3, Matrix4, Matrix6, Translation3, Vector3};
 
+use super::checks;
 use super::search::report::SearchReport;
 use super::types::Registration;
 use crate::geometry::Point3;
-use crate::geometry::bounds;
 use crate::geometry::refine::pose_std;
 
-/// The clouds are moved when the target's bounding-box centre lies farther from the origin
-/// than this many bounding-box diagonals.
+/// The clouds are moved when the midpoint of their centroids lies farther from the origin than
+/// this many bounding-box diagonals.
 pub const FAR_EXTENTS: f64 = 10.0;
 
 /// The offset the clouds were moved by: a point `p` of the input is `p - offset` in the frame.
@@ -28,15 +28,19 @@ pub(crate) struct LocalFrame {
 
 impl LocalFrame {
     /// The frame for a pair, or `None` where the clouds stay as given (near their origin, or
-    /// with the sensors declared at the origins). The clouds must be non-empty and finite.
-    pub(crate) fn for_pair(target: &[Point3], sensors_at_origin: bool) -> Option<LocalFrame> {
-        if sensors_at_origin || target.is_empty() {
+    /// with the sensors declared at the origins): the exact path's offset
+    /// ([`checks::far_offset`]) at [`FAR_EXTENTS`] instead of its hundred diagonals.
+    pub(crate) fn for_pair(
+        source: &[Point3],
+        target: &[Point3],
+        sensors_at_origin: bool,
+    ) -> Option<LocalFrame> {
+        if sensors_at_origin {
             return None;
         }
-        let (lo, hi) = bounds(target);
-        let (lo, hi) = (Vector3::from(lo), Vector3::from(hi));
-        let centre = (lo + hi) / 2.0;
-        (centre.norm() > FAR_EXTENTS * (hi - lo).norm()).then_some(LocalFrame { offset: centre })
+        checks::far_offset(source, target, FAR_EXTENTS).map(|offset| LocalFrame {
+            offset: Vector3::from(offset),
+        })
     }
 
     /// `cloud` in the frame.
@@ -140,14 +144,28 @@ mod tests {
     #[test]
     fn only_clouds_far_from_their_origin_move() {
         let near: Vec<Point3> = vec![[0.0, 0.0, 0.0], [2.0, 1.0, 0.5], [-1.0, 3.0, 1.0]];
-        assert_eq!(LocalFrame::for_pair(&near, false), None);
+        assert_eq!(LocalFrame::for_pair(&near, &near, false), None);
         let far: Vec<Point3> = near
             .iter()
             .map(|p| [p[0] + 4.5e5, p[1] + 5e6, p[2]])
             .collect();
-        let f = LocalFrame::for_pair(&far, false).expect("far");
-        assert!((f.offset - Vector3::new(4.5e5 + 0.5, 5e6 + 1.5, 0.5)).norm() < 1e-6);
-        assert_eq!(LocalFrame::for_pair(&far, true), None, "sensors declared");
+        // The centroids' midpoint (4.5e5 + 1/3, 5e6 + 4/3, 0.5) on the grid of the clouds'
+        // size (a diagonal of 4.3: a period of 8).
+        let f = LocalFrame::for_pair(&far, &far, false).expect("far");
+        assert_eq!(f.offset, Vector3::new(4.5e5, 5e6, 0.0));
+        assert_eq!(
+            LocalFrame::for_pair(&far, &far, true),
+            None,
+            "sensors declared"
+        );
+        // Ten diagonals away is still near; beyond, far.
+        let at = |d: f64| -> Vec<Point3> { near.iter().map(|p| [p[0] + d, p[1], p[2]]).collect() };
+        let diagonal = crate::sampling::bounding_extent(&near);
+        assert_eq!(
+            LocalFrame::for_pair(&at(9.0 * diagonal), &at(9.0 * diagonal), false),
+            None
+        );
+        assert!(LocalFrame::for_pair(&at(11.0 * diagonal), &at(11.0 * diagonal), false).is_some());
     }
 
     #[test]

@@ -139,7 +139,7 @@ impl Model {
         let max_rotation = self.convention()?.map(|c| c.max_rotation_deg);
         let search = opts.rotation_search.resolve(max_rotation);
         if search != RotationSearch::None || opts.units == Units::ScaleFree {
-            let frame = LocalFrame::for_pair(target, opts.sensors_at_origin);
+            let frame = LocalFrame::for_pair(source, target, opts.sensors_at_origin);
             let entered = frame.map(|f| (f.enter(source), f.enter(target)));
             let (s, t) = match &entered {
                 Some((s, t)) => (s.as_slice(), t.as_slice()),
