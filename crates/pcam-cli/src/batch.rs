@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pcam_core::batch::plan::{BatchPair, Plan};
-use pcam_core::batch::{BatchInfo, Counts, SettingsRecord, result_file_name};
+use pcam_core::batch::{BatchInfo, Counts, SettingsRecord, Verdict, result_file_name};
 
 use crate::cli::BatchArgs;
 use crate::model::{LoadedModel, load_model};
@@ -147,7 +147,7 @@ fn run_guarded(
     pair: &PairSpec,
     out_dir: &Path,
     threads: usize,
-) -> Result<Option<bool>> {
+) -> Result<Verdict> {
     catch_unwind(AssertUnwindSafe(|| {
         pool.install(|| run_one(model, settings, pair, out_dir, threads))
     }))
@@ -175,12 +175,12 @@ fn say_done(c: Counts, out_dir: &Path) {
 fn settle(
     plan: &mut Plan,
     idx: usize,
-    outcome: Result<Option<bool>>,
+    outcome: Result<Verdict>,
     elapsed: f64,
 ) -> Result<Option<String>> {
     Ok(match outcome {
-        Ok(reliable) => {
-            plan.record_ok(idx, reliable, elapsed)?;
+        Ok(verdict) => {
+            plan.record_ok(idx, verdict, elapsed)?;
             None
         }
         // The plan also removes a leftover file of an earlier run.
@@ -220,7 +220,7 @@ fn run_one(
     pair: &PairSpec,
     out_dir: &Path,
     threads: usize,
-) -> Result<Option<bool>> {
+) -> Result<Verdict> {
     let started = Instant::now();
     let input = PairInput {
         name: Some(&pair.name),
@@ -233,5 +233,5 @@ fn run_one(
         .push_timing("total", started.elapsed().as_secs_f64());
     let path: PathBuf = out_dir.join(result_file_name(&pair.name));
     write_text(&path, &out.record.to_json())?;
-    Ok(out.record.reliable)
+    Ok(Verdict::of(&out.record))
 }

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use nalgebra::{Matrix3, Matrix4, Vector3};
+use pcam_core::batch::Verdict;
 use pcam_core::metrics::{rotation_error_deg, translation_error};
 use serde::Serialize;
 
@@ -371,6 +372,7 @@ fn load_entries(dir: &Path) -> Result<Vec<Entry>> {
                 .unwrap_or_default()
                 .to_string()
         };
+        let verdict = Verdict::of_record(&v);
         out.push(Entry {
             name: p
                 .file_stem()
@@ -388,7 +390,8 @@ fn load_entries(dir: &Path) -> Result<Vec<Entry>> {
                 .and_then(|t| t.as_f64()),
             json: p.file_name().map(|n| n.to_string_lossy().into_owned()),
             gt: matrix_field(&v, "gt").ok().flatten(),
-            reliable: v.get("reliable").and_then(|r| r.as_bool()),
+            reliable: verdict.reliable,
+            reliability_codes: verdict.codes,
         });
     }
     if out.is_empty() {

@@ -532,8 +532,19 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
         } else {
             assert_eq!(p["status"], "ok", "{name}: {p}");
             assert!(p["error"].is_null(), "{name}: {p}");
+            // The verdict as the pair's record gives it.
+            let record = read_json(&out.join(format!("{name}.json")));
+            assert_eq!(p["reliable"], record["reliable"], "{name}");
+            assert_eq!(
+                p["reliability_codes"], record["reliability_codes"],
+                "{name}"
+            );
         }
     }
+    let verdicts: Vec<(Value, Value)> = pairs[..3]
+        .iter()
+        .map(|p| (p["reliable"].clone(), p["reliability_codes"].clone()))
+        .collect();
     // Each pair's JSON: the register schema plus name and gt.
     let mut mtimes = Vec::new();
     for (name, gt) in &rows[..3] {
@@ -554,10 +565,21 @@ fn batch_rerun_and_eval_on_bunny_pairs() {
     assert_eq!(summary["num_ok"], 3);
     assert_eq!(summary["num_failed"], 2);
     assert_eq!(summary["num_skipped"], 3);
-    for p in &summary["pairs"].as_array().unwrap()[..3] {
+    for (p, verdict) in summary["pairs"].as_array().unwrap()[..3]
+        .iter()
+        .zip(&verdicts)
+    {
         assert_eq!(p["skipped"], true, "{p}");
         assert_eq!(p["status"], "ok", "{p}");
+        // A kept pair keeps its verdict.
+        assert_eq!(
+            (&p["reliable"], &p["reliability_codes"]),
+            (&verdict.0, &verdict.1),
+            "{p}"
+        );
     }
+    let flagged = verdicts.iter().filter(|v| v.0 == false).count();
+    assert_eq!(summary["num_unreliable"], flagged);
     for ((name, _), before) in rows[..3].iter().zip(&mtimes) {
         let after = fs::metadata(out.join(format!("{name}.json")))
             .unwrap()
@@ -950,6 +972,80 @@ fn register_demo(extra: &[&str]) -> Value {
     let o = pcam(&args);
     assert_ok(&o);
     read_json(&out)
+}
+
+/// summary.json gives each pair's verdict as its record does (`reliable` and
+/// `reliability_codes`), and a rerun that keeps the results keeps their verdicts and counts: the
+/// demo pair (reliable) and the bunny onto a helix (nothing of it there: flagged), the default
+/// model and pipeline.
+#[test]
+fn a_batch_summary_carries_each_verdict_and_a_rerun_keeps_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let helix = dir.path().join("helix.xyz");
+    let text: String = (0..6000)
+        .map(|k| {
+            let a = k as f64 * 0.01;
+            format!("{} {} {}\n", 0.05 * a.cos(), 0.05 * a.sin(), 0.002 * a)
+        })
+        .collect();
+    fs::write(&helix, text).unwrap();
+    let tsv = dir.path().join("pairs.tsv");
+    let bunny = demo("bun000.ply");
+    fs::write(
+        &tsv,
+        format!(
+            "name\tsource\ttarget\ndemo\t{}\t{}\nhelix\t{}\t{}\n",
+            s(&bunny),
+            s(&demo("bun045.ply")),
+            s(&bunny),
+            s(&helix)
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let batch = || {
+        let o = pcam(&["batch", s(&tsv), "--out-dir", s(&out), "--quiet"]);
+        assert_ok(&o);
+        read_json(&out.join("summary.json"))
+    };
+    let first = batch();
+    assert_eq!(
+        (&first["num_ok"], &first["num_unreliable"]),
+        (&2.into(), &1.into())
+    );
+    for p in first["pairs"].as_array().unwrap() {
+        let record = read_json(&out.join(p["json"].as_str().unwrap()));
+        assert_eq!(p["reliable"], record["reliable"], "{p}");
+        assert_eq!(p["reliability_codes"], record["reliability_codes"], "{p}");
+    }
+    assert_eq!(first["pairs"][0]["reliable"], true);
+    assert_eq!(
+        first["pairs"][0]["reliability_codes"],
+        serde_json::json!([])
+    );
+    assert_eq!(first["pairs"][1]["reliable"], false);
+    assert!(
+        !first["pairs"][1]["reliability_codes"]
+            .as_array()
+            .unwrap()
+            .is_empty()
+    );
+
+    let again = batch();
+    assert_eq!(again["num_skipped"], 2);
+    assert_eq!(again["num_unreliable"], 1);
+    for (a, b) in again["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(first["pairs"].as_array().unwrap())
+    {
+        assert_eq!(a["skipped"], true, "{a}");
+        assert_eq!(
+            (&a["reliable"], &a["reliability_codes"]),
+            (&b["reliable"], &b["reliability_codes"])
+        );
+    }
 }
 
 /// `--sensors-at-origin`: the record carries the free space's share, a fraction, and says the

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use pcam_core::PcamError;
 use pcam_core::batch::plan::{BatchPair, Plan};
-use pcam_core::batch::{BatchInfo, Fields, SettingsRecord};
+use pcam_core::batch::{BatchInfo, Fields, SettingsRecord, Verdict};
 use pyo3::exceptions::{PyKeyError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
@@ -217,11 +217,22 @@ impl PyBatchPlan {
     }
 
     /// Records that the pair ``name`` registered in ``time_s`` seconds, its result in
-    /// ``out_dir/<name>.json``, with the verdict ``reliable``; ValueError for a kept pair.
-    #[pyo3(signature = (name, *, time_s, reliable))]
-    fn record_ok(&mut self, name: &str, time_s: f64, reliable: Option<bool>) -> PyResult<()> {
+    /// ``out_dir/<name>.json``, with the verdict ``reliable`` and the codes of its reasons
+    /// ``reliability_codes`` (``Registration.reliability_codes``); ValueError for a kept pair.
+    #[pyo3(signature = (name, *, time_s, reliable, reliability_codes = None))]
+    fn record_ok(
+        &mut self,
+        name: &str,
+        time_s: f64,
+        reliable: Option<bool>,
+        reliability_codes: Option<Vec<String>>,
+    ) -> PyResult<()> {
         let k = self.index(name)?;
-        self.plan.record_ok(k, reliable, time_s).map_err(plan_error)
+        let verdict = Verdict {
+            reliable,
+            codes: reliability_codes,
+        };
+        self.plan.record_ok(k, verdict, time_s).map_err(plan_error)
     }
 
     /// Records that the pair ``name`` failed with ``error`` after ``time_s`` seconds (None:

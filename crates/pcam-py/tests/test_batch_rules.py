@@ -40,7 +40,8 @@ def test_settings_record_is_the_commands():
 
 def test_an_earlier_result_is_kept_unless_forced(tmp_path):
     write_result(tmp_path / "a.json", "/d/a.ply", "/d/t.ply", timings_s={"total": 1.5})
-    write_result(tmp_path / "b.json", "/d/b.ply", "/d/t.ply")  # no time: 0
+    write_result(tmp_path / "b.json", "/d/b.ply", "/d/t.ply",  # no time: 0
+                 reliable=False, reliability_codes=["loose_fit"])
     write_result(tmp_path / "c.json", "/d/c.ply", "/d/other.ply")  # other clouds
     (tmp_path / "d.json").write_text("{")
     rows = pairs("a", "b", "c", "d", "e")
@@ -49,9 +50,12 @@ def test_an_earlier_result_is_kept_unless_forced(tmp_path):
     a = plan.entry("a")
     assert (a["status"], a["skipped"], a["time_s"], a["json"]) == ("ok", True, 1.5, "a.json")
     assert plan.entry("b")["time_s"] == 0.0
+    # A kept pair keeps its verdict (none in a's record).
+    assert (a["reliable"], a["reliability_codes"]) == (None, None)
+    assert (plan.entry("b")["reliable"], plan.entry("b")["reliability_codes"]) == (False, ["loose_fit"])
     assert plan.entry("c")["status"] == "pending"
     assert plan.counts() == {"num_pairs": 5, "num_ok": 2, "num_failed": 0, "num_pending": 3,
-                             "num_skipped": 2, "num_unreliable": 0}
+                             "num_skipped": 2, "num_unreliable": 1}
     assert plan.valid_result("a") == 1.5 and plan.valid_result("c") is None
     forced = _pcam.BatchPlan(rows, str(tmp_path), force=True)
     assert forced.todo == ["a", "b", "c", "d", "e"] and forced.counts()["num_skipped"] == 0
@@ -64,9 +68,10 @@ def test_recording_ok_and_failed_pairs(tmp_path):
     plan = _pcam.BatchPlan(pairs("k", "a", "b", "c"), tmp_path, fields={"attempts": 0, "node": None})
     plan.set_fields("a", attempts=1)
     plan.set_fields("a", node="n1", pid=7)
-    plan.record_ok("a", time_s=0.25, reliable=False)
+    plan.record_ok("a", time_s=0.25, reliable=False, reliability_codes=["low_fitness", "ambiguous"])
     a = plan.entry("a")
     assert (a["status"], a["json"], a["time_s"], a["reliable"], a["error"]) == ("ok", "a.json", 0.25, False, None)
+    assert a["reliability_codes"] == ["low_fitness", "ambiguous"]
     assert list(a)[-3:] == ["attempts", "node", "pid"] and (a["attempts"], a["node"]) == (1, "n1")
     assert plan.record_failed("b", error="cannot read\n  /d/b.ply", time_s=None) == "cannot read /d/b.ply"
     b = plan.entry("b")
@@ -132,11 +137,12 @@ def test_summary_layout_and_counts(model, tmp_path):
     assert s["settings"] == settings and list(s["executor"]) == list(executor)
     # Each entry in the command's key order, then the runner's fields; NaN as null.
     keys = ["name", "source", "target", "status", "skipped", "error", "time_s", "json", "gt",
-            "reliable", "attempts", "node"]
+            "reliable", "reliability_codes", "attempts", "node"]
     assert [list(e) for e in s["pairs"]] == [keys] * 4
     assert s["pairs"][0] == {"name": "a", "source": "/d/a.ply", "target": "/d/t.ply", "status": "ok",
                              "skipped": True, "error": None, "time_s": 0.5, "json": "a.json",
-                             "gt": EYE, "reliable": None, "attempts": 0, "node": None}
+                             "gt": EYE, "reliable": None, "reliability_codes": None, "attempts": 0,
+                             "node": None}
     assert (s["pairs"][1]["node"], s["pairs"][1]["attempts"], s["pairs"][1]["json"]) == ("n1", 2, "b.json")
     assert (s["pairs"][2]["status"], s["pairs"][2]["error"], s["pairs"][2]["time_s"]) == ("failed", "boom", None)
     assert s["pairs"][3]["status"] == "pending"

@@ -256,7 +256,8 @@ def test_ray_batch_equals_the_single_machine_batch(batches):
         assert ray_summary[key] == single_summary[key], key
     assert sorted(os.listdir(ray_dir)) == sorted(os.listdir(single_dir))
     for a, b in zip(ray_summary["pairs"], single_summary["pairs"]):
-        for key in ("name", "source", "target", "status", "skipped", "json", "gt"):
+        for key in ("name", "source", "target", "status", "skipped", "json", "gt", "reliable",
+                    "reliability_codes"):
             assert a[key] == b[key], (key, a, b)
         if a["status"] != "ok":
             continue

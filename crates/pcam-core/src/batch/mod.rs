@@ -14,7 +14,7 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use serde_json::Value;
 
 use crate::options::{PipelineSettings, Preset};
-use crate::record::ModelRecord;
+use crate::record::{ModelRecord, Record};
 
 /// The batch plan ([`plan::Plan`]): its own module, which uses this one's rules.
 pub mod plan;
@@ -63,6 +63,52 @@ pub struct Entry {
     /// The registration's reliability verdict (ok pairs; `null`: not assessed).
     #[serde(default)]
     pub reliable: Option<bool>,
+    /// The codes of the verdict's reasons, as the pair's record gives them
+    /// (`reliability_codes`: empty for a reliable pose or one not assessed; `null` for a failed
+    /// or pending pair, and for a kept result whose record has none).
+    #[serde(default)]
+    pub reliability_codes: Option<Vec<String>>,
+}
+
+/// A registered pair's reliability verdict as summary.json gives it: `reliable` (`None`: not
+/// assessed) and the codes of its reasons (`None`: not recorded).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Verdict {
+    /// The record's `reliable`.
+    pub reliable: Option<bool>,
+    /// The record's `reliability_codes`.
+    pub codes: Option<Vec<String>>,
+}
+
+impl Verdict {
+    /// The verdict of a pair's `record`.
+    pub fn of(record: &Record) -> Self {
+        Verdict {
+            reliable: record.reliable,
+            codes: Some(
+                record
+                    .reliability_codes
+                    .iter()
+                    .map(|c| c.name().to_string())
+                    .collect(),
+            ),
+        }
+    }
+
+    /// The verdict a pair's JSON `record` holds (as written: [`Verdict::of`] of the record).
+    pub fn of_record(record: &Value) -> Self {
+        let reliable = record.get("reliable").and_then(Value::as_bool);
+        let codes = record
+            .get("reliability_codes")
+            .and_then(Value::as_array)
+            .and_then(|codes| {
+                codes
+                    .iter()
+                    .map(|c| c.as_str().map(str::to_string))
+                    .collect()
+            });
+        Verdict { reliable, codes }
+    }
 }
 
 impl Entry {
@@ -79,13 +125,24 @@ impl Entry {
             json: None,
             gt,
             reliable: None,
+            reliability_codes: None,
         }
     }
 }
 
 /// The keys of an [`Entry`] in summary.json, in their order (a runner's own fields take others).
-pub const ENTRY_FIELDS: [&str; 10] = [
-    "name", "source", "target", "status", "skipped", "error", "time_s", "json", "gt", "reliable",
+pub const ENTRY_FIELDS: [&str; 11] = [
+    "name",
+    "source",
+    "target",
+    "status",
+    "skipped",
+    "error",
+    "time_s",
+    "json",
+    "gt",
+    "reliable",
+    "reliability_codes",
 ];
 
 impl AsRef<Entry> for Entry {
@@ -183,10 +240,16 @@ pub struct SettingsRecord {
     pub precision: Option<String>,
     /// `refine`: `none`, `icp`, `icp-plane` or `opt`.
     pub refine: Option<String>,
+    /// `reverse_check`: the pair registered the other way round too. Absent when not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reverse_check: Option<bool>,
     /// `rotation_search`: `none`, `yaw`, `full`, `data`, `data-then-full` or `auto`.
     pub rotation_search: Option<String>,
     /// `safeguard`: the confidence mass below which RANSAC takes over.
     pub safeguard: Option<f64>,
+    /// `sensors_at_origin`: each cloud's sensor at its origin. Absent when not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensors_at_origin: Option<bool>,
     /// `seed`: of the sampling and of RANSAC.
     pub seed: u64,
     /// `threshold`: the confidence threshold φ.
@@ -213,8 +276,10 @@ impl SettingsRecord {
             num_points: s.num_points,
             precision: s.precision.map(|p| p.name().to_string()),
             refine: s.refine.map(|r| r.name().to_string()),
+            reverse_check: s.reverse_check,
             rotation_search: s.rotation_search.map(|r| r.name().to_string()),
             safeguard: s.safeguard.flatten(),
+            sensors_at_origin: s.sensors_at_origin,
             seed: s.seed,
             threshold: s.threshold.flatten(),
             top_n: s.top_n,
@@ -343,10 +408,18 @@ impl<'a, E: AsRef<Entry>> Summary<'a, E> {
     }
 }
 
-/// The total time (`timings_s.total`, 0 when absent) of an earlier result of the pair `source`
-/// → `target`, when `record` is one a rerun may keep: it holds a finite 4×4
-/// `target_from_source` and names the same clouds.
-pub fn kept_result(record: &Value, source: &str, target: &str) -> Option<f64> {
+/// An earlier result a rerun keeps: its total time and its verdict.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct KeptResult {
+    /// `timings_s.total`, 0 when absent.
+    pub time_s: f64,
+    /// Its `reliable` and `reliability_codes`.
+    pub verdict: Verdict,
+}
+
+/// An earlier result of the pair `source` → `target`, when `record` is one a rerun may keep: it
+/// holds a finite 4×4 `target_from_source` and names the same clouds.
+pub fn kept_result(record: &Value, source: &str, target: &str) -> Option<KeptResult> {
     let m = record.get("target_from_source")?.as_array()?;
     let finite_row = |r: &Value| {
         r.as_array().is_some_and(|r| {
@@ -359,17 +432,18 @@ pub fn kept_result(record: &Value, source: &str, target: &str) -> Option<f64> {
     if record.get("source")?.as_str()? != source || record.get("target")?.as_str()? != target {
         return None;
     }
-    Some(
-        record
+    Some(KeptResult {
+        time_s: record
             .get("timings_s")
             .and_then(|t| t.get("total"))
             .and_then(Value::as_f64)
             .unwrap_or(0.0),
-    )
+        verdict: Verdict::of_record(record),
+    })
 }
 
 /// [`kept_result`] of the JSON file at `path`; `None` when it cannot be read or parsed.
-pub fn existing_result(path: &Path, source: &str, target: &str) -> Option<f64> {
+pub fn existing_result(path: &Path, source: &str, target: &str) -> Option<KeptResult> {
     let text = std::fs::read_to_string(path).ok()?;
     kept_result(&serde_json::from_str(&text).ok()?, source, target)
 }
@@ -518,6 +592,18 @@ mod tests {
         assert_eq!(v["threshold"], Value::Null);
         assert_eq!(v["voxel"], 0.05);
         assert_eq!(v["seed"], 0);
+        // The verdict's options: absent when not given, as given otherwise.
+        assert!(v.get("sensors_at_origin").is_none() && v.get("reverse_check").is_none());
+        let judged = PipelineSettings {
+            sensors_at_origin: Some(true),
+            reverse_check: Some(false),
+            ..PipelineSettings::default()
+        };
+        let v = serde_json::to_value(SettingsRecord::new(&judged)).unwrap();
+        assert_eq!(
+            (&v["sensors_at_origin"], &v["reverse_check"]),
+            (&json!(true), &json!(false))
+        );
     }
 
     #[test]
@@ -554,11 +640,12 @@ mod tests {
         let eye = json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.5]]);
         let good = json!({"target_from_source": eye, "source": "s", "target": "t",
                           "timings_s": {"total": 2.5}});
-        assert_eq!(kept_result(&good, "s", "t"), Some(2.5));
+        let time = |r: Option<KeptResult>| r.map(|k| k.time_s);
+        assert_eq!(time(kept_result(&good, "s", "t")), Some(2.5));
         assert_eq!(kept_result(&good, "s", "other"), None);
         let mut no_time = good.clone();
         no_time.as_object_mut().unwrap().remove("timings_s");
-        assert_eq!(kept_result(&no_time, "s", "t"), Some(0.0));
+        assert_eq!(time(kept_result(&no_time, "s", "t")), Some(0.0));
         let mut short = good.clone();
         short["target_from_source"] = json!([[1, 0, 0, 0]]);
         assert_eq!(kept_result(&short, "s", "t"), None);
@@ -577,9 +664,44 @@ mod tests {
         let p = dir.path().join(result_file_name("a"));
         assert_eq!(existing_result(&p, "s", "t"), None);
         std::fs::write(&p, good.to_string()).unwrap();
-        assert_eq!(existing_result(&p, "s", "t"), Some(2.5));
+        assert_eq!(time(existing_result(&p, "s", "t")), Some(2.5));
         std::fs::write(&p, "{\"target_from_source\": ").unwrap();
         assert_eq!(existing_result(&p, "s", "t"), None);
+
+        // The verdict comes along: none recorded (an older record), reliable, flagged.
+        assert_eq!(
+            kept_result(&good, "s", "t").unwrap().verdict,
+            Verdict::default()
+        );
+        let mut trusted = good.clone();
+        trusted["reliable"] = json!(true);
+        trusted["reliability_codes"] = json!([]);
+        assert_eq!(
+            kept_result(&trusted, "s", "t").unwrap().verdict,
+            Verdict {
+                reliable: Some(true),
+                codes: Some(Vec::new())
+            }
+        );
+        let mut flagged = good.clone();
+        flagged["reliable"] = json!(false);
+        flagged["reliability_codes"] = json!(["low_fitness", "ambiguous"]);
+        assert_eq!(
+            kept_result(&flagged, "s", "t").unwrap().verdict.codes,
+            Some(vec!["low_fitness".to_string(), "ambiguous".to_string()])
+        );
+        // Codes of another shape are not invented; a pose not assessed has none.
+        flagged["reliability_codes"] = json!([1]);
+        assert_eq!(kept_result(&flagged, "s", "t").unwrap().verdict.codes, None);
+        flagged["reliable"] = Value::Null;
+        flagged["reliability_codes"] = json!([]);
+        assert_eq!(
+            kept_result(&flagged, "s", "t").unwrap().verdict,
+            Verdict {
+                reliable: None,
+                codes: Some(Vec::new())
+            }
+        );
     }
 
     #[test]

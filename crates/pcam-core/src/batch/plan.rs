@@ -11,7 +11,7 @@ use serde_json::Value;
 use crate::error::{PcamError, Result};
 
 use super::{
-    BatchInfo, Counts, ENTRY_FIELDS, Entry, ExtendedEntry, FAILED, Fields, OK, Summary,
+    BatchInfo, Counts, ENTRY_FIELDS, Entry, ExtendedEntry, FAILED, Fields, OK, Summary, Verdict,
     existing_result, remove_stale_temporaries, result_file_name,
 };
 
@@ -100,11 +100,13 @@ impl Plan {
                 .then(|| existing_result(&out_dir.join(&json), &p.source, &p.target))
                 .flatten()
             {
-                Some(t) => {
+                Some(kept) => {
                     e.status = OK.into();
                     e.skipped = true;
-                    e.time_s = Some(t);
+                    e.time_s = Some(kept.time_s);
                     e.json = Some(json);
+                    e.reliable = kept.verdict.reliable;
+                    e.reliability_codes = kept.verdict.codes;
                 }
                 None => plan.todo.push(k),
             }
@@ -174,14 +176,15 @@ impl Plan {
     }
 
     /// Records that pair `k` registered in `time_s` seconds, its result in
-    /// `<out_dir>/<name>.json`, with the reliability verdict `reliable`.
-    pub fn record_ok(&mut self, k: usize, reliable: Option<bool>, time_s: f64) -> Result<()> {
+    /// `<out_dir>/<name>.json`, with its reliability `verdict`.
+    pub fn record_ok(&mut self, k: usize, verdict: Verdict, time_s: f64) -> Result<()> {
         let e = self.settling(k)?;
         e.status = OK.into();
         e.error = None;
         e.time_s = Some(time_s);
         e.json = Some(result_file_name(&e.name));
-        e.reliable = reliable;
+        e.reliable = verdict.reliable;
+        e.reliability_codes = verdict.codes;
         Ok(())
     }
 
@@ -196,6 +199,7 @@ impl Plan {
         e.time_s = time_s;
         e.json = None;
         e.reliable = None;
+        e.reliability_codes = None;
         let leftover = result_file_name(&e.name);
         let _ = std::fs::remove_file(self.out_dir.join(leftover));
         Ok(message)
@@ -228,6 +232,7 @@ impl Plan {
             &e.source,
             &e.target,
         )
+        .map(|kept| kept.time_s)
     }
 
     /// [`remove_stale_temporaries`] of this batch's pairs in its folder.
@@ -267,11 +272,12 @@ mod tests {
         }
     }
 
-    /// A result a rerun keeps, for `pair(name)`, taking `total` seconds.
+    /// A result a rerun keeps, for `pair(name)`, taking `total` seconds, flagged ambiguous.
     fn write_result(dir: &Path, name: &str, total: f64) {
         let text = format!(
             r#"{{"target_from_source": {EYE}, "source": "/d/{name}.ply", "target": "/d/t.ply",
-                 "timings_s": {{"total": {total}}}}}"#
+                 "timings_s": {{"total": {total}}}, "reliable": false,
+                 "reliability_codes": ["ambiguous"]}}"#
         );
         std::fs::write(dir.join(result_file_name(name)), text).unwrap();
     }
@@ -311,8 +317,13 @@ mod tests {
         let b = p.entry(1).unwrap();
         assert_eq!((b.status.as_str(), b.skipped), (OK, true));
         assert_eq!((b.time_s, b.json.as_deref()), (Some(2.5), Some("b.json")));
+        // The kept pair keeps its verdict, and counts as unreliable.
+        assert_eq!(
+            (b.reliable, b.reliability_codes.as_deref()),
+            (Some(false), Some(&["ambiguous".to_string()][..]))
+        );
         let c = p.counts();
-        assert_eq!((c.ok, c.skipped, c.pending), (1, 1, 2));
+        assert_eq!((c.ok, c.skipped, c.pending, c.unreliable), (1, 1, 2, 1));
         assert_eq!(p.valid_result(1), Some(2.5));
         assert_eq!(p.valid_result(2), None);
 
@@ -329,13 +340,18 @@ mod tests {
     fn settling_ok_and_failed() {
         let dir = tempfile::tempdir().unwrap();
         let mut p = plan(dir.path(), false);
-        p.record_ok(0, Some(false), 1.25).unwrap();
+        let flagged = Verdict {
+            reliable: Some(false),
+            codes: Some(vec!["loose_fit".into(), "ambiguous".into()]),
+        };
+        p.record_ok(0, flagged.clone(), 1.25).unwrap();
         let a = p.entry(0).unwrap();
         assert_eq!((a.status.as_str(), a.json.as_deref()), (OK, Some("a.json")));
         assert_eq!(
             (a.time_s, a.reliable, a.skipped),
             (Some(1.25), Some(false), false)
         );
+        assert_eq!(a.reliability_codes, flagged.codes);
 
         // A leftover of an earlier run (not one a rerun keeps: that pair would not run).
         std::fs::write(dir.path().join("b.json"), "{}").unwrap();
@@ -349,8 +365,13 @@ mod tests {
             (FAILED, Some(msg.as_str()))
         );
         assert_eq!(
-            (b.time_s, b.json.clone(), b.reliable),
-            (Some(0.5), None, None)
+            (
+                b.time_s,
+                b.json.clone(),
+                b.reliable,
+                b.reliability_codes.clone()
+            ),
+            (Some(0.5), None, None, None)
         );
         assert!(
             !dir.path().join("b.json").exists(),
@@ -360,7 +381,7 @@ mod tests {
         p.record_failed(2, "Ray task failed: worker died", None)
             .unwrap();
         assert_eq!(p.entry(2).unwrap().time_s, None);
-        p.record_ok(2, None, 3.0).unwrap();
+        p.record_ok(2, Verdict::default(), 3.0).unwrap();
         assert_eq!(p.entry(2).unwrap().error, None);
 
         let c = p.counts();
@@ -381,7 +402,9 @@ mod tests {
         );
         assert!(dir.path().join("a.json").is_file(), "a kept result stays");
         assert_eq!(
-            p.record_ok(3, None, 0.0).unwrap_err().to_string(),
+            p.record_ok(3, Verdict::default(), 0.0)
+                .unwrap_err()
+                .to_string(),
             "invalid batch: no pair 3 in a batch of 3"
         );
         assert_eq!(p.entry(3), None);
@@ -439,7 +462,15 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write_result(dir.path(), "a", 1.0);
         let mut p = plan(dir.path(), false);
-        p.record_ok(1, Some(true), 0.5).unwrap();
+        p.record_ok(
+            1,
+            Verdict {
+                reliable: Some(true),
+                codes: Some(Vec::new()),
+            },
+            0.5,
+        )
+        .unwrap();
         let info = super::super::tests::info(None);
         let s = p.summary(&info, false, 2.0);
         assert_eq!(

@@ -184,10 +184,11 @@ def register_chunk(
             write_json_atomic(os.path.join(out_dir, json_name), record,
                               before_rename=_kill_hook(out_dir, pair.name))
             outcome.update(status="ok", error=None, json=json_name, model_sha256=model.sha256,
-                           reliable=reg.reliable)
+                           reliable=reg.reliable,
+                           reliability_codes=list(reg.reliability_codes))
         except Exception as e:  # every failure of one pair is reported, the others go on
             outcome.update(status="failed", error=_error_text(e), json=None, model_sha256=None,
-                           reliable=None)
+                           reliable=None, reliability_codes=None)
         outcome["time_s"] = time.perf_counter() - started
         outcomes.append(outcome)
     return outcomes
@@ -469,7 +470,8 @@ def run_batch(
                 done += 1
                 plan.set_fields(p.name, node=o["node"])
                 if error is None:
-                    plan.record_ok(p.name, time_s=o["time_s"], reliable=o.get("reliable"))
+                    plan.record_ok(p.name, time_s=o["time_s"], reliable=o.get("reliable"),
+                                   reliability_codes=o.get("reliability_codes"))
                     say(f"[{done}/{len(todo)}] {p.name}: ok in {o['time_s']:.2f} s on {o['node']}")
                 else:
                     # The plan also removes a leftover file of an earlier run.
