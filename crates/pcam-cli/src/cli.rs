@@ -193,8 +193,8 @@ pub struct PipelineArgs {
     #[arg(long, overrides_with = "sensors_at_origin")]
     pub no_sensors_at_origin: bool,
     /// Register the pair the other way round too (the target onto the source) and flag a pose
-    /// the two directions disagree on (the record's `search.reverse_check`): for clouds in any
-    /// frame, at the cost of a second search.
+    /// the two directions disagree on (the record's `search.reverse_check`); when they agree, an
+    /// ambiguity stands down. For clouds in any frame, at the cost of a second search.
     #[arg(long)]
     pub reverse_check: bool,
     /// Centre each cloud on its own mean first (3DMatch test protocol); undone on the result.

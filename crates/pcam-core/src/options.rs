@@ -94,7 +94,8 @@ pub struct PipelineSettings {
     /// Register the pair the other way round too (the target onto the source, without the fine
     /// stage) and flag a pose the two directions disagree on ([`crate::ReverseCheck`]): it
     /// catches wrong poses that fit well, such as a room laid onto itself turned 90°, on clouds
-    /// whatever their frame, for a second search's time. `None`: off.
+    /// whatever their frame, for a second search's time; when the two agree, an ambiguity stands
+    /// down. `None`: off.
     pub reverse_check: Option<bool>,
     /// Both clouds are files of a format that places the sensor at the origin
     /// ([`crate::io::PointCloudFormat::in_sensor_frame`]: KITTI `.bin`): `sensors_at_origin`

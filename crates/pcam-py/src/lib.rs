@@ -79,7 +79,8 @@ use crate::settings::{RawOptions, Settings};
 ///   or centred clouds.
 /// * ``reverse_check``: register the pair the other way round too (the target onto the source)
 ///   and flag a pose the two directions disagree on (``search["reverse_check"]`` in
-///   :meth:`Registration.to_dict`); for clouds in any frame, at the cost of a second search.
+///   :meth:`Registration.to_dict`); when they agree, an ambiguity stands down. For clouds in any
+///   frame, at the cost of a second search.
 ///   Default False.
 /// * ``seed``: seed of the sampling and of RANSAC; ``max_points``: refuse larger inputs.
 /// * ``model``: None (the bundled model, :meth:`Model.default`), a :class:`Model`, or a path to

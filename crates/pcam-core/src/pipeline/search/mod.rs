@@ -48,11 +48,14 @@ use crate::refine::{self, DgrOptions};
 pub use self::candidates::Estimator;
 
 /// The search on checked inputs and options ([`search_one_way`]), and with `reverse_check`, on a
-/// pose the verdict passed, the same search the other way round (the target onto the source,
-/// without the fine stage or the free space), with the pose's inverse among its candidates: a
-/// pose whose inverse loses there to another pose is flagged. Without that candidate a reverse
-/// search that merely missed the truth flagged right poses: on six tuning lists 23 of 191
-/// instead of 17, for 80 of 84 wrong ones instead of 76 (BENCHMARKS.md, "The other way round").
+/// pose the verdict passed or flagged as ambiguous only, the same search the other way round (the
+/// target onto the source, without the fine stage or the free space), with the pose's inverse
+/// among its candidates: a pose whose inverse loses there to another pose is flagged. Without
+/// that candidate a reverse search that merely missed the truth flagged right poses: on six
+/// tuning lists 23 of 191 instead of 17, for 80 of 84 wrong ones instead of 76 (BENCHMARKS.md,
+/// "The other way round"). A reverse search that chooses the inverse settles an ambiguity: seen
+/// from the other cloud too, this pose beats its rival (BENCHMARKS.md, "An ambiguity settled the
+/// other way round").
 pub(crate) fn register_search(
     matcher: Matcher<'_>,
     default_map: MatchMap,
@@ -70,11 +73,11 @@ pub(crate) fn register_search(
         (mode, None),
         &mut descriptors,
     )?;
-    let passed = registration
+    let open = registration
         .reliability
         .as_ref()
-        .is_some_and(|v| v.reliable);
-    if !opts.reverse_check || !passed {
+        .is_some_and(|v| v.reliable || v.flagged_only_by(report::ReasonCode::Ambiguous));
+    if !opts.reverse_check || !open {
         return Ok(registration);
     }
     let mut laps = Laps::new();
@@ -102,10 +105,11 @@ pub(crate) fn register_search(
         &centroid(source),
         registration.fitness_distance,
     );
-    if let Some(reason) = verdict::reverse_reason(&check, registration.fitness_distance)
-        && let Some(v) = registration.reliability.as_mut()
-    {
-        v.flag(report::ReasonCode::ReverseDisagrees, reason);
+    if let Some(v) = registration.reliability.as_mut() {
+        match verdict::reverse_reason(&check, registration.fitness_distance) {
+            Some(reason) => v.flag(report::ReasonCode::ReverseDisagrees, reason),
+            None => v.withdraw(report::ReasonCode::Ambiguous),
+        }
     }
     if let Some(report) = registration.search.as_mut() {
         report.reverse_check = Some(check);

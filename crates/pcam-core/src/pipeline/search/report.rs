@@ -166,6 +166,21 @@ impl Reliability {
         self.codes.push(code);
         self.reasons.push(reason);
     }
+
+    /// Whether `code` is the only flag raised.
+    pub(crate) fn flagged_only_by(&self, code: ReasonCode) -> bool {
+        !self.codes.is_empty() && self.codes.iter().all(|&c| c == code)
+    }
+
+    /// Withdraws the flags `code` raised, when a later test settled what they doubted: the pose
+    /// is reliable again when no other flag stands.
+    pub(crate) fn withdraw(&mut self, code: ReasonCode) {
+        while let Some(k) = self.codes.iter().position(|&c| c == code) {
+            self.codes.remove(k);
+            self.reasons.remove(k);
+        }
+        self.reliable = self.codes.is_empty();
+    }
 }
 
 /// The test of the verdict behind a reason (written as [`ReasonCode::name`] in the record and
@@ -235,6 +250,26 @@ mod tests {
         assert_eq!(
             serde_json::to_value(&v.codes).unwrap(),
             serde_json::json!(["ambiguous", "reverse_disagrees"])
+        );
+    }
+
+    #[test]
+    fn a_settled_flag_is_withdrawn_with_its_reason() {
+        let mut v = Reliability::trusted();
+        assert!(!v.flagged_only_by(ReasonCode::Ambiguous));
+        v.flag(ReasonCode::Ambiguous, "ambiguous: a rival".into());
+        assert!(v.flagged_only_by(ReasonCode::Ambiguous));
+        v.withdraw(ReasonCode::Ambiguous);
+        assert_eq!(v, Reliability::trusted());
+        // Another flag stands: the pose stays flagged, for that reason alone.
+        v.flag(ReasonCode::LooseFit, "loose fit".into());
+        v.flag(ReasonCode::Ambiguous, "ambiguous: a rival".into());
+        assert!(!v.flagged_only_by(ReasonCode::Ambiguous));
+        v.withdraw(ReasonCode::Ambiguous);
+        assert!(!v.reliable);
+        assert_eq!(
+            (v.codes.as_slice(), v.reasons.as_slice()),
+            (&[ReasonCode::LooseFit][..], &["loose fit".to_string()][..])
         );
     }
 }
