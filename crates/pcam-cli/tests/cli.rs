@@ -1128,6 +1128,41 @@ fn the_reverse_check_agrees_on_the_demo_pair() {
     );
 }
 
+/// Two real BALM sweeps (`shared/data/train_real`) whose right pose has a rival within 5 %: with
+/// no option the pose is flagged as ambiguous only; with `--reverse-check` the target registered
+/// onto the source comes back to the pose's inverse, the ambiguity stands down, and the pose is
+/// the same.
+#[test]
+fn the_reverse_check_settles_an_ambiguity_on_real_sweeps() {
+    let Some(shared) = shared_data("the BALM sweeps") else {
+        return;
+    };
+    let balm = shared.join("train_real/outdoor_lidar/balm_realworld");
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str]| {
+        let out = dir.path().join("T.json");
+        let (source, target) = (balm.join("scan_156.ply"), balm.join("scan_076.ply"));
+        let mut args = vec!["register", s(&source), s(&target), "-o", s(&out), "--quiet"];
+        args.extend_from_slice(extra);
+        assert_ok(&pcam(&args));
+        read_json(&out)
+    };
+    let plain = run(&[]);
+    assert_eq!(plain["reliable"], false);
+    assert_eq!(plain["reliability_codes"], serde_json::json!(["ambiguous"]));
+    assert!(plain["search"]["reverse_check"].is_null());
+    let checked = run(&["--reverse-check"]);
+    assert_eq!(
+        checked["reliable"], true,
+        "{}",
+        checked["reliability_reasons"]
+    );
+    assert_eq!(checked["reliability_codes"], serde_json::json!([]));
+    let check = &checked["search"]["reverse_check"];
+    assert_eq!(check["consistent"], true, "{check}");
+    assert_eq!(checked["target_from_source"], plain["target_from_source"]);
+}
+
 fn origin_of(v: &Value, name: &str) -> String {
     v["applied"]
         .as_array()
