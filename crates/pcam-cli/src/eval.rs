@@ -441,7 +441,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
     for e in &entries {
         let read = read_entry(&args.dir, e);
         let (estimate, record_gt, reliable, codes) = match &read {
-            Ok(r) => (Some(r.estimate), r.gt, r.reliable, r.codes.clone()),
+            Ok(r) => (
+                Some(r.estimate),
+                r.gt,
+                r.verdict.reliable,
+                r.verdict.codes.clone().unwrap_or_default(),
+            ),
             Err(_) => (None, None, None, Vec::new()),
         };
         let error = read.err().flatten();
@@ -507,8 +512,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
 struct RecordRead {
     estimate: Mat4,
     gt: Option<Mat4>,
-    reliable: Option<bool>,
-    codes: Vec<String>,
+    verdict: Verdict,
 }
 
 /// What an entry of the summary says: its record, or (Err) why there is no estimate (`None`:
@@ -535,20 +539,10 @@ fn read_entry(dir: &Path, e: &Entry) -> EntryRead {
                 .with_context(|| format!("malformed {}", file.display()))?;
             let gt =
                 matrix_field(&v, "gt").with_context(|| format!("malformed {}", file.display()))?;
-            let codes = v
-                .get("reliability_codes")
-                .and_then(|c| c.as_array())
-                .map(|c| {
-                    c.iter()
-                        .filter_map(|x| x.as_str().map(str::to_string))
-                        .collect()
-                })
-                .unwrap_or_default();
             Ok(RecordRead {
                 estimate: est,
                 gt,
-                reliable: v.get("reliable").and_then(|r| r.as_bool()),
-                codes,
+                verdict: Verdict::of_record(&v),
             })
         })
         .map_err(|err| Some(crate::error_line(&err)))
